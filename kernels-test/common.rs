@@ -1,0 +1,46 @@
+//! Shared by every kernel test: one device for the whole binary and comparison helpers.
+
+use adaplan::gpu::{GpuContext, GpuOptions};
+use std::sync::OnceLock;
+
+/// The adapter the environment selects (lavapipe on CI), opened once.
+pub fn ctx() -> &'static GpuContext {
+    static CTX: OnceLock<GpuContext> = OnceLock::new();
+    CTX.get_or_init(|| {
+        let opts = GpuOptions {
+            poll_timeout: std::time::Duration::from_secs(60),
+        };
+        GpuContext::new(&opts).expect("a GPU or software adapter (install mesa-vulkan-drivers)")
+    })
+}
+
+/// Deterministic test data in [-1, 1) from a tiny LCG, so tests need no RNG crate.
+pub fn data(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// Fails with the first offending index unless |got - want| <= atol + rtol * |want|.
+pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = (0.0f32, 0usize);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let err = (g - w).abs();
+        assert!(
+            err <= atol + rtol * w.abs(),
+            "{what}: index {i}: got {g}, want {w} (err {err})"
+        );
+        if err > worst.0 {
+            worst = (err, i);
+        }
+    }
+}

@@ -1,0 +1,7 @@
+#!/usr/bin/env bash
+# The README's test command: every unit, kernel (on the software adapter when there is no GPU)
+# and integration test.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/setup.sh
+cargo test --no-fail-fast 2>&1

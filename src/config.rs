@@ -1,0 +1,214 @@
+//! Experiment configs: TOML files under `configs/`, overridden by `--set section.key=value`.
+//!
+//! Every struct denies unknown keys, and every field has a default, so a config names only
+//! what differs. Errors name the file, the key path and what was expected.
+
+use anyhow::{Context, Result, anyhow, bail};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The whole experiment. Each stage owns its section's type.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Run name; outputs go under `results/<name>/` unless `--out` says otherwise.
+    /// Default: "default".
+    pub name: String,
+    /// Master seed: every random stream of the run derives from it. Default: 0.
+    pub seed: u64,
+    /// The compute device.
+    pub gpu: GpuConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            name: "default".into(),
+            seed: 0,
+            gpu: GpuConfig::default(),
+        }
+    }
+}
+
+/// `[gpu]`: the adapter itself is chosen from the environment (`WGPU_BACKEND`,
+/// `WGPU_ADAPTER_NAME`), see the README.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct GpuConfig {
+    /// Longest wait for one GPU submission before it counts as a hang, seconds. Default: 120.
+    pub poll_timeout_s: f64,
+    /// Time every kernel (forces a wait per batch). Default: false.
+    pub profile: bool,
+}
+
+impl Default for GpuConfig {
+    fn default() -> Self {
+        Self {
+            poll_timeout_s: 120.0,
+            profile: false,
+        }
+    }
+}
+
+impl GpuConfig {
+    pub fn options(&self) -> crate::gpu::GpuOptions {
+        crate::gpu::GpuOptions {
+            poll_timeout: std::time::Duration::from_secs_f64(self.poll_timeout_s),
+        }
+    }
+}
+
+/// Parses one override's value as TOML (numbers, booleans, arrays, quoted strings); anything
+/// that is not TOML is taken as a bare string.
+fn parse_value(raw: &str) -> toml::Value {
+    match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+        Ok(mut t) => t.remove("v").unwrap_or(toml::Value::String(raw.into())),
+        Err(_) => toml::Value::String(raw.into()),
+    }
+}
+
+/// Applies `section.key=value` to a TOML tree.
+pub fn apply_set(root: &mut toml::Table, set: &str) -> Result<()> {
+    let (path, raw) = set
+        .split_once('=')
+        .ok_or_else(|| anyhow!("--set {set:?}: expected section.key=value"))?;
+    let path = path.trim();
+    let keys: Vec<&str> = path.split('.').collect();
+    if keys.iter().any(|k| k.is_empty()) {
+        bail!("--set {set:?}: empty key in `{path}`");
+    }
+    let mut table = root;
+    for k in &keys[..keys.len() - 1] {
+        let entry = table
+            .entry(k.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        table = entry
+            .as_table_mut()
+            .ok_or_else(|| anyhow!("--set {set:?}: `{k}` is a value, not a section"))?;
+    }
+    table.insert(keys[keys.len() - 1].to_string(), parse_value(raw.trim()));
+    Ok(())
+}
+
+impl Config {
+    /// Reads `path` (or the defaults when `None`), applies the overrides, checks every key and
+    /// value.
+    pub fn load(path: Option<&Path>, sets: &[String]) -> Result<Config> {
+        let source = path.map_or("defaults".to_string(), |p| p.display().to_string());
+        let mut table = match path {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("config file {}: cannot read", p.display()))?;
+                toml::from_str::<toml::Table>(&text)
+                    .map_err(|e| anyhow!("config file {}: {e}", p.display()))?
+            }
+            None => toml::Table::new(),
+        };
+        for s in sets {
+            apply_set(&mut table, s)?;
+        }
+        Self::from_table(table, &source)
+    }
+
+    pub fn from_table(table: toml::Table, source: &str) -> Result<Config> {
+        let cfg: Config =
+            serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
+                let key = e.path().to_string();
+                // toml appends "\nin `section`"; the path already says where.
+                let msg = e.into_inner().to_string();
+                let msg = msg.lines().next().unwrap_or_default().to_string();
+                anyhow!("config {source}: key `{key}`: {msg}")
+            })?;
+        cfg.validate()
+            .map_err(|e| anyhow!("config {source}: {e}"))?;
+        Ok(cfg)
+    }
+
+    /// Value checks that serde's types cannot express.
+    pub fn validate(&self) -> Result<()> {
+        let t = self.gpu.poll_timeout_s;
+        if !(t.is_finite() && t > 0.0) {
+            bail!("key `gpu.poll_timeout_s`: must be a positive number of seconds, got {t}");
+        }
+        if self.name.is_empty() || self.name.contains(['/', '\\']) {
+            bail!(
+                "key `name`: must be a non-empty file name, got {:?}",
+                self.name
+            );
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config types always serialise")
+    }
+
+    /// Writes `config.resolved.toml` into `dir`: the exact settings behind an output.
+    pub fn write_resolved(&self, dir: &Path) -> Result<()> {
+        crate::util::fsx::write_atomic(&dir.join("config.resolved.toml"), self.to_toml().as_bytes())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_round_trip() {
+        let c = Config::default();
+        let back: Config = toml::from_str(&c.to_toml()).unwrap();
+        assert_eq!(c, back);
+    }
+
+    #[test]
+    fn set_overrides_and_types() {
+        let c = Config::load(
+            None,
+            &[
+                "seed=7".into(),
+                "gpu.profile=true".into(),
+                "name=run1".into(),
+            ],
+        )
+        .unwrap();
+        assert_eq!(c.seed, 7);
+        assert!(c.gpu.profile);
+        assert_eq!(c.name, "run1");
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let e = Config::load(None, &["gpu.bogus=1".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("gpu.bogus"), "{e}");
+        assert!(!e.contains('\n'), "one line: {e}");
+    }
+
+    #[test]
+    fn wrong_type_is_named() {
+        let e = Config::load(None, &["seed=\"x\"".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`seed`"), "{e}");
+    }
+
+    #[test]
+    fn bad_value_is_named() {
+        let e = Config::load(None, &["gpu.poll_timeout_s=nan".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("gpu.poll_timeout_s"), "{e}");
+    }
+
+    #[test]
+    fn file_errors_name_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.toml");
+        std::fs::write(&p, "seed = 1\n[gpu]\nprofil = true\n").unwrap();
+        let e = Config::load(Some(&p), &[]).unwrap_err().to_string();
+        assert!(e.contains("x.toml") && e.contains("gpu.profil"), "{e}");
+        let e = Config::load(Some(&dir.path().join("missing.toml")), &[]).unwrap_err();
+        assert!(format!("{e:#}").contains("missing.toml"), "{e:#}");
+    }
+}

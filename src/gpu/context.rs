@@ -1,0 +1,249 @@
+//! Adapter choice and device creation.
+//!
+//! The instance is built from the environment so `WGPU_BACKEND` (vulkan, gl, ...) and
+//! `WGPU_ADAPTER_NAME` (case-insensitive substring) are honoured. Without them we rank every
+//! adapter and take the best: hardware before software, Vulkan before GL. Software adapters
+//! (lavapipe, llvmpipe) are therefore only used when nothing else exists; the fallback is never
+//! forced on a machine with a GPU.
+
+use super::pipeline::PipelineCache;
+use super::timing::Profiler;
+use anyhow::{Context as _, Result, anyhow, bail};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// Options that shape the device; they come from the `[gpu]` config section.
+#[derive(Clone, Debug)]
+pub struct GpuOptions {
+    /// Longest wait for one submission before it is reported as a hang.
+    pub poll_timeout: Duration,
+}
+
+impl Default for GpuOptions {
+    fn default() -> Self {
+        Self {
+            poll_timeout: Duration::from_secs(120),
+        }
+    }
+}
+
+/// The device every kernel runs on, with its pipeline cache and profiler.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    pub poll_timeout: Duration,
+    pub(crate) pipelines: PipelineCache,
+    pub(crate) profiler: Mutex<Profiler>,
+    /// Errors wgpu reported outside an error scope (kept, then raised at the next submit).
+    pub(crate) uncaptured: Arc<Mutex<Vec<String>>>,
+}
+
+/// Features the framework uses whenever the adapter offers them.
+const WANTED_FEATURES: wgpu::Features = wgpu::Features::TIMESTAMP_QUERY;
+
+/// Lower is better: hardware first, then virtual, then CPU; Vulkan/Metal/DX12 before GL.
+fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
+    let kind = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    };
+    let backend = match info.backend {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+        wgpu::Backend::Gl => 1,
+        _ => 2,
+    };
+    (kind, backend)
+}
+
+/// What to tell a user whose machine offers no adapter at all.
+pub const NO_ADAPTER_HELP: &str = "no GPU adapter found (neither hardware nor software). \
+     On Debian/Ubuntu install the software Vulkan driver: `apt-get install mesa-vulkan-drivers libvulkan1` \
+     (lavapipe); the GL fallback needs `libegl1 libegl-mesa0 libgl1-mesa-dri`.";
+
+pub fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!(
+        "{} ({:?}, {:?}, driver {} {})",
+        info.name, info.backend, info.device_type, info.driver, info.driver_info
+    )
+}
+
+async fn choose_adapter(instance: &wgpu::Instance) -> Result<wgpu::Adapter> {
+    let backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::all());
+    let mut adapters = instance.enumerate_adapters(backends).await;
+    if adapters.is_empty() {
+        bail!("{NO_ADAPTER_HELP}");
+    }
+    if let Ok(wanted) = std::env::var("WGPU_ADAPTER_NAME") {
+        let wanted_lc = wanted.to_lowercase();
+        let names: Vec<String> = adapters.iter().map(|a| describe(&a.get_info())).collect();
+        return adapters
+            .into_iter()
+            .find(|a| a.get_info().name.to_lowercase().contains(&wanted_lc))
+            .ok_or_else(|| {
+                anyhow!(
+                    "WGPU_ADAPTER_NAME={wanted:?} matches no adapter; available: {}",
+                    names.join("; ")
+                )
+            });
+    }
+    // Stable sort keeps the driver's order among equals, so the choice is repeatable.
+    adapters.sort_by_key(|a| rank(&a.get_info()));
+    Ok(adapters.remove(0))
+}
+
+impl GpuContext {
+    /// Picks the adapter (see the module comment) and opens a device on it.
+    pub fn new(opts: &GpuOptions) -> Result<Self> {
+        pollster::block_on(Self::new_async(opts))
+    }
+
+    async fn new_async(opts: &GpuOptions) -> Result<Self> {
+        let instance =
+            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = choose_adapter(&instance).await?;
+        let info = adapter.get_info();
+        let features = adapter.features() & WANTED_FEATURES;
+        // Take the adapter's own limits: the large-buffer limits matter for the full U-Net and
+        // software adapters report less than WebGPU's defaults in places.
+        let limits = adapter.limits();
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("adaplan"),
+                required_features: features,
+                required_limits: limits.clone(),
+                ..Default::default()
+            })
+            .await
+            .with_context(|| format!("opening a device on {}", describe(&info)))?;
+        let uncaptured = Arc::new(Mutex::new(Vec::new()));
+        let sink = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap().push(e.to_string());
+        }));
+        let profiler = Profiler::new();
+        Ok(Self {
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            poll_timeout: opts.poll_timeout,
+            pipelines: PipelineCache::default(),
+            profiler: Mutex::new(profiler),
+            uncaptured,
+        })
+    }
+
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// Raises any error wgpu reported outside a scope, naming what was running.
+    pub(crate) fn take_uncaptured(&self, what: &str) -> Result<()> {
+        let mut errs = self.uncaptured.lock().unwrap();
+        if errs.is_empty() {
+            return Ok(());
+        }
+        let all = std::mem::take(&mut *errs).join("; ");
+        bail!("GPU error while {what}: {all}")
+    }
+
+    /// Waits for a submission, at most `poll_timeout`; a hang or device loss names `what`.
+    pub fn wait(&self, index: Option<wgpu::SubmissionIndex>, what: &str) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: index,
+                timeout: Some(self.poll_timeout),
+            })
+            .map_err(|e| {
+                anyhow!(
+                    "GPU did not finish {what} within {:?}: {e}",
+                    self.poll_timeout
+                )
+            })?;
+        self.take_uncaptured(what)
+    }
+
+    /// The report `adaplan info` prints.
+    pub fn report(&self) -> String {
+        let l = &self.limits;
+        let i = &self.info;
+        let mut s = String::new();
+        s += &format!("adapter:      {}\n", i.name);
+        s += &format!("backend:      {:?}\n", i.backend);
+        s += &format!("device type:  {:?}\n", i.device_type);
+        s += &format!("driver:       {} ({})\n", i.driver, i.driver_info);
+        s += &format!(
+            "software:     {}\n",
+            if self.is_software() { "yes" } else { "no" }
+        );
+        s += "limits:\n";
+        let rows: [(&str, u64); 9] = [
+            ("max_buffer_size", l.max_buffer_size),
+            (
+                "max_storage_buffer_binding_size",
+                l.max_storage_buffer_binding_size,
+            ),
+            (
+                "max_storage_buffers_per_shader_stage",
+                l.max_storage_buffers_per_shader_stage as u64,
+            ),
+            (
+                "max_compute_workgroup_size_x",
+                l.max_compute_workgroup_size_x as u64,
+            ),
+            (
+                "max_compute_invocations_per_workgroup",
+                l.max_compute_invocations_per_workgroup as u64,
+            ),
+            (
+                "max_compute_workgroup_storage_size",
+                l.max_compute_workgroup_storage_size as u64,
+            ),
+            (
+                "max_compute_workgroups_per_dimension",
+                l.max_compute_workgroups_per_dimension as u64,
+            ),
+            (
+                "min_uniform_buffer_offset_alignment",
+                l.min_uniform_buffer_offset_alignment as u64,
+            ),
+            ("max_bind_groups", l.max_bind_groups as u64),
+        ];
+        for (k, v) in rows {
+            s += &format!("  {k:<40} {v}\n");
+        }
+        let feats: Vec<&str> = [(wgpu::Features::TIMESTAMP_QUERY, "TIMESTAMP_QUERY")]
+            .iter()
+            .filter(|(f, _)| self.features.contains(*f))
+            .map(|(_, n)| *n)
+            .collect();
+        s += &format!(
+            "features:     {}\n",
+            if feats.is_empty() {
+                "none".to_string()
+            } else {
+                feats.join(", ")
+            }
+        );
+        s += &format!(
+            "timing:       {}\n",
+            if self.has_timestamps() {
+                "GPU timestamp queries"
+            } else {
+                "wall-clock (no timestamp queries)"
+            }
+        );
+        s
+    }
+}

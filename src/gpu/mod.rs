@@ -1,0 +1,12 @@
+//! The compute runtime: device choice, tensors, pipelines, dispatch and timing.
+
+pub mod context;
+pub mod pipeline;
+pub mod shaders;
+pub mod tensor;
+pub mod timing;
+
+pub use context::{GpuContext, GpuOptions};
+pub use pipeline::{Batch, Bind, Kernel};
+pub use tensor::{DType, Tensor};
+pub use timing::KernelStat;

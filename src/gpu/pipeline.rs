@@ -1,0 +1,417 @@
+//! Pipelines compiled once per (shader, entry point, override constants), and a `Batch` that
+//! records many dispatches into one command buffer.
+//!
+//! Convention for every kernel: bind group 0; binding 0 is a uniform block of parameters (when
+//! the entry point has one), bindings 1.. are storage buffers. Layouts are derived from the
+//! shader, so a wrapper binds exactly what its entry point uses.
+
+use super::context::GpuContext;
+use super::shaders;
+use super::tensor::Tensor;
+use anyhow::{Result, anyhow, bail};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// A compiled compute pipeline and the name it is reported under.
+pub struct Kernel {
+    pub name: String,
+    pub pipeline: wgpu::ComputePipeline,
+    pub layout: wgpu::BindGroupLayout,
+    /// Storage bindings of group 0 that the shader may write (read from the WGSL with naga).
+    writable: Vec<u32>,
+}
+
+/// The storage bindings in group 0 declared `read_write`.
+fn writable_bindings(source: &str) -> Vec<u32> {
+    let Ok(module) = naga::front::wgsl::parse_str(source) else {
+        return Vec::new();
+    };
+    module
+        .global_variables
+        .iter()
+        .filter_map(|(_, g)| match (g.space, &g.binding) {
+            (naga::AddressSpace::Storage { access }, Some(b))
+                if b.group == 0 && access.contains(naga::StorageAccess::STORE) =>
+            {
+                Some(b.binding)
+            }
+            _ => None,
+        })
+        .collect()
+}
+
+#[derive(Clone, PartialEq, Eq, Hash)]
+struct KernelKey {
+    shader: &'static str,
+    entry: &'static str,
+    /// Override constants as (name, f64 bits) so the key can be hashed.
+    constants: Vec<(&'static str, u64)>,
+}
+
+#[derive(Default)]
+pub(crate) struct PipelineCache {
+    modules: Mutex<HashMap<&'static str, Arc<wgpu::ShaderModule>>>,
+    kernels: Mutex<HashMap<KernelKey, Arc<Kernel>>>,
+}
+
+fn scoped<T>(ctx: &GpuContext, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+    let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let out = f();
+    if let Some(err) = pollster::block_on(scope.pop()) {
+        bail!("{what}: {err}");
+    }
+    Ok(out)
+}
+
+impl GpuContext {
+    fn module(&self, shader: &'static str) -> Result<Arc<wgpu::ShaderModule>> {
+        let mut modules = self.pipelines.modules.lock().unwrap();
+        if let Some(m) = modules.get(shader) {
+            return Ok(m.clone());
+        }
+        let source = shaders::source(shader)
+            .ok_or_else(|| anyhow!("no shader named `{shader}` in shaders/"))?;
+        let m = scoped(self, &format!("compiling shaders/{shader}.wgsl"), || {
+            self.device
+                .create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(shader),
+                    source: wgpu::ShaderSource::Wgsl(source.into()),
+                })
+        })?;
+        let m = Arc::new(m);
+        modules.insert(shader, m.clone());
+        Ok(m)
+    }
+
+    /// The pipeline for `shader`'s `entry` with the given override constants, built once.
+    pub fn kernel(
+        &self,
+        shader: &'static str,
+        entry: &'static str,
+        constants: &[(&'static str, f64)],
+    ) -> Result<Arc<Kernel>> {
+        let key = KernelKey {
+            shader,
+            entry,
+            constants: constants.iter().map(|(k, v)| (*k, v.to_bits())).collect(),
+        };
+        if let Some(k) = self.pipelines.kernels.lock().unwrap().get(&key) {
+            return Ok(k.clone());
+        }
+        let module = self.module(shader)?;
+        let name = if constants.is_empty() {
+            format!("{shader}::{entry}")
+        } else {
+            let c: Vec<String> = constants.iter().map(|(k, v)| format!("{k}={v}")).collect();
+            format!("{shader}::{entry}[{}]", c.join(","))
+        };
+        let pipeline = scoped(self, &format!("building kernel {name}"), || {
+            self.device
+                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(&name),
+                    layout: None,
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants,
+                        zero_initialize_workgroup_memory: true,
+                    },
+                    cache: None,
+                })
+        })?;
+        let layout = pipeline.get_bind_group_layout(0);
+        let writable = writable_bindings(shaders::source(shader).unwrap_or_default());
+        let k = Arc::new(Kernel {
+            name,
+            pipeline,
+            layout,
+            writable,
+        });
+        self.pipelines
+            .kernels
+            .lock()
+            .unwrap()
+            .insert(key, k.clone());
+        Ok(k)
+    }
+
+    /// Workgroup counts for `threads` invocations in groups of `wg`, folded into a 2-D grid
+    /// when one dimension would exceed the adapter's limit. Shaders index with
+    /// `gid.x + gid.y * num_workgroups.x * WG`.
+    pub fn grid_1d(&self, threads: usize, wg: u32) -> [u32; 3] {
+        let groups = threads.div_ceil(wg as usize).max(1) as u64;
+        let max = self.limits.max_compute_workgroups_per_dimension as u64;
+        if groups <= max {
+            [groups as u32, 1, 1]
+        } else {
+            let y = groups.div_ceil(max);
+            [groups.div_ceil(y) as u32, y as u32, 1]
+        }
+    }
+
+    pub fn batch(&self, label: &str) -> Batch<'_> {
+        Batch {
+            ctx: self,
+            label: label.to_string(),
+            cmds: Vec::new(),
+            params: Vec::new(),
+        }
+    }
+}
+
+/// One storage binding: a whole tensor or an element range of it.
+#[derive(Clone)]
+pub struct Bind {
+    buffer: Arc<wgpu::Buffer>,
+    buffer_label: String,
+    offset: u64,
+    size: Option<u64>,
+}
+
+impl Bind {
+    pub fn range(t: &Tensor, start: usize, len: usize) -> Result<Bind> {
+        let bytes = t.dtype.size() as u64;
+        let (offset, size) = (start as u64 * bytes, len as u64 * bytes);
+        if start + len > t.numel() {
+            bail!(
+                "range {start}..{} outside tensor `{}` {:?}",
+                start + len,
+                t.name,
+                t.shape
+            );
+        }
+        Ok(Bind {
+            buffer: t.buffer.clone(),
+            buffer_label: t.name.clone(),
+            offset,
+            size: Some(size.max(4)),
+        })
+    }
+}
+
+impl Bind {
+    fn overlaps(&self, other: &Bind) -> bool {
+        let end = |b: &Bind| b.size.map_or(u64::MAX, |s| b.offset + s);
+        self.offset < end(other) && other.offset < end(self)
+    }
+}
+
+impl From<&Tensor> for Bind {
+    fn from(t: &Tensor) -> Bind {
+        Bind {
+            buffer: t.buffer.clone(),
+            buffer_label: t.name.clone(),
+            offset: 0,
+            size: None,
+        }
+    }
+}
+
+struct Cmd {
+    kernel: Arc<Kernel>,
+    params: Option<(u64, u64)>,
+    binds: Vec<(u32, Bind)>,
+    groups: [u32; 3],
+}
+
+/// Dispatches recorded in order and sent as one submission; nothing is read back until the
+/// caller asks for a tensor.
+pub struct Batch<'a> {
+    ctx: &'a GpuContext,
+    label: String,
+    cmds: Vec<Cmd>,
+    params: Vec<u8>,
+}
+
+impl Batch<'_> {
+    pub fn len(&self) -> usize {
+        self.cmds.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cmds.is_empty()
+    }
+
+    /// Records `kernel` over `groups` workgroups. `params` (a `#[repr(C)]` Pod struct's bytes)
+    /// go to binding 0; `binds` are (binding index, buffer) pairs. A buffer range bound twice
+    /// where either binding is writable is refused (WebGPU forbids it within a dispatch).
+    pub fn dispatch(
+        &mut self,
+        kernel: &Arc<Kernel>,
+        params: Option<&[u8]>,
+        binds: &[(u32, Bind)],
+        groups: [u32; 3],
+    ) -> Result<()> {
+        for (i, (bi, a)) in binds.iter().enumerate() {
+            for (bj, b) in &binds[i + 1..] {
+                let writes = kernel.writable.contains(bi) || kernel.writable.contains(bj);
+                if writes && Arc::ptr_eq(&a.buffer, &b.buffer) && a.overlaps(b) {
+                    bail!(
+                        "kernel {}: bindings {bi} and {bj} share buffer `{}` and one is written; \
+                         use a separate output tensor",
+                        kernel.name,
+                        a.buffer_label
+                    );
+                }
+            }
+        }
+        let params = params.map(|p| {
+            let align = self.ctx.limits.min_uniform_buffer_offset_alignment as usize;
+            let off = self.params.len().next_multiple_of(align);
+            self.params.resize(off, 0);
+            self.params.extend_from_slice(p);
+            // Uniform blocks are sized in 16-byte units.
+            let size = p.len().next_multiple_of(16);
+            self.params.resize(off + size, 0);
+            (off as u64, size as u64)
+        });
+        self.cmds.push(Cmd {
+            kernel: kernel.clone(),
+            params,
+            binds: binds.to_vec(),
+            groups,
+        });
+        Ok(())
+    }
+
+    fn bind_groups(&self) -> Result<Vec<wgpu::BindGroup>> {
+        let ctx = self.ctx;
+        let params_buf = (!self.params.is_empty()).then(|| {
+            wgpu::util::DeviceExt::create_buffer_init(
+                &ctx.device,
+                &wgpu::util::BufferInitDescriptor {
+                    label: Some("params"),
+                    contents: &self.params,
+                    usage: wgpu::BufferUsages::UNIFORM,
+                },
+            )
+        });
+        self.cmds
+            .iter()
+            .map(|c| {
+                let mut entries = Vec::with_capacity(c.binds.len() + 1);
+                if let (Some((off, size)), Some(buf)) = (c.params, params_buf.as_ref()) {
+                    entries.push(wgpu::BindGroupEntry {
+                        binding: 0,
+                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                            buffer: buf,
+                            offset: off,
+                            size: std::num::NonZeroU64::new(size),
+                        }),
+                    });
+                }
+                for (i, b) in &c.binds {
+                    entries.push(wgpu::BindGroupEntry {
+                        binding: *i,
+                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                            buffer: &b.buffer,
+                            offset: b.offset,
+                            size: b.size.and_then(std::num::NonZeroU64::new),
+                        }),
+                    });
+                }
+                scoped(
+                    ctx,
+                    &format!("binding buffers for kernel {}", c.kernel.name),
+                    || {
+                        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                            label: Some(&c.kernel.name),
+                            layout: &c.kernel.layout,
+                            entries: &entries,
+                        })
+                    },
+                )
+            })
+            .collect()
+    }
+
+    fn encode(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        range: std::ops::Range<usize>,
+        groups: &[wgpu::BindGroup],
+        queries: Option<&wgpu::QuerySet>,
+    ) {
+        for i in range {
+            let c = &self.cmds[i];
+            let timestamp_writes = queries.map(|q| wgpu::ComputePassTimestampWrites {
+                query_set: q,
+                beginning_of_pass_write_index: Some(2 * i as u32),
+                end_of_pass_write_index: Some(2 * i as u32 + 1),
+            });
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(&c.kernel.name),
+                timestamp_writes,
+            });
+            pass.set_pipeline(&c.kernel.pipeline);
+            pass.set_bind_group(0, &groups[i], &[]);
+            pass.dispatch_workgroups(c.groups[0], c.groups[1], c.groups[2]);
+        }
+    }
+
+    /// Sends every recorded dispatch; returns once they are queued (not finished), unless
+    /// profiling is on, in which case it waits and records per-kernel times.
+    pub fn submit(self) -> Result<wgpu::SubmissionIndex> {
+        let ctx = self.ctx;
+        let what = format!("running batch `{}`", self.label);
+        let groups = self.bind_groups()?;
+        let profiling = ctx.profiler.lock().unwrap().enabled;
+        let n = self.cmds.len();
+        let mk_enc = || {
+            ctx.device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some(&self.label),
+                })
+        };
+        if profiling && !ctx.has_timestamps() {
+            // Wall-clock fallback: one submission per dispatch, each waited for.
+            let mut last = None;
+            for i in 0..n {
+                let mut enc = mk_enc();
+                self.encode(&mut enc, i..i + 1, &groups, None);
+                let t0 = std::time::Instant::now();
+                let idx = ctx.queue.submit([enc.finish()]);
+                ctx.wait(Some(idx.clone()), &what)?;
+                let ns = t0.elapsed().as_nanos() as f64;
+                ctx.profiler
+                    .lock()
+                    .unwrap()
+                    .add(&self.cmds[i].kernel.name, ns);
+                last = Some(idx);
+            }
+            return last.ok_or_else(|| anyhow!("{what}: empty batch"));
+        }
+        let mut enc = mk_enc();
+        let timed = profiling.then(|| ctx.profiler.lock().unwrap().query_set(&ctx.device, n));
+        self.encode(&mut enc, 0..n, &groups, timed.as_ref().map(|t| &t.set));
+        let resolve = timed.as_ref().map(|t| t.resolve(&ctx.device, &mut enc, n));
+        let mut names: Vec<&str> = self.cmds.iter().map(|c| c.kernel.name.as_str()).collect();
+        names.dedup();
+        let cmdbuf = scoped(
+            ctx,
+            &format!("{what} (kernels {})", names.join(", ")),
+            || enc.finish(),
+        )?;
+        let idx = ctx.queue.submit([cmdbuf]);
+        ctx.take_uncaptured(&what)?;
+        if let Some(staging) = resolve {
+            ctx.wait(Some(idx.clone()), &what)?;
+            let ticks = super::timing::read_ticks(ctx, &staging, &what)?;
+            let period = ctx.queue.get_timestamp_period() as f64;
+            let mut prof = ctx.profiler.lock().unwrap();
+            for (i, c) in self.cmds.iter().enumerate() {
+                let dt = ticks[2 * i + 1].saturating_sub(ticks[2 * i]) as f64 * period;
+                prof.add(&c.kernel.name, dt);
+            }
+        }
+        Ok(idx)
+    }
+
+    /// Submits and waits until the GPU has finished.
+    pub fn run(self) -> Result<()> {
+        let ctx = self.ctx;
+        let what = format!("running batch `{}`", self.label);
+        let idx = self.submit()?;
+        ctx.wait(Some(idx), &what)
+    }
+}

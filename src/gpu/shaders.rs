@@ -1,0 +1,12 @@
+//! Every WGSL file in `shaders/`, embedded at build time. A test checks that each file on disk
+//! is listed here and validates it with naga.
+
+/// (name, source) for each shader; the name is the file stem.
+pub const SHADERS: &[(&str, &str)] = &[(
+    "elementwise",
+    include_str!("../../shaders/elementwise.wgsl"),
+)];
+
+pub fn source(name: &str) -> Option<&'static str> {
+    SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)
+}

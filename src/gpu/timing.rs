@@ -1,0 +1,141 @@
+//! Per-kernel GPU time: timestamp queries around each dispatch's pass where the adapter offers
+//! them, wall-clock per dispatch otherwise. Off by default, since timing forces a wait.
+
+use super::context::GpuContext;
+use anyhow::{Result, anyhow};
+use std::collections::BTreeMap;
+
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct KernelStat {
+    pub count: u64,
+    pub total_ns: f64,
+}
+
+impl KernelStat {
+    pub fn mean_ns(&self) -> f64 {
+        if self.count == 0 {
+            0.0
+        } else {
+            self.total_ns / self.count as f64
+        }
+    }
+}
+
+pub struct Profiler {
+    pub(crate) enabled: bool,
+    stats: BTreeMap<String, KernelStat>,
+}
+
+pub(crate) struct TimedSet {
+    pub set: wgpu::QuerySet,
+}
+
+impl TimedSet {
+    /// Resolves the pass timestamps into a mappable buffer within `enc`.
+    pub fn resolve(
+        &self,
+        device: &wgpu::Device,
+        enc: &mut wgpu::CommandEncoder,
+        n: usize,
+    ) -> wgpu::Buffer {
+        let bytes = (2 * n * 8) as u64;
+        let resolve = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("timestamps"),
+            size: bytes,
+            usage: wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        });
+        let staging = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("timestamps-read"),
+            size: bytes,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        enc.resolve_query_set(&self.set, 0..(2 * n) as u32, &resolve, 0);
+        enc.copy_buffer_to_buffer(&resolve, 0, &staging, 0, bytes);
+        staging
+    }
+}
+
+pub(crate) fn read_ticks(ctx: &GpuContext, staging: &wgpu::Buffer, what: &str) -> Result<Vec<u64>> {
+    let slice = staging.slice(..);
+    let (tx, rx) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    ctx.wait(None, what)?;
+    rx.recv_timeout(ctx.poll_timeout)
+        .map_err(|_| anyhow!("{what}: timestamp map callback never ran"))?
+        .map_err(|e| anyhow!("{what}: {e}"))?;
+    let view = slice
+        .get_mapped_range()
+        .map_err(|e| anyhow!("{what}: {e}"))?;
+    let ticks = bytemuck::pod_collect_to_vec(&view);
+    drop(view);
+    staging.unmap();
+    Ok(ticks)
+}
+
+impl Profiler {
+    pub(crate) fn new() -> Self {
+        Self {
+            enabled: false,
+            stats: BTreeMap::new(),
+        }
+    }
+
+    pub(crate) fn query_set(&self, device: &wgpu::Device, n: usize) -> TimedSet {
+        TimedSet {
+            set: device.create_query_set(&wgpu::QuerySetDescriptor {
+                label: Some("kernel-times"),
+                ty: wgpu::QueryType::Timestamp,
+                count: (2 * n).max(2) as u32,
+            }),
+        }
+    }
+
+    pub(crate) fn add(&mut self, kernel: &str, ns: f64) {
+        let s = self.stats.entry(kernel.to_string()).or_default();
+        s.count += 1;
+        s.total_ns += ns;
+    }
+}
+
+impl GpuContext {
+    /// Turns per-kernel timing on or off (on makes every batch wait for the GPU).
+    pub fn set_profiling(&self, on: bool) {
+        self.profiler.lock().unwrap().enabled = on;
+    }
+
+    /// Per-kernel totals since the last reset, sorted by kernel name.
+    pub fn kernel_stats(&self) -> Vec<(String, KernelStat)> {
+        let p = self.profiler.lock().unwrap();
+        p.stats.iter().map(|(k, v)| (k.clone(), *v)).collect()
+    }
+
+    pub fn reset_kernel_stats(&self) {
+        self.profiler.lock().unwrap().stats.clear();
+    }
+
+    /// The per-kernel table (count, total, mean), most expensive first.
+    pub fn kernel_table(&self) -> String {
+        let mut rows = self.kernel_stats();
+        rows.sort_by(|a, b| b.1.total_ns.total_cmp(&a.1.total_ns));
+        let source = if self.has_timestamps() {
+            "GPU timestamps"
+        } else {
+            "wall-clock"
+        };
+        let mut s = "| kernel | count | total ms | mean us |\n|---|---:|---:|---:|\n".to_string();
+        for (k, v) in rows {
+            s += &format!(
+                "| {k} | {} | {:.3} | {:.1} |\n",
+                v.count,
+                v.total_ns / 1e6,
+                v.mean_ns() / 1e3
+            );
+        }
+        s += &format!("\n(times from {source})\n");
+        s
+    }
+}

@@ -1,0 +1,12 @@
+//! adaplan: uncertainty-adaptive diffusion planning on a Rust highway simulator, with every
+//! piece of network math in our own WGSL compute shaders.
+//!
+//! Data flows one way: `sim` -> `expert` -> `data` -> `diffusion` / `ensemble` -> `plan` ->
+//! `eval` -> `report`. Network math goes through `gpu` (device, tensors, pipelines, timing) and
+//! `nn` (ops and models built from them).
+
+pub mod cli;
+pub mod config;
+pub mod gpu;
+pub mod nn;
+pub mod util;

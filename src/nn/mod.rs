@@ -1,0 +1,3 @@
+//! Network math on the GPU: one host wrapper per shader file in `ops`.
+
+pub mod ops;

@@ -1,0 +1,3 @@
+//! One module per WGSL file in `shaders/`, with the same name.
+
+pub mod elementwise;
