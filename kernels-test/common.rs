@@ -1,4 +1,5 @@
 //! Shared by every kernel test: one device for the whole binary and comparison helpers.
+#![allow(dead_code)] // helpers for every op family; not every one uses each
 
 use adaplan::gpu::{GpuContext, GpuOptions};
 use std::sync::OnceLock;
@@ -43,4 +44,12 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
             worst = (err, i);
         }
     }
+}
+
+/// A PyTorch reference fixture from kernels-test/fixtures/ (copied from shared/fixtures/torch).
+pub fn fixture(name: &str) -> adaplan::util::st::StFile {
+    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("kernels-test/fixtures")
+        .join(format!("{name}.safetensors"));
+    adaplan::util::st::StFile::open(&p).unwrap()
 }

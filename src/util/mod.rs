@@ -1,3 +1,4 @@
 //! Small helpers shared by every stage.
 
 pub mod fsx;
+pub mod st;
