@@ -18,6 +18,8 @@ pub struct Config {
     pub seed: u64,
     /// The compute device.
     pub gpu: GpuConfig,
+    /// The PPO expert.
+    pub expert: crate::expert::ppo::ExpertConfig,
 }
 
 impl Default for Config {
@@ -26,6 +28,7 @@ impl Default for Config {
             name: "default".into(),
             seed: 0,
             gpu: GpuConfig::default(),
+            expert: Default::default(),
         }
     }
 }
@@ -130,6 +133,7 @@ impl Config {
         if !(t.is_finite() && t > 0.0) {
             bail!("key `gpu.poll_timeout_s`: must be a positive number of seconds, got {t}");
         }
+        self.expert.validate()?;
         if self.name.is_empty() || self.name.contains(['/', '\\']) {
             bail!(
                 "key `name`: must be a non-empty file name, got {:?}",
