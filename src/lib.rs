@@ -7,6 +7,7 @@
 
 pub mod cli;
 pub mod config;
+pub mod data;
 pub mod expert;
 pub mod gpu;
 pub mod nn;

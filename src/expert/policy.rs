@@ -49,6 +49,21 @@ pub fn argmax(row: &[f32]) -> usize {
     best
 }
 
+/// An action from the probabilities `row`, chosen as `mode` says.
+pub fn choose(row: &[f32], mode: ActMode, s: &mut Stream) -> usize {
+    match mode {
+        ActMode::Greedy => argmax(row),
+        ActMode::Sample => s.categorical(row),
+        ActMode::EpsilonGreedy(eps) => {
+            if s.uniform() < eps {
+                s.below(row.len())
+            } else {
+                argmax(row)
+            }
+        }
+    }
+}
+
 impl Policy {
     pub fn new(obs_dim: usize, n_actions: usize, hidden: &[usize], rng: &mut Stream) -> Policy {
         let sizes = |out: usize| {
@@ -86,17 +101,7 @@ impl Policy {
         let p = self.probs(obs, streams.len());
         p.chunks(k)
             .zip(streams.iter_mut())
-            .map(|(row, s)| match mode {
-                ActMode::Greedy => argmax(row),
-                ActMode::Sample => s.categorical(row),
-                ActMode::EpsilonGreedy(eps) => {
-                    if s.uniform() < eps {
-                        s.below(k)
-                    } else {
-                        argmax(row)
-                    }
-                }
-            })
+            .map(|(row, s)| choose(row, mode, s))
             .collect()
     }
 
