@@ -3,6 +3,8 @@
 //! with an independent reference.
 
 mod common;
+mod ddpm;
+mod ddpm_schedule;
 mod elementwise;
 mod naga_validate;
 mod runtime;

@@ -61,7 +61,11 @@ pub fn wgsl_struct_size(shader: &str, ty: &str) -> u32 {
 
 #[test]
 fn host_structs_match_wgsl_layout() {
-    use adaplan::nn::ops::elementwise;
+    use adaplan::nn::ops::{ddpm, elementwise};
+    assert_eq!(
+        wgsl_struct_size("ddpm", "Params") as usize,
+        std::mem::size_of::<ddpm::Params>()
+    );
     assert_eq!(
         wgsl_struct_size("elementwise", "Params") as usize,
         std::mem::size_of::<elementwise::Params>()

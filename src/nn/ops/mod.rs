@@ -1,3 +1,4 @@
 //! One module per WGSL file in `shaders/`, with the same name.
 
+pub mod ddpm;
 pub mod elementwise;

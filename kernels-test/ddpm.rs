@@ -1,0 +1,162 @@
+//! shaders/ddpm.wgsl: the reverse step against the PyTorch fixture (with its given noise), the
+//! counter-based noise against its CPU reference, fan-out and q_sample against plain loops.
+
+use crate::common::{assert_close, ctx, data, fixture};
+use adaplan::diffusion::{noise, schedule::Schedule};
+use adaplan::gpu::DType;
+use adaplan::nn::ops::ddpm::{self, Noise};
+
+#[test]
+fn reverse_step_matches_fixture() {
+    let c = ctx();
+    let f = fixture("ddpm_step");
+    for k in [20usize, 100] {
+        let sched = Schedule::cosine(k);
+        let get = |n: &str| f.f32(&format!("K{k}.input.{n}")).unwrap().data;
+        let (x_t, ec, eu, z, s0) = (
+            get("x_t"),
+            get("eps_cond"),
+            get("eps_uncond"),
+            get("z"),
+            get("s0"),
+        );
+        let t = f.i64(&format!("K{k}.input.t")).unwrap().data;
+        let want = f.f64(&format!("K{k}.f64.x_prev_cond")).unwrap().data;
+        let (h, d) = (8, 5);
+        let row = h * d;
+        // Each row has its own t, so each runs as its own batch of one.
+        for (r, &tr) in t.iter().enumerate() {
+            let sl = |v: &[f32]| v[r * row..(r + 1) * row].to_vec();
+            let x = c.upload_f32("x", &[1, h, d], &sl(&x_t)).unwrap();
+            let eps = c
+                .upload_f32("eps", &[2, h, d], &[sl(&ec), sl(&eu)].concat())
+                .unwrap();
+            let zt = c.upload_f32("z", &[1, h, d], &sl(&z)).unwrap();
+            let s = c
+                .upload_f32("s0", &[1, d], &s0[r * d..(r + 1) * d])
+                .unwrap();
+            let req = c.upload_u32("req", &[1], &[0]).unwrap();
+            let noise = if tr > 0 {
+                Noise::Given(&zt)
+            } else {
+                Noise::None
+            };
+            let mut b = c.batch("ddpm-step");
+            let coefs = sched.step(tr as usize);
+            ddpm::step(c, &mut b, &x, &eps, &s, &req, coefs, Some(1.2), noise, 0.5).unwrap();
+            b.run().unwrap();
+            let got = c.read_f32(&x).unwrap();
+            let w: Vec<f32> = want[r * row..(r + 1) * row]
+                .iter()
+                .map(|&v| v as f32)
+                .collect();
+            assert_close(&format!("K{k} row {r} (t={tr})"), &got, &w, 2e-5, 1e-5);
+        }
+    }
+}
+
+#[test]
+fn counter_noise_matches_cpu_reference_and_ignores_batch_layout() {
+    let c = ctx();
+    let (b, h, d) = (3, 5, 7);
+    let s0 = c.upload_f32("s0", &[b, d], &data(b * d, 1)).unwrap();
+    let req = c.upload_u32("req", &[b], &[40, 7, 1234]).unwrap();
+    let x = c.zeros("x", &[b, h, d], DType::F32).unwrap();
+    let mut batch = c.batch("init");
+    ddpm::init(
+        c,
+        &mut batch,
+        &x,
+        &s0,
+        &req,
+        Noise::Counter { seed: 99, step: 20 },
+        0.5,
+    )
+    .unwrap();
+    batch.run().unwrap();
+    let got = c.read_f32(&x).unwrap();
+    let s0v = c.read_f32(&s0).unwrap();
+    let ids = [40u32, 7, 1234];
+    let want: Vec<f32> = (0..b * h * d)
+        .map(|i| {
+            let (r, e) = (i / (h * d), i % (h * d));
+            if e < d {
+                s0v[r * d + e]
+            } else {
+                0.5 * noise::normal(99, ids[r], 20, e as u32)
+            }
+        })
+        .collect();
+    assert_close("init", &got, &want, 2e-6, 1e-5);
+    // Request 7 alone in a batch of one gets the same noise as in the batch of three.
+    let x1 = c.zeros("x1", &[1, h, d], DType::F32).unwrap();
+    let s1 = c.upload_f32("s1", &[1, d], &s0v[d..2 * d]).unwrap();
+    let r1 = c.upload_u32("r1", &[1], &[7]).unwrap();
+    let mut batch = c.batch("init1");
+    ddpm::init(
+        c,
+        &mut batch,
+        &x1,
+        &s1,
+        &r1,
+        Noise::Counter { seed: 99, step: 20 },
+        0.5,
+    )
+    .unwrap();
+    batch.run().unwrap();
+    assert_eq!(c.read_f32(&x1).unwrap(), got[h * d..2 * h * d].to_vec());
+}
+
+#[test]
+fn fan_out_and_q_sample_match_loops() {
+    let c = ctx();
+    let (b, h, d) = (2, 3, 4);
+    let n = b * h * d;
+    let x0v = data(n, 5);
+    let x0 = c.upload_f32("x0", &[b, h, d], &x0v).unwrap();
+    let x2 = c.zeros("x2", &[2 * b, h, d], DType::F32).unwrap();
+    let coefv = [0.9f32, 0.3, 0.2, 0.97];
+    let coef = c.upload_f32("coef", &[b, 2], &coefv).unwrap();
+    let req = c.upload_u32("req", &[b], &[5, 6]).unwrap();
+    let nz = c.zeros("noise", &[b, h, d], DType::F32).unwrap();
+    let xn = c.zeros("x_noisy", &[b, h, d], DType::F32).unwrap();
+    let mut batch = c.batch("train-input");
+    ddpm::fan_out(c, &mut batch, &x0, &x2).unwrap();
+    ddpm::q_sample(c, &mut batch, &x0, &coef, &req, 3, 17, &nz, &xn).unwrap();
+    batch.run().unwrap();
+    assert_eq!(
+        c.read_f32(&x2).unwrap(),
+        [x0v.clone(), x0v.clone()].concat()
+    );
+    let noise_v: Vec<f32> = (0..n)
+        .map(|i| noise::normal(3, [5, 6][i / (h * d)], 17, (i % (h * d)) as u32))
+        .collect();
+    assert_close("noise", &c.read_f32(&nz).unwrap(), &noise_v, 2e-6, 1e-5);
+    let want: Vec<f32> = (0..n)
+        .map(|i| {
+            let (r, e) = (i / (h * d), i % (h * d));
+            if e < d {
+                x0v[i]
+            } else {
+                coefv[2 * r] * x0v[i] + coefv[2 * r + 1] * noise_v[i]
+            }
+        })
+        .collect();
+    assert_close("x_noisy", &c.read_f32(&xn).unwrap(), &want, 2e-6, 1e-5);
+}
+
+#[test]
+fn shape_errors_name_the_tensor() {
+    let c = ctx();
+    let x = c.zeros("plan", &[2, 3, 4], DType::F32).unwrap();
+    let s0 = c.zeros("state", &[2, 5], DType::F32).unwrap();
+    let req = c.upload_u32("req", &[2], &[0, 1]).unwrap();
+    let mut b = c.batch("bad");
+    let e = ddpm::init(c, &mut b, &x, &s0, &req, Noise::None, 0.5)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("state") && e.contains("[2, 5]") && e.contains("[2, 4]"),
+        "{e}"
+    );
+}

@@ -1,0 +1,4 @@
+//! The Decision-Diffuser state model: DDPM schedule, counter-based noise, sampling, training.
+
+pub mod noise;
+pub mod schedule;

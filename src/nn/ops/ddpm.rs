@@ -1,0 +1,221 @@
+//! Host side of `shaders/ddpm.wgsl`: the DDPM updates around each U-Net call.
+
+use crate::diffusion::schedule::StepCoefs;
+use crate::gpu::{Batch, Bind, DType, GpuContext, Tensor};
+use anyhow::{Result, bail};
+
+const SHADER: &str = "ddpm";
+const WG: u32 = 256;
+
+/// Mirrors `Params` in the shader (checked by a layout test).
+#[repr(C)]
+#[derive(Clone, Copy, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Params {
+    pub n: u32,
+    pub row: u32,
+    pub dim: u32,
+    pub seed: u32,
+    pub step: u32,
+    pub noise_mode: u32,
+    pub cfg: u32,
+    pub _pad0: u32,
+    pub sqrt_recip_ac: f32,
+    pub sqrt_recipm1_ac: f32,
+    pub c1: f32,
+    pub c2: f32,
+    pub noise_scale: f32,
+    pub guidance: f32,
+    pub _pad1: f32,
+    pub _pad2: f32,
+}
+
+/// Where a step's Gaussian noise comes from.
+#[derive(Clone, Copy)]
+pub enum Noise<'a> {
+    /// No noise (the last step, t = 0).
+    None,
+    /// Counter-based: normal(seed, request[b], step, element).
+    Counter { seed: u32, step: u32 },
+    /// Read from a tensor of x's shape (tests against fixtures with their given noise).
+    Given(&'a Tensor),
+}
+
+/// [B, H, D] of a trajectory tensor, with named errors.
+fn dims(x: &Tensor) -> Result<(usize, usize, usize)> {
+    match x.shape[..] {
+        [b, h, d] if b > 0 && h > 0 && d > 0 => Ok((b, h, d)),
+        _ => bail!(
+            "tensor `{}` has shape {:?}, expected [B, H, D]",
+            x.name,
+            x.shape
+        ),
+    }
+}
+
+fn base(x: &Tensor, noise: Noise, x_shape_check: bool) -> Result<Params> {
+    let (b, h, d) = dims(x)?;
+    let mut p = Params {
+        n: (b * h * d) as u32,
+        row: (h * d) as u32,
+        dim: d as u32,
+        ..Default::default()
+    };
+    match noise {
+        Noise::None => {}
+        Noise::Counter { seed, step } => {
+            p.noise_mode = 1;
+            p.seed = seed;
+            p.step = step;
+        }
+        Noise::Given(z) => {
+            if x_shape_check {
+                z.expect_shape(&x.shape)?;
+            }
+            p.noise_mode = 2;
+        }
+    }
+    Ok(p)
+}
+
+/// Bindings shared by `init` and `step`; `z` falls back to a read-only tensor that is never
+/// read when the noise is not given (the layout needs every statically used binding).
+fn common_binds(
+    noise: Noise,
+    fallback_z: &Tensor,
+    request: &Tensor,
+    s0: &Tensor,
+    x: &Tensor,
+) -> Vec<(u32, Bind)> {
+    let z = match noise {
+        Noise::Given(z) => z,
+        _ => fallback_z,
+    };
+    vec![
+        (2, request.into()),
+        (3, s0.into()),
+        (4, z.into()),
+        (5, x.into()),
+    ]
+}
+
+fn check_rows(x: &Tensor, s0: &Tensor, request: &Tensor) -> Result<()> {
+    let (b, _, d) = dims(x)?;
+    s0.expect_shape(&[b, d])?;
+    request.expect_shape(&[b])?;
+    if request.dtype != DType::U32 {
+        bail!("tensor `{}` must hold u32 request ids", request.name);
+    }
+    Ok(())
+}
+
+/// x := scale * noise, row 0 := s0 (the start of the reverse chain).
+pub fn init(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    x: &Tensor,
+    s0: &Tensor,
+    request: &Tensor,
+    noise: Noise,
+    scale: f32,
+) -> Result<()> {
+    check_rows(x, s0, request)?;
+    let mut p = base(x, noise, true)?;
+    p.noise_scale = scale;
+    let k = ctx.kernel(SHADER, "init", &[])?;
+    let binds = common_binds(noise, s0, request, s0, x);
+    batch.dispatch(
+        &k,
+        Some(bytemuck::bytes_of(&p)),
+        &binds,
+        ctx.grid_1d(p.n as usize, WG),
+    )
+}
+
+/// One reverse step in place on x. `eps` is [B, H, D], or [2B, H, D] (conditional rows then
+/// unconditional) when `guidance` is given. The noise is multiplied by `noise_scale * std`.
+#[allow(clippy::too_many_arguments)]
+pub fn step(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    x: &Tensor,
+    eps: &Tensor,
+    s0: &Tensor,
+    request: &Tensor,
+    coefs: StepCoefs,
+    guidance: Option<f32>,
+    noise: Noise,
+    noise_scale: f32,
+) -> Result<()> {
+    check_rows(x, s0, request)?;
+    let (b, h, d) = dims(x)?;
+    let rows = if guidance.is_some() { 2 * b } else { b };
+    eps.expect_shape(&[rows, h, d])?;
+    let mut p = base(x, noise, true)?;
+    p.cfg = guidance.is_some() as u32;
+    p.guidance = guidance.unwrap_or(1.0);
+    p.sqrt_recip_ac = coefs.sqrt_recip_ac;
+    p.sqrt_recipm1_ac = coefs.sqrt_recipm1_ac;
+    p.c1 = coefs.c1;
+    p.c2 = coefs.c2;
+    p.noise_scale = noise_scale * coefs.std;
+    let k = ctx.kernel(SHADER, "step", &[])?;
+    let mut binds = common_binds(noise, eps, request, s0, x);
+    binds.push((1, eps.into()));
+    batch.dispatch(
+        &k,
+        Some(bytemuck::bytes_of(&p)),
+        &binds,
+        ctx.grid_1d(p.n as usize, WG),
+    )
+}
+
+/// x2 = [x; x] along the batch axis.
+pub fn fan_out(ctx: &GpuContext, batch: &mut Batch, x: &Tensor, x2: &Tensor) -> Result<()> {
+    let (b, h, d) = dims(x)?;
+    x2.expect_shape(&[2 * b, h, d])?;
+    let p = base(x, Noise::None, false)?;
+    let k = ctx.kernel(SHADER, "fan_out", &[])?;
+    let binds = [(5, x.into()), (6, x2.into())];
+    batch.dispatch(
+        &k,
+        Some(bytemuck::bytes_of(&p)),
+        &binds,
+        ctx.grid_1d(p.n as usize, WG),
+    )
+}
+
+/// Training input: `noise_out` := counter noise, `x_noisy` := coef[b,0] x0 + coef[b,1] noise,
+/// row 0 kept from x0. `coef` is [B, 2] = (sqrt(acp[t_b]), sqrt(1 - acp[t_b])).
+#[allow(clippy::too_many_arguments)]
+pub fn q_sample(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    x0: &Tensor,
+    coef: &Tensor,
+    request: &Tensor,
+    seed: u32,
+    step: u32,
+    noise_out: &Tensor,
+    x_noisy: &Tensor,
+) -> Result<()> {
+    let (b, _, _) = dims(x0)?;
+    coef.expect_shape(&[b, 2])?;
+    request.expect_shape(&[b])?;
+    noise_out.expect_shape(&x0.shape)?;
+    x_noisy.expect_shape(&x0.shape)?;
+    let p = base(x0, Noise::Counter { seed, step }, false)?;
+    let k = ctx.kernel(SHADER, "q_sample", &[])?;
+    let binds = [
+        (2, request.into()),
+        (5, x_noisy.into()),
+        (7, x0.into()),
+        (8, coef.into()),
+        (9, noise_out.into()),
+    ];
+    batch.dispatch(
+        &k,
+        Some(bytemuck::bytes_of(&p)),
+        &binds,
+        ctx.grid_1d(p.n as usize, WG),
+    )
+}
