@@ -8,3 +8,4 @@ mod ddpm_schedule;
 mod elementwise;
 mod naga_validate;
 mod runtime;
+mod sampler;

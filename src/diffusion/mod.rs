@@ -1,4 +1,5 @@
 //! The Decision-Diffuser state model: DDPM schedule, counter-based noise, sampling, training.
 
 pub mod noise;
+pub mod sample;
 pub mod schedule;

@@ -1,0 +1,123 @@
+//! The batched sampler's orchestration (init, CFG fan-out, K steps, counter noise, row-0
+//! overwrite) on the device against a CPU replay of the same chain, with a stand-in model
+//! whose eps is linear in x (a different slope for the conditional and unconditional halves).
+
+use crate::common::{assert_close, ctx, data};
+use adaplan::diffusion::noise;
+use adaplan::diffusion::sample::{Denoiser, SamplerKind, SamplerSpec, sample, steps};
+use adaplan::diffusion::schedule::Schedule;
+use adaplan::gpu::{Batch, Bind, GpuContext, Tensor};
+use adaplan::nn::ops::elementwise::Params;
+
+const H: usize = 8;
+const D: usize = 8; // H * D * 4 bytes = 256: each row is an aligned binding range
+const COND: f32 = 0.7;
+const UNCOND: f32 = 0.2;
+
+struct Linear;
+
+impl Denoiser for Linear {
+    fn shape(&self) -> (usize, usize) {
+        (H, D)
+    }
+    fn conditional(&self) -> bool {
+        true
+    }
+    fn encode_eps(
+        &self,
+        c: &GpuContext,
+        batch: &mut Batch,
+        x: &Tensor,
+        _t: u32,
+        cond: Option<(&Tensor, &Tensor)>,
+        eps: &Tensor,
+    ) -> anyhow::Result<()> {
+        let k = c.kernel("elementwise", "scale", &[])?;
+        let rows = x.shape[0];
+        let half = if cond.is_some() { rows / 2 } else { rows };
+        for r in 0..rows {
+            let alpha = if r < half { COND } else { UNCOND };
+            let p = Params {
+                n: (H * D) as u32,
+                alpha,
+                _pad0: 0,
+                _pad1: 0,
+            };
+            let binds = [
+                (1, Bind::range(x, r * H * D, H * D)?),
+                (3, Bind::range(eps, r * H * D, H * D)?),
+            ];
+            batch.dispatch(&k, Some(bytemuck::bytes_of(&p)), &binds, [1, 1, 1])?;
+        }
+        Ok(())
+    }
+}
+
+fn cpu_chain(sched: &Schedule, spec: &SamplerSpec, s0: &[f32], req: &[u32]) -> Vec<f32> {
+    let seed = noise::fold_seed(spec.seed);
+    let row = H * D;
+    let mut x: Vec<f32> = (0..req.len() * row)
+        .map(|i| {
+            let (b, e) = (i / row, i % row);
+            if e < D {
+                s0[b * D + e]
+            } else {
+                spec.noise_scale * noise::normal(seed, req[b], sched.k as u32, e as u32)
+            }
+        })
+        .collect();
+    let w = spec.guidance.unwrap();
+    for (t, c, noisy) in steps(sched, spec) {
+        for (i, v) in x.iter_mut().enumerate() {
+            let (b, e) = (i / row, i % row);
+            let eps = UNCOND * *v + w * (COND * *v - UNCOND * *v);
+            let x0 = (c.sqrt_recip_ac * *v - c.sqrt_recipm1_ac * eps).clamp(-1.0, 1.0);
+            let mut out = c.c1 * x0 + c.c2 * *v;
+            if noisy {
+                out += spec.noise_scale * c.std * noise::normal(seed, req[b], t as u32, e as u32);
+            }
+            *v = if e < D { s0[b * D + e] } else { out };
+        }
+    }
+    x
+}
+
+#[test]
+fn ddpm_and_ddim_chains_match_cpu_replay() {
+    let c = ctx();
+    let sched = Schedule::cosine(20);
+    let req = [3u32, 11, 12];
+    let s0 = data(req.len() * D, 8);
+    for kind in [SamplerKind::Ddpm, SamplerKind::Ddim] {
+        let spec = SamplerSpec {
+            kind,
+            ddim_steps: 5,
+            guidance: Some(1.2),
+            noise_scale: 0.5,
+            seed: 42,
+        };
+        let (got, stats) =
+            sample(c, &Linear, &sched, &spec, &s0, &req, Some(&[0.9, 0.9, 0.9])).unwrap();
+        let want = cpu_chain(&sched, &spec, &s0, &req);
+        assert_close(&format!("{kind:?}"), &got, &want, 2e-5, 1e-4);
+        let n = if kind == SamplerKind::Ddpm { 20 } else { 5 };
+        assert_eq!((stats.nfe, stats.passes), (n, 2 * n));
+    }
+}
+
+#[test]
+fn a_plan_does_not_depend_on_its_batch_mates() {
+    let c = ctx();
+    let sched = Schedule::cosine(10);
+    let spec = SamplerSpec {
+        kind: SamplerKind::Ddpm,
+        ddim_steps: 0,
+        guidance: Some(1.2),
+        noise_scale: 0.5,
+        seed: 1,
+    };
+    let s0 = data(2 * D, 9);
+    let (both, _) = sample(c, &Linear, &sched, &spec, &s0, &[5, 6], Some(&[0.9, 0.9])).unwrap();
+    let (alone, _) = sample(c, &Linear, &sched, &spec, &s0[D..], &[6], Some(&[0.9])).unwrap();
+    assert_eq!(alone, both[H * D..].to_vec());
+}

@@ -1,0 +1,237 @@
+//! Batched sampling: B plans for B current states in one call, the whole reverse chain recorded
+//! into one GPU submission (every step is a U-Net forward and one update kernel, with no
+//! readback until the end).
+
+use super::schedule::{Schedule, StepCoefs};
+use crate::gpu::{Batch, DType, GpuContext, Tensor};
+use crate::nn::ops::ddpm::{self, Noise};
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+
+/// The noise model's forward, as the sampler needs it.
+pub trait Denoiser {
+    /// Horizon H and state dimension D of the trajectories it takes.
+    fn shape(&self) -> (usize, usize);
+    /// Whether it takes a return condition (and so supports classifier-free guidance).
+    fn conditional(&self) -> bool;
+    /// Records eps = model(x, t) for x [N, H, D] at diffusion index t (the same for all rows);
+    /// `cond` = (returns [N, 1], keep-mask [N]) when conditional. Writes `eps` [N, H, D].
+    fn encode_eps(
+        &self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        x: &Tensor,
+        t: u32,
+        cond: Option<(&Tensor, &Tensor)>,
+        eps: &Tensor,
+    ) -> Result<()>;
+}
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum SamplerKind {
+    /// Ancestral DDPM over all K steps.
+    Ddpm,
+    /// Deterministic DDIM (eta = 0) over an evenly spaced subset of the K steps.
+    Ddim,
+}
+
+/// How plans are drawn.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SamplerSpec {
+    pub kind: SamplerKind,
+    /// DDIM steps (ignored for DDPM).
+    pub ddim_steps: usize,
+    /// Classifier-free guidance weight w; None runs the unconditional model only.
+    pub guidance: Option<f32>,
+    /// Multiplies the initial and per-step noise (0.5 in the reference code).
+    pub noise_scale: f32,
+    pub seed: u64,
+}
+
+/// What one call did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SampleStats {
+    /// U-Net forwards over the batch (the CFG pair runs as one forward of 2B rows).
+    pub nfe: usize,
+    /// Forward passes counted per condition (2 per step with CFG).
+    pub passes: usize,
+}
+
+/// The (t, coefficients, noise on?) of each reverse step, in order.
+pub fn steps(schedule: &Schedule, spec: &SamplerSpec) -> Vec<(usize, StepCoefs, bool)> {
+    let k = schedule.k;
+    match spec.kind {
+        SamplerKind::Ddpm => (0..k).rev().map(|t| (t, schedule.step(t), t > 0)).collect(),
+        SamplerKind::Ddim => {
+            let s = spec.ddim_steps.clamp(1, k);
+            // Evenly spaced from K-1 down to 0, inclusive.
+            let ts: Vec<usize> = (0..s)
+                .map(|i| {
+                    if s == 1 {
+                        k - 1
+                    } else {
+                        (i * (k - 1)) / (s - 1)
+                    }
+                })
+                .collect();
+            (0..s)
+                .rev()
+                .map(|i| {
+                    let prev = if i == 0 { None } else { Some(ts[i - 1]) };
+                    (ts[i], schedule.ddim_step(ts[i], prev), false)
+                })
+                .collect()
+        }
+    }
+}
+
+impl Schedule {
+    /// DDIM (eta = 0) from t to `prev` (None: to the clean sample), written in the DDPM
+    /// step's form x' = c1 x0 + c2 x_t so the same kernel runs it.
+    pub fn ddim_step(&self, t: usize, prev: Option<usize>) -> StepCoefs {
+        let ac = self.alphas_cumprod[t];
+        let ap = prev.map_or(1.0, |p| self.alphas_cumprod[p]);
+        let c2 = ((1.0 - ap) / (1.0 - ac)).sqrt();
+        StepCoefs {
+            sqrt_recip_ac: self.sqrt_recip_alphas_cumprod[t] as f32,
+            sqrt_recipm1_ac: self.sqrt_recipm1_alphas_cumprod[t] as f32,
+            c1: (ap.sqrt() - c2 * ac.sqrt()) as f32,
+            c2: c2 as f32,
+            std: 0.0,
+        }
+    }
+}
+
+/// Draws one plan per row of `s0` ([B, D], normalised). `requests` [B] key each row's noise;
+/// `returns` [B] are the target returns when guidance is on. Returns [B, H, D].
+pub fn sample(
+    ctx: &GpuContext,
+    model: &dyn Denoiser,
+    schedule: &Schedule,
+    spec: &SamplerSpec,
+    s0: &[f32],
+    requests: &[u32],
+    returns: Option<&[f32]>,
+) -> Result<(Vec<f32>, SampleStats)> {
+    let (h, d) = model.shape();
+    let b = requests.len();
+    if b == 0 || s0.len() != b * d {
+        bail!(
+            "sample: {} state values for {b} requests of dimension {d}",
+            s0.len()
+        );
+    }
+    let cfg = spec.guidance.filter(|_| model.conditional());
+    if cfg.is_some() != returns.is_some() && model.conditional() {
+        bail!("sample: a conditional model with guidance needs one target return per request");
+    }
+    let seed = crate::diffusion::noise::fold_seed(spec.seed);
+    let x = ctx.zeros("plan", &[b, h, d], DType::F32)?;
+    let s0_t = ctx.upload_f32("s0", &[b, d], s0)?;
+    let req = ctx.upload_u32("requests", &[b], requests)?;
+    let rows = if cfg.is_some() { 2 * b } else { b };
+    let eps = ctx.zeros("eps", &[rows, h, d], DType::F32)?;
+    // With guidance the model sees [x; x] with the return kept in the first half only.
+    let guided = match (cfg, returns) {
+        (Some(_), Some(r)) => {
+            if r.len() != b {
+                bail!("sample: {} returns for {b} requests", r.len());
+            }
+            let x2 = ctx.zeros("plan2", &[2 * b, h, d], DType::F32)?;
+            let r2 = ctx.upload_f32("returns2", &[2 * b, 1], &[r, r].concat())?;
+            let mask: Vec<f32> = (0..2 * b).map(|i| (i < b) as u8 as f32).collect();
+            let m2 = ctx.upload_f32("cfg_mask", &[2 * b], &mask)?;
+            Some((x2, r2, m2))
+        }
+        _ => None,
+    };
+    let mut batch = ctx.batch("sample");
+    let k = schedule.k as u32;
+    ddpm::init(
+        ctx,
+        &mut batch,
+        &x,
+        &s0_t,
+        &req,
+        Noise::Counter { seed, step: k },
+        spec.noise_scale,
+    )?;
+    let plan = steps(schedule, spec);
+    for &(t, coefs, noisy) in &plan {
+        match &guided {
+            Some((x2, r2, m2)) => {
+                ddpm::fan_out(ctx, &mut batch, &x, x2)?;
+                model.encode_eps(ctx, &mut batch, x2, t as u32, Some((r2, m2)), &eps)?;
+            }
+            None => model.encode_eps(ctx, &mut batch, &x, t as u32, None, &eps)?,
+        }
+        let noise = if noisy {
+            Noise::Counter {
+                seed,
+                step: t as u32,
+            }
+        } else {
+            Noise::None
+        };
+        ddpm::step(
+            ctx,
+            &mut batch,
+            &x,
+            &eps,
+            &s0_t,
+            &req,
+            coefs,
+            cfg,
+            noise,
+            spec.noise_scale,
+        )?;
+    }
+    batch.run()?;
+    let out = ctx.read_f32(&x)?;
+    let passes = if cfg.is_some() { 2 } else { 1 };
+    Ok((
+        out,
+        SampleStats {
+            nfe: plan.len(),
+            passes: plan.len() * passes,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ddim_step_moves_a_noised_sample_along_its_own_noise() {
+        // With the true eps, DDIM (eta = 0) maps sqrt(a_t) x0 + sqrt(1-a_t) eps to
+        // sqrt(a_p) x0 + sqrt(1-a_p) eps.
+        let s = Schedule::cosine(100);
+        let (x0, e) = (0.3f64, -1.1f64);
+        for (t, p) in [(99, Some(80)), (50, Some(49)), (10, None)] {
+            let c = s.ddim_step(t, p);
+            let ac = s.alphas_cumprod[t];
+            let xt = ac.sqrt() * x0 + (1.0 - ac).sqrt() * e;
+            let x0_hat = c.sqrt_recip_ac as f64 * xt - c.sqrt_recipm1_ac as f64 * e;
+            let got = c.c1 as f64 * x0_hat + c.c2 as f64 * xt;
+            let ap = p.map_or(1.0, |p| s.alphas_cumprod[p]);
+            let want = ap.sqrt() * x0 + (1.0 - ap).sqrt() * e;
+            assert!((got - want).abs() < 1e-5, "t {t}: {got} vs {want}");
+        }
+    }
+
+    #[test]
+    fn ddim_visits_evenly_spaced_steps_down_to_zero() {
+        let s = Schedule::cosine(100);
+        let spec = SamplerSpec {
+            kind: SamplerKind::Ddim,
+            ddim_steps: 5,
+            guidance: None,
+            noise_scale: 0.5,
+            seed: 0,
+        };
+        let ts: Vec<usize> = steps(&s, &spec).iter().map(|(t, _, _)| *t).collect();
+        assert_eq!(ts, vec![99, 74, 49, 24, 0]);
+    }
+}
