@@ -12,4 +12,5 @@ pub mod diffusion;
 pub mod expert;
 pub mod gpu;
 pub mod nn;
+pub mod plan;
 pub mod util;

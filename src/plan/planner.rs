@@ -1,0 +1,382 @@
+//! The planners (Algorithm 1 and its baselines) over many environments at once.
+//!
+//! Each env holds a plan of H normalised states. After a plan is made from s_t, its first
+//! action a = f(s_t, ŝ_1) is executed without a check. At plan index i >= 1 the observed
+//! state s_t and the plan's ŝ_{i+1} go to the ensemble; the planner decides whether to keep
+//! executing or to replan from s_t. A plan lasts at most H - 1 steps. Every step, the
+//! environments that need a plan are served by one batched sampling call.
+
+use super::gate::{Prediction, Uncertainty};
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+
+/// When to replan.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(tag = "kind", rename_all = "kebab-case")]
+pub enum PlannerKind {
+    /// Replan every step (Decision Diffuser as published).
+    Continuous,
+    /// Replan only when the plan is exhausted (long-horizon planning).
+    NoReplan,
+    /// Algorithm 1: replan when the uncertainty reaches `epsilon`.
+    Adaptive {
+        epsilon: f32,
+        #[serde(default)]
+        uncertainty: Uncertainty,
+    },
+    /// Replan every `k` steps (the clock baseline, for equal-NFE comparisons).
+    FixedInterval { k: usize },
+}
+
+impl PlannerKind {
+    pub fn validate(&self) -> Result<()> {
+        match *self {
+            PlannerKind::Adaptive { epsilon, .. } if epsilon.is_nan() || epsilon < 0.0 => {
+                bail!("planner epsilon must be a number >= 0, got {epsilon}")
+            }
+            PlannerKind::FixedInterval { k: 0 } => {
+                bail!("planner fixed-interval k must be at least 1")
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// A short label for tables and plots.
+    pub fn label(&self) -> String {
+        match self {
+            PlannerKind::Continuous => "continuous".into(),
+            PlannerKind::NoReplan => "no-replan".into(),
+            PlannerKind::Adaptive {
+                epsilon,
+                uncertainty: Uncertainty::Total,
+            } => format!("adaptive(eps={epsilon})"),
+            PlannerKind::Adaptive {
+                epsilon,
+                uncertainty: Uncertainty::Epistemic,
+            } => format!("epistemic(eps={epsilon})"),
+            PlannerKind::FixedInterval { k } => format!("fixed(k={k})"),
+        }
+    }
+
+    /// Whether the ensemble must be consulted at plan index `i` (>= 1).
+    fn needs_gate(&self) -> bool {
+        matches!(self, PlannerKind::Adaptive { .. })
+    }
+}
+
+/// Draws plans: [B, H, D] for B normalised states; `requests` key each plan's noise.
+pub trait PlanSource {
+    fn horizon(&self) -> usize;
+    fn plan(&mut self, s0: &[f32], requests: &[u32]) -> Result<Vec<f32>>;
+    /// U-Net forwards per sampling call.
+    fn nfe_per_call(&self) -> usize;
+}
+
+/// Predicts actions: one `Prediction` per (s_t, s_t+1) pair, pairs given as [N, 2D].
+pub trait ActionSource {
+    fn predict(&mut self, pairs: &[f32]) -> Result<Vec<Prediction>>;
+}
+
+#[derive(Clone, Debug, Default)]
+struct EnvPlan {
+    plan: Vec<f32>,
+    /// Index in the plan of the state the env is in now.
+    index: usize,
+    /// Plans made in the current episode (keys the plan's noise).
+    plans_this_episode: u32,
+}
+
+/// Counters over all environments.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Accounting {
+    pub env_steps: u64,
+    pub plans: u64,
+    /// Sampling calls (each serves every env that asked in that step).
+    pub sample_calls: u64,
+    pub nfe: u64,
+    pub ensemble_evals: u64,
+    pub replans_by_gate: u64,
+    pub replans_by_exhaustion: u64,
+    pub sim_s: f64,
+    pub ensemble_s: f64,
+    pub sampling_s: f64,
+}
+
+impl Accounting {
+    /// The paper's Saved NFE (%): 100 (1 - plans / steps).
+    pub fn saved_nfe_pct(&self) -> f64 {
+        if self.env_steps == 0 {
+            0.0
+        } else {
+            100.0 * (1.0 - self.plans as f64 / self.env_steps as f64)
+        }
+    }
+}
+
+/// The planner state of every environment.
+pub struct Planner {
+    pub kind: PlannerKind,
+    pub dim: usize,
+    envs: Vec<EnvPlan>,
+    pub acct: Accounting,
+    /// The uncertainty that drove each gated decision, for diagnostics.
+    pub last_uncertainty: Vec<f32>,
+}
+
+/// A 32-bit noise key for plan `p` of episode `e`.
+pub fn request_id(episode: u64, plan: u32) -> u32 {
+    crate::diffusion::noise::hash32(
+        crate::diffusion::noise::hash32(episode as u32 ^ (episode >> 32) as u32) ^ plan,
+    )
+}
+
+impl Planner {
+    pub fn new(kind: PlannerKind, n_envs: usize, dim: usize) -> Result<Planner> {
+        kind.validate()?;
+        Ok(Planner {
+            kind,
+            dim,
+            envs: vec![EnvPlan::default(); n_envs],
+            acct: Accounting::default(),
+            last_uncertainty: vec![f32::NAN; n_envs],
+        })
+    }
+
+    /// Forgets env `i`'s plan (its episode ended).
+    pub fn reset_env(&mut self, i: usize) {
+        self.envs[i] = EnvPlan::default();
+    }
+
+    /// Actions for the `active` envs given their normalised observations `obs` [N, D]
+    /// (`episode[i]` is the episode index env i is playing). Inactive envs get action 0.
+    pub fn act(
+        &mut self,
+        obs: &[f32],
+        active: &[bool],
+        episode: &[u64],
+        plans: &mut dyn PlanSource,
+        actions: &mut dyn ActionSource,
+    ) -> Result<Vec<usize>> {
+        let n = self.envs.len();
+        let d = self.dim;
+        let h = plans.horizon();
+        let mut out = vec![0usize; n];
+        let mut replan: Vec<usize> = Vec::new();
+        let mut gated: Vec<usize> = Vec::new();
+        for i in (0..n).filter(|&i| active[i]) {
+            let e = &mut self.envs[i];
+            if e.plan.is_empty() {
+                replan.push(i);
+                continue;
+            }
+            e.index += 1;
+            let exhausted = e.index + 1 >= h;
+            let clock = matches!(self.kind, PlannerKind::FixedInterval { k } if e.index >= k);
+            let always = self.kind == PlannerKind::Continuous;
+            if exhausted || clock || always {
+                if exhausted && !always && !clock {
+                    self.acct.replans_by_exhaustion += 1;
+                }
+                replan.push(i);
+            } else {
+                gated.push(i);
+            }
+        }
+        // Envs that keep their plan: the ensemble reads (s_t, ŝ_{i+1}).
+        if !gated.is_empty() {
+            let pairs = self.pairs(&gated, obs, |p: &EnvPlan| p.index + 1);
+            let t0 = std::time::Instant::now();
+            let preds = actions.predict(&pairs)?;
+            self.acct.ensemble_s += t0.elapsed().as_secs_f64();
+            self.acct.ensemble_evals += gated.len() as u64;
+            for (&i, p) in gated.iter().zip(&preds) {
+                let keep = match self.kind {
+                    PlannerKind::Adaptive {
+                        epsilon,
+                        uncertainty,
+                    } => {
+                        let u = uncertainty.of(p);
+                        self.last_uncertainty[i] = u;
+                        u < epsilon
+                    }
+                    _ => true,
+                };
+                if keep || !self.kind.needs_gate() {
+                    out[i] = p.action;
+                } else {
+                    self.acct.replans_by_gate += 1;
+                    replan.push(i);
+                }
+            }
+        }
+        if !replan.is_empty() {
+            replan.sort_unstable();
+            let s0: Vec<f32> = replan
+                .iter()
+                .flat_map(|&i| obs[i * d..(i + 1) * d].iter().copied())
+                .collect();
+            let reqs: Vec<u32> = replan
+                .iter()
+                .map(|&i| request_id(episode[i], self.envs[i].plans_this_episode))
+                .collect();
+            let t0 = std::time::Instant::now();
+            let new = plans.plan(&s0, &reqs)?;
+            self.acct.sampling_s += t0.elapsed().as_secs_f64();
+            if new.len() != replan.len() * h * d {
+                bail!(
+                    "plan source returned {} values for {} plans of [{h}, {d}]",
+                    new.len(),
+                    replan.len()
+                );
+            }
+            self.acct.plans += replan.len() as u64;
+            self.acct.sample_calls += 1;
+            self.acct.nfe += plans.nfe_per_call() as u64;
+            for (j, &i) in replan.iter().enumerate() {
+                let e = &mut self.envs[i];
+                e.plan = new[j * h * d..(j + 1) * h * d].to_vec();
+                e.index = 0;
+                e.plans_this_episode += 1;
+            }
+            // The first action of a fresh plan, f(s_t, ŝ_1), is executed unconditionally.
+            let pairs = self.pairs(&replan, obs, |_| 1);
+            let t0 = std::time::Instant::now();
+            let preds = actions.predict(&pairs)?;
+            self.acct.ensemble_s += t0.elapsed().as_secs_f64();
+            self.acct.ensemble_evals += replan.len() as u64;
+            for (&i, p) in replan.iter().zip(&preds) {
+                out[i] = p.action;
+            }
+        }
+        self.acct.env_steps += active.iter().filter(|&&a| a).count() as u64;
+        Ok(out)
+    }
+
+    /// [len, 2D] pairs (observed s_t, plan row `next(plan)`) for the listed envs.
+    fn pairs(&self, envs: &[usize], obs: &[f32], next: impl Fn(&EnvPlan) -> usize) -> Vec<f32> {
+        let d = self.dim;
+        let mut v = Vec::with_capacity(envs.len() * 2 * d);
+        for &i in envs {
+            let e = &self.envs[i];
+            let j = next(e);
+            v.extend_from_slice(&obs[i * d..(i + 1) * d]);
+            v.extend_from_slice(&e.plan[j * d..(j + 1) * d]);
+        }
+        v
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Plans a straight line: ŝ_j = s0 + j (every dimension).
+    struct Line {
+        h: usize,
+        calls: Vec<usize>,
+    }
+    impl PlanSource for Line {
+        fn horizon(&self) -> usize {
+            self.h
+        }
+        fn plan(&mut self, s0: &[f32], requests: &[u32]) -> Result<Vec<f32>> {
+            self.calls.push(requests.len());
+            let d = s0.len() / requests.len();
+            Ok((0..requests.len())
+                .flat_map(|b| (0..self.h).flat_map(move |j| (0..d).map(move |k| (b, j, k))))
+                .map(|(b, j, k)| s0[b * d + k] + j as f32)
+                .collect())
+        }
+        fn nfe_per_call(&self) -> usize {
+            10
+        }
+    }
+
+    /// Certain (action 1) when the planned next state is observed + 1, uncertain otherwise.
+    struct Checker;
+    impl ActionSource for Checker {
+        fn predict(&mut self, pairs: &[f32]) -> Result<Vec<Prediction>> {
+            Ok(pairs
+                .chunks(2)
+                .map(|p| {
+                    let ok = (p[1] - p[0] - 1.0).abs() < 1e-6;
+                    Prediction {
+                        action: 1,
+                        entropy: if ok { 0.0 } else { 1.0 },
+                        aleatoric: 0.0,
+                    }
+                })
+                .collect())
+        }
+    }
+
+    /// Runs `steps` steps of one env whose state advances by 1 per step, except that at
+    /// `jump` it jumps by 5 (the world diverges from the plan).
+    fn run(kind: PlannerKind, steps: usize, jump: usize) -> (Accounting, Vec<usize>) {
+        let mut p = Planner::new(kind, 1, 1).unwrap();
+        let mut src = Line {
+            h: 6,
+            calls: vec![],
+        };
+        let mut s = 0.0f32;
+        for t in 0..steps {
+            p.act(&[s], &[true], &[0], &mut src, &mut Checker).unwrap();
+            s += if t + 1 == jump { 5.0 } else { 1.0 };
+        }
+        (p.acct, src.calls)
+    }
+
+    #[test]
+    fn baselines_replan_on_their_schedule() {
+        let (a, _) = run(PlannerKind::Continuous, 10, 99);
+        assert_eq!((a.plans, a.env_steps, a.nfe), (10, 10, 100));
+        // H = 6: a plan lasts 5 steps.
+        let (a, _) = run(PlannerKind::NoReplan, 10, 3);
+        assert_eq!(a.plans, 2);
+        assert_eq!(a.replans_by_exhaustion, 1);
+        let (a, _) = run(PlannerKind::FixedInterval { k: 2 }, 10, 99);
+        assert_eq!(a.plans, 5);
+        assert!((a.saved_nfe_pct() - 50.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn adaptive_replans_when_the_world_leaves_the_plan() {
+        let adaptive = PlannerKind::Adaptive {
+            epsilon: 0.5,
+            uncertainty: Uncertainty::Total,
+        };
+        // No surprise: plans are renewed only when exhausted (every 5 steps).
+        let (a, _) = run(adaptive, 10, 99);
+        assert_eq!((a.plans, a.replans_by_gate), (2, 0));
+        // A jump after step 2 makes the next check uncertain: one extra plan, made at once.
+        let (a, _) = run(adaptive, 10, 2);
+        assert_eq!(a.replans_by_gate, 1);
+        assert_eq!(a.plans, 3);
+    }
+
+    #[test]
+    fn replans_of_many_envs_share_one_call() {
+        let mut p = Planner::new(PlannerKind::Continuous, 4, 1).unwrap();
+        let mut src = Line {
+            h: 4,
+            calls: vec![],
+        };
+        let active = [true, false, true, true];
+        let a = p
+            .act(&[0.0; 4], &active, &[0, 1, 2, 3], &mut src, &mut Checker)
+            .unwrap();
+        assert_eq!(src.calls, vec![3]);
+        assert_eq!(a, vec![1, 0, 1, 1]);
+        assert_eq!(p.acct.env_steps, 3);
+    }
+
+    #[test]
+    fn bad_settings_are_errors() {
+        let k = PlannerKind::Adaptive {
+            epsilon: f32::NAN,
+            uncertainty: Uncertainty::Total,
+        };
+        assert!(Planner::new(k, 1, 1).is_err());
+        assert!(Planner::new(PlannerKind::FixedInterval { k: 0 }, 1, 1).is_err());
+    }
+}
