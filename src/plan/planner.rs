@@ -142,6 +142,11 @@ impl Planner {
         })
     }
 
+    /// Plans made so far in env `i`'s current episode.
+    pub fn plans_in_episode(&self, i: usize) -> u64 {
+        self.envs[i].plans_this_episode as u64
+    }
+
     /// Forgets env `i`'s plan (its episode ended).
     pub fn reset_env(&mut self, i: usize) {
         self.envs[i] = EnvPlan::default();

@@ -1,0 +1,158 @@
+//! Playing evaluation episodes: a planner over many environments, each episode seeded by its
+//! index so every planner meets the same traffic.
+
+use crate::data::normalizer::Normalizer;
+use crate::expert::env::Env;
+use crate::expert::runner::Runner;
+use crate::plan::planner::{Accounting, ActionSource, PlanSource, Planner, PlannerKind};
+use anyhow::Result;
+use serde::Serialize;
+
+/// One finished evaluation episode.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EpisodeRecord {
+    pub index: u64,
+    pub seed: u64,
+    pub len: usize,
+    pub crashed: bool,
+    /// Sum of rewards.
+    pub ret: f64,
+    /// Mean of the per-step high-speed reward.
+    pub high_speed: f64,
+    pub plans: u64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalRun {
+    pub planner: String,
+    pub kind: PlannerKind,
+    pub episodes: Vec<EpisodeRecord>,
+    pub acct: Accounting,
+    /// U-Net forwards per sampling call (K, or the DDIM step count).
+    pub nfe_per_plan: usize,
+    pub wall_s: f64,
+}
+
+/// Plays episodes 0..n_episodes with `kind` and returns them in index order.
+#[allow(clippy::too_many_arguments)]
+pub fn run_planner<E: Env>(
+    envs: Vec<E>,
+    seed: u64,
+    n_episodes: u64,
+    kind: PlannerKind,
+    norm: &Normalizer,
+    plans: &mut dyn PlanSource,
+    actions: &mut dyn ActionSource,
+    mut progress: impl FnMut(usize),
+) -> Result<EvalRun> {
+    let t_start = std::time::Instant::now();
+    let n = envs.len();
+    let mut runner = Runner::new(envs, seed, Some(n_episodes));
+    let d = runner.obs_dim();
+    let mut planner = Planner::new(kind, n, d)?;
+    let mut records = Vec::with_capacity(n_episodes as usize);
+    while runner.any_active() {
+        let mut obs = runner.obs.clone();
+        norm.normalize(&mut obs);
+        let active: Vec<bool> = (0..n).map(|i| runner.is_active(i)).collect();
+        let episode: Vec<u64> = (0..n).map(|i| runner.current_episode(i)).collect();
+        let acts = planner.act(&obs, &active, &episode, plans, actions)?;
+        let t0 = std::time::Instant::now();
+        let (_, done) = runner.step(&acts);
+        planner.acct.sim_s += t0.elapsed().as_secs_f64();
+        for e in done {
+            records.push(EpisodeRecord {
+                index: e.index,
+                seed: e.seed,
+                len: e.len,
+                crashed: e.crashed,
+                ret: e.ret,
+                high_speed: e.high_speed / e.len.max(1) as f64,
+                plans: planner.plans_in_episode(e.env),
+            });
+            planner.reset_env(e.env);
+            progress(records.len());
+        }
+    }
+    records.sort_by_key(|r| r.index);
+    Ok(EvalRun {
+        planner: kind.label(),
+        kind,
+        episodes: records,
+        acct: planner.acct,
+        nfe_per_plan: plans.nfe_per_call(),
+        wall_s: t_start.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::normalizer::NormKind;
+    use crate::expert::env::MatchEnv;
+    use crate::plan::gate::Prediction;
+
+    /// Plans that repeat the current state.
+    struct Still(usize);
+    impl PlanSource for Still {
+        fn horizon(&self) -> usize {
+            self.0
+        }
+        fn plan(&mut self, s0: &[f32], requests: &[u32]) -> Result<Vec<f32>> {
+            let d = s0.len() / requests.len();
+            Ok(s0.chunks(d).flat_map(|s| s.repeat(self.0)).collect())
+        }
+        fn nfe_per_call(&self) -> usize {
+            20
+        }
+    }
+
+    /// Acts on the observed half of the pair: the one-hot's position (normalised to +1).
+    struct ReadObs(usize);
+    impl ActionSource for ReadObs {
+        fn predict(&mut self, pairs: &[f32]) -> Result<Vec<Prediction>> {
+            Ok(pairs
+                .chunks(2 * self.0)
+                .map(|p| Prediction {
+                    action: crate::expert::policy::argmax(&p[..self.0]),
+                    entropy: 0.0,
+                    aleatoric: 0.0,
+                })
+                .collect())
+        }
+    }
+
+    #[test]
+    fn continuous_and_long_horizon_play_the_same_episodes() {
+        let norm =
+            Normalizer::fit(NormKind::Minmax, &[0.0, 1.0, 0.0, 1.0, 0.0, 1.0], 3, 8).unwrap();
+        let go = |kind| {
+            let envs = (0..3).map(|_| MatchEnv::new(3, 6)).collect();
+            run_planner(
+                envs,
+                4,
+                7,
+                kind,
+                &norm,
+                &mut Still(4),
+                &mut ReadObs(3),
+                |_| {},
+            )
+            .unwrap()
+        };
+        let cont = go(PlannerKind::Continuous);
+        let long = go(PlannerKind::NoReplan);
+        assert_eq!(cont.episodes.len(), 7);
+        let idx: Vec<u64> = cont.episodes.iter().map(|e| e.index).collect();
+        assert_eq!(idx, (0..7).collect::<Vec<_>>());
+        // Reading the observation earns every step, whatever the planner.
+        assert!(cont.episodes.iter().all(|e| e.ret == 6.0 && e.len == 6));
+        assert_eq!(cont.acct.plans, 42);
+        // H = 4: a plan lasts 3 steps, so 2 per 6-step episode.
+        assert_eq!(long.acct.plans, 14);
+        assert!(long.episodes.iter().all(|e| e.plans == 2));
+        let m = crate::eval::metrics::Metrics::from_run(&long, 0);
+        assert!((m.saved_nfe_pct - 100.0 * (1.0 - 14.0 / 42.0)).abs() < 1e-9);
+        assert!((m.nfe_per_step - 14.0 * 20.0 / 42.0).abs() < 1e-9);
+    }
+}

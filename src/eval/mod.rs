@@ -1,0 +1,4 @@
+//! Evaluation: episodes played by a planner, the paper's metrics and ours.
+
+pub mod episodes;
+pub mod metrics;
