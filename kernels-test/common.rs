@@ -53,3 +53,30 @@ pub fn fixture(name: &str) -> adaplan::util::st::StFile {
         .join(format!("{name}.safetensors"));
     adaplan::util::st::StFile::open(&p).unwrap()
 }
+
+/// Fails unless max |got - want| <= rel * max(max |want|, floor), the fixtures' acceptance
+/// rule (want is a float64 reference).
+pub fn assert_rel(what: &str, got: &[f32], want: &[f64], rel: f64, floor: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let scale = want.iter().fold(floor, |m, w| m.max(w.abs()));
+    let (mut worst, mut at) = (0.0f64, 0usize);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let err = (*g as f64 - w).abs();
+        // NaN (an unwritten or broken element) always becomes the worst.
+        if err.is_nan() || err > worst {
+            (worst, at) = (err, i);
+        }
+    }
+    assert!(
+        !worst.is_nan() && worst <= rel * scale,
+        "{what}: index {at}: got {}, want {} (err {worst:.3e} > {rel:.1e} x {scale:.3e})",
+        got[at],
+        want[at]
+    );
+}
+
+/// A tensor pre-filled with NaN, so an element the kernel forgets to write fails the test.
+pub fn poisoned(name: &str, shape: &[usize]) -> adaplan::gpu::Tensor {
+    let n = shape.iter().product();
+    ctx().upload_f32(name, shape, &vec![f32::NAN; n]).unwrap()
+}

@@ -2,7 +2,13 @@
 //! per op family that runs the kernel on the selected adapter (lavapipe in CI) and compares it
 //! with an independent reference.
 
+mod activation;
 mod common;
 mod elementwise;
+mod ensemble;
+mod linear;
+mod mlp_ensemble;
 mod naga_validate;
+mod optim;
 mod runtime;
+mod softmax_ce;

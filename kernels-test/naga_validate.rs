@@ -66,4 +66,19 @@ fn host_structs_match_wgsl_layout() {
         wgsl_struct_size("elementwise", "Params") as usize,
         std::mem::size_of::<elementwise::Params>()
     );
+    use adaplan::nn::ops::{activation, ensemble, linear, optim, softmax_ce};
+    let sizes = [
+        ("linear", size_of::<linear::Params>()),
+        ("activation", size_of::<activation::Params>()),
+        ("optim", size_of::<optim::Params>()),
+        ("softmax_ce", size_of::<softmax_ce::Params>()),
+        ("ensemble", size_of::<ensemble::Params>()),
+    ];
+    for (shader, size) in sizes {
+        assert_eq!(
+            wgsl_struct_size(shader, "Params") as usize,
+            size,
+            "{shader}"
+        );
+    }
 }

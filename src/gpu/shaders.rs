@@ -2,10 +2,17 @@
 //! is listed here and validates it with naga.
 
 /// (name, source) for each shader; the name is the file stem.
-pub const SHADERS: &[(&str, &str)] = &[(
-    "elementwise",
-    include_str!("../../shaders/elementwise.wgsl"),
-)];
+pub const SHADERS: &[(&str, &str)] = &[
+    (
+        "elementwise",
+        include_str!("../../shaders/elementwise.wgsl"),
+    ),
+    ("linear", include_str!("../../shaders/linear.wgsl")),
+    ("activation", include_str!("../../shaders/activation.wgsl")),
+    ("optim", include_str!("../../shaders/optim.wgsl")),
+    ("softmax_ce", include_str!("../../shaders/softmax_ce.wgsl")),
+    ("ensemble", include_str!("../../shaders/ensemble.wgsl")),
+];
 
 pub fn source(name: &str) -> Option<&'static str> {
     SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)

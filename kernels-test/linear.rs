@@ -1,0 +1,374 @@
+//! shaders/linear.wgsl: the PyTorch fixture, a plain-Rust loop on awkward batched shapes,
+//! finite differences and named shape errors.
+
+use crate::common::{assert_rel, ctx, data, fixture, poisoned};
+use adaplan::gpu::Tensor;
+use adaplan::nn::ops::linear::{self, Grads};
+
+fn up(name: &str, shape: &[usize], v: &[f32]) -> Tensor {
+    ctx().upload_f32(name, shape, v).unwrap()
+}
+
+fn read(t: &Tensor) -> Vec<f32> {
+    ctx().read_f32(t).unwrap()
+}
+
+#[test]
+fn matches_torch_fixture() {
+    let c = ctx();
+    let f = fixture("ops_linear");
+    let cases = f.meta_json("cases").unwrap();
+    for (case, dims) in cases.as_object().unwrap() {
+        let n = dims["N"].as_u64().unwrap() as usize;
+        let (i, o) = (
+            dims["in"].as_u64().unwrap() as usize,
+            dims["out"].as_u64().unwrap() as usize,
+        );
+        let get = |k: &str| f.f32(&format!("{case}.{k}")).unwrap().data;
+        let want = |k: &str| f.f64(&format!("{case}.f64.{k}")).unwrap().data;
+        let x = up("x", &[n, i], &get("input"));
+        let w = up("w", &[o, i], &get("weight"));
+        let b = up("b", &[o], &get("bias"));
+        let gy = up("gy", &[n, o], &get("gy"));
+        let (y, dx, dw, db) = (
+            poisoned("y", &[n, o]),
+            poisoned("dx", &[n, i]),
+            poisoned("dw", &[o, i]),
+            poisoned("db", &[o]),
+        );
+        let mut batch = c.batch("linear fixture");
+        linear::forward(c, &mut batch, &x, &w, Some(&b), &y).unwrap();
+        let grads = Grads {
+            dx: Some(&dx),
+            dw: Some(&dw),
+            db: Some(&db),
+            accumulate: false,
+        };
+        linear::backward(c, &mut batch, &x, &w, &gy, &grads).unwrap();
+        batch.run().unwrap();
+        assert_rel(&format!("{case} y"), &read(&y), &want("y"), 1e-5, 0.0);
+        assert_rel(
+            &format!("{case} dx"),
+            &read(&dx),
+            &want("grad.input"),
+            1e-5,
+            0.0,
+        );
+        assert_rel(
+            &format!("{case} dw"),
+            &read(&dw),
+            &want("grad.weight"),
+            1e-5,
+            0.0,
+        );
+        assert_rel(
+            &format!("{case} db"),
+            &read(&db),
+            &want("grad.bias"),
+            1e-5,
+            0.0,
+        );
+    }
+}
+
+/// The layer's operands as host vectors, with the batch axis present or not.
+struct Case {
+    m: usize,
+    n: usize,
+    i: usize,
+    o: usize,
+    x_shared: bool,
+    w_shared: bool,
+    b_shared: bool,
+}
+
+impl Case {
+    fn xs(&self) -> usize {
+        if self.x_shared { 0 } else { self.n * self.i }
+    }
+    fn ws(&self) -> usize {
+        if self.w_shared { 0 } else { self.o * self.i }
+    }
+    fn bs(&self) -> usize {
+        if self.b_shared { 0 } else { self.o }
+    }
+    fn shape(&self, shared: bool, rest: &[usize]) -> Vec<usize> {
+        let mut s = if shared { vec![] } else { vec![self.m] };
+        s.extend_from_slice(rest);
+        s
+    }
+}
+
+/// y, dx, dw, db for loss sum(y * g), by plain loops in f64; shared operands sum over members.
+fn cpu(c: &Case, x: &[f32], w: &[f32], b: &[f32], g: &[f32]) -> [Vec<f64>; 4] {
+    let (m, n, i, o) = (c.m, c.n, c.i, c.o);
+    let mut y = vec![0.0; m * n * o];
+    let mut dx = vec![0.0; x.len()];
+    let mut dw = vec![0.0; w.len()];
+    let mut db = vec![0.0; b.len()];
+    for z in 0..m {
+        for r in 0..n {
+            for q in 0..o {
+                let mut s = b[z * c.bs() + q] as f64;
+                for k in 0..i {
+                    s += x[z * c.xs() + r * i + k] as f64 * w[z * c.ws() + q * i + k] as f64;
+                }
+                y[(z * n + r) * o + q] = s;
+                let gq = g[(z * n + r) * o + q] as f64;
+                db[z * c.bs() + q] += gq;
+                for k in 0..i {
+                    dx[z * c.xs() + r * i + k] += gq * w[z * c.ws() + q * i + k] as f64;
+                    dw[z * c.ws() + q * i + k] += gq * x[z * c.xs() + r * i + k] as f64;
+                }
+            }
+        }
+    }
+    [y, dx, dw, db]
+}
+
+#[test]
+fn batched_awkward_shapes_match_cpu_loops() {
+    let c = ctx();
+    let shapes = [(3, 1, 1, 1), (2, 5, 7, 3), (3, 33, 37, 17), (1, 9, 4, 70)];
+    let mut seed = 10;
+    for (m, n, i, o) in shapes {
+        for (x_shared, w_shared, b_shared) in [
+            (false, false, false),
+            (true, false, false),
+            (false, true, true),
+            (false, false, true),
+        ] {
+            let cs = Case {
+                m,
+                n,
+                i,
+                o,
+                x_shared,
+                w_shared,
+                b_shared,
+            };
+            seed += 1;
+            let xs = cs.shape(x_shared, &[n, i]);
+            let ws = cs.shape(w_shared, &[o, i]);
+            let bs = cs.shape(b_shared, &[o]);
+            let x = data(xs.iter().product(), seed);
+            let w = data(ws.iter().product(), seed + 100);
+            let b = data(bs.iter().product(), seed + 200);
+            let g = data(m * n * o, seed + 300);
+            let yshape = if x_shared && w_shared {
+                vec![n, o]
+            } else {
+                vec![m, n, o]
+            };
+            let what = format!("M{m} N{n} in{i} out{o} shared x{x_shared} w{w_shared} b{b_shared}");
+            if yshape.len() == 2 && m > 1 {
+                continue;
+            }
+            let (tx, tw, tb, tg) = (
+                up("x", &xs, &x),
+                up("w", &ws, &w),
+                up("b", &bs, &b),
+                up("g", &yshape, &g),
+            );
+            let (y, dx, dw, db) = (
+                poisoned("y", &yshape),
+                poisoned("dx", &xs),
+                poisoned("dw", &ws),
+                poisoned("db", &bs),
+            );
+            let mut batch = c.batch("linear cpu");
+            linear::forward(c, &mut batch, &tx, &tw, Some(&tb), &y).unwrap();
+            let grads = Grads {
+                dx: Some(&dx),
+                dw: Some(&dw),
+                db: Some(&db),
+                accumulate: false,
+            };
+            linear::backward(c, &mut batch, &tx, &tw, &tg, &grads).unwrap();
+            batch.run().unwrap();
+            let want = cpu(&cs, &x, &w, &b, &g);
+            for (name, t, want) in [
+                ("y", &y, &want[0]),
+                ("dx", &dx, &want[1]),
+                ("dw", &dw, &want[2]),
+                ("db", &db, &want[3]),
+            ] {
+                assert_rel(&format!("{what} {name}"), &read(t), want, 1e-5, 1e-3);
+            }
+        }
+    }
+}
+
+#[test]
+fn accumulate_adds_to_existing_gradients_and_no_bias_works() {
+    let c = ctx();
+    let cs = Case {
+        m: 2,
+        n: 6,
+        i: 5,
+        o: 9,
+        x_shared: false,
+        w_shared: false,
+        b_shared: false,
+    };
+    let (x, w, g) = (data(2 * 6 * 5, 1), data(2 * 9 * 5, 2), data(2 * 6 * 9, 3));
+    let zeros_b = vec![0.0; 2 * 9];
+    let (tx, tw, tg) = (
+        up("x", &[2, 6, 5], &x),
+        up("w", &[2, 9, 5], &w),
+        up("g", &[2, 6, 9], &g),
+    );
+    let (sx, sw, sb) = (data(60, 4), data(90, 5), data(18, 6));
+    let (dx, dw, db) = (
+        up("dx", &[2, 6, 5], &sx),
+        up("dw", &[2, 9, 5], &sw),
+        up("db", &[2, 9], &sb),
+    );
+    let y = poisoned("y", &[2, 6, 9]);
+    let mut batch = c.batch("linear acc");
+    linear::forward(c, &mut batch, &tx, &tw, None, &y).unwrap();
+    let grads = Grads {
+        dx: Some(&dx),
+        dw: Some(&dw),
+        db: Some(&db),
+        accumulate: true,
+    };
+    linear::backward(c, &mut batch, &tx, &tw, &tg, &grads).unwrap();
+    batch.run().unwrap();
+    let want = cpu(&cs, &x, &w, &zeros_b, &g);
+    let plus = |a: &[f64], s: &[f32]| {
+        a.iter()
+            .zip(s)
+            .map(|(a, s)| a + *s as f64)
+            .collect::<Vec<_>>()
+    };
+    assert_rel("y without bias", &read(&y), &want[0], 1e-5, 0.0);
+    assert_rel(
+        "dx accumulated",
+        &read(&dx),
+        &plus(&want[1], &sx),
+        1e-5,
+        0.0,
+    );
+    assert_rel(
+        "dw accumulated",
+        &read(&dw),
+        &plus(&want[2], &sw),
+        1e-5,
+        0.0,
+    );
+    assert_rel(
+        "db accumulated",
+        &read(&db),
+        &plus(&want[3], &sb),
+        1e-5,
+        0.0,
+    );
+}
+
+/// Central differences of L = sum(y * g), evaluated on the device, against the backward pass.
+#[test]
+fn gradients_match_finite_differences() {
+    let c = ctx();
+    let (m, n, i, o) = (2, 3, 4, 3);
+    // x, w, b
+    let mut ops = [data(m * n * i, 7), data(m * o * i, 8), data(m * o, 9)];
+    let g = data(m * n * o, 10);
+    let tg = up("g", &[m, n, o], &g);
+    let loss = |[x, w, b]: &[Vec<f32>; 3]| -> f64 {
+        let y = poisoned("y", &[m, n, o]);
+        let mut batch = c.batch("fd");
+        linear::forward(
+            c,
+            &mut batch,
+            &up("x", &[m, n, i], x),
+            &up("w", &[m, o, i], w),
+            Some(&up("b", &[m, o], b)),
+            &y,
+        )
+        .unwrap();
+        batch.run().unwrap();
+        read(&y)
+            .iter()
+            .zip(&g)
+            .map(|(y, g)| (*y as f64) * (*g as f64))
+            .sum()
+    };
+    let (dx, dw, db) = (
+        poisoned("dx", &[m, n, i]),
+        poisoned("dw", &[m, o, i]),
+        poisoned("db", &[m, o]),
+    );
+    let mut batch = c.batch("bwd");
+    let grads = Grads {
+        dx: Some(&dx),
+        dw: Some(&dw),
+        db: Some(&db),
+        accumulate: false,
+    };
+    linear::backward(
+        c,
+        &mut batch,
+        &up("x", &[m, n, i], &ops[0]),
+        &up("w", &[m, o, i], &ops[1]),
+        &tg,
+        &grads,
+    )
+    .unwrap();
+    batch.run().unwrap();
+    let (gx, gw, gb) = (read(&dx), read(&dw), read(&db));
+    let h = 0.05f32;
+    for which in 0..3 {
+        for k in (0..ops[which].len()).step_by(5) {
+            let mut fd = [0.0f64; 2];
+            let old = ops[which][k];
+            for (s, sign) in [(0, 1.0f32), (1, -1.0)] {
+                ops[which][k] = old + sign * h;
+                fd[s] = loss(&ops);
+            }
+            ops[which][k] = old;
+            let num = (fd[0] - fd[1]) / (2.0 * h as f64);
+            let ana = [&gx, &gw, &gb][which][k] as f64;
+            assert!(
+                (num - ana).abs() < 2e-3 * (1.0 + ana.abs()),
+                "operand {which} index {k}: fd {num} vs {ana}"
+            );
+        }
+    }
+}
+
+#[test]
+fn shape_errors_name_the_tensor() {
+    let c = ctx();
+    let x = up("input_x", &[4, 6], &[0.0; 24]);
+    let w = up("weight_w", &[3, 5], &[0.0; 15]);
+    let y = poisoned("out_y", &[4, 3]);
+    let mut batch = c.batch("bad");
+    let e = linear::forward(c, &mut batch, &x, &w, None, &y)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("input_x") && e.contains("[4, 6]"), "{e}");
+    let w = up("weight_w", &[2, 3, 6], &[0.0; 36]);
+    let e = linear::forward(c, &mut batch, &x, &w, None, &y)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("out_y") && e.contains("[2, 4, 3]"), "{e}");
+    let xb = up("input_x", &[3, 4, 6], &[0.0; 72]);
+    let y2 = poisoned("out_y", &[2, 4, 3]);
+    let e = linear::forward(c, &mut batch, &xb, &w, None, &y2)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("batch size"), "{e}");
+    let bias = up("bias_b", &[4], &[0.0; 4]);
+    let e = linear::forward(c, &mut batch, &x, &w, Some(&bias), &y2)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("bias_b"), "{e}");
+    // y aliased with x is refused by the runtime, naming the buffer.
+    let xy = up("both", &[4, 4], &[0.0; 16]);
+    let wsq = up("wsq", &[4, 4], &[0.0; 16]);
+    let e = linear::forward(c, &mut batch, &xy, &wsq, None, &xy)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("both"), "{e}");
+}

@@ -1,0 +1,422 @@
+//! Host side of `shaders/linear.wgsl`: linear layers `y = x W^T + b`, forward and backward,
+//! optionally batched over a leading axis with separate weights per batch entry (an ensemble's
+//! M members in one dispatch).
+//!
+//! Shapes (M = batch entries, N = rows, `in`/`out` = features):
+//! - `w`: `[out, in]` shared by every entry, or `[M, out, in]`;
+//! - `x`: `[N, in]` shared by every entry, or `[M, N, in]`;
+//! - `b`: none, `[out]` shared, or `[M, out]`;
+//! - `y`, `dy`: `[M, N, out]` when `x` or `w` has the batch axis, else `[N, out]`.
+//!
+//! Every output element is a sum in a fixed order, so results repeat bit for bit.
+
+use crate::gpu::{Batch, Bind, GpuContext, Tensor};
+use anyhow::{Result, bail};
+
+const SHADER: &str = "linear";
+/// Outputs per invocation along rows and columns (constants in the shader).
+const TM: usize = 4;
+const TN: usize = 4;
+const COLSUM_WG: usize = 64;
+const ACCUMULATE: u32 = 1;
+const BIAS: u32 = 2;
+
+/// Mirrors `Params` in the shader (checked by a layout test).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Params {
+    pub rows: u32,
+    pub cols: u32,
+    pub depth: u32,
+    pub flags: u32,
+    pub a_batch: u32,
+    pub a_row: u32,
+    pub a_k: u32,
+    pub bias_batch: u32,
+    pub b_batch: u32,
+    pub b_k: u32,
+    pub b_col: u32,
+    pub c_batch: u32,
+    pub c_row: u32,
+    pub a_off: u32,
+    pub b_off: u32,
+    pub c_off: u32,
+}
+
+/// A matrix read (or written) through element strides inside a tensor's buffer.
+#[derive(Clone, Copy, Debug)]
+pub struct Operand<'a> {
+    pub t: &'a Tensor,
+    /// Element offset of entry 0's first element.
+    pub offset: usize,
+    /// Between batch entries; 0 shares the operand across the batch.
+    pub batch: usize,
+    /// Between rows (for B: between steps of the shared dimension).
+    pub outer: usize,
+    /// Between columns (for A: between steps of the shared dimension). Must be 1 for C.
+    pub inner: usize,
+}
+
+impl<'a> Operand<'a> {
+    pub fn new(t: &'a Tensor, batch: usize, outer: usize, inner: usize) -> Self {
+        Operand {
+            t,
+            offset: 0,
+            batch,
+            outer,
+            inner,
+        }
+    }
+
+    pub fn at(self, offset: usize) -> Self {
+        Operand { offset, ..self }
+    }
+
+    /// Fails unless every index reached over `nb` entries of `outer_n` x `inner_n` lies inside.
+    fn check(&self, nb: usize, outer_n: usize, inner_n: usize) -> Result<()> {
+        if nb == 0 || outer_n == 0 || inner_n == 0 {
+            return Ok(());
+        }
+        let last = self.offset
+            + (nb - 1) * self.batch
+            + (outer_n - 1) * self.outer
+            + (inner_n - 1) * self.inner;
+        if last >= self.t.numel() {
+            bail!(
+                "tensor `{}` {:?}: the product reaches index {last}, past its {} elements",
+                self.t.name,
+                self.t.shape,
+                self.t.numel()
+            );
+        }
+        Ok(())
+    }
+}
+
+/// One batched product `c[z] (+)= a[z] b[z] (+ bias[z])` for z in 0..batch, where `a[z]` is
+/// rows x depth and `b[z]` is depth x cols.
+pub struct Gemm<'a> {
+    pub a: Operand<'a>,
+    pub b: Operand<'a>,
+    pub c: Operand<'a>,
+    /// Bias added per column, and its batch stride.
+    pub bias: Option<(&'a Tensor, usize)>,
+    pub batch: usize,
+    pub rows: usize,
+    pub cols: usize,
+    pub depth: usize,
+    /// Add into `c` instead of overwriting it.
+    pub accumulate: bool,
+}
+
+fn u32_of(what: &str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| anyhow::anyhow!("{what} = {v} does not fit in u32"))
+}
+
+/// Workgroup shape: small on a CPU adapter (work stays in registers), 16x16 on a GPU.
+fn tiling(ctx: &GpuContext) -> (usize, usize) {
+    if ctx.is_software() { (8, 8) } else { (16, 16) }
+}
+
+fn check_groups(ctx: &GpuContext, groups: [usize; 3], what: &str) -> Result<[u32; 3]> {
+    let max = ctx.limits.max_compute_workgroups_per_dimension as usize;
+    if groups.iter().any(|g| *g > max) {
+        bail!("{what}: grid {groups:?} exceeds the adapter's {max} workgroups per dimension");
+    }
+    Ok(groups.map(|g| g as u32))
+}
+
+/// Records one batched strided product (see [`Gemm`]).
+pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
+    if g.batch == 0 || g.rows == 0 || g.cols == 0 {
+        return Ok(());
+    }
+    if g.c.inner != 1 {
+        bail!("output `{}`: column stride must be 1", g.c.t.name);
+    }
+    g.a.check(g.batch, g.rows, g.depth)?;
+    g.b.check(g.batch, g.depth, g.cols)?;
+    g.c.check(g.batch, g.rows, g.cols)?;
+    if let Some((bias, bb)) = g.bias {
+        Operand::new(bias, bb, 0, 1).check(g.batch, 1, g.cols)?;
+    }
+    let mut flags = if g.accumulate { ACCUMULATE } else { 0 };
+    if g.bias.is_some() {
+        flags |= BIAS;
+    }
+    let p = Params {
+        rows: u32_of("rows", g.rows)?,
+        cols: u32_of("cols", g.cols)?,
+        depth: u32_of("depth", g.depth)?,
+        flags,
+        a_batch: u32_of("a batch stride", g.a.batch)?,
+        a_row: u32_of("a row stride", g.a.outer)?,
+        a_k: u32_of("a depth stride", g.a.inner)?,
+        bias_batch: u32_of("bias batch stride", g.bias.map_or(0, |b| b.1))?,
+        b_batch: u32_of("b batch stride", g.b.batch)?,
+        b_k: u32_of("b depth stride", g.b.outer)?,
+        b_col: u32_of("b column stride", g.b.inner)?,
+        c_batch: u32_of("c batch stride", g.c.batch)?,
+        c_row: u32_of("c row stride", g.c.outer)?,
+        a_off: u32_of("a offset", g.a.offset)?,
+        b_off: u32_of("b offset", g.b.offset)?,
+        c_off: u32_of("c offset", g.c.offset)?,
+    };
+    let (wgx, wgy) = tiling(ctx);
+    let k = ctx.kernel(SHADER, "gemm", &[("WGX", wgx as f64), ("WGY", wgy as f64)])?;
+    let groups = check_groups(
+        ctx,
+        [
+            g.cols.div_ceil(TN * wgx),
+            g.rows.div_ceil(TM * wgy),
+            g.batch,
+        ],
+        &format!("product into `{}`", g.c.t.name),
+    )?;
+    // Without a bias the shader never reads binding 3; `a` stands in (read-only aliasing is fine).
+    let bias = g.bias.map_or(g.a.t, |b| b.0);
+    batch.dispatch(
+        &k,
+        Some(bytemuck::bytes_of(&p)),
+        &[
+            (1, g.a.t.into()),
+            (2, g.b.t.into()),
+            (3, bias.into()),
+            (4, g.c.t.into()),
+        ],
+        groups,
+    )
+}
+
+/// `out[z, col] (+)= sum_r a[z * batch_stride + r * cols + col]` over `rows` rows, in order.
+fn colsum(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    a: &Tensor,
+    (nb, batch_stride, rows, cols): (usize, usize, usize, usize),
+    out: &Tensor,
+    accumulate: bool,
+) -> Result<()> {
+    if nb == 0 || cols == 0 {
+        return Ok(());
+    }
+    Operand::new(a, batch_stride, cols, 1).check(nb, rows, cols)?;
+    Operand::new(out, cols, 0, 1).check(nb, 1, cols)?;
+    let p = Params {
+        rows: u32_of("rows", rows)?,
+        cols: u32_of("cols", cols)?,
+        flags: if accumulate { ACCUMULATE } else { 0 },
+        a_batch: u32_of("batch stride", batch_stride)?,
+        a_row: u32_of("cols", cols)?,
+        c_batch: u32_of("cols", cols)?,
+        ..Params::default()
+    };
+    let k = ctx.kernel(SHADER, "colsum", &[])?;
+    let groups = check_groups(
+        ctx,
+        [cols.div_ceil(COLSUM_WG), nb, 1],
+        &format!("column sum into `{}`", out.name),
+    )?;
+    let binds: [(u32, Bind); 2] = [(1, a.into()), (4, out.into())];
+    batch.dispatch(&k, Some(bytemuck::bytes_of(&p)), &binds, groups)
+}
+
+/// Sizes of one linear layer call, checked against every tensor's shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Dims {
+    /// Batch entries (1 when nothing is batched).
+    pub m: usize,
+    pub n: usize,
+    pub inp: usize,
+    pub out: usize,
+    /// The input has no batch axis: every entry sees the same `x`.
+    pub x_shared: bool,
+    /// The weight has no batch axis.
+    pub w_shared: bool,
+}
+
+fn rank_err(t: &Tensor, want: &str) -> anyhow::Error {
+    anyhow::anyhow!(
+        "tensor `{}` has shape {:?}, expected {want}",
+        t.name,
+        t.shape
+    )
+}
+
+/// Reads M, N, in, out from `x` and `w` and checks `y` (or `dy`) and `b` against them.
+pub fn dims(x: &Tensor, w: &Tensor, b: Option<&Tensor>, y: &Tensor) -> Result<Dims> {
+    let (wm, out, inp) = match w.shape[..] {
+        [o, i] => (None, o, i),
+        [m, o, i] => (Some(m), o, i),
+        _ => return Err(rank_err(w, "[out, in] or [M, out, in]")),
+    };
+    let (xm, n) = match x.shape[..] {
+        [n, i] if i == inp => (None, n),
+        [m, n, i] if i == inp => (Some(m), n),
+        _ => return Err(rank_err(x, &format!("[N, {inp}] or [M, N, {inp}]"))),
+    };
+    let m = match (xm, wm) {
+        (Some(a), Some(b)) if a != b => bail!(
+            "tensor `{}` {:?} and `{}` {:?} disagree on the batch size",
+            x.name,
+            x.shape,
+            w.name,
+            w.shape
+        ),
+        (Some(a), _) | (None, Some(a)) => Some(a),
+        (None, None) => None,
+    };
+    match m {
+        Some(m) => y.expect_shape(&[m, n, out])?,
+        None => y.expect_shape(&[n, out])?,
+    }
+    if let Some(b) = b {
+        let ok = b.shape == [out] || (m.is_some() && b.shape == [m.unwrap_or(1), out]);
+        if !ok {
+            return Err(rank_err(b, &format!("[{out}] or [M, {out}]")));
+        }
+    }
+    Ok(Dims {
+        m: m.unwrap_or(1),
+        n,
+        inp,
+        out,
+        x_shared: xm.is_none(),
+        w_shared: wm.is_none(),
+    })
+}
+
+impl Dims {
+    fn x_batch(&self) -> usize {
+        if self.x_shared { 0 } else { self.n * self.inp }
+    }
+
+    fn w_batch(&self) -> usize {
+        if self.w_shared {
+            0
+        } else {
+            self.out * self.inp
+        }
+    }
+}
+
+/// `y = x W^T + b` (see the module doc for shapes); `b` may be omitted.
+pub fn forward(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    y: &Tensor,
+) -> Result<()> {
+    let d = dims(x, w, b, y)?;
+    let bias_batch = |b: &Tensor| if b.shape.len() == 2 { d.out } else { 0 };
+    gemm(
+        ctx,
+        batch,
+        &Gemm {
+            a: Operand::new(x, d.x_batch(), d.inp, 1),
+            b: Operand::new(w, d.w_batch(), 1, d.inp),
+            c: Operand::new(y, d.n * d.out, d.out, 1),
+            bias: b.map(|b| (b, bias_batch(b))),
+            batch: d.m,
+            rows: d.n,
+            cols: d.out,
+            depth: d.inp,
+            accumulate: false,
+        },
+    )
+}
+
+/// Which gradients [`backward`] writes; each is optional and has its parameter's shape.
+#[derive(Default)]
+pub struct Grads<'a> {
+    /// dL/dx, shape of `x`. With a shared `x` and M > 1 it is the sum over the M entries.
+    pub dx: Option<&'a Tensor>,
+    /// dL/dW, shape of `w`. With a shared `w` it is the sum over the M entries.
+    pub dw: Option<&'a Tensor>,
+    /// dL/db, `[out]` or `[M, out]` (a `[out]` bias gradient sums over the entries).
+    pub db: Option<&'a Tensor>,
+    /// Add into the gradient tensors instead of overwriting them (gradient accumulation, or a
+    /// tensor that feeds several layers).
+    pub accumulate: bool,
+}
+
+/// Gradients of a loss L through `y = x W^T + b`, given `dy` = dL/dy.
+pub fn backward(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    x: &Tensor,
+    w: &Tensor,
+    dy: &Tensor,
+    grads: &Grads,
+) -> Result<()> {
+    let d = dims(x, w, grads.db, dy)?;
+    let dy_batch = d.n * d.out;
+    if let Some(dx) = grads.dx {
+        dx.expect_shape(&x.shape)?;
+        // A shared input receives every entry's contribution, added in entry order.
+        let per_entry = d.x_shared && d.m > 1;
+        let (rounds, nb) = if per_entry { (d.m, 1) } else { (1, d.m) };
+        for z in 0..rounds {
+            gemm(
+                ctx,
+                batch,
+                &Gemm {
+                    a: Operand::new(dy, dy_batch, d.out, 1).at(z * dy_batch),
+                    b: Operand::new(w, d.w_batch(), d.inp, 1).at(z * d.w_batch()),
+                    c: Operand::new(dx, d.x_batch(), d.inp, 1),
+                    bias: None,
+                    batch: nb,
+                    rows: d.n,
+                    cols: d.inp,
+                    depth: d.out,
+                    accumulate: grads.accumulate || z > 0,
+                },
+            )?;
+        }
+    }
+    if let Some(dw) = grads.dw {
+        dw.expect_shape(&w.shape)?;
+        // A shared weight sums over entries and rows: with x and dy batched that is one product
+        // over M * N rows, since their batch and row axes are contiguous. With a shared x too,
+        // M is 1.
+        let (nb, rows) = if d.w_shared {
+            (1, d.m * d.n)
+        } else {
+            (d.m, d.n)
+        };
+        gemm(
+            ctx,
+            batch,
+            &Gemm {
+                a: Operand::new(dy, dy_batch, 1, d.out),
+                b: Operand::new(x, d.x_batch(), d.inp, 1),
+                c: Operand::new(dw, d.out * d.inp, d.inp, 1),
+                bias: None,
+                batch: nb,
+                rows: d.out,
+                cols: d.inp,
+                depth: rows,
+                accumulate: grads.accumulate,
+            },
+        )?;
+    }
+    if let Some(db) = grads.db {
+        // A shared [out] bias sums over every entry's rows, which are contiguous in dy.
+        let shape = if db.shape.len() == 2 {
+            (d.m, dy_batch, d.n)
+        } else {
+            (1, 0, d.m * d.n)
+        };
+        colsum(
+            ctx,
+            batch,
+            dy,
+            (shape.0, shape.1, shape.2, d.out),
+            db,
+            grads.accumulate,
+        )?;
+    }
+    Ok(())
+}
