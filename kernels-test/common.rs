@@ -80,3 +80,19 @@ pub fn poisoned(name: &str, shape: &[usize]) -> adaplan::gpu::Tensor {
     let n = shape.iter().product();
     ctx().upload_f32(name, shape, &vec![f32::NAN; n]).unwrap()
 }
+
+/// An integer label tensor of a fixture as the u32 class indices the kernels take.
+pub fn fixture_labels(f: &adaplan::util::st::StFile, name: &str) -> Vec<u32> {
+    let v = f.i64(name).unwrap().data;
+    v.iter().map(|l| u32::try_from(*l).unwrap()).collect()
+}
+
+/// Uploads f32 test data.
+pub fn up(name: &str, shape: &[usize], v: &[f32]) -> adaplan::gpu::Tensor {
+    ctx().upload_f32(name, shape, v).unwrap()
+}
+
+/// Reads an f32 tensor back.
+pub fn read(t: &adaplan::gpu::Tensor) -> Vec<f32> {
+    ctx().read_f32(t).unwrap()
+}

@@ -1,7 +1,7 @@
 //! shaders/ensemble.wgsl: the invdyn fixture's statistics and a float64 loop on awkward shapes
 //! with exact zeros and ties.
 
-use crate::common::{assert_rel, ctx, data, fixture};
+use crate::common::{assert_rel, ctx, data, fixture, fixture_labels};
 use adaplan::nn::ops::ensemble::{self, Stats};
 
 /// (p_mean, entropy, aleatoric, epistemic, argmax) in f64 from probs [m, n, k].
@@ -62,14 +62,7 @@ fn matches_invdyn_fixture() {
         let want = f.f64(&format!("f64.output.{name}")).unwrap().data;
         assert_rel(name, &got[i], &want, 1e-5, 0.0);
     }
-    let want: Vec<u32> = f
-        .i64("f64.output.action")
-        .unwrap()
-        .data
-        .iter()
-        .map(|a| *a as u32)
-        .collect();
-    assert_eq!(action, want);
+    assert_eq!(action, fixture_labels(&f, "f64.output.action"));
 }
 
 #[test]

@@ -1,21 +1,32 @@
 //! shaders/linear.wgsl: the PyTorch fixture, a plain-Rust loop on awkward batched shapes,
 //! finite differences and named shape errors.
 
-use crate::common::{assert_rel, ctx, data, fixture, poisoned};
-use adaplan::gpu::Tensor;
+use crate::common::{assert_rel, ctx, data, fixture, poisoned, read, up};
 use adaplan::nn::ops::linear::{self, Grads};
 
-fn up(name: &str, shape: &[usize], v: &[f32]) -> Tensor {
-    ctx().upload_f32(name, shape, v).unwrap()
-}
+/// A host array and its shape.
+type Arr<'a> = (&'a [usize], &'a [f32]);
 
-fn read(t: &Tensor) -> Vec<f32> {
-    ctx().read_f32(t).unwrap()
+/// y, dx, dw, db of one forward and full backward pass (every output poisoned first).
+fn fwd_bwd(x: Arr, w: Arr, b: Arr, g: Arr) -> [Vec<f32>; 4] {
+    let c = ctx();
+    let t = [x, w, b, g].map(|(s, v)| up("in", s, v));
+    let out = [g.0, x.0, w.0, b.0].map(|s| poisoned("out", s));
+    let mut batch = c.batch("linear");
+    linear::forward(c, &mut batch, &t[0], &t[1], Some(&t[2]), &out[0]).unwrap();
+    let grads = Grads {
+        dx: Some(&out[1]),
+        dw: Some(&out[2]),
+        db: Some(&out[3]),
+        accumulate: false,
+    };
+    linear::backward(c, &mut batch, &t[0], &t[1], &t[3], &grads).unwrap();
+    batch.run().unwrap();
+    out.map(|t| read(&t))
 }
 
 #[test]
 fn matches_torch_fixture() {
-    let c = ctx();
     let f = fixture("ops_linear");
     let cases = f.meta_json("cases").unwrap();
     for (case, dims) in cases.as_object().unwrap() {
@@ -26,51 +37,18 @@ fn matches_torch_fixture() {
         );
         let get = |k: &str| f.f32(&format!("{case}.{k}")).unwrap().data;
         let want = |k: &str| f.f64(&format!("{case}.f64.{k}")).unwrap().data;
-        let x = up("x", &[n, i], &get("input"));
-        let w = up("w", &[o, i], &get("weight"));
-        let b = up("b", &[o], &get("bias"));
-        let gy = up("gy", &[n, o], &get("gy"));
-        let (y, dx, dw, db) = (
-            poisoned("y", &[n, o]),
-            poisoned("dx", &[n, i]),
-            poisoned("dw", &[o, i]),
-            poisoned("db", &[o]),
+        let got = fwd_bwd(
+            (&[n, i], &get("input")),
+            (&[o, i], &get("weight")),
+            (&[o], &get("bias")),
+            (&[n, o], &get("gy")),
         );
-        let mut batch = c.batch("linear fixture");
-        linear::forward(c, &mut batch, &x, &w, Some(&b), &y).unwrap();
-        let grads = Grads {
-            dx: Some(&dx),
-            dw: Some(&dw),
-            db: Some(&db),
-            accumulate: false,
-        };
-        linear::backward(c, &mut batch, &x, &w, &gy, &grads).unwrap();
-        batch.run().unwrap();
-        assert_rel(&format!("{case} y"), &read(&y), &want("y"), 1e-5, 0.0);
-        assert_rel(
-            &format!("{case} dx"),
-            &read(&dx),
-            &want("grad.input"),
-            1e-5,
-            0.0,
-        );
-        assert_rel(
-            &format!("{case} dw"),
-            &read(&dw),
-            &want("grad.weight"),
-            1e-5,
-            0.0,
-        );
-        assert_rel(
-            &format!("{case} db"),
-            &read(&db),
-            &want("grad.bias"),
-            1e-5,
-            0.0,
-        );
+        let names = ["y", "grad.input", "grad.weight", "grad.bias"];
+        for (got, name) in got.iter().zip(names) {
+            assert_rel(&format!("{case} {name}"), got, &want(name), 1e-5, 0.0);
+        }
     }
 }
-
 /// The layer's operands as host vectors, with the batch axis present or not.
 struct Case {
     m: usize,
@@ -128,7 +106,6 @@ fn cpu(c: &Case, x: &[f32], w: &[f32], b: &[f32], g: &[f32]) -> [Vec<f64>; 4] {
 
 #[test]
 fn batched_awkward_shapes_match_cpu_loops() {
-    let c = ctx();
     let shapes = [(3, 1, 1, 1), (2, 5, 7, 3), (3, 33, 37, 17), (1, 9, 4, 70)];
     let mut seed = 10;
     for (m, n, i, o) in shapes {
@@ -164,36 +141,10 @@ fn batched_awkward_shapes_match_cpu_loops() {
             if yshape.len() == 2 && m > 1 {
                 continue;
             }
-            let (tx, tw, tb, tg) = (
-                up("x", &xs, &x),
-                up("w", &ws, &w),
-                up("b", &bs, &b),
-                up("g", &yshape, &g),
-            );
-            let (y, dx, dw, db) = (
-                poisoned("y", &yshape),
-                poisoned("dx", &xs),
-                poisoned("dw", &ws),
-                poisoned("db", &bs),
-            );
-            let mut batch = c.batch("linear cpu");
-            linear::forward(c, &mut batch, &tx, &tw, Some(&tb), &y).unwrap();
-            let grads = Grads {
-                dx: Some(&dx),
-                dw: Some(&dw),
-                db: Some(&db),
-                accumulate: false,
-            };
-            linear::backward(c, &mut batch, &tx, &tw, &tg, &grads).unwrap();
-            batch.run().unwrap();
+            let got = fwd_bwd((&xs, &x), (&ws, &w), (&bs, &b), (&yshape, &g));
             let want = cpu(&cs, &x, &w, &b, &g);
-            for (name, t, want) in [
-                ("y", &y, &want[0]),
-                ("dx", &dx, &want[1]),
-                ("dw", &dw, &want[2]),
-                ("db", &db, &want[3]),
-            ] {
-                assert_rel(&format!("{what} {name}"), &read(t), want, 1e-5, 1e-3);
+            for ((name, got), want) in ["y", "dx", "dw", "db"].iter().zip(&got).zip(&want) {
+                assert_rel(&format!("{what} {name}"), got, want, 1e-5, 1e-3);
             }
         }
     }

@@ -1,7 +1,7 @@
 //! src/nn/mlp_ensemble.rs: the whole ensemble against the invdyn fixture (outputs, losses and
 //! every parameter gradient), save/load, and a toy problem it must learn.
 
-use crate::common::{assert_rel, ctx, data, fixture};
+use crate::common::{assert_rel, ctx, data, fixture, fixture_labels};
 use adaplan::nn::mlp_ensemble::{MlpEnsemble, Shape, pair_rows};
 use std::path::Path;
 
@@ -22,13 +22,7 @@ fn matches_invdyn_fixture_forward_loss_and_gradients() {
     let x = c
         .upload_f32("x", &[n, 2 * s.obs], &pair_rows(&st, &sn, s.obs).unwrap())
         .unwrap();
-    let labels: Vec<u32> = f
-        .i64("input.labels")
-        .unwrap()
-        .data
-        .iter()
-        .map(|l| *l as u32)
-        .collect();
+    let labels = fixture_labels(&f, "input.labels");
     let tl = c.upload_u32("labels", &[n], &labels).unwrap();
     let tm = c
         .upload_f32("mask", &[n], &f.f32("input.mask").unwrap().data)
@@ -56,9 +50,7 @@ fn matches_invdyn_fixture_forward_loss_and_gradients() {
         1e-5,
         0.0,
     );
-    let act = f.i64("f64.output.action").unwrap().data;
-    let act: Vec<u32> = act.iter().map(|a| *a as u32).collect();
-    assert_eq!(ev.action, act);
+    assert_eq!(ev.action, fixture_labels(&f, "f64.output.action"));
     let mut b = c.batch("ens grads");
     ens.record_forward(c, &mut b, &x).unwrap();
     ens.record_backward(c, &mut b, &x, &tl, &tm).unwrap();

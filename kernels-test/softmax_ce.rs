@@ -1,22 +1,9 @@
 //! shaders/softmax_ce.wgsl: every case of the PyTorch fixture (extreme logits included), a
 //! float64 loop on batched awkward shapes, the all-padding and bad-label edges.
 
-use crate::common::{assert_rel, ctx, data, fixture, poisoned};
+use crate::common::{assert_rel, ctx, data, fixture, fixture_labels, poisoned, read, up};
 use adaplan::gpu::Tensor;
 use adaplan::nn::ops::softmax_ce::{self, Targets};
-
-fn up(name: &str, shape: &[usize], v: &[f32]) -> Tensor {
-    ctx().upload_f32(name, shape, v).unwrap()
-}
-
-fn labels(name: &str, v: &[i64]) -> Tensor {
-    let v: Vec<u32> = v.iter().map(|l| *l as u32).collect();
-    ctx().upload_u32(name, &[v.len()], &v).unwrap()
-}
-
-fn read(t: &Tensor) -> Vec<f32> {
-    ctx().read_f32(t).unwrap()
-}
 
 /// Loss and logit gradient for one fixture case, with the given per-row weights and scale.
 fn run_loss(case: &str, weights: &[f32], norm: Option<f32>, gloss: f32) -> (Vec<f32>, Vec<f32>) {
@@ -25,7 +12,8 @@ fn run_loss(case: &str, weights: &[f32], norm: Option<f32>, gloss: f32) -> (Vec<
     let logits = f.f32(&format!("{case}.logits")).unwrap();
     let (n, k) = (logits.shape[0], logits.shape[1]);
     let tl = up("logits", &[n, k], &logits.data);
-    let lab = labels("labels", &f.i64(&format!("{case}.labels")).unwrap().data);
+    let lab = fixture_labels(&f, &format!("{case}.labels"));
+    let lab = c.upload_u32("labels", &[n], &lab).unwrap();
     let w = up("weights", &[n], weights);
     let tn = poisoned("norm", &[1]);
     let (ce, loss, dl) = (

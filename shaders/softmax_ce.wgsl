@@ -26,6 +26,11 @@ const NAN_BITS: u32 = 0x7fc00000u;
 
 var<workgroup> partial: array<f32, RED>;
 
+// The row of a 1-D grid that may be folded into 2-D (see GpuContext::grid_1d).
+fn row(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * WG;
+}
+
 fn row_max(base: u32) -> f32 {
     var mx = x[base];
     for (var c = 1u; c < p.classes; c++) {
@@ -46,7 +51,7 @@ fn row_lse(base: u32) -> f32 {
 
 @compute @workgroup_size(WG)
 fn softmax(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let r = gid.x + gid.y * nwg.x * WG;
+    let r = row(gid, nwg);
     if r >= p.rows {
         return;
     }
@@ -60,7 +65,7 @@ fn softmax(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
 // x = softmax output, gin = dL/dprobs: out = p * (g - sum(p * g))
 @compute @workgroup_size(WG)
 fn softmax_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let r = gid.x + gid.y * nwg.x * WG;
+    let r = row(gid, nwg);
     if r >= p.rows {
         return;
     }
@@ -77,7 +82,7 @@ fn softmax_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_
 // out[r] = lse(x[r]) - x[r, label]; a label outside 0..classes gives NaN, never a silent value.
 @compute @workgroup_size(WG)
 fn ce_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let r = gid.x + gid.y * nwg.x * WG;
+    let r = row(gid, nwg);
     if r >= p.rows {
         return;
     }
@@ -137,7 +142,7 @@ fn weighted_mean(@builtin(local_invocation_id) lid3: vec3<u32>, @builtin(workgro
 // out[r, c] = gin[z] * norm * weights[i] * (softmax(x[r])[c] - [c == label]).
 @compute @workgroup_size(WG)
 fn ce_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let r = gid.x + gid.y * nwg.x * WG;
+    let r = row(gid, nwg);
     if r >= p.rows {
         return;
     }
