@@ -53,3 +53,46 @@ pub fn fixture(name: &str) -> adaplan::util::st::StFile {
         .join(format!("{name}.safetensors"));
     adaplan::util::st::StFile::open(&p).unwrap()
 }
+
+/// Fails unless max |got - want| <= rel * max(max |want|, floor), the fixtures' acceptance
+/// rule (want is a float64 reference).
+pub fn assert_rel(what: &str, got: &[f32], want: &[f64], rel: f64, floor: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let scale = want.iter().fold(floor, |m, w| m.max(w.abs()));
+    let (mut worst, mut at) = (0.0f64, 0usize);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let err = (*g as f64 - w).abs();
+        // NaN (an unwritten or broken element) always becomes the worst.
+        if err.is_nan() || err > worst {
+            (worst, at) = (err, i);
+        }
+    }
+    assert!(
+        !worst.is_nan() && worst <= rel * scale,
+        "{what}: index {at}: got {}, want {} (err {worst:.3e} > {rel:.1e} x {scale:.3e})",
+        got[at],
+        want[at]
+    );
+}
+
+/// A tensor pre-filled with NaN, so an element the kernel forgets to write fails the test.
+pub fn poisoned(name: &str, shape: &[usize]) -> adaplan::gpu::Tensor {
+    let n = shape.iter().product();
+    ctx().upload_f32(name, shape, &vec![f32::NAN; n]).unwrap()
+}
+
+/// An integer label tensor of a fixture as the u32 class indices the kernels take.
+pub fn fixture_labels(f: &adaplan::util::st::StFile, name: &str) -> Vec<u32> {
+    let v = f.i64(name).unwrap().data;
+    v.iter().map(|l| u32::try_from(*l).unwrap()).collect()
+}
+
+/// Uploads f32 test data.
+pub fn up(name: &str, shape: &[usize], v: &[f32]) -> adaplan::gpu::Tensor {
+    ctx().upload_f32(name, shape, v).unwrap()
+}
+
+/// Reads an f32 tensor back.
+pub fn read(t: &adaplan::gpu::Tensor) -> Vec<f32> {
+    ctx().read_f32(t).unwrap()
+}

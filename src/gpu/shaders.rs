@@ -8,6 +8,11 @@ pub const SHADERS: &[(&str, &str)] = &[
         "elementwise",
         include_str!("../../shaders/elementwise.wgsl"),
     ),
+    ("linear", include_str!("../../shaders/linear.wgsl")),
+    ("activation", include_str!("../../shaders/activation.wgsl")),
+    ("optim", include_str!("../../shaders/optim.wgsl")),
+    ("softmax_ce", include_str!("../../shaders/softmax_ce.wgsl")),
+    ("ensemble", include_str!("../../shaders/ensemble.wgsl")),
 ];
 
 pub fn source(name: &str) -> Option<&'static str> {
