@@ -3,6 +3,10 @@
 //! with an independent reference.
 
 mod common;
+mod conv1d;
+mod conv_transpose1d;
+mod cpu_ref;
 mod elementwise;
+mod fixture_check;
 mod naga_validate;
 mod runtime;

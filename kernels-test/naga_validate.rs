@@ -61,7 +61,11 @@ pub fn wgsl_struct_size(shader: &str, ty: &str) -> u32 {
 
 #[test]
 fn host_structs_match_wgsl_layout() {
-    use adaplan::nn::ops::elementwise;
+    use adaplan::nn::ops::{conv1d, elementwise};
+    assert_eq!(
+        wgsl_struct_size("conv1d", "Params") as usize,
+        std::mem::size_of::<conv1d::Params>()
+    );
     assert_eq!(
         wgsl_struct_size("elementwise", "Params") as usize,
         std::mem::size_of::<elementwise::Params>()

@@ -2,10 +2,13 @@
 //! is listed here and validates it with naga.
 
 /// (name, source) for each shader; the name is the file stem.
-pub const SHADERS: &[(&str, &str)] = &[(
-    "elementwise",
-    include_str!("../../shaders/elementwise.wgsl"),
-)];
+pub const SHADERS: &[(&str, &str)] = &[
+    ("conv1d", include_str!("../../shaders/conv1d.wgsl")),
+    (
+        "elementwise",
+        include_str!("../../shaders/elementwise.wgsl"),
+    ),
+];
 
 pub fn source(name: &str) -> Option<&'static str> {
     SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)

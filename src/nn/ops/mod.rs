@@ -1,3 +1,5 @@
 //! One module per WGSL file in `shaders/`, with the same name.
 
+pub mod conv1d;
+pub mod conv_transpose1d;
 pub mod elementwise;

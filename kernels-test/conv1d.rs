@@ -1,0 +1,257 @@
+//! shaders/conv1d.wgsl as Conv1d: PyTorch fixtures (k5, k3 stride 2, k1), a CPU loop on awkward
+//! shapes, and finite differences of the loss sum(y * gy).
+
+use crate::common::{assert_close, ctx, data, fixture};
+use crate::cpu_ref::{self, Conv};
+use crate::fixture_check::{assert_f64, cases, check, load, poisoned, read, run};
+use adaplan::gpu::Tensor;
+use adaplan::nn::ops::{conv_transpose1d, conv1d};
+
+#[derive(Clone, Copy, PartialEq)]
+pub enum Kind {
+    Conv,
+    Transposed,
+}
+
+/// GPU y, gx, gw, gb for one conv (either kind) in a single batch; outputs start as NaN.
+pub fn gpu_conv(
+    kind: Kind,
+    c: Conv,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    gy: &Tensor,
+) -> [Tensor; 4] {
+    let lo = if kind == Kind::Conv {
+        c.lout()
+    } else {
+        c.lout_t()
+    };
+    let y = poisoned("y", &[c.b, c.co, lo]);
+    let gx = poisoned("gx", &x.shape);
+    let gw = poisoned("gw", &w.shape);
+    let gb = poisoned("gb", &[c.co]);
+    run("conv", |bt| {
+        let cx = ctx();
+        if kind == Kind::Conv {
+            conv1d::forward(cx, bt, x, w, Some(b), &y, c.s, c.p).unwrap();
+            conv1d::input_grad(cx, bt, gy, w, &gx, c.s, c.p, false).unwrap();
+            conv1d::weight_grad(cx, bt, gy, x, &gw, c.s, c.p).unwrap();
+        } else {
+            conv_transpose1d::forward(cx, bt, x, w, Some(b), &y, c.s, c.p).unwrap();
+            conv_transpose1d::input_grad(cx, bt, gy, w, &gx, c.s, c.p, false).unwrap();
+            conv_transpose1d::weight_grad(cx, bt, gy, x, &gw, c.s, c.p).unwrap();
+        }
+        conv1d::bias_grad(cx, bt, gy, &gb).unwrap();
+    });
+    [y, gx, gw, gb]
+}
+
+/// Every case of an op fixture against its float64 values.
+pub fn fixture_cases(name: &str, kind: Kind) {
+    let f = fixture(name);
+    let meta = |k: &str| f.meta(k).unwrap().parse::<usize>().unwrap();
+    let (k, s, p) = (meta("kernel"), meta("stride"), meta("padding"));
+    let all = cases(&f);
+    assert!(all.len() >= 3, "{name}: cases");
+    for case in all {
+        let key = |s: &str| format!("{case}.{s}");
+        let x = load(&f, &key("x"));
+        let w = load(&f, &key("w"));
+        let b = load(&f, &key("b"));
+        let gy = load(&f, &key("gy"));
+        let (ci, co) = if kind == Kind::Conv {
+            (w.shape[1], w.shape[0])
+        } else {
+            (w.shape[0], w.shape[1])
+        };
+        let c = Conv {
+            b: x.shape[0],
+            ci,
+            co,
+            l: x.shape[2],
+            k,
+            s,
+            p,
+        };
+        let [y, gx, gw, gb] = gpu_conv(kind, c, &x, &w, &b, &gy);
+        check(&f, &key("f64.y"), &y, 1e-6, 0.0);
+        check(&f, &key("f64.grad.x"), &gx, 1e-6, 0.0);
+        check(&f, &key("f64.grad.w"), &gw, 1e-6, 0.0);
+        check(&f, &key("f64.grad.b"), &gb, 1e-6, 0.0);
+    }
+}
+
+#[test]
+fn conv1d_matches_torch_fixtures() {
+    fixture_cases("ops_conv1d_k5", Kind::Conv);
+    fixture_cases("ops_conv1d_k3s2", Kind::Conv);
+    fixture_cases("ops_conv1d_k1", Kind::Conv);
+}
+
+/// GPU against the CPU loop for one geometry (inputs from the LCG).
+pub fn against_cpu(kind: Kind, c: Conv) {
+    let lo = if kind == Kind::Conv {
+        c.lout()
+    } else {
+        c.lout_t()
+    };
+    let wshape = if kind == Kind::Conv {
+        [c.co, c.ci, c.k]
+    } else {
+        [c.ci, c.co, c.k]
+    };
+    let (xd, wd) = (data(c.b * c.ci * c.l, 11), data(c.co * c.ci * c.k, 12));
+    let (bd, gyd) = (data(c.co, 13), data(c.b * c.co * lo, 14));
+    let up = |n: &str, s: &[usize], d: &[f32]| ctx().upload_f32(n, s, d).unwrap();
+    let x = up("x", &[c.b, c.ci, c.l], &xd);
+    let w = up("w", &wshape, &wd);
+    let b = up("b", &[c.co], &bd);
+    let gy = up("gy", &[c.b, c.co, lo], &gyd);
+    let got = gpu_conv(kind, c, &x, &w, &b, &gy);
+    let want = if kind == Kind::Conv {
+        cpu_ref::conv1d(c, &xd, &wd, &bd, &gyd)
+    } else {
+        cpu_ref::conv_transpose1d(c, &xd, &wd, &bd, &gyd)
+    };
+    for (name, (g, w)) in ["y", "gx", "gw", "gb"].iter().zip(got.iter().zip(&want)) {
+        assert_close(&format!("{c:?} {name}"), &read(g), w, 2e-5, 1e-5);
+    }
+}
+
+#[test]
+fn conv1d_matches_cpu_on_awkward_shapes() {
+    for (b, ci, co, l, k, s, p) in [
+        (3, 5, 7, 1, 5, 1, 2),
+        (2, 3, 9, 13, 5, 1, 2),
+        (1, 6, 5, 67, 3, 2, 1),
+        (4, 2, 3, 2, 3, 2, 1),
+        (2, 7, 11, 9, 1, 1, 0),
+        (2, 3, 2, 10, 4, 3, 0),
+    ] {
+        against_cpu(
+            Kind::Conv,
+            Conv {
+                b,
+                ci,
+                co,
+                l,
+                k,
+                s,
+                p,
+            },
+        );
+    }
+}
+
+#[test]
+fn conv1d_weight_grad_matches_finite_differences() {
+    let c = Conv {
+        b: 2,
+        ci: 3,
+        co: 5,
+        l: 7,
+        k: 3,
+        s: 2,
+        p: 1,
+    };
+    let (xd, mut wd, bd) = (data(42, 1), data(45, 2), data(5, 3));
+    let gyd = data(c.b * c.co * c.lout(), 4);
+    let cx = ctx();
+    let x = cx.upload_f32("x", &[2, 3, 7], &xd).unwrap();
+    let b = cx.upload_f32("b", &[5], &bd).unwrap();
+    let gy = cx.upload_f32("gy", &[2, 5, 4], &gyd).unwrap();
+    let w = cx.upload_f32("w", &[5, 3, 3], &wd).unwrap();
+    let [_, gx, gw, _] = gpu_conv(Kind::Conv, c, &x, &w, &b, &gy);
+    let loss = |w: &Tensor, x: &Tensor| -> f64 {
+        let y = poisoned("y", &[2, 5, 4]);
+        run("fd", |bt| {
+            conv1d::forward(cx, bt, x, w, Some(&b), &y, 2, 1).unwrap()
+        });
+        read(&y)
+            .iter()
+            .zip(&gyd)
+            .map(|(a, g)| (*a as f64) * (*g as f64))
+            .sum()
+    };
+    let h = 1e-2f32;
+    let gw = read(&gw);
+    let mut fd = Vec::new();
+    for i in 0..wd.len() {
+        let orig = wd[i];
+        wd[i] = orig + h;
+        let up = loss(&cx.upload_f32("w+", &[5, 3, 3], &wd).unwrap(), &x);
+        wd[i] = orig - h;
+        let down = loss(&cx.upload_f32("w-", &[5, 3, 3], &wd).unwrap(), &x);
+        wd[i] = orig;
+        fd.push((up - down) / (2.0 * h as f64));
+    }
+    assert_f64("gw vs finite differences", &gw, &fd, 1e-3, 1e-4);
+    // and one input-gradient entry per channel
+    let gx = read(&gx);
+    let mut xm = xd.clone();
+    for i in [0usize, 8, 20, 41] {
+        xm[i] = xd[i] + h;
+        let up = loss(&w, &cx.upload_f32("x+", &[2, 3, 7], &xm).unwrap());
+        xm[i] = xd[i] - h;
+        let down = loss(&w, &cx.upload_f32("x-", &[2, 3, 7], &xm).unwrap());
+        xm[i] = xd[i];
+        let fd = (up - down) / (2.0 * h as f64);
+        assert!(
+            (gx[i] as f64 - fd).abs() < 1e-3,
+            "gx[{i}] {} vs fd {fd}",
+            gx[i]
+        );
+    }
+}
+
+#[test]
+fn accumulate_adds_into_the_input_gradient() {
+    let c = Conv {
+        b: 2,
+        ci: 3,
+        co: 4,
+        l: 5,
+        k: 5,
+        s: 1,
+        p: 2,
+    };
+    let cx = ctx();
+    let w = cx.upload_f32("w", &[4, 3, 5], &data(60, 5)).unwrap();
+    let gy = cx.upload_f32("gy", &[2, 4, 5], &data(40, 6)).unwrap();
+    let base = data(30, 7);
+    let gx = cx.upload_f32("gx", &[2, 3, 5], &base).unwrap();
+    let fresh = poisoned("fresh", &[2, 3, 5]);
+    run("acc", |bt| {
+        conv1d::input_grad(cx, bt, &gy, &w, &gx, c.s, c.p, true).unwrap();
+        conv1d::input_grad(cx, bt, &gy, &w, &fresh, c.s, c.p, false).unwrap();
+    });
+    let want: Vec<f32> = base.iter().zip(read(&fresh)).map(|(a, b)| a + b).collect();
+    assert_close("accumulated gx", &read(&gx), &want, 1e-6, 1e-6);
+}
+
+#[test]
+fn bad_conv_shapes_are_named_errors() {
+    let cx = ctx();
+    let x = cx
+        .zeros("input_x", &[2, 3, 8], adaplan::gpu::DType::F32)
+        .unwrap();
+    let w = cx
+        .zeros("weight_w", &[4, 5, 3], adaplan::gpu::DType::F32)
+        .unwrap();
+    let y = cx
+        .zeros("out_y", &[2, 4, 8], adaplan::gpu::DType::F32)
+        .unwrap();
+    let mut bt = cx.batch("bad");
+    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, 1, 1)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("weight_w") && e.contains("input_x"), "{e}");
+    let w = cx
+        .zeros("weight_w", &[4, 3, 3], adaplan::gpu::DType::F32)
+        .unwrap();
+    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, 2, 1)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("out_y") && e.contains("length 8"), "{e}");
+}
