@@ -8,5 +8,6 @@ mod conv_transpose1d;
 mod cpu_ref;
 mod elementwise;
 mod fixture_check;
+mod group_norm;
 mod naga_validate;
 mod runtime;

@@ -61,7 +61,11 @@ pub fn wgsl_struct_size(shader: &str, ty: &str) -> u32 {
 
 #[test]
 fn host_structs_match_wgsl_layout() {
-    use adaplan::nn::ops::{conv1d, elementwise};
+    use adaplan::nn::ops::{conv1d, elementwise, group_norm};
+    assert_eq!(
+        wgsl_struct_size("group_norm", "Params") as usize,
+        std::mem::size_of::<group_norm::Params>()
+    );
     assert_eq!(
         wgsl_struct_size("conv1d", "Params") as usize,
         std::mem::size_of::<conv1d::Params>()

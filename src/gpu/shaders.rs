@@ -8,6 +8,7 @@ pub const SHADERS: &[(&str, &str)] = &[
         "elementwise",
         include_str!("../../shaders/elementwise.wgsl"),
     ),
+    ("group_norm", include_str!("../../shaders/group_norm.wgsl")),
 ];
 
 pub fn source(name: &str) -> Option<&'static str> {

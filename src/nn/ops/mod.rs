@@ -3,3 +3,4 @@
 pub mod conv1d;
 pub mod conv_transpose1d;
 pub mod elementwise;
+pub mod group_norm;

@@ -1,0 +1,137 @@
+//! shaders/group_norm.wgsl: PyTorch fixtures (incl. one element per group, constant groups and a
+//! large offset), a CPU loop on awkward shapes, and finite differences of gamma's gradient.
+
+use crate::common::{assert_close, ctx, data, fixture};
+use crate::cpu_ref;
+use crate::fixture_check::{assert_f64, cases, check, load, poisoned, read, run};
+use adaplan::gpu::Tensor;
+use adaplan::nn::ops::group_norm;
+
+const G: usize = 8;
+
+/// GPU y, gx, ggamma, gbeta in one batch; outputs start as NaN.
+fn gpu(x: &Tensor, gamma: &Tensor, beta: &Tensor, gy: &Tensor) -> [Tensor; 4] {
+    let c = ctx();
+    let y = poisoned("y", &x.shape);
+    let stats = poisoned("stats", &group_norm::stats_shape(x.shape[0], G));
+    let gx = poisoned("gx", &x.shape);
+    let gg = poisoned("ggamma", &gamma.shape);
+    let gb = poisoned("gbeta", &gamma.shape);
+    run("group_norm", |b| {
+        group_norm::forward(c, b, x, gamma, beta, G, &y, &stats).unwrap();
+        group_norm::backward(c, b, x, gamma, &stats, G, gy, &gx, &gg, &gb).unwrap();
+    });
+    [y, gx, gg, gb]
+}
+
+#[test]
+fn group_norm_matches_torch_fixture() {
+    let f = fixture("ops_groupnorm");
+    let all = cases(&f);
+    assert!(all.iter().any(|c| c == "C8_L1") && all.iter().any(|c| c.ends_with("offset")));
+    for case in all {
+        let key = |s: &str| format!("{case}.{s}");
+        let [y, gx, gg, gb] = gpu(
+            &load(&f, &key("x")),
+            &load(&f, &key("gamma")),
+            &load(&f, &key("beta")),
+            &load(&f, &key("gy")),
+        );
+        // Degenerate groups (zero or tiny variance) amplify rounding by rstd ~ 316: absolute.
+        let degenerate = case == "C8_L1" || case.ends_with("const");
+        let atol = if degenerate { 3e-4 } else { 0.0 };
+        check(&f, &key("f64.y"), &y, 2e-6, atol);
+        check(&f, &key("f64.grad.x"), &gx, 1e-5, atol);
+        check(&f, &key("f64.grad.gamma"), &gg, 1e-5, atol);
+        check(&f, &key("f64.grad.beta"), &gb, 1e-6, 0.0);
+    }
+}
+
+#[test]
+fn group_norm_matches_cpu_on_awkward_shapes() {
+    for (b, c, l, offset) in [
+        (3, 8, 1, 0.0),
+        (2, 16, 7, 3.0),
+        (1, 24, 67, 0.0),
+        (5, 40, 3, -2.0),
+    ] {
+        let n = b * c * l;
+        let xd: Vec<f32> = data(n, 21).iter().map(|v| v + offset).collect();
+        let (gd, bd, gyd) = (data(c, 22), data(c, 23), data(n, 24));
+        let up = |name: &str, s: &[usize], d: &[f32]| ctx().upload_f32(name, s, d).unwrap();
+        let got = gpu(
+            &up("x", &[b, c, l], &xd),
+            &up("gamma", &[c], &gd),
+            &up("beta", &[c], &bd),
+            &up("gy", &[b, c, l], &gyd),
+        );
+        let want = cpu_ref::group_norm(b, c, l, G, &xd, &gd, &bd, &gyd);
+        for (name, (g, w)) in ["y", "gx", "ggamma", "gbeta"]
+            .iter()
+            .zip(got.iter().zip(&want))
+        {
+            // L = 1 with 1 channel per group is the degenerate case: zero variance.
+            let atol = if l == 1 { 1e-3 } else { 5e-5 };
+            assert_close(&format!("b{b} c{c} l{l} {name}"), &read(g), w, atol, 1e-4);
+        }
+    }
+}
+
+#[test]
+fn group_norm_input_grad_matches_finite_differences() {
+    let (b, c, l) = (2, 16, 5);
+    let n = b * c * l;
+    let cx = ctx();
+    let mut xd = data(n, 31);
+    let gd = data(c, 32);
+    let gyd = data(n, 33);
+    let gamma = cx.upload_f32("gamma", &[c], &gd).unwrap();
+    let beta = cx.upload_f32("beta", &[c], &data(c, 34)).unwrap();
+    let gy = cx.upload_f32("gy", &[b, c, l], &gyd).unwrap();
+    let x = cx.upload_f32("x", &[b, c, l], &xd).unwrap();
+    let gx = read(&gpu(&x, &gamma, &beta, &gy)[1]);
+    let loss = |xd: &[f32]| -> f64 {
+        let y = poisoned("y", &[b, c, l]);
+        let stats = poisoned("stats", &[b, G, 2]);
+        let x = cx.upload_f32("x", &[b, c, l], xd).unwrap();
+        run("fd", |bt| {
+            group_norm::forward(cx, bt, &x, &gamma, &beta, G, &y, &stats).unwrap()
+        });
+        read(&y)
+            .iter()
+            .zip(&gyd)
+            .map(|(a, g)| *a as f64 * *g as f64)
+            .sum()
+    };
+    let h = 1e-2f32;
+    let idx = [0usize, 7, 33, 79, 101, 159];
+    let mut fd = Vec::new();
+    for &i in &idx {
+        let orig = xd[i];
+        xd[i] = orig + h;
+        let up = loss(&xd);
+        xd[i] = orig - h;
+        let down = loss(&xd);
+        xd[i] = orig;
+        fd.push((up - down) / (2.0 * h as f64));
+    }
+    let got: Vec<f32> = idx.iter().map(|&i| gx[i]).collect();
+    assert_f64("gx vs finite differences", &got, &fd, 2e-2, 2e-3);
+}
+
+#[test]
+fn channels_not_divisible_by_groups_is_an_error() {
+    let cx = ctx();
+    let x = cx
+        .zeros("act_x", &[1, 12, 4], adaplan::gpu::DType::F32)
+        .unwrap();
+    let g = cx.zeros("gamma", &[12], adaplan::gpu::DType::F32).unwrap();
+    let s = cx
+        .zeros("stats", &[1, 8, 2], adaplan::gpu::DType::F32)
+        .unwrap();
+    let mut b = cx.batch("bad");
+    let e = group_norm::forward(cx, &mut b, &x, &g, &g, G, &x, &s)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("act_x") && e.contains("12 channels"), "{e}");
+}
