@@ -61,7 +61,19 @@ pub fn wgsl_struct_size(shader: &str, ty: &str) -> u32 {
 
 #[test]
 fn host_structs_match_wgsl_layout() {
-    use adaplan::nn::ops::{conv1d, elementwise, group_norm};
+    use adaplan::nn::ops::{conv1d, elementwise, embed, group_norm, loss, mish};
+    let sizes = [
+        ("embed", std::mem::size_of::<embed::Params>()),
+        ("loss", std::mem::size_of::<loss::Params>()),
+        ("mish", std::mem::size_of::<mish::Params>()),
+    ];
+    for (shader, size) in sizes {
+        assert_eq!(
+            wgsl_struct_size(shader, "Params") as usize,
+            size,
+            "{shader}"
+        );
+    }
     assert_eq!(
         wgsl_struct_size("group_norm", "Params") as usize,
         std::mem::size_of::<group_norm::Params>()

@@ -8,7 +8,10 @@ pub const SHADERS: &[(&str, &str)] = &[
         "elementwise",
         include_str!("../../shaders/elementwise.wgsl"),
     ),
+    ("embed", include_str!("../../shaders/embed.wgsl")),
     ("group_norm", include_str!("../../shaders/group_norm.wgsl")),
+    ("loss", include_str!("../../shaders/loss.wgsl")),
+    ("mish", include_str!("../../shaders/mish.wgsl")),
 ];
 
 pub fn source(name: &str) -> Option<&'static str> {

@@ -35,7 +35,7 @@ fn params(x: &Tensor, gamma: &Tensor, groups: usize, others: &[&Tensor]) -> Resu
             x.shape
         ),
     };
-    if groups == 0 || c % groups != 0 {
+    if groups == 0 || !c.is_multiple_of(groups) {
         bail!(
             "group_norm: `{}` has {c} channels, not divisible into {groups} groups",
             x.name

@@ -3,4 +3,7 @@
 pub mod conv1d;
 pub mod conv_transpose1d;
 pub mod elementwise;
+pub mod embed;
 pub mod group_norm;
+pub mod loss;
+pub mod mish;
