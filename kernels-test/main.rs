@@ -4,11 +4,19 @@
 
 mod activation;
 mod common;
+mod conv1d;
+mod conv_transpose1d;
+mod cpu_ref;
 mod ddpm;
 mod ddpm_schedule;
 mod elementwise;
+mod embed;
 mod ensemble;
+mod fixture_check;
+mod group_norm;
 mod linear;
+mod loss;
+mod mish;
 mod mlp_ensemble;
 mod naga_validate;
 mod optim;

@@ -61,22 +61,21 @@ pub fn wgsl_struct_size(shader: &str, ty: &str) -> u32 {
 
 #[test]
 fn host_structs_match_wgsl_layout() {
-    use adaplan::nn::ops::{ddpm, elementwise};
-    assert_eq!(
-        wgsl_struct_size("ddpm", "Params") as usize,
-        std::mem::size_of::<ddpm::Params>()
-    );
-    assert_eq!(
-        wgsl_struct_size("elementwise", "Params") as usize,
-        std::mem::size_of::<elementwise::Params>()
-    );
-    use adaplan::nn::ops::{activation, ensemble, linear, optim, softmax_ce};
+    use adaplan::nn::ops::*;
+    use std::mem::size_of;
     let sizes = [
-        ("linear", size_of::<linear::Params>()),
         ("activation", size_of::<activation::Params>()),
+        ("conv1d", size_of::<conv1d::Params>()),
+        ("ddpm", size_of::<ddpm::Params>()),
+        ("elementwise", size_of::<elementwise::Params>()),
+        ("embed", size_of::<embed::Params>()),
+        ("ensemble", size_of::<ensemble::Params>()),
+        ("group_norm", size_of::<group_norm::Params>()),
+        ("linear", size_of::<linear::Params>()),
+        ("loss", size_of::<loss::Params>()),
+        ("mish", size_of::<mish::Params>()),
         ("optim", size_of::<optim::Params>()),
         ("softmax_ce", size_of::<softmax_ce::Params>()),
-        ("ensemble", size_of::<ensemble::Params>()),
     ];
     for (shader, size) in sizes {
         assert_eq!(
@@ -84,5 +83,14 @@ fn host_structs_match_wgsl_layout() {
             size,
             "{shader}"
         );
+    }
+    // Every shader with a Params block is in the table above.
+    for (name, src) in adaplan::gpu::shaders::SHADERS {
+        if src.contains("struct Params") {
+            assert!(
+                sizes.iter().any(|(s, _)| s == name),
+                "no layout check for shaders/{name}.wgsl"
+            );
+        }
     }
 }

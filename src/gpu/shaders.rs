@@ -4,6 +4,7 @@
 /// (name, source) for each shader; the name is the file stem.
 pub const SHADERS: &[(&str, &str)] = &[
     ("ddpm", include_str!("../../shaders/ddpm.wgsl")),
+    ("conv1d", include_str!("../../shaders/conv1d.wgsl")),
     (
         "elementwise",
         include_str!("../../shaders/elementwise.wgsl"),
@@ -13,6 +14,10 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("optim", include_str!("../../shaders/optim.wgsl")),
     ("softmax_ce", include_str!("../../shaders/softmax_ce.wgsl")),
     ("ensemble", include_str!("../../shaders/ensemble.wgsl")),
+    ("embed", include_str!("../../shaders/embed.wgsl")),
+    ("group_norm", include_str!("../../shaders/group_norm.wgsl")),
+    ("loss", include_str!("../../shaders/loss.wgsl")),
+    ("mish", include_str!("../../shaders/mish.wgsl")),
 ];
 
 pub fn source(name: &str) -> Option<&'static str> {
