@@ -9,6 +9,7 @@ pub mod cli;
 pub mod config;
 pub mod data;
 pub mod diffusion;
+pub mod ensemble;
 pub mod eval;
 pub mod expert;
 pub mod gpu;

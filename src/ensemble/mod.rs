@@ -1,0 +1,5 @@
+//! The inverse-dynamics ensemble stage: training on dataset pairs, and the planner's view of
+//! the trained model.
+
+pub mod source;
+pub mod train;

@@ -1,0 +1,287 @@
+//! Training the inverse-dynamics ensemble f(s_t, s_t+1) -> action on consecutive normalised
+//! state pairs of the dataset, all M members in the same dispatches, with a held-out split for
+//! accuracy and calibration per member and for the mean.
+
+use crate::data::dataset::Dataset;
+use crate::data::normalizer::Normalizer;
+use crate::gpu::{DType, GpuContext};
+use crate::nn::mlp_ensemble::{MlpEnsemble, Shape};
+use crate::util::rng::Stream;
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+
+/// `[ensemble]`: the action-model ensemble.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnsembleConfig {
+    /// Members M. Default 5 (the IROS code loads 5 action models).
+    pub members: usize,
+    /// Hidden width of each member's two hidden layers. Default 256.
+    pub hidden: usize,
+    /// Pairs per training step. Default 256.
+    pub batch_size: usize,
+    /// Adam steps. Default 2000.
+    pub steps: usize,
+    /// Adam learning rate. Default 1e-3.
+    pub learning_rate: f64,
+    /// Fraction of episodes held out for accuracy and calibration. Default 0.1.
+    pub holdout: f64,
+    /// Print a line (and log a CSV row) every this many steps. Default 100.
+    pub log_every: usize,
+}
+
+impl Default for EnsembleConfig {
+    fn default() -> Self {
+        Self {
+            members: 5,
+            hidden: 256,
+            batch_size: 256,
+            steps: 2000,
+            learning_rate: 1e-3,
+            holdout: 0.1,
+            log_every: 100,
+        }
+    }
+}
+
+impl EnsembleConfig {
+    pub fn validate(&self) -> Result<()> {
+        for (k, v) in [
+            ("members", self.members),
+            ("hidden", self.hidden),
+            ("batch_size", self.batch_size),
+            ("steps", self.steps),
+            ("log_every", self.log_every),
+        ] {
+            if v == 0 {
+                bail!("key `ensemble.{k}`: must be at least 1");
+            }
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            bail!(
+                "key `ensemble.learning_rate`: must be a positive number, got {}",
+                self.learning_rate
+            );
+        }
+        if !(0.0..0.9).contains(&self.holdout) {
+            bail!(
+                "key `ensemble.holdout`: must be in [0, 0.9), got {}",
+                self.holdout
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Consecutive normalised pairs `[N, 2D]` and their actions, from the listed episodes.
+pub struct Pairs {
+    pub x: Vec<f32>,
+    pub labels: Vec<u32>,
+    pub dim: usize,
+}
+
+impl Pairs {
+    pub fn len(&self) -> usize {
+        self.labels.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.labels.is_empty()
+    }
+
+    /// Every (s_t, s_t+1, a_t) inside the episodes (an episode's last action has no next state
+    /// in the data and is left out).
+    pub fn from_dataset(ds: &Dataset, norm: &Normalizer, episodes: &[usize]) -> Pairs {
+        let d = ds.obs_dim;
+        let mut x = Vec::new();
+        let mut labels = Vec::new();
+        for &e in episodes {
+            let r = ds.episode(e);
+            for t in r.start..r.end.saturating_sub(1) {
+                let mut pair = [ds.obs(t), ds.obs(t + 1)].concat();
+                norm.normalize(&mut pair[..d]);
+                norm.normalize(&mut pair[d..]);
+                x.extend_from_slice(&pair);
+                labels.push(ds.actions[t] as u32);
+            }
+        }
+        Pairs { x, labels, dim: d }
+    }
+}
+
+/// Accuracy and expected calibration error (15 equal-width confidence bins).
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Calibration {
+    pub accuracy: f64,
+    pub ece: f64,
+}
+
+pub fn calibration(probs: &[f32], labels: &[u32], k: usize) -> Calibration {
+    let bins = 15;
+    let mut count = vec![0f64; bins];
+    let mut conf = vec![0f64; bins];
+    let mut hit = vec![0f64; bins];
+    for (row, &y) in probs.chunks(k).zip(labels) {
+        let a = crate::expert::policy::argmax(row);
+        let c = row[a] as f64;
+        let b = ((c * bins as f64) as usize).min(bins - 1);
+        count[b] += 1.0;
+        conf[b] += c;
+        hit[b] += (a as u32 == y) as u8 as f64;
+    }
+    let n: f64 = count.iter().sum::<f64>().max(1.0);
+    let ece = (0..bins)
+        .filter(|&b| count[b] > 0.0)
+        .map(|b| (count[b] / n) * ((hit[b] - conf[b]) / count[b]).abs())
+        .sum();
+    Calibration {
+        accuracy: hit.iter().sum::<f64>() / n,
+        ece,
+    }
+}
+
+/// Held-out quality of each member and of the ensemble mean.
+#[derive(Clone, Debug, Serialize)]
+pub struct EnsembleReport {
+    pub members: Vec<Calibration>,
+    pub mean: Calibration,
+    pub train_pairs: usize,
+    pub heldout_pairs: usize,
+    /// (step, mean member loss) every `log_every` steps.
+    pub loss_curve: Vec<(usize, f64)>,
+}
+
+/// Splits episodes into (train, held-out) by a seeded shuffle.
+pub fn split_episodes(n: usize, holdout: f64, seed: u64) -> (Vec<usize>, Vec<usize>) {
+    let mut idx: Vec<usize> = (0..n).collect();
+    Stream::new(seed, &[0x5B17]).shuffle(&mut idx);
+    let k = ((n as f64 * holdout).round() as usize).min(n.saturating_sub(1));
+    let held = idx[..k].to_vec();
+    let mut train = idx[k..].to_vec();
+    train.sort_unstable();
+    (train, held)
+}
+
+/// Evaluates every member and the mean on `pairs`, in chunks.
+pub fn assess(
+    ctx: &GpuContext,
+    ens: &mut MlpEnsemble,
+    pairs: &Pairs,
+) -> Result<(Vec<Calibration>, Calibration)> {
+    let (m, k) = (ens.shape.members, ens.shape.classes);
+    let chunk = 4096;
+    let mut member_probs: Vec<Vec<f32>> = vec![Vec::new(); m];
+    let mut mean = Vec::new();
+    for (ci, lab) in pairs
+        .x
+        .chunks(chunk * 2 * pairs.dim)
+        .zip(pairs.labels.chunks(chunk))
+    {
+        let n = lab.len();
+        let x = ctx.upload_f32("pairs", &[n, 2 * pairs.dim], ci)?;
+        let ev = ens.evaluate(ctx, &x)?;
+        for (mi, mp) in member_probs.iter_mut().enumerate() {
+            mp.extend_from_slice(&ev.probs[mi * n * k..(mi + 1) * n * k]);
+        }
+        mean.extend_from_slice(&ev.p_mean);
+    }
+    let members = member_probs
+        .iter()
+        .map(|p| calibration(p, &pairs.labels, k))
+        .collect();
+    Ok((members, calibration(&mean, &pairs.labels, k)))
+}
+
+/// Trains a fresh ensemble; `on_step(step, loss)` is called every `log_every` steps.
+pub fn train(
+    ctx: &GpuContext,
+    cfg: &EnsembleConfig,
+    seed: u64,
+    ds: &Dataset,
+    norm: &Normalizer,
+    mut on_step: impl FnMut(usize, f64),
+) -> Result<(MlpEnsemble, EnsembleReport)> {
+    cfg.validate()?;
+    let (train_eps, held_eps) = split_episodes(ds.n_episodes(), cfg.holdout, seed);
+    let train_pairs = Pairs::from_dataset(ds, norm, &train_eps);
+    let held = Pairs::from_dataset(ds, norm, &held_eps);
+    if train_pairs.is_empty() {
+        bail!("ensemble: the dataset has no consecutive state pairs to train on");
+    }
+    let shape = Shape {
+        members: cfg.members,
+        obs: ds.obs_dim,
+        hidden: cfg.hidden,
+        classes: ds.n_actions,
+    };
+    let mut ens = MlpEnsemble::new(ctx, shape, seed)?;
+    ens.adam.lr = cfg.learning_rate;
+    let b = cfg.batch_size;
+    let d2 = 2 * ds.obs_dim;
+    let x = ctx.zeros("batch.pairs", &[b, d2], DType::F32)?;
+    let labels = ctx.zeros("batch.labels", &[b], DType::U32)?;
+    let mask = ctx.upload_f32("batch.mask", &[b], &vec![1.0; b])?;
+    let mut rng = Stream::new(seed, &[0xE5E]);
+    let mut curve = Vec::new();
+    let mut xb = vec![0f32; b * d2];
+    let mut lb = vec![0u32; b];
+    for step in 1..=cfg.steps {
+        for r in 0..b {
+            let j = rng.below(train_pairs.len());
+            xb[r * d2..(r + 1) * d2].copy_from_slice(&train_pairs.x[j * d2..(j + 1) * d2]);
+            lb[r] = train_pairs.labels[j];
+        }
+        ctx.write_f32(&x, &xb)?;
+        ctx.queue
+            .write_buffer(&labels.buffer, 0, bytemuck::cast_slice(&lb));
+        ens.train_step(ctx, &x, &labels, &mask)?;
+        if step % cfg.log_every == 0 || step == cfg.steps {
+            let loss = ens.read_loss(ctx)?;
+            let mean = loss.iter().map(|&l| l as f64).sum::<f64>() / loss.len() as f64;
+            if !mean.is_finite() {
+                bail!("ensemble: loss became {mean} at step {step}");
+            }
+            curve.push((step, mean));
+            on_step(step, mean);
+        }
+    }
+    let eval_on = if held.is_empty() { &train_pairs } else { &held };
+    let (members, mean) = assess(ctx, &mut ens, eval_on)?;
+    Ok((
+        ens,
+        EnsembleReport {
+            members,
+            mean,
+            train_pairs: train_pairs.len(),
+            heldout_pairs: held.len(),
+            loss_curve: curve,
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn calibration_of_a_perfectly_calibrated_predictor() {
+        // Confidence 0.75 on class 0; right 3 times in 4: accuracy 0.75, ECE 0.
+        let p = [0.75f32, 0.25].repeat(4);
+        let c = calibration(&p, &[0, 0, 0, 1], 2);
+        assert!(
+            (c.accuracy - 0.75).abs() < 1e-12 && c.ece.abs() < 1e-7,
+            "{c:?}"
+        );
+        // Always confident, always wrong: ECE 1.
+        let c = calibration(&[1.0, 0.0], &[1], 2);
+        assert!((c.ece - 1.0).abs() < 1e-7);
+    }
+
+    #[test]
+    fn split_is_seeded_and_disjoint() {
+        let (a, b) = split_episodes(50, 0.2, 3);
+        assert_eq!((a.len(), b.len()), (40, 10));
+        assert!(b.iter().all(|e| !a.contains(e)));
+        assert_eq!(split_episodes(50, 0.2, 3), (a, b));
+    }
+}
