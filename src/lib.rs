@@ -15,4 +15,5 @@ pub mod expert;
 pub mod gpu;
 pub mod nn;
 pub mod plan;
+pub mod report;
 pub mod util;

@@ -31,6 +31,9 @@ pub struct EvalRun {
     /// U-Net forwards per sampling call (K, or the DDIM step count).
     pub nfe_per_plan: usize,
     pub wall_s: f64,
+    /// Perfetto trace JSON of the first steps, when asked for.
+    #[serde(skip)]
+    pub trace: Option<String>,
 }
 
 /// Plays episodes 0..n_episodes with `kind` and returns them in index order.
@@ -43,6 +46,7 @@ pub fn run_planner<E: Env>(
     norm: &Normalizer,
     plans: &mut dyn PlanSource,
     actions: &mut dyn ActionSource,
+    trace_spans: usize,
     mut progress: impl FnMut(usize),
 ) -> Result<EvalRun> {
     let t_start = std::time::Instant::now();
@@ -50,6 +54,9 @@ pub fn run_planner<E: Env>(
     let mut runner = Runner::new(envs, seed, Some(n_episodes));
     let d = runner.obs_dim();
     let mut planner = Planner::new(kind, n, d)?;
+    if trace_spans > 0 {
+        planner.tracer = Some(crate::report::trace::Tracer::new(trace_spans));
+    }
     let mut records = Vec::with_capacity(n_episodes as usize);
     while runner.any_active() {
         let mut obs = runner.obs.clone();
@@ -59,7 +66,7 @@ pub fn run_planner<E: Env>(
         let acts = planner.act(&obs, &active, &episode, plans, actions)?;
         let t0 = std::time::Instant::now();
         let (_, done) = runner.step(&acts);
-        planner.acct.sim_s += t0.elapsed().as_secs_f64();
+        planner.timed("sim step", t0, |a, s| a.sim_s += s);
         for e in done {
             records.push(EpisodeRecord {
                 index: e.index,
@@ -82,6 +89,7 @@ pub fn run_planner<E: Env>(
         acct: planner.acct,
         nfe_per_plan: plans.nfe_per_call(),
         wall_s: t_start.elapsed().as_secs_f64(),
+        trace: planner.tracer.as_ref().map(|t| t.to_json()),
     })
 }
 
@@ -136,6 +144,7 @@ mod tests {
                 &norm,
                 &mut Still(4),
                 &mut ReadObs(3),
+                100,
                 |_| {},
             )
             .unwrap()
@@ -151,6 +160,17 @@ mod tests {
         // H = 4: a plan lasts 3 steps, so 2 per 6-step episode.
         assert_eq!(long.acct.plans, 14);
         assert!(long.episodes.iter().all(|e| e.plans == 2));
+        let trace: serde_json::Value = serde_json::from_str(cont.trace.as_ref().unwrap()).unwrap();
+        let names: Vec<&str> = trace["traceEvents"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|e| e["name"].as_str().unwrap())
+            .collect();
+        assert!(
+            names.contains(&"sim step") && names.contains(&"sampling"),
+            "{names:?}"
+        );
         let m = crate::eval::metrics::Metrics::from_run(&long, 0);
         assert!((m.saved_nfe_pct - 100.0 * (1.0 - 14.0 / 42.0)).abs() < 1e-9);
         assert!((m.nfe_per_step - 14.0 * 20.0 / 42.0).abs() < 1e-9);

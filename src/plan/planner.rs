@@ -121,6 +121,8 @@ pub struct Planner {
     pub acct: Accounting,
     /// The uncertainty that drove each gated decision, for diagnostics.
     pub last_uncertainty: Vec<f32>,
+    /// Spans of gate and sampling calls, when a trace is wanted.
+    pub tracer: Option<crate::report::trace::Tracer>,
 }
 
 /// A 32-bit noise key for plan `p` of episode `e`.
@@ -139,6 +141,7 @@ impl Planner {
             envs: vec![EnvPlan::default(); n_envs],
             acct: Accounting::default(),
             last_uncertainty: vec![f32::NAN; n_envs],
+            tracer: None,
         })
     }
 
@@ -192,7 +195,7 @@ impl Planner {
             let pairs = self.pairs(&gated, obs, |p: &EnvPlan| p.index + 1);
             let t0 = std::time::Instant::now();
             let preds = actions.predict(&pairs)?;
-            self.acct.ensemble_s += t0.elapsed().as_secs_f64();
+            self.timed("gate", t0, |a, s| a.ensemble_s += s);
             self.acct.ensemble_evals += gated.len() as u64;
             for (&i, p) in gated.iter().zip(&preds) {
                 let keep = match self.kind {
@@ -226,7 +229,7 @@ impl Planner {
                 .collect();
             let t0 = std::time::Instant::now();
             let new = plans.plan(&s0, &reqs)?;
-            self.acct.sampling_s += t0.elapsed().as_secs_f64();
+            self.timed("sampling", t0, |a, s| a.sampling_s += s);
             if new.len() != replan.len() * h * d {
                 bail!(
                     "plan source returned {} values for {} plans of [{h}, {d}]",
@@ -247,7 +250,7 @@ impl Planner {
             let pairs = self.pairs(&replan, obs, |_| 1);
             let t0 = std::time::Instant::now();
             let preds = actions.predict(&pairs)?;
-            self.acct.ensemble_s += t0.elapsed().as_secs_f64();
+            self.timed("first action", t0, |a, s| a.ensemble_s += s);
             self.acct.ensemble_evals += replan.len() as u64;
             for (&i, p) in replan.iter().zip(&preds) {
                 out[i] = p.action;
@@ -255,6 +258,19 @@ impl Planner {
         }
         self.acct.env_steps += active.iter().filter(|&&a| a).count() as u64;
         Ok(out)
+    }
+
+    /// Adds the time since `t0` to a counter and, when tracing, records the span.
+    pub fn timed(
+        &mut self,
+        name: &str,
+        t0: std::time::Instant,
+        add: impl FnOnce(&mut Accounting, f64),
+    ) {
+        add(&mut self.acct, t0.elapsed().as_secs_f64());
+        if let Some(t) = &mut self.tracer {
+            t.span(name, "plan", t0);
+        }
     }
 
     /// [len, 2D] pairs (observed s_t, plan row `next(plan)`) for the listed envs.
