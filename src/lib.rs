@@ -9,4 +9,5 @@ pub mod cli;
 pub mod config;
 pub mod gpu;
 pub mod nn;
+pub mod sim;
 pub mod util;

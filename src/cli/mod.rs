@@ -1,6 +1,8 @@
 //! The command line: argument types and one handler per subcommand group.
 
 mod info;
+mod sim;
+mod sim_bench;
 
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
@@ -40,6 +42,9 @@ pub enum Command {
     Info(info::InfoArgs),
     /// Print the resolved config (file + overrides + defaults) as TOML.
     Config(ConfigArgs),
+    /// The highway simulator: golden-trace replay, speed.
+    #[command(subcommand)]
+    Sim(sim::SimCommand),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -49,5 +54,6 @@ pub fn run(cli: Cli) -> Result<()> {
             print!("{}", a.load()?.to_toml());
             Ok(())
         }
+        Command::Sim(c) => sim::run(&c),
     }
 }

@@ -1,0 +1,126 @@
+//! The `Kinematics` observation (spec section 11): the ego row in absolute values, then the
+//! nearest vehicles ahead (and up to 10 m behind) relative to it, normalised, as float32.
+
+use super::config::ObservationConfig;
+use super::num::{clip, lmap, norm2};
+use super::road::LANE_WIDTH;
+use super::vehicle::{MAX_SPEED, Vehicle};
+
+/// `PERCEPTION_DISTANCE` = 5 · MAX_SPEED, m.
+const PERCEPTION_DISTANCE: f64 = 5.0 * MAX_SPEED;
+
+/// The observation's normalisation ranges, resolved once per reset.
+#[derive(Clone, Debug)]
+pub struct Observer {
+    cfg: ObservationConfig,
+    /// Per feature column: its range, if it has one.
+    ranges: Vec<Option<[f64; 2]>>,
+}
+
+impl Observer {
+    pub fn new(cfg: &ObservationConfig, lanes: usize) -> Self {
+        let default_range = |f: &str| -> Option<[f64; 2]> {
+            let y = LANE_WIDTH * lanes as f64;
+            match f {
+                "x" => Some([-5.0 * MAX_SPEED, 5.0 * MAX_SPEED]),
+                "y" => Some([-y, y]),
+                "vx" | "vy" => Some([-2.0 * MAX_SPEED, 2.0 * MAX_SPEED]),
+                _ => None,
+            }
+        };
+        let ranges = cfg
+            .features
+            .iter()
+            .map(|f| match &cfg.features_range {
+                Some(r) => r.get(f).copied(),
+                None => default_range(f),
+            })
+            .collect();
+        Self {
+            cfg: cfg.clone(),
+            ranges,
+        }
+    }
+
+    /// Rows x features, row-major.
+    pub fn shape(&self) -> [usize; 2] {
+        [self.cfg.vehicles_count, self.cfg.features.len()]
+    }
+
+    /// `observe()` for the ego `vehicles[ego]`, written into `out` (rows x features).
+    pub fn observe(&self, vehicles: &[Vehicle], ego: usize, out: &mut Vec<f32>) {
+        let e = &vehicles[ego];
+        let mut others: Vec<(f64, usize)> = vehicles
+            .iter()
+            .enumerate()
+            .filter(|&(i, v)| {
+                i != ego
+                    && norm2([v.x - e.x, v.y - e.y]) < PERCEPTION_DISTANCE
+                    && (self.cfg.see_behind || -2.0 * super::vehicle::LENGTH < v.x - e.x)
+            })
+            .map(|(i, v)| ((v.x - e.x).abs(), i))
+            .collect();
+        // A stable sort by |Δx| (list order on ties).
+        others.sort_by(|a, b| a.0.partial_cmp(&b.0).expect("finite x"));
+        others.truncate(self.cfg.vehicles_count - 1);
+        out.clear();
+        self.push_row(e, None, out);
+        for &(_, i) in &others {
+            self.push_row(&vehicles[i], (!self.cfg.absolute).then_some(e), out);
+        }
+        out.resize(self.cfg.vehicles_count * self.cfg.features.len(), 0.0);
+    }
+
+    fn push_row(&self, v: &Vehicle, origin: Option<&Vehicle>, out: &mut Vec<f32>) {
+        let [vx, vy] = v.velocity();
+        let origin_vals = origin.map(|o| {
+            let [ovx, ovy] = o.velocity();
+            [o.x, o.y, ovx, ovy]
+        });
+        for (f, range) in self.cfg.features.iter().zip(&self.ranges) {
+            let rel = |k: usize, val: f64| origin_vals.map_or(val, |o| val - o[k]);
+            let mut value = match f.as_str() {
+                "presence" => 1.0,
+                "x" => rel(0, v.x),
+                "y" => rel(1, v.y),
+                "vx" => rel(2, vx),
+                "vy" => rel(3, vy),
+                "heading" => v.heading,
+                "cos_h" => v.heading.cos(),
+                "sin_h" => v.heading.sin(),
+                other => unreachable!("feature {other} passed validation"),
+            };
+            if let (true, Some(r)) = (self.cfg.normalize, range) {
+                value = lmap(value, *r, [-1.0, 1.0]);
+                if self.cfg.clip {
+                    value = clip(value, -1.0, 1.0);
+                }
+            }
+            out.push(value as f32);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ego_row_is_absolute_others_relative_sorted_and_padded() {
+        let cfg = ObservationConfig::default();
+        let obs = Observer::new(&cfg, 4);
+        let mut vs = vec![Vehicle::test_at(100.0, 4.0)];
+        vs.push(Vehicle::test_at(150.0, 8.0)); // 50 ahead
+        vs.push(Vehicle::test_at(95.0, 0.0)); // 5 behind: seen (> -10)
+        vs.push(Vehicle::test_at(85.0, 0.0)); // 15 behind: not seen
+        vs.push(Vehicle::test_at(400.0, 0.0)); // beyond 200 m
+        let mut out = Vec::new();
+        obs.observe(&vs, 0, &mut out);
+        assert_eq!(out.len(), 25);
+        assert_eq!(out[..5], [1.0, 0.5, 0.25, 0.25, 0.0]);
+        // Nearest first: the one 5 m behind, then the one 50 m ahead.
+        assert_eq!(out[5..10], [1.0, -0.025, -0.25, 0.0, 0.0]);
+        assert_eq!(out[10..15], [1.0, 0.25, 0.25, 0.0, 0.0]);
+        assert!(out[15..].iter().all(|&v| v == 0.0), "padding rows are zero");
+    }
+}
