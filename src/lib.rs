@@ -16,4 +16,5 @@ pub mod gpu;
 pub mod nn;
 pub mod plan;
 pub mod report;
+pub mod sim;
 pub mod util;
