@@ -323,3 +323,80 @@ fn shape_errors_name_the_tensor() {
         .to_string();
     assert!(e.contains("both"), "{e}");
 }
+
+/// Each gemm entry point (vec4 along the shared dimension, vec4 along B's columns, scalar),
+/// with offsets, batch strides, bias and accumulation, against a strided f64 loop.
+#[test]
+fn every_gemm_variant_matches_a_strided_loop() {
+    use linear::{Gemm, Operand};
+    let c = ctx();
+    // (variant, rows, cols, depth, a = [outer, inner], b = [outer, inner], offset)
+    let cases = [
+        ("gemm_kdot", 5, 7, 12, [12, 1], [1, 12], 4),
+        ("gemm_bvec", 7, 12, 9, [9, 1], [12, 1], 8),
+        ("gemm_bvec", 6, 8, 5, [1, 6], [8, 1], 0),
+        ("gemm", 5, 7, 12, [1, 5], [7, 1], 3),
+        ("gemm", 1, 1, 1, [1, 1], [1, 1], 1),
+    ];
+    for (want_variant, rows, cols, depth, sa, sb, off) in cases {
+        let nb = 3;
+        let (ba, bb) = (rows * depth + off, depth * cols + off);
+        let a = data(off + nb * ba, rows as u64);
+        let b = data(off + nb * bb, cols as u64);
+        let bias = data(nb * cols, 5);
+        let c0 = data(nb * rows * cols, 6);
+        let (ta, tb, tbias) = (
+            up("a", &[a.len()], &a),
+            up("b", &[b.len()], &b),
+            up("bias", &[bias.len()], &bias),
+        );
+        let tc = up("c", &[c0.len()], &c0);
+        let g = Gemm {
+            a: Operand::new(&ta, ba, sa[0], sa[1]).at(off),
+            b: Operand::new(&tb, bb, sb[0], sb[1]).at(off),
+            c: Operand::new(&tc, rows * cols, cols, 1),
+            bias: Some((&tbias, cols)),
+            batch: nb,
+            rows,
+            cols,
+            depth,
+            accumulate: true,
+        };
+        assert_eq!(linear::variant(&g), want_variant, "{rows}x{cols}x{depth}");
+        let mut batch = c.batch("gemm variants");
+        linear::gemm(c, &mut batch, &g).unwrap();
+        batch.run().unwrap();
+        let mut want = vec![0.0f64; c0.len()];
+        for z in 0..nb {
+            for r in 0..rows {
+                for q in 0..cols {
+                    let mut s = c0[(z * rows + r) * cols + q] as f64 + bias[z * cols + q] as f64;
+                    for k in 0..depth {
+                        let av = a[off + z * ba + r * sa[0] + k * sa[1]] as f64;
+                        s += av * b[off + z * bb + k * sb[0] + q * sb[1]] as f64;
+                    }
+                    want[(z * rows + r) * cols + q] = s;
+                }
+            }
+        }
+        assert_rel(want_variant, &read(&tc), &want, 1e-6, 1e-3);
+    }
+    // Reaching past a tensor is an error naming it, not a silent clamp.
+    let t = up("small", &[10], &[0.0; 10]);
+    let out = poisoned("out", &[4]);
+    let g = Gemm {
+        a: Operand::new(&t, 0, 8, 1),
+        b: Operand::new(&t, 0, 2, 1),
+        c: Operand::new(&out, 0, 2, 1),
+        bias: None,
+        batch: 1,
+        rows: 2,
+        cols: 2,
+        depth: 4,
+        accumulate: false,
+    };
+    let e = linear::gemm(c, &mut c.batch("bad"), &g)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("small"), "{e}");
+}

@@ -40,6 +40,9 @@ const BIAS: u32 = 2u;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
+// The same buffers as a and b, read four elements at a time by gemm_kdot.
+@group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
 
 fn store(z: u32, r: u32, col: u32, v: f32) {
     var out = v;
@@ -96,6 +99,92 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
                 break;
             }
             store(z, r, col, acc[i][j]);
+        }
+    }
+}
+
+// gemm for operands that are both contiguous along the shared dimension (y = x W^T): a_k and
+// b_k are 1, and depth, offsets and the other strides are multiples of 4 (the host checks), so
+// each step loads four vec4s of A rows and four of B columns and takes 16 dot products.
+@compute @workgroup_size(WGX, WGY)
+fn gemm_kdot(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let z = gid.z;
+    let r0 = gid.y * TM;
+    let c0 = gid.x * TN;
+    if r0 >= p.rows || c0 >= p.cols {
+        return;
+    }
+    let last_r = p.rows - 1u;
+    let last_c = p.cols - 1u;
+    let ar = (p.a_off + z * p.a_batch + vec4<u32>(
+        min(r0, last_r), min(r0 + 1u, last_r), min(r0 + 2u, last_r), min(r0 + 3u, last_r)
+    ) * p.a_row) / 4u;
+    let bc = (p.b_off + z * p.b_batch + vec4<u32>(
+        min(c0, last_c), min(c0 + 1u, last_c), min(c0 + 2u, last_c), min(c0 + 3u, last_c)
+    ) * p.b_col) / 4u;
+    var acc = array<vec4<f32>, 4>();
+    for (var k = 0u; k < p.depth / 4u; k++) {
+        let b0 = b4[bc.x + k];
+        let b1 = b4[bc.y + k];
+        let b2 = b4[bc.z + k];
+        let b3 = b4[bc.w + k];
+        for (var i = 0u; i < TM; i++) {
+            let av = a4[ar[i] + k];
+            acc[i] += vec4<f32>(dot(av, b0), dot(av, b1), dot(av, b2), dot(av, b3));
+        }
+    }
+    for (var i = 0u; i < TM; i++) {
+        let r = r0 + i;
+        if r >= p.rows {
+            break;
+        }
+        for (var j = 0u; j < TN; j++) {
+            let col = c0 + j;
+            if col >= p.cols {
+                break;
+            }
+            store(z, r, col, acc[i][j]);
+        }
+    }
+}
+
+// gemm for a B that is contiguous along its columns (dx = dy W, dW = dy^T x): b_col is 1 and
+// cols, b offsets and the other B strides are multiples of 4 (the host checks), so each step
+// loads one vec4 of B and four scalars of A.
+@compute @workgroup_size(WGX, WGY)
+fn gemm_bvec(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let z = gid.z;
+    let r0 = gid.y * TM;
+    let c0 = gid.x * TN;
+    if r0 >= p.rows || c0 >= p.cols {
+        return;
+    }
+    let last_r = p.rows - 1u;
+    let ar = p.a_off + z * p.a_batch + vec4<u32>(
+        min(r0, last_r), min(r0 + 1u, last_r), min(r0 + 2u, last_r), min(r0 + 3u, last_r)
+    ) * p.a_row;
+    let bc = (p.b_off + z * p.b_batch + c0) / 4u;
+    let bk = p.b_k / 4u;
+    var acc0 = vec4<f32>(0.0);
+    var acc1 = vec4<f32>(0.0);
+    var acc2 = vec4<f32>(0.0);
+    var acc3 = vec4<f32>(0.0);
+    for (var k = 0u; k < p.depth; k++) {
+        let ak = ar + k * p.a_k;
+        let bv = b4[bc + k * bk];
+        acc0 = fma(vec4<f32>(a[ak.x]), bv, acc0);
+        acc1 = fma(vec4<f32>(a[ak.y]), bv, acc1);
+        acc2 = fma(vec4<f32>(a[ak.z]), bv, acc2);
+        acc3 = fma(vec4<f32>(a[ak.w]), bv, acc3);
+    }
+    var acc = array<vec4<f32>, 4>(acc0, acc1, acc2, acc3);
+    for (var i = 0u; i < TM; i++) {
+        let r = r0 + i;
+        if r >= p.rows {
+            break;
+        }
+        for (var j = 0u; j < TN; j++) {
+            store(z, r, c0 + j, acc[i][j]);
         }
     }
 }

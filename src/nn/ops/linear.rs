@@ -163,7 +163,8 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
         c_off: u32_of("c offset", g.c.offset)?,
     };
     let (wgx, wgy) = tiling(ctx);
-    let k = ctx.kernel(SHADER, "gemm", &[("WGX", wgx as f64), ("WGY", wgy as f64)])?;
+    let entry = variant(g);
+    let k = ctx.kernel(SHADER, entry, &[("WGX", wgx as f64), ("WGY", wgy as f64)])?;
     let groups = check_groups(
         ctx,
         [
@@ -175,17 +176,47 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     )?;
     // Without a bias the shader never reads binding 3; `a` stands in (read-only aliasing is fine).
     let bias = g.bias.map_or(g.a.t, |b| b.0);
+    let (ia, ib) = match entry {
+        "gemm_kdot" => (5, 6),
+        "gemm_bvec" => (1, 6),
+        _ => (1, 2),
+    };
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),
         &[
-            (1, g.a.t.into()),
-            (2, g.b.t.into()),
+            (ia, g.a.t.into()),
+            (ib, g.b.t.into()),
             (3, bias.into()),
             (4, g.c.t.into()),
         ],
         groups,
     )
+}
+
+/// The shader entry point [`gemm`] uses: `gemm_kdot` when both operands are contiguous along
+/// the shared dimension, `gemm_bvec` when B is contiguous along its columns, each only where
+/// every offset and stride involved is a whole number of vec4s; `gemm` (scalar loads) otherwise.
+pub fn variant(g: &Gemm) -> &'static str {
+    let v4 = |n: usize| n.is_multiple_of(4);
+    let b_aligned = v4(g.b.offset) && v4(g.b.batch) && v4(g.b.t.numel());
+    let kdot = g.a.inner == 1
+        && g.b.outer == 1
+        && v4(g.depth)
+        && v4(g.a.outer)
+        && v4(g.b.inner)
+        && v4(g.a.offset)
+        && v4(g.a.batch)
+        && v4(g.a.t.numel())
+        && b_aligned;
+    let bvec = g.b.inner == 1 && v4(g.cols) && v4(g.b.outer) && b_aligned;
+    if kdot {
+        "gemm_kdot"
+    } else if bvec {
+        "gemm_bvec"
+    } else {
+        "gemm"
+    }
 }
 
 /// `out[z, col] (+)= sum_r a[z * batch_stride + r * cols + col]` over `rows` rows, in order.
