@@ -40,7 +40,7 @@ const BIAS: u32 = 2u;
 @group(0) @binding(2) var<storage, read> b: array<f32>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
-// The same buffers as a and b, read four elements at a time by gemm_kdot.
+// The same buffers as a and b, read four elements at a time by gemm_kdot and gemm_bvec.
 @group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
 
@@ -56,38 +56,23 @@ fn store(z: u32, r: u32, col: u32, v: f32) {
     c[i] = out;
 }
 
-// One TM x TN block of C per invocation; x runs over columns, y over rows, z over the batch.
-@compute @workgroup_size(WGX, WGY)
-fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let z = gid.z;
-    let r0 = gid.y * TM;
-    let c0 = gid.x * TN;
-    if r0 >= p.rows || c0 >= p.cols {
-        return;
-    }
-    // Rows and columns past the edge are clamped for loading and skipped when storing.
-    let last_r = p.rows - 1u;
-    let last_c = p.cols - 1u;
-    let ar = p.a_off + z * p.a_batch + vec4<u32>(
-        min(r0, last_r), min(r0 + 1u, last_r), min(r0 + 2u, last_r), min(r0 + 3u, last_r)
-    ) * p.a_row;
-    let bc = p.b_off + z * p.b_batch + vec4<u32>(
-        min(c0, last_c), min(c0 + 1u, last_c), min(c0 + 2u, last_c), min(c0 + 3u, last_c)
-    ) * p.b_col;
-    var acc0 = vec4<f32>(0.0);
-    var acc1 = vec4<f32>(0.0);
-    var acc2 = vec4<f32>(0.0);
-    var acc3 = vec4<f32>(0.0);
-    for (var k = 0u; k < p.depth; k++) {
-        let ak = ar + k * p.a_k;
-        let bk = bc + k * p.b_k;
-        let bv = vec4<f32>(b[bk.x], b[bk.y], b[bk.z], b[bk.w]);
-        acc0 = fma(vec4<f32>(a[ak.x]), bv, acc0);
-        acc1 = fma(vec4<f32>(a[ak.y]), bv, acc1);
-        acc2 = fma(vec4<f32>(a[ak.z]), bv, acc2);
-        acc3 = fma(vec4<f32>(a[ak.w]), bv, acc3);
-    }
-    var acc = array<vec4<f32>, 4>(acc0, acc1, acc2, acc3);
+// Indices start + 0..3 clamped to count - 1: rows and columns past the edge are loaded again
+// from the last valid one (no branches in the inner loop) and skipped when storing.
+fn clamped(start: u32, count: u32) -> vec4<u32> {
+    return min(vec4<u32>(start) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(count - 1u));
+}
+
+// acc[i] += av[i] * bv: one step of the shared dimension as a rank-1 update of the block.
+fn rank1(acc: ptr<function, array<vec4<f32>, 4>>, av: vec4<f32>, bv: vec4<f32>) {
+    (*acc)[0] = fma(vec4<f32>(av.x), bv, (*acc)[0]);
+    (*acc)[1] = fma(vec4<f32>(av.y), bv, (*acc)[1]);
+    (*acc)[2] = fma(vec4<f32>(av.z), bv, (*acc)[2]);
+    (*acc)[3] = fma(vec4<f32>(av.w), bv, (*acc)[3]);
+}
+
+// Writes the part of the block at (r0, c0) that lies inside C.
+fn store_block(z: u32, r0: u32, c0: u32, block: array<vec4<f32>, 4>) {
+    var acc = block;
     for (var i = 0u; i < TM; i++) {
         let r = r0 + i;
         if r >= p.rows {
@@ -103,25 +88,49 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
 }
 
-// gemm for operands that are both contiguous along the shared dimension (y = x W^T): a_k and
-// b_k are 1, and depth, offsets and the other strides are multiples of 4 (the host checks), so
-// each step loads four vec4s of A rows and four of B columns and takes 16 dot products.
+// Every entry point keeps one TM x TN block of C per invocation: x runs over column blocks,
+// y over row blocks, z over the batch.
+fn outside(gid: vec3<u32>) -> bool {
+    return gid.y * TM >= p.rows || gid.x * TN >= p.cols;
+}
+
+// Element index of k = 0 in each of the block's (clamped) rows of A and columns of B.
+fn a_rows(gid: vec3<u32>) -> vec4<u32> {
+    return p.a_off + gid.z * p.a_batch + clamped(gid.y * TM, p.rows) * p.a_row;
+}
+
+fn b_cols(gid: vec3<u32>) -> vec4<u32> {
+    return p.b_off + gid.z * p.b_batch + clamped(gid.x * TN, p.cols) * p.b_col;
+}
+
+// Scalar loads through any strides.
 @compute @workgroup_size(WGX, WGY)
-fn gemm_kdot(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let z = gid.z;
-    let r0 = gid.y * TM;
-    let c0 = gid.x * TN;
-    if r0 >= p.rows || c0 >= p.cols {
+fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if outside(gid) {
         return;
     }
-    let last_r = p.rows - 1u;
-    let last_c = p.cols - 1u;
-    let ar = (p.a_off + z * p.a_batch + vec4<u32>(
-        min(r0, last_r), min(r0 + 1u, last_r), min(r0 + 2u, last_r), min(r0 + 3u, last_r)
-    ) * p.a_row) / 4u;
-    let bc = (p.b_off + z * p.b_batch + vec4<u32>(
-        min(c0, last_c), min(c0 + 1u, last_c), min(c0 + 2u, last_c), min(c0 + 3u, last_c)
-    ) * p.b_col) / 4u;
+    let ar = a_rows(gid);
+    let bc = b_cols(gid);
+    var acc = array<vec4<f32>, 4>();
+    for (var k = 0u; k < p.depth; k++) {
+        let ak = ar + k * p.a_k;
+        let bk = bc + k * p.b_k;
+        let av = vec4<f32>(a[ak.x], a[ak.y], a[ak.z], a[ak.w]);
+        rank1(&acc, av, vec4<f32>(b[bk.x], b[bk.y], b[bk.z], b[bk.w]));
+    }
+    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
+}
+
+// Both operands contiguous along the shared dimension (y = x W^T): a_k and b_k are 1, and
+// depth, offsets and the other strides are multiples of 4 (the host checks), so each step of
+// four loads four vec4s of A rows and four of B columns and takes 16 dot products.
+@compute @workgroup_size(WGX, WGY)
+fn gemm_kdot(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if outside(gid) {
+        return;
+    }
+    let ar = a_rows(gid) / 4u;
+    let bc = b_cols(gid) / 4u;
     var acc = array<vec4<f32>, 4>();
     for (var k = 0u; k < p.depth / 4u; k++) {
         let b0 = b4[bc.x + k];
@@ -133,60 +142,26 @@ fn gemm_kdot(@builtin(global_invocation_id) gid: vec3<u32>) {
             acc[i] += vec4<f32>(dot(av, b0), dot(av, b1), dot(av, b2), dot(av, b3));
         }
     }
-    for (var i = 0u; i < TM; i++) {
-        let r = r0 + i;
-        if r >= p.rows {
-            break;
-        }
-        for (var j = 0u; j < TN; j++) {
-            let col = c0 + j;
-            if col >= p.cols {
-                break;
-            }
-            store(z, r, col, acc[i][j]);
-        }
-    }
+    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
 }
 
-// gemm for a B that is contiguous along its columns (dx = dy W, dW = dy^T x): b_col is 1 and
-// cols, b offsets and the other B strides are multiples of 4 (the host checks), so each step
-// loads one vec4 of B and four scalars of A.
+// B contiguous along its columns (dx = dy W, dW = dy^T x): b_col is 1 and cols, B's offset
+// and other strides are multiples of 4 (the host checks), so each step loads one vec4 of B.
 @compute @workgroup_size(WGX, WGY)
 fn gemm_bvec(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let z = gid.z;
-    let r0 = gid.y * TM;
-    let c0 = gid.x * TN;
-    if r0 >= p.rows || c0 >= p.cols {
+    if outside(gid) {
         return;
     }
-    let last_r = p.rows - 1u;
-    let ar = p.a_off + z * p.a_batch + vec4<u32>(
-        min(r0, last_r), min(r0 + 1u, last_r), min(r0 + 2u, last_r), min(r0 + 3u, last_r)
-    ) * p.a_row;
-    let bc = (p.b_off + z * p.b_batch + c0) / 4u;
+    let ar = a_rows(gid);
+    // cols is a multiple of 4, so the block's four columns are one aligned vec4.
+    let bc = b_cols(gid).x / 4u;
     let bk = p.b_k / 4u;
-    var acc0 = vec4<f32>(0.0);
-    var acc1 = vec4<f32>(0.0);
-    var acc2 = vec4<f32>(0.0);
-    var acc3 = vec4<f32>(0.0);
+    var acc = array<vec4<f32>, 4>();
     for (var k = 0u; k < p.depth; k++) {
         let ak = ar + k * p.a_k;
-        let bv = b4[bc + k * bk];
-        acc0 = fma(vec4<f32>(a[ak.x]), bv, acc0);
-        acc1 = fma(vec4<f32>(a[ak.y]), bv, acc1);
-        acc2 = fma(vec4<f32>(a[ak.z]), bv, acc2);
-        acc3 = fma(vec4<f32>(a[ak.w]), bv, acc3);
+        rank1(&acc, vec4<f32>(a[ak.x], a[ak.y], a[ak.z], a[ak.w]), b4[bc + k * bk]);
     }
-    var acc = array<vec4<f32>, 4>(acc0, acc1, acc2, acc3);
-    for (var i = 0u; i < TM; i++) {
-        let r = r0 + i;
-        if r >= p.rows {
-            break;
-        }
-        for (var j = 0u; j < TN; j++) {
-            store(z, r, c0 + j, acc[i][j]);
-        }
-    }
+    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
 }
 
 // c[z, col] (+)= sum over r of a[z * a_batch + r * a_row + col], rows in order: bias gradients.
