@@ -193,3 +193,38 @@ fn learns_a_separable_toy_problem() {
     );
     assert_eq!(ens.step, 151);
 }
+
+/// The same seed and data repeat bit for bit; labels of masked-out rows change nothing.
+#[test]
+fn training_repeats_exactly_and_padding_is_ignored() {
+    let c = ctx();
+    let shape = Shape {
+        members: 2,
+        obs: 3,
+        hidden: 9,
+        classes: 5,
+    };
+    let n = 37;
+    let x = c.upload_f32("x", &[n, 6], &data(n * 6, 21)).unwrap();
+    let mut mask = vec![1.0f32; n];
+    mask[30..].fill(0.0);
+    let tm = c.upload_f32("mask", &[n], &mask).unwrap();
+    let labels: Vec<u32> = (0..n as u32).map(|i| i % 5).collect();
+    let mut other = labels.clone();
+    for l in &mut other[30..] {
+        *l = (*l + 2) % 5;
+    }
+    let run = |labels: &[u32], seed: u64| -> Vec<Vec<f32>> {
+        let tl = c.upload_u32("labels", &[n], labels).unwrap();
+        let mut ens = MlpEnsemble::new(c, shape, seed).unwrap();
+        ens.adam.lr = 1e-2;
+        for _ in 0..4 {
+            ens.train_step(c, &x, &tl, &tm).unwrap();
+        }
+        ens.params.iter().map(|p| c.read_f32(p).unwrap()).collect()
+    };
+    let first = run(&labels, 5);
+    assert_eq!(first, run(&labels, 5), "same seed, same data");
+    assert_eq!(first, run(&other, 5), "only masked labels differ");
+    assert_ne!(first, run(&labels, 6), "another seed");
+}
