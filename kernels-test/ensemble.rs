@@ -2,7 +2,7 @@
 //! with exact zeros and ties.
 
 use crate::common::{assert_rel, ctx, data, fixture, fixture_labels};
-use adaplan::nn::ops::ensemble::{self, Stats};
+use adaplan::nn::ops::ensemble::{self, GateRow, Stats};
 
 /// (p_mean, entropy, aleatoric, epistemic, argmax) in f64 from probs [m, n, k].
 fn cpu(p: &[f32], m: usize, n: usize, k: usize) -> [Vec<f64>; 5] {
@@ -33,7 +33,7 @@ fn run(probs: &[f32], m: usize, n: usize, k: usize) -> (Vec<Vec<f32>>, Vec<u32>)
     let c = ctx();
     let t = c.upload_f32("probs", &[m, n, k], probs).unwrap();
     let s = Stats::new(c, n, k).unwrap();
-    for x in [&s.p_mean, &s.entropy, &s.aleatoric, &s.epistemic] {
+    for x in [&s.p_mean, &s.entropy, &s.aleatoric, &s.epistemic, &s.gate] {
         c.write_f32(x, &vec![f32::NAN; x.numel()]).unwrap();
     }
     let mut b = c.batch("ensemble");
@@ -46,7 +46,18 @@ fn run(probs: &[f32], m: usize, n: usize, k: usize) -> (Vec<Vec<f32>>, Vec<u32>)
         r(&s.aleatoric),
         r(&s.epistemic),
     ];
-    (v, c.read_u32(&s.action).unwrap())
+    let action = c.read_u32(&s.action).unwrap();
+    // The packed gate rows repeat the separate outputs exactly.
+    for (i, g) in GateRow::decode(&r(&s.gate)).iter().enumerate() {
+        let want = GateRow {
+            action: action[i],
+            entropy: v[1][i],
+            aleatoric: v[2][i],
+            epistemic: v[3][i],
+        };
+        assert_eq!(*g, want, "gate row {i}");
+    }
+    (v, action)
 }
 
 #[test]

@@ -51,6 +51,15 @@ fn matches_invdyn_fixture_forward_loss_and_gradients() {
         0.0,
     );
     assert_eq!(ev.action, fixture_labels(&f, "f64.output.action"));
+    let gate = ens.predict(c, &x).unwrap();
+    assert_eq!(gate.len(), n);
+    for (i, g) in gate.iter().enumerate() {
+        assert_eq!(
+            (g.action, g.entropy),
+            (ev.action[i], ev.entropy[i]),
+            "row {i}"
+        );
+    }
     let mut b = c.batch("ens grads");
     ens.record_forward(c, &mut b, &x).unwrap();
     ens.record_backward(c, &mut b, &x, &tl, &tm).unwrap();

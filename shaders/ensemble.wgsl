@@ -19,6 +19,9 @@ override WG: u32 = 64u;
 @group(0) @binding(4) var<storage, read_write> aleatoric: array<f32>;
 @group(0) @binding(5) var<storage, read_write> epistemic: array<f32>;
 @group(0) @binding(6) var<storage, read_write> action: array<u32>;
+// What the replanning gate reads, one vec4 per row (one readback instead of four):
+// (action, entropy, aleatoric, epistemic).
+@group(0) @binding(7) var<storage, read_write> gate: array<vec4<f32>>;
 
 // -q ln q, with the limit 0 at q = 0.
 fn plogp(q: f32) -> f32 {
@@ -58,9 +61,11 @@ fn stats(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
         }
     }
     let alea = member_h * inv_m;
+    // Mutual information is non-negative; rounding can push it a hair below 0.
+    let epi = max(h_mean - alea, 0.0);
     entropy[n] = h_mean;
     aleatoric[n] = alea;
-    // Mutual information is non-negative; rounding can push it a hair below 0.
-    epistemic[n] = max(h_mean - alea, 0.0);
+    epistemic[n] = epi;
     action[n] = best;
+    gate[n] = vec4<f32>(f32(best), h_mean, alea, epi);
 }

@@ -7,7 +7,7 @@
 //! the metadata `kind = action_ensemble`, `M`, `obs_dim`, `hidden`, `n_out`.
 
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
-use crate::nn::ops::ensemble::{self, Stats};
+use crate::nn::ops::ensemble::{self, GateRow, Stats};
 use crate::nn::ops::linear::{self, Grads};
 use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::nn::ops::{activation, softmax_ce};
@@ -380,6 +380,16 @@ impl MlpEnsemble {
             Some(w) => ctx.read_f32(&w.loss),
             None => bail!("action ensemble: no loss computed yet"),
         }
+    }
+
+    /// Runs the forward pass on `x` and reads back only what the replanning gate needs, in one
+    /// transfer: per row the action (argmax of the mean), entropy, aleatoric and epistemic parts.
+    pub fn predict(&mut self, ctx: &GpuContext, x: &Tensor) -> Result<Vec<GateRow>> {
+        let mut batch = ctx.batch("ensemble predict");
+        self.record_forward(ctx, &mut batch, x)?;
+        batch.run()?;
+        let w = self.work.as_ref().expect("allocated by the forward pass");
+        Ok(GateRow::decode(&ctx.read_f32(&w.stats.gate)?))
     }
 
     /// Runs the forward pass on `x` and reads everything back.

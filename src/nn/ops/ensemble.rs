@@ -29,6 +29,32 @@ pub struct Stats {
     pub epistemic: Tensor,
     /// `U32 [N]`: argmax of `p_mean`, the first class on ties.
     pub action: Tensor,
+    /// `[N, 4]`: (action, entropy, aleatoric, epistemic) per row, for one readback.
+    pub gate: Tensor,
+}
+
+/// One row of [`Stats::gate`], decoded.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GateRow {
+    pub action: u32,
+    pub entropy: f32,
+    pub aleatoric: f32,
+    pub epistemic: f32,
+}
+
+impl GateRow {
+    /// Decodes the `[N, 4]` gate rows read back from [`Stats::gate`].
+    pub fn decode(packed: &[f32]) -> Vec<GateRow> {
+        packed
+            .chunks_exact(4)
+            .map(|r| GateRow {
+                action: r[0] as u32,
+                entropy: r[1],
+                aleatoric: r[2],
+                epistemic: r[3],
+            })
+            .collect()
+    }
 }
 
 impl Stats {
@@ -40,11 +66,13 @@ impl Stats {
             aleatoric: ctx.zeros("ensemble.aleatoric", &[n], DType::F32)?,
             epistemic: ctx.zeros("ensemble.epistemic", &[n], DType::F32)?,
             action: ctx.zeros("ensemble.action", &[n], DType::U32)?,
+            gate: ctx.zeros("ensemble.gate", &[n, 4], DType::F32)?,
         })
     }
 
     fn check(&self, n: usize, c: usize) -> Result<()> {
         self.p_mean.expect_shape(&[n, c])?;
+        self.gate.expect_shape(&[n, 4])?;
         for t in [
             &self.entropy,
             &self.aleatoric,
@@ -99,6 +127,7 @@ pub fn stats(
             (4, (&out.aleatoric).into()),
             (5, (&out.epistemic).into()),
             (6, (&out.action).into()),
+            (7, (&out.gate).into()),
         ],
         ctx.grid_1d(n, WG),
     )
