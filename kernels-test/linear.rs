@@ -333,8 +333,10 @@ fn every_gemm_variant_matches_a_strided_loop() {
     // (variant, rows, cols, depth, a = [outer, inner], b = [outer, inner], offset)
     let cases = [
         ("gemm_kdot", 5, 7, 12, [12, 1], [1, 12], 4),
+        ("gemm_kvec", 7, 12, 8, [8, 1], [12, 1], 8),
         ("gemm_bvec", 7, 12, 9, [9, 1], [12, 1], 8),
         ("gemm_bvec", 6, 8, 5, [1, 6], [8, 1], 0),
+        ("gemm_outer", 8, 8, 5, [1, 8], [8, 1], 4),
         ("gemm", 5, 7, 12, [1, 5], [7, 1], 3),
         ("gemm", 1, 1, 1, [1, 1], [1, 1], 1),
     ];

@@ -164,6 +164,52 @@ fn gemm_bvec(@builtin(global_invocation_id) gid: vec3<u32>) {
     store_block(gid.z, gid.y * TM, gid.x * TN, acc);
 }
 
+// Also A contiguous along its rows (dW = dy^T x): a_row is 1 and rows, A's offset and other
+// strides are multiples of 4, so each step is two vec4 loads and a rank-1 update.
+@compute @workgroup_size(WGX, WGY)
+fn gemm_outer(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if outside(gid) {
+        return;
+    }
+    let ar = a_rows(gid).x / 4u;
+    let bc = b_cols(gid).x / 4u;
+    let ak = p.a_k / 4u;
+    let bk = p.b_k / 4u;
+    var acc = array<vec4<f32>, 4>();
+    for (var k = 0u; k < p.depth; k++) {
+        rank1(&acc, a4[ar + k * ak], b4[bc + k * bk]);
+    }
+    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
+}
+
+// A contiguous along the shared dimension and B along its columns (dx = dy W): a_k and b_col
+// are 1, depth, cols and the other strides multiples of 4. Four steps at a time: a vec4 of each
+// A row and four vec4 rows of B.
+@compute @workgroup_size(WGX, WGY)
+fn gemm_kvec(@builtin(global_invocation_id) gid: vec3<u32>) {
+    if outside(gid) {
+        return;
+    }
+    let ar = a_rows(gid) / 4u;
+    let bc = b_cols(gid).x / 4u;
+    let bk = p.b_k / 4u;
+    var acc = array<vec4<f32>, 4>();
+    for (var k = 0u; k < p.depth / 4u; k++) {
+        let b0 = b4[bc + (4u * k) * bk];
+        let b1 = b4[bc + (4u * k + 1u) * bk];
+        let b2 = b4[bc + (4u * k + 2u) * bk];
+        let b3 = b4[bc + (4u * k + 3u) * bk];
+        for (var i = 0u; i < TM; i++) {
+            let av = a4[ar[i] + k];
+            acc[i] = fma(vec4<f32>(av.x), b0, acc[i]);
+            acc[i] = fma(vec4<f32>(av.y), b1, acc[i]);
+            acc[i] = fma(vec4<f32>(av.z), b2, acc[i]);
+            acc[i] = fma(vec4<f32>(av.w), b3, acc[i]);
+        }
+    }
+    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
+}
+
 // c[z, col] (+)= sum over r of a[z * a_batch + r * a_row + col], rows in order: bias gradients.
 @compute @workgroup_size(64)
 fn colsum(@builtin(global_invocation_id) gid: vec3<u32>) {

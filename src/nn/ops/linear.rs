@@ -177,7 +177,7 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     // Without a bias the shader never reads binding 3; `a` stands in (read-only aliasing is fine).
     let bias = g.bias.map_or(g.a.t, |b| b.0);
     let (ia, ib) = match entry {
-        "gemm_kdot" => (5, 6),
+        "gemm_kdot" | "gemm_outer" | "gemm_kvec" => (5, 6),
         "gemm_bvec" => (1, 6),
         _ => (1, 2),
     };
@@ -194,25 +194,28 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     )
 }
 
-/// The shader entry point [`gemm`] uses: `gemm_kdot` when both operands are contiguous along
-/// the shared dimension, `gemm_bvec` when B is contiguous along its columns, each only where
-/// every offset and stride involved is a whole number of vec4s; `gemm` (scalar loads) otherwise.
+/// The shader entry point [`gemm`] uses, by which operand runs contiguously where, each only
+/// when every offset and stride involved is a whole number of vec4s:
+/// - `gemm_kdot`: A and B both along the shared dimension (forward, `x W^T`);
+/// - `gemm_outer`: A along its rows and B along its columns (`dW = dy^T x`);
+/// - `gemm_kvec`: A along the shared dimension and B along its columns (`dx = dy W`);
+/// - `gemm_bvec`: B along its columns, any A;
+/// - `gemm`: scalar loads through any strides.
 pub fn variant(g: &Gemm) -> &'static str {
     let v4 = |n: usize| n.is_multiple_of(4);
-    let b_aligned = v4(g.b.offset) && v4(g.b.batch) && v4(g.b.t.numel());
-    let kdot = g.a.inner == 1
-        && g.b.outer == 1
-        && v4(g.depth)
-        && v4(g.a.outer)
-        && v4(g.b.inner)
-        && v4(g.a.offset)
-        && v4(g.a.batch)
-        && v4(g.a.t.numel())
-        && b_aligned;
-    let bvec = g.b.inner == 1 && v4(g.cols) && v4(g.b.outer) && b_aligned;
-    if kdot {
+    let aligned = |o: &Operand| v4(o.offset) && v4(o.batch) && v4(o.t.numel());
+    let (a, b) = (&g.a, &g.b);
+    let a_along_k = a.inner == 1 && v4(g.depth) && v4(a.outer) && aligned(a);
+    let a_along_rows = a.outer == 1 && v4(g.rows) && v4(a.inner) && aligned(a);
+    let b_along_k = b.outer == 1 && v4(g.depth) && v4(b.inner) && aligned(b);
+    let b_along_cols = b.inner == 1 && v4(g.cols) && v4(b.outer) && aligned(b);
+    if a_along_k && b_along_k {
         "gemm_kdot"
-    } else if bvec {
+    } else if a_along_rows && b_along_cols {
+        "gemm_outer"
+    } else if a_along_k && b_along_cols {
+        "gemm_kvec"
+    } else if b_along_cols {
         "gemm_bvec"
     } else {
         "gemm"
