@@ -106,7 +106,15 @@ fn cpu(c: &Case, x: &[f32], w: &[f32], b: &[f32], g: &[f32]) -> [Vec<f64>; 4] {
 
 #[test]
 fn batched_awkward_shapes_match_cpu_loops() {
-    let shapes = [(3, 1, 1, 1), (2, 5, 7, 3), (3, 33, 37, 17), (1, 9, 4, 70)];
+    // Awkward sizes take the scalar entry point; the multiples of 4 the vec4 ones.
+    let shapes = [
+        (3, 1, 1, 1),
+        (2, 5, 7, 3),
+        (3, 33, 37, 17),
+        (1, 9, 4, 70),
+        (3, 8, 16, 12),
+        (2, 3, 8, 4),
+    ];
     let mut seed = 10;
     for (m, n, i, o) in shapes {
         for (x_shared, w_shared, b_shared) in [
