@@ -16,12 +16,14 @@ impl ActionSource for EnsembleSource<'_> {
         let w = 2 * self.ens.shape.obs;
         let n = pairs.len() / w;
         let x = self.ctx.upload_f32("gate.pairs", &[n, w], pairs)?;
-        let ev = self.ens.evaluate(self.ctx, &x)?;
-        Ok((0..n)
-            .map(|i| Prediction {
-                action: ev.action[i] as usize,
-                entropy: ev.entropy[i],
-                aleatoric: ev.aleatoric[i],
+        Ok(self
+            .ens
+            .predict(self.ctx, &x)?
+            .into_iter()
+            .map(|g| Prediction {
+                action: g.action as usize,
+                entropy: g.entropy,
+                aleatoric: g.aleatoric,
             })
             .collect())
     }
