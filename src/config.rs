@@ -18,8 +18,16 @@ pub struct Config {
     pub seed: u64,
     /// The compute device.
     pub gpu: GpuConfig,
+    /// The highway environment: `preset` ("highway-v0", "highway-fast-v0", "paper") plus any
+    /// highway-env key over it (see README, "Simulator").
+    #[serde(deserialize_with = "crate::sim::config::deserialize_section")]
+    pub env: crate::sim::EnvConfig,
     /// The PPO expert.
     pub expert: crate::expert::ppo::ExpertConfig,
+    /// The offline dataset.
+    pub data: crate::data::DataConfig,
+    /// The inverse-dynamics ensemble.
+    pub ensemble: crate::ensemble::train::EnsembleConfig,
 }
 
 impl Default for Config {
@@ -28,7 +36,10 @@ impl Default for Config {
             name: "default".into(),
             seed: 0,
             gpu: GpuConfig::default(),
+            env: Default::default(),
             expert: Default::default(),
+            data: Default::default(),
+            ensemble: Default::default(),
         }
     }
 }
@@ -134,6 +145,8 @@ impl Config {
             bail!("key `gpu.poll_timeout_s`: must be a positive number of seconds, got {t}");
         }
         self.expert.validate()?;
+        self.data.validate()?;
+        self.ensemble.validate()?;
         if self.name.is_empty() || self.name.contains(['/', '\\']) {
             bail!(
                 "key `name`: must be a non-empty file name, got {:?}",

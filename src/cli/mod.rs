@@ -1,5 +1,8 @@
 //! The command line: argument types and one handler per subcommand group.
 
+mod data;
+mod ensemble;
+mod expert;
 mod info;
 mod sim;
 mod sim_bench;
@@ -36,6 +39,52 @@ impl ConfigArgs {
     }
 }
 
+/// A config plus the run folder every stage reads from and writes to.
+#[derive(Args, Debug, Clone, Default)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// Run folder for models and data (default: runs/<name>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+impl RunArgs {
+    pub fn run_dir(&self, cfg: &crate::config::Config) -> PathBuf {
+        self.out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("runs").join(&cfg.name))
+    }
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix:>10} [{bar:30}] {pos}/{len} {elapsed_precise} {msg}",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+#[derive(Subcommand, Debug)]
+pub enum TrainCommand {
+    /// PPO expert on the configured environment.
+    Expert(RunArgs),
+    /// The inverse-dynamics action ensemble on the dataset.
+    Ensemble(RunArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum EvalCommand {
+    /// The expert against random and always-IDLE policies.
+    Expert(expert::EvalExpertArgs),
+}
+
 #[derive(Subcommand, Debug)]
 pub enum Command {
     /// Print the GPU adapter in use, its limits and the features requested.
@@ -45,6 +94,15 @@ pub enum Command {
     /// The highway simulator: golden-trace replay, speed.
     #[command(subcommand)]
     Sim(sim::SimCommand),
+    /// Train a stage's model.
+    #[command(subcommand)]
+    Train(TrainCommand),
+    /// Evaluate a policy or the planners.
+    #[command(subcommand)]
+    Eval(EvalCommand),
+    /// Make or inspect the offline dataset.
+    #[command(subcommand)]
+    Data(data::DataCommand),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
@@ -55,5 +113,9 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sim(c) => sim::run(&c),
+        Command::Train(TrainCommand::Expert(a)) => expert::train(&a),
+        Command::Train(TrainCommand::Ensemble(a)) => ensemble::run(&a),
+        Command::Eval(EvalCommand::Expert(a)) => expert::eval(&a),
+        Command::Data(c) => data::run(&c),
     }
 }

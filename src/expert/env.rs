@@ -21,6 +21,39 @@ pub trait Env: Send {
     fn step(&mut self, action: usize) -> EnvStep;
 }
 
+impl Env for crate::sim::HighwayEnv {
+    fn obs_dim(&self) -> usize {
+        let [rows, cols] = self.obs_shape();
+        rows * cols
+    }
+    fn n_actions(&self) -> usize {
+        crate::sim::HighwayEnv::n_actions(self)
+    }
+    fn reset(&mut self, seed: u64) -> Vec<f32> {
+        crate::sim::HighwayEnv::reset(self, seed)
+    }
+    fn step(&mut self, action: usize) -> EnvStep {
+        // Actions come from our own policies, always in 0..n_actions.
+        let s = crate::sim::HighwayEnv::step(self, action).expect("action within the action space");
+        EnvStep {
+            obs: s.obs,
+            reward: s.reward,
+            terminated: s.terminated,
+            truncated: s.truncated,
+            crashed: s.info.crashed,
+            high_speed_reward: s.info.rewards.high_speed_reward,
+        }
+    }
+}
+
+/// `n` highway environments for the stages that roll them.
+pub fn highway_envs(
+    cfg: &crate::sim::EnvConfig,
+    n: usize,
+) -> anyhow::Result<Vec<crate::sim::HighwayEnv>> {
+    (0..n).map(|_| crate::sim::HighwayEnv::new(cfg)).collect()
+}
+
 /// A tiny environment for tests: the observation one-hot encodes the rewarded action, which
 /// changes every step; an episode lasts `len` steps. A policy that reads the observation earns
 /// `len`, a random one `len / n`.

@@ -4,8 +4,10 @@
 //! would spend more on dispatch and readback than on the math (see README, "Expert").
 
 pub mod env;
+pub mod evaluate;
 pub mod mlp;
 pub mod optim;
 pub mod policy;
 pub mod ppo;
 pub mod runner;
+pub mod train;

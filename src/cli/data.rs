@@ -1,0 +1,79 @@
+//! `adaplan data gen` and `adaplan data info`.
+
+use super::RunArgs;
+use crate::data::dataset::Dataset;
+use crate::data::generate::generate;
+use crate::data::normalizer::Normalizer;
+use crate::expert::env::highway_envs;
+use crate::expert::policy::Policy;
+use crate::expert::train::ExpertPaths;
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Subcommand, Debug)]
+pub enum DataCommand {
+    /// Roll the expert until the dataset holds `data.steps` transitions; fit the normaliser.
+    Gen(GenArgs),
+    /// Counts, episode lengths, action frequencies and returns of a dataset file.
+    Info { file: PathBuf },
+}
+
+#[derive(Args, Debug)]
+pub struct GenArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Policy checkpoint (default: <run dir>/expert/policy.safetensors).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+}
+
+pub fn run(c: &DataCommand) -> Result<()> {
+    match c {
+        DataCommand::Info { file } => {
+            print!("{}", Dataset::load(file)?.summary());
+            Ok(())
+        }
+        DataCommand::Gen(a) => gen_dataset(a),
+    }
+}
+
+fn gen_dataset(a: &GenArgs) -> Result<()> {
+    let cfg = a.run.cfg.load()?;
+    let dir = a.run.run_dir(&cfg);
+    let policy = Policy::load(
+        a.policy
+            .as_deref()
+            .unwrap_or(&ExpertPaths::new(&dir).policy()),
+    )?;
+    let d = &cfg.data;
+    let bar = super::progress(d.steps as u64, "dataset");
+    let t0 = std::time::Instant::now();
+    let source =
+        serde_json::json!({"policy": d.policy, "epsilon": d.epsilon, "env": cfg.env, "seed": cfg.seed}).to_string();
+    let seed = crate::util::rng::derive(cfg.seed, &[0xDA7A]);
+    let ds = generate(
+        &policy,
+        d.mode(),
+        highway_envs(&cfg.env, d.n_envs)?,
+        seed,
+        d.steps,
+        source,
+        |k| bar.set_position(k as u64),
+    )?;
+    bar.finish_and_clear();
+    let paths = crate::data::DataPaths::new(&dir);
+    ds.save(&paths.dataset())?;
+    let norm = Normalizer::fit(d.normalizer, &ds.observations, ds.obs_dim, d.knots)?;
+    norm.save(&paths.normalizer())?;
+    cfg.write_resolved(&paths.dir)?;
+    println!(
+        "wrote {} transitions in {} episodes in {:.1} s to {}\n{}",
+        ds.len(),
+        ds.n_episodes(),
+        t0.elapsed().as_secs_f64(),
+        paths.dataset().display(),
+        ds.summary()
+    );
+    Ok(())
+}

@@ -1,0 +1,48 @@
+//! `adaplan train ensemble`.
+
+use super::RunArgs;
+use crate::data::DataPaths;
+use crate::data::dataset::Dataset;
+use crate::data::normalizer::Normalizer;
+use crate::ensemble::train::train;
+use crate::gpu::GpuContext;
+use crate::util::fsx::write_atomic;
+use anyhow::Result;
+
+pub fn run(a: &RunArgs) -> Result<()> {
+    let cfg = a.cfg.load()?;
+    let dir = a.run_dir(&cfg);
+    let data = DataPaths::new(&dir);
+    let ds = Dataset::load(&data.dataset())?;
+    let norm = Normalizer::load(&data.normalizer())?;
+    let ctx = GpuContext::new(&cfg.gpu.options())?;
+    let bar = super::progress(cfg.ensemble.steps as u64, "ensemble");
+    let (ens, report) = train(&ctx, &cfg.ensemble, cfg.seed, &ds, &norm, |step, loss| {
+        bar.set_position(step as u64);
+        bar.set_message(format!("loss {loss:.4}"));
+    })?;
+    bar.finish_and_clear();
+    let out = dir.join("ensemble");
+    ens.save(&ctx, &out.join("ensemble.safetensors"))?;
+    write_atomic(
+        &out.join("report.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    cfg.write_resolved(&out)?;
+    println!(
+        "trained {} members on {} pairs ({} held out) on {}",
+        report.members.len(),
+        report.train_pairs,
+        report.heldout_pairs,
+        ctx.info.name
+    );
+    println!("| model | held-out accuracy | ECE |\n|---|---:|---:|");
+    for (i, m) in report.members.iter().enumerate() {
+        println!("| member {i} | {:.4} | {:.4} |", m.accuracy, m.ece);
+    }
+    println!(
+        "| ensemble mean | {:.4} | {:.4} |",
+        report.mean.accuracy, report.mean.ece
+    );
+    Ok(())
+}
