@@ -2,15 +2,21 @@
 //! per op family that runs the kernel on the selected adapter (lavapipe in CI) and compares it
 //! with an independent reference.
 
+mod activation;
 mod common;
 mod conv1d;
 mod conv_transpose1d;
 mod cpu_ref;
 mod elementwise;
 mod embed;
+mod ensemble;
 mod fixture_check;
 mod group_norm;
+mod linear;
 mod loss;
 mod mish;
+mod mlp_ensemble;
 mod naga_validate;
+mod optim;
 mod runtime;
+mod softmax_ce;

@@ -61,11 +61,19 @@ pub fn wgsl_struct_size(shader: &str, ty: &str) -> u32 {
 
 #[test]
 fn host_structs_match_wgsl_layout() {
-    use adaplan::nn::ops::{conv1d, elementwise, embed, group_norm, loss, mish};
+    use adaplan::nn::ops::*;
     let sizes = [
-        ("embed", std::mem::size_of::<embed::Params>()),
-        ("loss", std::mem::size_of::<loss::Params>()),
-        ("mish", std::mem::size_of::<mish::Params>()),
+        ("activation", size_of::<activation::Params>()),
+        ("conv1d", size_of::<conv1d::Params>()),
+        ("elementwise", size_of::<elementwise::Params>()),
+        ("embed", size_of::<embed::Params>()),
+        ("ensemble", size_of::<ensemble::Params>()),
+        ("group_norm", size_of::<group_norm::Params>()),
+        ("linear", size_of::<linear::Params>()),
+        ("loss", size_of::<loss::Params>()),
+        ("mish", size_of::<mish::Params>()),
+        ("optim", size_of::<optim::Params>()),
+        ("softmax_ce", size_of::<softmax_ce::Params>()),
     ];
     for (shader, size) in sizes {
         assert_eq!(
@@ -74,16 +82,4 @@ fn host_structs_match_wgsl_layout() {
             "{shader}"
         );
     }
-    assert_eq!(
-        wgsl_struct_size("group_norm", "Params") as usize,
-        std::mem::size_of::<group_norm::Params>()
-    );
-    assert_eq!(
-        wgsl_struct_size("conv1d", "Params") as usize,
-        std::mem::size_of::<conv1d::Params>()
-    );
-    assert_eq!(
-        wgsl_struct_size("elementwise", "Params") as usize,
-        std::mem::size_of::<elementwise::Params>()
-    );
 }
