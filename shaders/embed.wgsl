@@ -2,8 +2,8 @@
 //   sinusoidal:   out[b, i] = sin(t_b f_i), out[b, half + i] = cos(t_b f_i), f = freqs [half]
 //   add_over_len: acc[b, c, l] += e[b, c]          (time embedding broadcast over length)
 //   sum_over_len: out[b, c] = sum_l g[b, c, l]     (its backward, fixed order)
-//   copy_channels: dst[b, dst_off + c, l] (+)= src[b, src_off + c, l], c < n
-//                  (channel concat, and split for its backward)
+//   copy_channels: dst[b, dst_off + c, l] (+)= src[b, src_off + c, l] (* rowscale[b]), c < n
+//                  (channel concat, and split for its backward; the row scale is the CFG mask)
 //   transpose:    out[b, j, i] = src[b, i, j] for src [B, R, S]   ([B, H, obs] <-> [B, obs, H])
 
 struct Params {
@@ -15,7 +15,7 @@ struct Params {
     dst_c: u32,
     dst_off: u32,
     src_off: u32,
-    // bit 1: accumulate into dst
+    // bit 1: accumulate into dst; bit 2: multiply by rowscale[b]
     flags: u32,
     _pad0: u32,
     _pad1: u32,
@@ -30,6 +30,7 @@ override WG: u32 = 256u;
 @group(0) @binding(2) var<storage, read_write> dst: array<f32>;
 @group(0) @binding(3) var<storage, read> steps: array<u32>;
 @group(0) @binding(4) var<storage, read> freqs: array<f32>;
+@group(0) @binding(5) var<storage, read> rowscale: array<f32>;
 
 fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * WG;
@@ -106,7 +107,11 @@ fn copy_channels(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wor
     if (p.flags & 2u) != 0u {
         prev = dst[at];
     }
-    dst[at] = prev + src[(b * p.c + p.src_off + c) * p.l + l];
+    var v = src[(b * p.c + p.src_off + c) * p.l + l];
+    if (p.flags & 4u) != 0u {
+        v *= rowscale[b];
+    }
+    dst[at] = prev + v;
 }
 
 // src [B, R = c, S = l], dst [B, S, R]

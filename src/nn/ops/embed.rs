@@ -7,6 +7,7 @@ use anyhow::{Result, bail};
 const SHADER: &str = "embed";
 const WG: u32 = 256;
 const FLAG_ACCUMULATE: u32 = 2;
+const FLAG_ROWSCALE: u32 = 4;
 
 /// Mirrors `Params` in the shader (checked by a layout test).
 #[repr(C)]
@@ -148,7 +149,8 @@ pub fn sum_over_len(
 }
 
 /// dst[:, dst_off..dst_off+n, :] (+)= src[:, src_off..src_off+n, :] for [B, C, L] tensors of
-/// one B and L. Concat is two copies into one tensor; split is two copies out of it.
+/// one B and L, each row b times `rowscale[b]` when given (the CFG mask, [B]). Concat is two
+/// copies into one tensor; split is two copies out of it.
 #[allow(clippy::too_many_arguments)]
 pub fn copy_channels(
     ctx: &GpuContext,
@@ -158,9 +160,13 @@ pub fn copy_channels(
     dst: &Tensor,
     dst_off: usize,
     n: usize,
+    rowscale: Option<&Tensor>,
     accumulate: bool,
 ) -> Result<()> {
     let [b, c, l] = dims3(src)?;
+    if let Some(m) = rowscale {
+        m.expect_shape(&[b])?;
+    }
     let [db, dc, dl] = dims3(dst)?;
     if db != b || dl != l || src_off + n > c || dst_off + n > dc {
         bail!(
@@ -172,7 +178,8 @@ pub fn copy_channels(
             dst.shape
         );
     }
-    let flags = if accumulate { FLAG_ACCUMULATE } else { 0 };
+    let flags = if accumulate { FLAG_ACCUMULATE } else { 0 }
+        | if rowscale.is_some() { FLAG_ROWSCALE } else { 0 };
     let u = |v: usize| v as u32;
     let p = Params {
         b: u(b),
@@ -190,7 +197,12 @@ pub fn copy_channels(
         batch,
         "copy_channels",
         p,
-        &[(1, src.into()), (2, dst.into())],
+        // without a row scale the shader never reads binding 5; src fills the slot
+        &[
+            (1, src.into()),
+            (2, dst.into()),
+            (5, rowscale.unwrap_or(src).into()),
+        ],
         b * n * l,
     )
 }
