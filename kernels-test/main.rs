@@ -20,3 +20,4 @@ mod naga_validate;
 mod optim;
 mod runtime;
 mod softmax_ce;
+mod unet;

@@ -1,0 +1,216 @@
+//! TemporalUnet forward (README "Forward pass (exact order)"), recorded into one batch.
+
+use super::{GROUPS, Inputs, KERNEL, Res, Saved, TemporalUnet};
+use crate::gpu::{Batch, DType, GpuContext, Tensor};
+use crate::nn::ops::{conv_transpose1d, conv1d, elementwise, embed, group_norm, linear, mish};
+use anyhow::{Result, bail};
+
+impl TemporalUnet {
+    fn check_inputs(&self, inp: &Inputs) -> Result<usize> {
+        let c = &self.cfg;
+        let b = inp.x.shape.first().copied().unwrap_or(0);
+        inp.x.expect_shape(&[b, c.horizon, c.obs_dim])?;
+        if b == 0 {
+            bail!("U-Net: input `{}` has an empty batch", inp.x.name);
+        }
+        if inp.t.dtype != DType::U32 {
+            bail!("U-Net: steps `{}` must be U32", inp.t.name);
+        }
+        inp.t.expect_shape(&[b])?;
+        match (c.returns_condition, inp.returns) {
+            (true, Some(r)) => r.expect_shape(&[b, 1])?,
+            (true, None) => bail!("U-Net: a return-conditioned model needs returns [B, 1]"),
+            (false, Some(r)) => bail!(
+                "U-Net: `{}` given to a model without returns conditioning",
+                r.name
+            ),
+            (false, None) => {}
+        }
+        if let Some(m) = inp.mask {
+            m.expect_shape(&[b])?;
+        }
+        Ok(b)
+    }
+
+    /// `h` through Linear(`name`) into workspace tensor `out` [B, out].
+    fn linear_fwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        name: &str,
+        h: &Tensor,
+        out: &str,
+    ) -> Result<Tensor> {
+        let w = self.p(&format!("{name}.weight"))?;
+        let bias = self.p(&format!("{name}.bias"))?;
+        let y = self.buf(ctx, out, &[h.shape[0], w.shape[0]])?;
+        linear::forward(ctx, batch, h, &w, Some(&bias), &y)?;
+        Ok(y)
+    }
+
+    fn mish_fwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        x: &Tensor,
+        out: &str,
+    ) -> Result<Tensor> {
+        let y = self.buf(ctx, out, &x.shape)?;
+        mish::forward(ctx, batch, x, &y)?;
+        Ok(y)
+    }
+
+    /// mish(groupnorm(conv_k5(h))), saving `<pre>.z` (conv), `.stats`, `.n` (norm), `.m` (out).
+    fn block_fwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        pre: &str,
+        h: &Tensor,
+        cout: usize,
+    ) -> Result<Tensor> {
+        let (b, l) = (h.shape[0], h.shape[2]);
+        let z = self.buf(ctx, &format!("{pre}.z"), &[b, cout, l])?;
+        let w = self.p(&format!("{pre}.conv.weight"))?;
+        let bias = self.p(&format!("{pre}.conv.bias"))?;
+        conv1d::forward(ctx, batch, h, &w, Some(&bias), &z, 1, KERNEL / 2)?;
+        let n = self.buf(ctx, &format!("{pre}.n"), &z.shape)?;
+        let stats = self.buf(
+            ctx,
+            &format!("{pre}.stats"),
+            &group_norm::stats_shape(b, GROUPS),
+        )?;
+        let gamma = self.p(&format!("{pre}.norm.weight"))?;
+        let beta = self.p(&format!("{pre}.norm.bias"))?;
+        group_norm::forward(ctx, batch, &z, &gamma, &beta, GROUPS, &n, &stats)?;
+        self.mish_fwd(ctx, batch, &n, &format!("{pre}.m"))
+    }
+
+    /// res(h, e) = block1(block0(h) + emb(mish(e))[:, :, None]) + residual(h); output `r.name`.
+    fn res_fwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        r: &Res,
+        h: &Tensor,
+        me: &Tensor,
+    ) -> Result<Tensor> {
+        let a = self.block_fwd(ctx, batch, &format!("{}.block0", r.name), h, r.cout)?;
+        let ep = self.linear_fwd(
+            ctx,
+            batch,
+            &format!("{}.emb", r.name),
+            me,
+            &format!("{}.ep", r.name),
+        )?;
+        embed::add_over_len(ctx, batch, &ep, &a)?;
+        let m1 = self.block_fwd(ctx, batch, &format!("{}.block1", r.name), &a, r.cout)?;
+        let out = self.buf(ctx, &r.name, &m1.shape)?;
+        if r.has_residual_conv() {
+            let rr = self.buf(ctx, &format!("{}.resid", r.name), &m1.shape)?;
+            let w = self.p(&format!("{}.residual.weight", r.name))?;
+            let bias = self.p(&format!("{}.residual.bias", r.name))?;
+            conv1d::forward(ctx, batch, h, &w, Some(&bias), &rr, 1, 0)?;
+            elementwise::add(ctx, batch, &m1, &rr, &out)?;
+        } else {
+            elementwise::add(ctx, batch, &m1, h, &out)?;
+        }
+        Ok(out)
+    }
+
+    /// Records the whole forward pass; returns the output tensor y [B, H, obs] (a workspace
+    /// tensor, overwritten by the next forward).
+    pub fn record_forward(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        inp: &Inputs,
+    ) -> Result<Tensor> {
+        let b = self.check_inputs(inp)?;
+        let cfg = self.cfg.clone();
+        let (dim, e_dim, n) = (cfg.dim, cfg.embed_dim(), cfg.levels());
+        // time embedding, then the return embedding times the mask, concatenated into e
+        let s = self.buf(ctx, "temb_sin", &[b, dim])?;
+        let freqs = self.freqs.clone();
+        embed::sinusoidal(ctx, batch, inp.t, &freqs, &s)?;
+        let h0 = self.linear_fwd(ctx, batch, "time_mlp.lin0", &s, "time_mlp.h0")?;
+        let m0 = self.mish_fwd(ctx, batch, &h0, "time_mlp.m0")?;
+        let temb = self.linear_fwd(ctx, batch, "time_mlp.lin1", &m0, "temb")?;
+        let e = self.buf(ctx, "emb", &[b, e_dim])?;
+        let col = |t: &Tensor| t.reshape(&[t.shape[0], t.shape[1], 1]);
+        embed::copy_channels(ctx, batch, &col(&temb)?, 0, &col(&e)?, 0, dim, None, false)?;
+        if let Some(ret) = inp.returns {
+            // the returns MLP's first weight gradient reads its input
+            self.ws.tensors.insert("returns".into(), ret.clone());
+            let r0 = self.linear_fwd(ctx, batch, "returns_mlp.lin0", ret, "returns_mlp.h0")?;
+            let r0m = self.mish_fwd(ctx, batch, &r0, "returns_mlp.m0")?;
+            let r1 = self.linear_fwd(ctx, batch, "returns_mlp.lin1", &r0m, "returns_mlp.h1")?;
+            let r1m = self.mish_fwd(ctx, batch, &r1, "returns_mlp.m1")?;
+            let r2 = self.linear_fwd(ctx, batch, "returns_mlp.lin2", &r1m, "returns_mlp.out")?;
+            embed::copy_channels(
+                ctx,
+                batch,
+                &col(&r2)?,
+                0,
+                &col(&e)?,
+                dim,
+                dim,
+                inp.mask,
+                false,
+            )?;
+        }
+        let me = self.mish_fwd(ctx, batch, &e, "emb_mish")?;
+        let xt = self.buf(ctx, "x_t", &[b, cfg.obs_dim, cfg.horizon])?;
+        embed::transpose(ctx, batch, inp.x, &xt)?;
+        let mut h = xt;
+        let mut skips = Vec::new();
+        for i in 0..n {
+            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 0), &h, &me)?;
+            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 1), &h, &me)?;
+            skips.push(h.clone());
+            if i + 1 < n {
+                let name = format!("down.{i}.downsample");
+                let d = self.buf(ctx, &name, &[b, h.shape[1], h.shape[2].div_ceil(2)])?;
+                let (w, bias) = (
+                    self.p(&format!("{name}.weight"))?,
+                    self.p(&format!("{name}.bias"))?,
+                );
+                conv1d::forward(ctx, batch, &h, &w, Some(&bias), &d, 2, 1)?;
+                h = d;
+            }
+        }
+        h = self.res_fwd(ctx, batch, &cfg.mid_res(0), &h, &me)?;
+        h = self.res_fwd(ctx, batch, &cfg.mid_res(1), &h, &me)?;
+        for j in 0..n - 1 {
+            // the deepest unused skip first; the full-resolution skip is never popped
+            let skip = skips.pop().unwrap_or_else(|| h.clone());
+            let (ci, co) = cfg.up_channels(j);
+            let l = h.shape[2];
+            let cat = self.buf(ctx, &format!("up.{j}.cat"), &[b, 2 * co, l])?;
+            embed::copy_channels(ctx, batch, &h, 0, &cat, 0, co, None, false)?;
+            embed::copy_channels(ctx, batch, &skip, 0, &cat, co, co, None, false)?;
+            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 0), &cat, &me)?;
+            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 1), &h, &me)?;
+            let name = format!("up.{j}.upsample");
+            let u = self.buf(ctx, &name, &[b, ci, 2 * l])?;
+            let (w, bias) = (
+                self.p(&format!("{name}.weight"))?,
+                self.p(&format!("{name}.bias"))?,
+            );
+            conv_transpose1d::forward(ctx, batch, &h, &w, Some(&bias), &u, 2, 1)?;
+            h = u;
+        }
+        let fb = self.block_fwd(ctx, batch, "final.block", &h, dim)?;
+        let o = self.buf(ctx, "final.out", &[b, cfg.obs_dim, cfg.horizon])?;
+        let (w, bias) = (self.p("final.out.weight")?, self.p("final.out.bias")?);
+        conv1d::forward(ctx, batch, &fb, &w, Some(&bias), &o, 1, 0)?;
+        let y = self.buf(ctx, "out", &[b, cfg.horizon, cfg.obs_dim])?;
+        embed::transpose(ctx, batch, &o, &y)?;
+        self.saved = Some(Saved {
+            batch: b,
+            returns: inp.returns.cloned(),
+            mask: inp.mask.cloned(),
+        });
+        Ok(y)
+    }
+}
