@@ -1,5 +1,6 @@
 //! The command line: argument types and one handler per subcommand group.
 
+mod check;
 mod info;
 
 use anyhow::Result;
@@ -40,11 +41,14 @@ pub enum Command {
     Info(info::InfoArgs),
     /// Print the resolved config (file + overrides + defaults) as TOML.
     Config(ConfigArgs),
+    /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
+    Check(check::CheckArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info(a) => info::run(&a),
+        Command::Check(a) => check::run(&a),
         Command::Config(a) => {
             print!("{}", a.load()?.to_toml());
             Ok(())
