@@ -226,3 +226,20 @@ pub fn verify_fixture(ctx: &GpuContext, path: &Path) -> Result<Report> {
         f64_param_grads: exact,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_fail_on_nan_and_use_the_floor() {
+        let r = row("a", &[1.0, f32::NAN], &[1.0, 2.0], 0.0, 1e-4).unwrap();
+        assert!(!r.ok() && r.rel.is_infinite());
+        // all-zero reference: the floor turns the absolute error into a relative one
+        let r = row("b", &[1e-6, 0.0], &[0.0, 0.0], 1e-2, 1e-3).unwrap();
+        assert!(r.ok() && (r.rel - 1e-4).abs() < 1e-12, "{r:?}");
+        let r = row("c", &[1.1], &[1.0], 0.0, 1e-3).unwrap();
+        assert!(!r.ok());
+        assert!(row("d", &[1.0], &[1.0, 2.0], 0.0, 1.0).is_err());
+    }
+}
