@@ -86,7 +86,7 @@ fn checkpoint_round_trip_repeats_the_forward_bit_for_bit() {
         returns: Some(&r),
         mask: None,
     };
-    let mut fwd = |model: &mut TemporalUnet| {
+    let fwd = |model: &mut TemporalUnet| {
         let mut b = c.batch("fwd");
         let y = model.record_forward(c, &mut b, &inp).unwrap();
         b.run().unwrap();
