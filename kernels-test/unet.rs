@@ -134,3 +134,59 @@ fn check_command_passes_unet_c_and_names_unsupported_kinds() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("ddpm_step"), "{err}");
 }
+
+/// Timing at the paper's size (obs 25, dim 128, mults 1-4-8, H 32, batch 2): run by hand with
+/// `cargo test --release --test kernels unet_dd_timing -- --ignored --nocapture`.
+#[test]
+#[ignore = "minutes on lavapipe; a timing probe, not a check"]
+fn unet_dd_timing() {
+    use adaplan::nn::unet::{Inputs, TemporalUnet, UnetConfig};
+    let c = ctx();
+    let cfg = UnetConfig::from_json(
+        r#"{"obs_dim": 25, "dim": 128, "dim_mults": [1, 4, 8], "horizon": 32, "returns_condition": true}"#,
+        "dd",
+    )
+    .unwrap();
+    let values: Vec<Vec<f32>> = cfg
+        .param_shapes()
+        .iter()
+        .enumerate()
+        .map(|(i, (_, s))| {
+            let v = crate::common::data(s.iter().product(), i as u64);
+            v.iter().map(|x| x * 0.05).collect()
+        })
+        .collect();
+    let mut net = TemporalUnet::new(c, cfg, &values).unwrap();
+    let b = 2;
+    let x = c
+        .upload_f32("x", &[b, 32, 25], &crate::common::data(b * 800, 1))
+        .unwrap();
+    let g = c
+        .upload_f32("g", &[b, 32, 25], &crate::common::data(b * 800, 2))
+        .unwrap();
+    let t = c.upload_u32("t", &[b], &[3, 50]).unwrap();
+    let r = c.upload_f32("r", &[b, 1], &[0.9, 0.5]).unwrap();
+    let inp = Inputs {
+        x: &x,
+        t: &t,
+        returns: Some(&r),
+        mask: None,
+    };
+    for pass in 0..2 {
+        let t0 = std::time::Instant::now();
+        let mut bt = c.batch("fwd");
+        let y = net.record_forward(c, &mut bt, &inp).unwrap();
+        bt.run().unwrap();
+        let fwd = t0.elapsed();
+        let t0 = std::time::Instant::now();
+        let mut bt = c.batch("bwd");
+        net.record_backward(c, &mut bt, &g).unwrap();
+        bt.run().unwrap();
+        let bwd = t0.elapsed();
+        let y = c.read_f32(&y).unwrap();
+        assert!(y.iter().all(|v| v.is_finite()));
+        eprintln!("pass {pass}: forward {fwd:?}, backward {bwd:?} (batch {b})");
+        c.set_profiling(pass == 0);
+    }
+    eprintln!("{}", c.kernel_table());
+}

@@ -10,7 +10,7 @@
 // Every sum runs in a fixed order (no atomics), so results repeat bit for bit.
 //
 // Register blocking: a thread of `forward` / `transposed` computes RB channels x LB positions in
-// registers. RB and LB are override constants up to MAX_RB / MAX_LB (WGSL needs constant array
+// registers, one of `weight_grad` RB output x LB input channels. RB and LB are override constants up to MAX_RB / MAX_LB (WGSL needs constant array
 // sizes), so one source serves a CPU adapter (small blocks) and a GPU (larger blocks).
 
 struct Params {
@@ -73,6 +73,9 @@ fn store_block(acc: ptr<function, array<f32, 64>>, b: u32, c0: u32, c: u32, l0: 
     }
 }
 
+// The inner loops below are branch-free: per tap j, each of the LB positions gets a clamped
+// index and an inside flag once, so the channel loop only loads and multiplies.
+
 // y side from x side; src = x [B, CX, LX], dst = y [B, CY, LY].
 @compute @workgroup_size(WG)
 fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -87,20 +90,26 @@ fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     let b = idx / (nlb * nrb);
     var acc: array<f32, 64>;
     var xv: array<f32, MAX_LB>;
-    for (var i = 0u; i < p.cx; i++) {
-        let xrow = (b * p.cx + i) * p.lx;
-        for (var j = 0u; j < p.k; j++) {
+    var pos: array<u32, MAX_LB>;
+    var inside: array<bool, MAX_LB>;
+    var wrow: array<u32, MAX_RB>;
+    for (var u = 0u; u < RB; u++) {
+        wrow[u] = min(o0 + u, p.cy - 1u) * p.cx * p.k;
+    }
+    for (var j = 0u; j < p.k; j++) {
+        for (var v = 0u; v < LB; v++) {
+            // may be negative: compare in i32
+            let q = i32((l0 + v) * p.stride + j) - i32(p.pad);
+            inside[v] = q >= 0 && q < i32(p.lx);
+            pos[v] = u32(clamp(q, 0, i32(p.lx) - 1));
+        }
+        for (var i = 0u; i < p.cx; i++) {
+            let xrow = (b * p.cx + i) * p.lx;
             for (var v = 0u; v < LB; v++) {
-                // position may be negative: compare in i32
-                let pos = i32((l0 + v) * p.stride + j) - i32(p.pad);
-                xv[v] = 0.0;
-                if pos >= 0 && pos < i32(p.lx) {
-                    xv[v] = src[xrow + u32(pos)];
-                }
+                xv[v] = select(0.0, src[xrow + pos[v]], inside[v]);
             }
             for (var u = 0u; u < RB; u++) {
-                let o = min(o0 + u, p.cy - 1u);
-                let wv = w[(o * p.cx + i) * p.k + j];
+                let wv = w[wrow[u] + i * p.k + j];
                 for (var v = 0u; v < LB; v++) {
                     acc[u * MAX_LB + v] += wv * xv[v];
                 }
@@ -124,23 +133,28 @@ fn transposed(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
     let b = idx / (nlb * nrb);
     var acc: array<f32, 64>;
     var gv: array<f32, MAX_LB>;
-    for (var o = 0u; o < p.cy; o++) {
-        let grow = (b * p.cy + o) * p.ly;
-        for (var j = 0u; j < p.k; j++) {
+    var pos: array<u32, MAX_LB>;
+    var inside: array<bool, MAX_LB>;
+    var wcol: array<u32, MAX_RB>;
+    for (var u = 0u; u < RB; u++) {
+        wcol[u] = min(i0 + u, p.cx - 1u) * p.k;
+    }
+    for (var j = 0u; j < p.k; j++) {
+        for (var v = 0u; v < LB; v++) {
+            // m = l*STRIDE + j - PAD  <=>  l = (m + PAD - j) / STRIDE when it divides
+            let num = i32(m0 + v + p.pad) - i32(j);
+            let l = u32(max(num, 0)) / p.stride;
+            inside[v] = num >= 0 && u32(num) % p.stride == 0u && l < p.ly;
+            pos[v] = min(l, p.ly - 1u);
+        }
+        for (var o = 0u; o < p.cy; o++) {
+            let grow = (b * p.cy + o) * p.ly;
             for (var v = 0u; v < LB; v++) {
-                // m = l*STRIDE + j - PAD  <=>  l = (m + PAD - j) / STRIDE when it divides
-                let num = i32(m0 + v + p.pad) - i32(j);
-                gv[v] = 0.0;
-                if num >= 0 && u32(num) % p.stride == 0u {
-                    let l = u32(num) / p.stride;
-                    if l < p.ly {
-                        gv[v] = src[grow + l];
-                    }
-                }
+                gv[v] = select(0.0, src[grow + pos[v]], inside[v]);
             }
+            let wo = o * p.cx * p.k + j;
             for (var u = 0u; u < RB; u++) {
-                let i = min(i0 + u, p.cx - 1u);
-                let wv = w[(o * p.cx + i) * p.k + j];
+                let wv = w[wo + wcol[u]];
                 for (var v = 0u; v < LB; v++) {
                     acc[u * MAX_LB + v] += wv * gv[v];
                 }
@@ -151,41 +165,59 @@ fn transposed(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 }
 
 // dst = gw [CY, CX, K]; src = y side [B, CY, LY], other = x side [B, CX, LX]. A thread owns RB
-// output channels of one (i, j) and walks (b, l) in order.
+// output channels x LB input channels of one tap j and walks (b, l) in order, over only the
+// l whose tap lands inside the signal.
 @compute @workgroup_size(WG)
 fn weight_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = index(gid, nwg);
     let nrb = (p.cy + RB - 1u) / RB;
-    if idx >= nrb * p.cx * p.k {
+    let nib = (p.cx + LB - 1u) / LB;
+    if idx >= nrb * nib * p.k {
         return;
     }
     let j = idx % p.k;
-    let i = (idx / p.k) % p.cx;
-    let o0 = (idx / (p.k * p.cx)) * RB;
-    var acc: array<f32, MAX_RB>;
+    let i0 = ((idx / p.k) % nib) * LB;
+    let o0 = (idx / (p.k * nib)) * RB;
+    // 0 <= l*STRIDE + j - PAD < LX  <=>  l_lo <= l < l_hi
+    var l_lo = 0u;
+    if j < p.pad {
+        l_lo = (p.pad - j + p.stride - 1u) / p.stride;
+    }
+    var l_hi = 0u;
+    if p.lx + p.pad > j {
+        l_hi = min(p.ly, (p.lx + p.pad - j - 1u) / p.stride + 1u);
+    }
+    var acc: array<f32, 64>;
+    var gv: array<f32, MAX_RB>;
+    var xv: array<f32, MAX_LB>;
     for (var b = 0u; b < p.b; b++) {
-        let xrow = (b * p.cx + i) * p.lx;
-        for (var l = 0u; l < p.ly; l++) {
-            let pos = i32(l * p.stride + j) - i32(p.pad);
-            if pos < 0 || pos >= i32(p.lx) {
-                continue;
-            }
-            let xv = other[xrow + u32(pos)];
+        for (var l = l_lo; l < l_hi; l++) {
+            let pos = l * p.stride + j - p.pad;
             for (var u = 0u; u < RB; u++) {
-                let o = min(o0 + u, p.cy - 1u);
-                acc[u] += src[(b * p.cy + o) * p.ly + l] * xv;
+                gv[u] = src[(b * p.cy + min(o0 + u, p.cy - 1u)) * p.ly + l];
+            }
+            for (var v = 0u; v < LB; v++) {
+                xv[v] = other[(b * p.cx + min(i0 + v, p.cx - 1u)) * p.lx + pos];
+            }
+            for (var u = 0u; u < RB; u++) {
+                for (var v = 0u; v < LB; v++) {
+                    acc[u * MAX_LB + v] += gv[u] * xv[v];
+                }
             }
         }
     }
     for (var u = 0u; u < RB; u++) {
         let o = o0 + u;
-        if o < p.cy {
-            let at = (o * p.cx + i) * p.k + j;
-            var prev = 0.0;
-            if (p.flags & 2u) != 0u {
-                prev = dst[at];
+        for (var v = 0u; v < LB; v++) {
+            let i = i0 + v;
+            if o < p.cy && i < p.cx {
+                let at = (o * p.cx + i) * p.k + j;
+                var prev = 0.0;
+                if (p.flags & 2u) != 0u {
+                    prev = dst[at];
+                }
+                dst[at] = prev + acc[u * MAX_LB + v];
             }
-            dst[at] = prev + acc[u];
         }
     }
 }

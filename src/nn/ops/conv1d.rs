@@ -166,7 +166,7 @@ pub(crate) fn dispatch_weight_grad(
 ) -> Result<()> {
     gw.expect_shape(&[p.cy as usize, p.cx as usize, p.k as usize])?;
     p.flags = 0;
-    let threads = p.cy.div_ceil(RB) as usize * p.cx as usize * p.k as usize;
+    let threads = p.cy.div_ceil(RB) as usize * p.cx.div_ceil(LB) as usize * p.k as usize;
     let k = kernel(ctx, "weight_grad")?;
     batch.dispatch(
         &k,
