@@ -1,5 +1,6 @@
 //! The command line: argument types and one handler per subcommand group.
 
+mod check;
 mod data;
 mod ensemble;
 mod expert;
@@ -103,11 +104,14 @@ pub enum Command {
     /// Make or inspect the offline dataset.
     #[command(subcommand)]
     Data(data::DataCommand),
+    /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
+    Check(check::CheckArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info(a) => info::run(&a),
+        Command::Check(a) => check::run(&a),
         Command::Config(a) => {
             print!("{}", a.load()?.to_toml());
             Ok(())
