@@ -190,3 +190,48 @@ fn unet_dd_timing() {
     }
     eprintln!("{}", c.kernel_table());
 }
+
+#[test]
+fn a_few_adam_steps_reduce_the_weighted_mse() {
+    use adaplan::nn::ops::{loss, optim::Adam};
+    use adaplan::nn::unet::{Inputs, TemporalUnet};
+    let c = ctx();
+    let f = crate::common::fixture("unet_C");
+    let mut net = TemporalUnet::from_st(c, &f).unwrap();
+    let x = crate::fixture_check::load(&f, "input.x");
+    let r = crate::fixture_check::load(&f, "input.returns");
+    let m = crate::fixture_check::load(&f, "input.mask");
+    let t = c.upload_u32("t", &[3], &[0, 7, 19]).unwrap();
+    let target = c
+        .upload_f32("target", &[3, 8, 7], &crate::common::data(168, 9))
+        .unwrap();
+    let mut w = vec![1.0f32; 56];
+    w[..7].iter_mut().for_each(|v| *v = 0.0); // row 0 is the conditioned state
+    let w = c.upload_f32("weights", &[8, 7], &w).unwrap();
+    let l = c.zeros("loss", &[1], adaplan::gpu::DType::F32).unwrap();
+    let gy = c.zeros("gy", &[3, 8, 7], adaplan::gpu::DType::F32).unwrap();
+    let inp = Inputs {
+        x: &x,
+        t: &t,
+        returns: Some(&r),
+        mask: Some(&m),
+    };
+    let opt = Adam {
+        lr: 1e-3,
+        ..Adam::default()
+    };
+    let mut losses = Vec::new();
+    for _ in 0..25 {
+        let mut b = c.batch("train");
+        let y = net.record_forward(c, &mut b, &inp).unwrap();
+        loss::mse_forward(c, &mut b, &y, &target, &w, &l).unwrap();
+        loss::mse_grad(c, &mut b, &y, &target, &w, 1.0, &gy).unwrap();
+        net.record_backward(c, &mut b, &gy).unwrap();
+        net.record_adam(c, &mut b, &opt).unwrap();
+        b.run().unwrap();
+        losses.push(c.read_f32(&l).unwrap()[0]);
+    }
+    assert_eq!(net.step, 25);
+    let (first, last) = (losses[0], losses[losses.len() - 1]);
+    assert!(last < 0.7 * first, "loss {first} -> {last}: {losses:?}");
+}

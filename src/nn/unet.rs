@@ -13,9 +13,10 @@ pub mod verify;
 
 pub use config::{GROUPS, KERNEL, Res, UnetConfig};
 
-use crate::gpu::{GpuContext, Tensor};
+use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::checkpoint::{self, ParamSet};
 use crate::nn::ops::embed;
+use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::util::st::StFile;
 use anyhow::{Result, anyhow};
 use std::collections::{HashMap, HashSet};
@@ -60,6 +61,10 @@ pub struct TemporalUnet {
     freqs: Tensor,
     ws: Workspace,
     saved: Option<Saved>,
+    /// Adam state, made on the first update.
+    moments: Vec<Moments>,
+    /// Adam steps taken.
+    pub step: u64,
 }
 
 /// Key prefix of the parameters in fixtures and checkpoints.
@@ -81,6 +86,8 @@ impl TemporalUnet {
             freqs,
             ws: Workspace::default(),
             saved: None,
+            moments: Vec::new(),
+            step: 0,
         })
     }
 
@@ -112,6 +119,29 @@ impl TemporalUnet {
             &self.params.read_all(ctx)?,
             meta,
         )
+    }
+
+    /// Records one Adam update of every parameter from `grads` (the last backward pass).
+    pub fn record_adam(&mut self, ctx: &GpuContext, batch: &mut Batch, opt: &Adam) -> Result<()> {
+        if self.moments.is_empty() {
+            self.moments = self
+                .params
+                .tensors
+                .iter()
+                .map(|p| Moments::zeros(ctx, p))
+                .collect::<Result<_>>()?;
+        }
+        self.step += 1;
+        for ((p, g), m) in self
+            .params
+            .tensors
+            .iter()
+            .zip(&self.grads.tensors)
+            .zip(&self.moments)
+        {
+            optim::adam(ctx, batch, opt, self.step, p, g, m)?;
+        }
+        Ok(())
     }
 
     /// A forward activation by the fixtures' `act.` name (`temb_sin`, `emb`, `down.0.res1`,
