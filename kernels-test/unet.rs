@@ -2,7 +2,7 @@
 //! every parameter gradient (config C, fast), and forward + backward of A and B.
 
 use crate::common::ctx;
-use adaplan::nn::unet::verify::{Report, verify_fixture};
+use adaplan::nn::verify::{Report, unet::verify_fixture};
 
 fn fixture_path(name: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -113,6 +113,8 @@ fn check_command_passes_unet_c_and_names_unsupported_kinds() {
     let out = std::process::Command::new(bin)
         .args(["check", "-q"])
         .arg(fixture_path("unet_C"))
+        .arg(fixture_path("ops_groupnorm"))
+        .arg(fixture_path("unet_C.f64grad"))
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
@@ -132,7 +134,10 @@ fn check_command_passes_unet_c_and_names_unsupported_kinds() {
         .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("ddpm_step"), "{err}");
+    assert!(
+        err.contains("ddpm_step") && err.contains("no check"),
+        "{err}"
+    );
 }
 
 /// Timing at the paper's size (obs 25, dim 128, mults 1-4-8, H 32, batch 2): run by hand with

@@ -2,7 +2,7 @@
 //! prints the error of every output and gradient against its float64 values.
 
 use crate::gpu::GpuContext;
-use crate::nn::unet::verify::{self, Report};
+use crate::nn::verify::{self, Report};
 use crate::util::st::StFile;
 use anyhow::{Result, bail};
 use clap::Args;
@@ -69,21 +69,45 @@ pub fn run(a: &CheckArgs) -> Result<()> {
         verify::GRAD_TOL,
         verify::GRAD_FLOOR
     );
-    let mut failed = Vec::new();
+    let (mut failed, mut unchecked) = (Vec::new(), Vec::new());
     for path in &a.files {
         let f = StFile::open(path)?;
         let kind = f.meta("kind").unwrap_or("unknown").to_string();
+        let op = f.meta("op").unwrap_or_default().to_string();
         let name = path.display().to_string();
-        let ok = match kind.as_str() {
-            "temporal_unet" => print_report(&name, &verify::verify_fixture(&ctx, path)?, a.quiet),
-            other => bail!("{name}: fixture kind `{other}` is not checked yet (temporal_unet is)"),
+        let report = match kind.as_str() {
+            "temporal_unet" => verify::unet::verify_fixture(&ctx, path)?,
+            "op" if verify::ops::OPS.contains(&op.as_str()) => {
+                verify::ops::verify_op_fixture(&ctx, &f)?
+            }
+            "temporal_unet_f64grad" => {
+                println!("{name}: float64 gradients, read with the U-Net file beside it");
+                continue;
+            }
+            _ => {
+                let what = if op.is_empty() {
+                    kind
+                } else {
+                    format!("{kind} `{op}`")
+                };
+                println!("{name}: {what}: not checked yet");
+                unchecked.push(name);
+                continue;
+            }
         };
-        if !ok {
+        if !print_report(&name, &report, a.quiet) {
             failed.push(name);
         }
     }
     if !failed.is_empty() {
         bail!("beyond tolerance: {}", failed.join(", "));
+    }
+    if !unchecked.is_empty() {
+        bail!(
+            "no check for {} (this command runs temporal_unet fixtures and the ops {})",
+            unchecked.join(", "),
+            verify::ops::OPS.join(", ")
+        );
     }
     Ok(())
 }

@@ -5,3 +5,4 @@ pub mod checkpoint;
 pub mod mlp_ensemble;
 pub mod ops;
 pub mod unet;
+pub mod verify;

@@ -9,7 +9,6 @@
 mod backward;
 pub mod config;
 mod forward;
-pub mod verify;
 
 pub use config::{GROUPS, KERNEL, Res, UnetConfig};
 

@@ -1,0 +1,91 @@
+//! Running reference fixtures (kernels-test/fixtures/README.md) on the adapter in use and
+//! measuring each output and gradient against the fixture's float64 values: what `adaplan
+//! check` prints and the kernel tests assert.
+
+pub mod ops;
+pub mod unet;
+
+use anyhow::{Result, bail};
+
+/// README's acceptance bars for a float32 port: forward values within 1e-4 of the tensor's max
+/// |f64|, gradients within 1e-3 of max(tensor max, 1e-3 x the model's largest gradient). That is
+/// 100x PyTorch's own float32 error, room for WGSL's exp/tanh and another summation order.
+pub const FORWARD_TOL: f64 = 1e-4;
+pub const GRAD_TOL: f64 = 1e-3;
+pub const GRAD_FLOOR: f64 = 1e-3;
+
+/// One compared tensor.
+#[derive(Clone, Debug)]
+pub struct Row {
+    pub name: String,
+    pub max_abs: f64,
+    pub max_ref: f64,
+    /// max_abs / max(max_ref, floor)
+    pub rel: f64,
+    pub tol: f64,
+}
+
+impl Row {
+    pub fn ok(&self) -> bool {
+        self.rel <= self.tol
+    }
+}
+
+pub(crate) fn row(name: &str, got: &[f32], want: &[f64], floor: f64, tol: f64) -> Result<Row> {
+    if got.len() != want.len() {
+        bail!(
+            "`{name}`: {} values computed, {} in the fixture",
+            got.len(),
+            want.len()
+        );
+    }
+    let mut max_abs = 0.0f64;
+    let mut max_ref = 0.0f64;
+    for (g, w) in got.iter().zip(want) {
+        let d = (*g as f64 - w).abs();
+        // NaN must fail, not vanish in max()
+        max_abs = if d.is_nan() {
+            f64::INFINITY
+        } else {
+            max_abs.max(d)
+        };
+        max_ref = max_ref.max(w.abs());
+    }
+    let denom = max_ref.max(floor);
+    let rel = if denom > 0.0 {
+        max_abs / denom
+    } else {
+        max_abs
+    };
+    Ok(Row {
+        name: name.to_string(),
+        max_abs,
+        max_ref,
+        rel,
+        tol,
+    })
+}
+
+/// Everything measured for one fixture.
+pub struct Report {
+    pub rows: Vec<Row>,
+    /// Whether the parameter gradients were compared with true float64 values.
+    pub f64_param_grads: bool,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_fail_on_nan_and_use_the_floor() {
+        let r = row("a", &[1.0, f32::NAN], &[1.0, 2.0], 0.0, 1e-4).unwrap();
+        assert!(!r.ok() && r.rel.is_infinite());
+        // all-zero reference: the floor turns the absolute error into a relative one
+        let r = row("b", &[1e-6, 0.0], &[0.0, 0.0], 1e-2, 1e-3).unwrap();
+        assert!(r.ok() && (r.rel - 1e-4).abs() < 1e-12, "{r:?}");
+        let r = row("c", &[1.1], &[1.0], 0.0, 1e-3).unwrap();
+        assert!(!r.ok());
+        assert!(row("d", &[1.0], &[1.0, 2.0], 0.0, 1.0).is_err());
+    }
+}
