@@ -36,13 +36,13 @@ pub fn gpu_conv(
         if kind == Kind::Conv {
             conv1d::forward(cx, bt, x, w, Some(b), &y, c.s, c.p).unwrap();
             conv1d::input_grad(cx, bt, gy, w, &gx, c.s, c.p, false).unwrap();
-            conv1d::weight_grad(cx, bt, gy, x, &gw, c.s, c.p).unwrap();
+            conv1d::weight_grad(cx, bt, gy, x, &gw, c.s, c.p, false).unwrap();
         } else {
             conv_transpose1d::forward(cx, bt, x, w, Some(b), &y, c.s, c.p).unwrap();
             conv_transpose1d::input_grad(cx, bt, gy, w, &gx, c.s, c.p, false).unwrap();
-            conv_transpose1d::weight_grad(cx, bt, gy, x, &gw, c.s, c.p).unwrap();
+            conv_transpose1d::weight_grad(cx, bt, gy, x, &gw, c.s, c.p, false).unwrap();
         }
-        conv1d::bias_grad(cx, bt, gy, &gb).unwrap();
+        conv1d::bias_grad(cx, bt, gy, &gb, false).unwrap();
     });
     [y, gx, gw, gb]
 }

@@ -19,7 +19,7 @@ fn gpu(x: &Tensor, gamma: &Tensor, beta: &Tensor, gy: &Tensor) -> [Tensor; 4] {
     let gb = poisoned("gbeta", &gamma.shape);
     run("group_norm", |b| {
         group_norm::forward(c, b, x, gamma, beta, G, &y, &stats).unwrap();
-        group_norm::backward(c, b, x, gamma, &stats, G, gy, &gx, &gg, &gb).unwrap();
+        group_norm::backward(c, b, x, gamma, &stats, G, gy, &gx, &gg, &gb, false).unwrap();
     });
     [y, gx, gg, gb]
 }

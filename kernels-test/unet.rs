@@ -240,3 +240,47 @@ fn a_few_adam_steps_reduce_the_weighted_mse() {
     let (first, last) = (losses[0], losses[losses.len() - 1]);
     assert!(last < 0.7 * first, "loss {first} -> {last}: {losses:?}");
 }
+
+#[test]
+fn accumulated_backward_adds_exactly_into_the_gradients() {
+    use adaplan::nn::unet::{Inputs, TemporalUnet};
+    let c = ctx();
+    let f = crate::common::fixture("unet_C");
+    let mut net = TemporalUnet::from_st(c, &f).unwrap();
+    let ld = |k: &str| crate::fixture_check::load(&f, k);
+    let (x, r, m, g) = (
+        ld("input.x"),
+        ld("input.returns"),
+        ld("input.mask"),
+        ld("input.g"),
+    );
+    let t = c.upload_u32("t", &[3], &[0, 7, 19]).unwrap();
+    let inp = Inputs {
+        x: &x,
+        t: &t,
+        returns: Some(&r),
+        mask: Some(&m),
+    };
+    let mut pass = |net: &mut TemporalUnet, accumulate: bool| {
+        net.accumulate_grads = accumulate;
+        let mut b = c.batch("pass");
+        net.record_forward(c, &mut b, &inp).unwrap();
+        net.record_backward(c, &mut b, &g).unwrap();
+        b.run().unwrap();
+        net.grads.read_all(c).unwrap()
+    };
+    let once = pass(&mut net, false);
+    let twice = pass(&mut net, true);
+    let again = pass(&mut net, false);
+    for ((name, a), (b, c1)) in net
+        .grads
+        .names
+        .iter()
+        .zip(&once)
+        .zip(twice.iter().zip(&again))
+    {
+        let doubled: Vec<f32> = a.iter().map(|v| 2.0 * v).collect();
+        assert_eq!(&doubled, b, "{name}: accumulated");
+        assert_eq!(a, c1, "{name}: overwritten again");
+    }
+}

@@ -15,7 +15,8 @@ struct Params {
     l: u32,
     g: u32,
     eps: f32,
-    _pad0: u32,
+    // bit 1: backward_affine adds into ggamma / gbeta
+    flags: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -136,6 +137,10 @@ fn backward_affine(@builtin(global_invocation_id) gid: vec3<u32>) {
             sg += g * (x[row + l] - mean) * rstd;
             sb += g;
         }
+    }
+    if (p.flags & 2u) != 0u {
+        sg += ggamma[ch];
+        sb += gbeta[ch];
     }
     ggamma[ch] = sg;
     gbeta[ch] = sb;

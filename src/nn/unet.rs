@@ -55,8 +55,10 @@ struct Workspace {
 pub struct TemporalUnet {
     pub cfg: UnetConfig,
     pub params: ParamSet,
-    /// dL/dθ of the last `record_backward`, same names and shapes as `params` (overwritten).
+    /// dL/dθ of the last `record_backward`, same names and shapes as `params`.
     pub grads: ParamSet,
+    /// false (the default): each backward overwrites `grads`; true: it adds into them.
+    pub accumulate_grads: bool,
     freqs: Tensor,
     ws: Workspace,
     saved: Option<Saved>,
@@ -82,6 +84,7 @@ impl TemporalUnet {
             cfg,
             params,
             grads,
+            accumulate_grads: false,
             freqs,
             ws: Workspace::default(),
             saved: None,

@@ -163,9 +163,10 @@ pub(crate) fn dispatch_weight_grad(
     ys: &Tensor,
     xs: &Tensor,
     gw: &Tensor,
+    accumulate: bool,
 ) -> Result<()> {
     gw.expect_shape(&[p.cy as usize, p.cx as usize, p.k as usize])?;
-    p.flags = 0;
+    p.flags = flags(false, accumulate);
     let threads = p.cy.div_ceil(RB) as usize * p.cx.div_ceil(LB) as usize * p.k as usize;
     let k = kernel(ctx, "weight_grad")?;
     batch.dispatch(
@@ -176,14 +177,21 @@ pub(crate) fn dispatch_weight_grad(
     )
 }
 
-/// gb[c] = sum over batch and length of g [B, C, L] (the bias gradient of any conv).
-pub fn bias_grad(ctx: &GpuContext, batch: &mut Batch, g: &Tensor, gb: &Tensor) -> Result<()> {
+/// gb[c] (+)= sum over batch and length of g [B, C, L] (the bias gradient of any conv).
+pub fn bias_grad(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    g: &Tensor,
+    gb: &Tensor,
+    accumulate: bool,
+) -> Result<()> {
     let [b, c, l] = dims3(g)?;
     gb.expect_shape(&[c])?;
     let p = Params {
         b: b as u32,
         cy: c as u32,
         ly: l as u32,
+        flags: flags(false, accumulate),
         ..bytemuck::Zeroable::zeroed()
     };
     let k = kernel(ctx, "bias_grad")?;
@@ -231,7 +239,8 @@ pub fn input_grad(
     dispatch_apply(ctx, batch, Dir::Transposed, p, gy, w, None, gx, accumulate)
 }
 
-/// gw = dL/dw [C_out, C_in, k] from gy and the forward input x.
+/// gw (+)= dL/dw [C_out, C_in, k] from gy and the forward input x.
+#[allow(clippy::too_many_arguments)]
 pub fn weight_grad(
     ctx: &GpuContext,
     batch: &mut Batch,
@@ -240,7 +249,8 @@ pub fn weight_grad(
     gw: &Tensor,
     stride: usize,
     pad: usize,
+    accumulate: bool,
 ) -> Result<()> {
     let p = geometry(x, gw, gy, stride, pad)?;
-    dispatch_weight_grad(ctx, batch, p, gy, x, gw)
+    dispatch_weight_grad(ctx, batch, p, gy, x, gw, accumulate)
 }

@@ -50,8 +50,9 @@ pub fn input_grad(
     dispatch_apply(ctx, batch, Dir::Forward, p, gy, w, None, gx, accumulate)
 }
 
-/// gw = dL/dw [C_in, C_out, k] from gy and the forward input x. The bias gradient is
+/// gw (+)= dL/dw [C_in, C_out, k] from gy and the forward input x. The bias gradient is
 /// `conv1d::bias_grad(gy)`.
+#[allow(clippy::too_many_arguments)]
 pub fn weight_grad(
     ctx: &GpuContext,
     batch: &mut Batch,
@@ -60,7 +61,8 @@ pub fn weight_grad(
     gw: &Tensor,
     stride: usize,
     pad: usize,
+    accumulate: bool,
 ) -> Result<()> {
     let p = geometry(gy, gw, x, stride, pad)?;
-    dispatch_weight_grad(ctx, batch, p, x, gy, gw)
+    dispatch_weight_grad(ctx, batch, p, x, gy, gw, accumulate)
 }

@@ -18,7 +18,8 @@ pub struct Params {
     pub l: u32,
     pub g: u32,
     pub eps: f32,
-    pub _pad: [u32; 3],
+    pub flags: u32,
+    pub _pad: [u32; 2],
 }
 
 /// Shape of the saved statistics for x [B, C, L]: [B, G, 2] (mean, rstd).
@@ -57,7 +58,8 @@ fn params(x: &Tensor, gamma: &Tensor, groups: usize, others: &[&Tensor]) -> Resu
         l: l as u32,
         g: groups as u32,
         eps: EPS,
-        _pad: [0; 3],
+        flags: 0,
+        _pad: [0; 2],
     })
 }
 
@@ -95,7 +97,8 @@ pub fn forward(
     )
 }
 
-/// Gradients from gy: gx [B, C, L], ggamma and gbeta [C]. `x` and `stats` are the forward's.
+/// Gradients from gy: gx [B, C, L], ggamma and gbeta [C]. `x` and `stats` are the forward's;
+/// `accumulate_affine` adds into ggamma / gbeta (gx is always overwritten).
 #[allow(clippy::too_many_arguments)]
 pub fn backward(
     ctx: &GpuContext,
@@ -108,8 +111,9 @@ pub fn backward(
     gx: &Tensor,
     ggamma: &Tensor,
     gbeta: &Tensor,
+    accumulate_affine: bool,
 ) -> Result<()> {
-    let p = params(x, gamma, groups, &[gy, gx, ggamma, gbeta, stats])?;
+    let mut p = params(x, gamma, groups, &[gy, gx, ggamma, gbeta, stats])?;
     stats.expect_shape(&stats_shape(p.b as usize, groups))?;
     let pb = bytemuck::bytes_of(&p);
     let k = ctx.kernel(SHADER, "backward_x", &[("WG", WG as f64)])?;
@@ -126,9 +130,10 @@ pub fn backward(
         group_grid(ctx, &p),
     )?;
     let k = ctx.kernel(SHADER, "backward_affine", &[("WG", WG as f64)])?;
+    p.flags = if accumulate_affine { 2 } else { 0 };
     batch.dispatch(
         &k,
-        Some(pb),
+        Some(bytemuck::bytes_of(&p)),
         &[
             (1, x.into()),
             (6, gy.into()),

@@ -30,7 +30,8 @@ impl TemporalUnet {
         let grads = Grads {
             dw: Some(&dw),
             db: Some(&db),
-            ..Default::default()
+            dx: None,
+            accumulate: self.accumulate_grads,
         };
         linear::backward(ctx, batch, &x, &w, dy, &grads)?;
         if !want_dx {
@@ -78,13 +79,14 @@ impl TemporalUnet {
             self.g(&format!("{name}.weight"))?,
             self.g(&format!("{name}.bias"))?,
         );
-        conv1d::bias_grad(ctx, batch, gy, &gb)?;
+        let acc_p = self.accumulate_grads;
+        conv1d::bias_grad(ctx, batch, gy, &gb, acc_p)?;
         let (gx, acc) = self.grad_buf(ctx, x_name, &x.shape)?;
         if transposed {
-            conv_transpose1d::weight_grad(ctx, batch, gy, &x, &gw, stride, pad)?;
+            conv_transpose1d::weight_grad(ctx, batch, gy, &x, &gw, stride, pad, acc_p)?;
             conv_transpose1d::input_grad(ctx, batch, gy, &w, &gx, stride, pad, acc)
         } else {
-            conv1d::weight_grad(ctx, batch, gy, &x, &gw, stride, pad)?;
+            conv1d::weight_grad(ctx, batch, gy, &x, &gw, stride, pad, acc_p)?;
             conv1d::input_grad(ctx, batch, gy, &w, &gx, stride, pad, acc)
         }
     }
@@ -107,7 +109,10 @@ impl TemporalUnet {
             self.g(&format!("{pre}.norm.weight"))?,
             self.g(&format!("{pre}.norm.bias"))?,
         );
-        group_norm::backward(ctx, batch, &z, &gamma, &stats, GROUPS, &gn, &gz, &gg, &gb)?;
+        let acc_p = self.accumulate_grads;
+        group_norm::backward(
+            ctx, batch, &z, &gamma, &stats, GROUPS, &gn, &gz, &gg, &gb, acc_p,
+        )?;
         self.conv_bwd(
             ctx,
             batch,
@@ -161,7 +166,8 @@ impl TemporalUnet {
     }
 
     /// Records the backward pass of the last recorded forward for dL/dy = `gy` [B, H, obs].
-    /// Parameter gradients are overwritten in `grads`.
+    /// Parameter gradients are overwritten in `grads`, or added to them when
+    /// `accumulate_grads` is set (micro-batches: the first with it off, later ones on).
     pub fn record_backward(
         &mut self,
         ctx: &GpuContext,

@@ -110,13 +110,13 @@ fn conv_case(c: &Case, transposed: bool, (k, s, p): (usize, usize, usize)) -> Re
     if transposed {
         conv_transpose1d::forward(ctx, &mut bt, &x, &w, Some(&b), &y, s, p)?;
         conv_transpose1d::input_grad(ctx, &mut bt, &gy, &w, &gx, s, p, false)?;
-        conv_transpose1d::weight_grad(ctx, &mut bt, &gy, &x, &gw, s, p)?;
+        conv_transpose1d::weight_grad(ctx, &mut bt, &gy, &x, &gw, s, p, false)?;
     } else {
         conv1d::forward(ctx, &mut bt, &x, &w, Some(&b), &y, s, p)?;
         conv1d::input_grad(ctx, &mut bt, &gy, &w, &gx, s, p, false)?;
-        conv1d::weight_grad(ctx, &mut bt, &gy, &x, &gw, s, p)?;
+        conv1d::weight_grad(ctx, &mut bt, &gy, &x, &gw, s, p, false)?;
     }
-    conv1d::bias_grad(ctx, &mut bt, &gy, &gb)?;
+    conv1d::bias_grad(ctx, &mut bt, &gy, &gb, false)?;
     bt.run()?;
     c.rows(
         &[
@@ -147,7 +147,9 @@ fn group_norm_case(c: &Case) -> Result<Vec<Row>> {
     );
     let mut bt = ctx.batch(&c.name);
     group_norm::forward(ctx, &mut bt, &x, &gamma, &beta, groups, &y, &stats)?;
-    group_norm::backward(ctx, &mut bt, &x, &gamma, &stats, groups, &gy, &gx, &gg, &gb)?;
+    group_norm::backward(
+        ctx, &mut bt, &x, &gamma, &stats, groups, &gy, &gx, &gg, &gb, false,
+    )?;
     bt.run()?;
     // one element per group, or constant groups: the exact output is beta, gradients ~0
     let degenerate = x.shape.get(2) == Some(&1) || c.name.ends_with("const");
