@@ -261,7 +261,7 @@ fn accumulated_backward_adds_exactly_into_the_gradients() {
         returns: Some(&r),
         mask: Some(&m),
     };
-    let mut pass = |net: &mut TemporalUnet, accumulate: bool| {
+    let pass = |net: &mut TemporalUnet, accumulate: bool| {
         net.accumulate_grads = accumulate;
         let mut b = c.batch("pass");
         net.record_forward(c, &mut b, &inp).unwrap();
