@@ -9,13 +9,13 @@
 mod backward;
 pub mod config;
 mod forward;
-pub mod verify;
 
 pub use config::{GROUPS, KERNEL, Res, UnetConfig};
 
-use crate::gpu::{GpuContext, Tensor};
+use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::checkpoint::{self, ParamSet};
 use crate::nn::ops::embed;
+use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::util::st::StFile;
 use anyhow::{Result, anyhow};
 use std::collections::{HashMap, HashSet};
@@ -55,11 +55,17 @@ struct Workspace {
 pub struct TemporalUnet {
     pub cfg: UnetConfig,
     pub params: ParamSet,
-    /// dL/dθ of the last `record_backward`, same names and shapes as `params` (overwritten).
+    /// dL/dθ of the last `record_backward`, same names and shapes as `params`.
     pub grads: ParamSet,
+    /// false (the default): each backward overwrites `grads`; true: it adds into them.
+    pub accumulate_grads: bool,
     freqs: Tensor,
     ws: Workspace,
     saved: Option<Saved>,
+    /// Adam state, made on the first update.
+    moments: Vec<Moments>,
+    /// Adam steps taken.
+    pub step: u64,
 }
 
 /// Key prefix of the parameters in fixtures and checkpoints.
@@ -78,9 +84,12 @@ impl TemporalUnet {
             cfg,
             params,
             grads,
+            accumulate_grads: false,
             freqs,
             ws: Workspace::default(),
             saved: None,
+            moments: Vec::new(),
+            step: 0,
         })
     }
 
@@ -112,6 +121,29 @@ impl TemporalUnet {
             &self.params.read_all(ctx)?,
             meta,
         )
+    }
+
+    /// Records one Adam update of every parameter from `grads` (the last backward pass).
+    pub fn record_adam(&mut self, ctx: &GpuContext, batch: &mut Batch, opt: &Adam) -> Result<()> {
+        if self.moments.is_empty() {
+            self.moments = self
+                .params
+                .tensors
+                .iter()
+                .map(|p| Moments::zeros(ctx, p))
+                .collect::<Result<_>>()?;
+        }
+        self.step += 1;
+        for ((p, g), m) in self
+            .params
+            .tensors
+            .iter()
+            .zip(&self.grads.tensors)
+            .zip(&self.moments)
+        {
+            optim::adam(ctx, batch, opt, self.step, p, g, m)?;
+        }
+        Ok(())
     }
 
     /// A forward activation by the fixtures' `act.` name (`temb_sin`, `emb`, `down.0.res1`,
