@@ -24,14 +24,15 @@ impl Denoiser for Linear {
         true
     }
     fn encode_eps(
-        &self,
+        &mut self,
         c: &GpuContext,
         batch: &mut Batch,
         x: &Tensor,
         _t: u32,
         cond: Option<(&Tensor, &Tensor)>,
-        eps: &Tensor,
-    ) -> anyhow::Result<()> {
+    ) -> anyhow::Result<Tensor> {
+        let eps = c.zeros("eps", &x.shape, adaplan::gpu::DType::F32)?;
+        let eps = &eps;
         let k = c.kernel("elementwise", "scale", &[])?;
         let rows = x.shape[0];
         let half = if cond.is_some() { rows / 2 } else { rows };
@@ -49,7 +50,7 @@ impl Denoiser for Linear {
             ];
             batch.dispatch(&k, Some(bytemuck::bytes_of(&p)), &binds, [1, 1, 1])?;
         }
-        Ok(())
+        Ok(eps.clone())
     }
 }
 
@@ -96,8 +97,16 @@ fn ddpm_and_ddim_chains_match_cpu_replay() {
             noise_scale: 0.5,
             seed: 42,
         };
-        let (got, stats) =
-            sample(c, &Linear, &sched, &spec, &s0, &req, Some(&[0.9, 0.9, 0.9])).unwrap();
+        let (got, stats) = sample(
+            c,
+            &mut Linear,
+            &sched,
+            &spec,
+            &s0,
+            &req,
+            Some(&[0.9, 0.9, 0.9]),
+        )
+        .unwrap();
         let want = cpu_chain(&sched, &spec, &s0, &req);
         assert_close(&format!("{kind:?}"), &got, &want, 2e-5, 1e-4);
         let n = if kind == SamplerKind::Ddpm { 20 } else { 5 };
@@ -117,7 +126,16 @@ fn a_plan_does_not_depend_on_its_batch_mates() {
         seed: 1,
     };
     let s0 = data(2 * D, 9);
-    let (both, _) = sample(c, &Linear, &sched, &spec, &s0, &[5, 6], Some(&[0.9, 0.9])).unwrap();
-    let (alone, _) = sample(c, &Linear, &sched, &spec, &s0[D..], &[6], Some(&[0.9])).unwrap();
+    let (both, _) = sample(
+        c,
+        &mut Linear,
+        &sched,
+        &spec,
+        &s0,
+        &[5, 6],
+        Some(&[0.9, 0.9]),
+    )
+    .unwrap();
+    let (alone, _) = sample(c, &mut Linear, &sched, &spec, &s0[D..], &[6], Some(&[0.9])).unwrap();
     assert_eq!(alone, both[H * D..].to_vec());
 }

@@ -1,5 +1,13 @@
-//! The Decision-Diffuser state model: DDPM schedule, counter-based noise, sampling, training.
+//! The Decision-Diffuser state model: DDPM schedule, counter-based noise, training windows,
+//! training, and batched sampling.
 
+pub mod config;
+pub mod denoiser;
+pub mod init;
 pub mod noise;
 pub mod sample;
 pub mod schedule;
+pub mod train;
+pub mod windows;
+
+pub use config::DiffusionConfig;

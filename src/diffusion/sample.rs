@@ -15,16 +15,16 @@ pub trait Denoiser {
     /// Whether it takes a return condition (and so supports classifier-free guidance).
     fn conditional(&self) -> bool;
     /// Records eps = model(x, t) for x [N, H, D] at diffusion index t (the same for all rows);
-    /// `cond` = (returns [N, 1], keep-mask [N]) when conditional. Writes `eps` [N, H, D].
+    /// `cond` = (returns [N, 1], keep-mask [N]) when conditional. Returns the tensor that will
+    /// hold eps [N, H, D] (valid until the next call).
     fn encode_eps(
-        &self,
+        &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
         x: &Tensor,
         t: u32,
         cond: Option<(&Tensor, &Tensor)>,
-        eps: &Tensor,
-    ) -> Result<()>;
+    ) -> Result<Tensor>;
 }
 
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
@@ -107,7 +107,7 @@ impl Schedule {
 /// `returns` [B] are the target returns when guidance is on. Returns [B, H, D].
 pub fn sample(
     ctx: &GpuContext,
-    model: &dyn Denoiser,
+    model: &mut dyn Denoiser,
     schedule: &Schedule,
     spec: &SamplerSpec,
     s0: &[f32],
@@ -130,8 +130,6 @@ pub fn sample(
     let x = ctx.zeros("plan", &[b, h, d], DType::F32)?;
     let s0_t = ctx.upload_f32("s0", &[b, d], s0)?;
     let req = ctx.upload_u32("requests", &[b], requests)?;
-    let rows = if cfg.is_some() { 2 * b } else { b };
-    let eps = ctx.zeros("eps", &[rows, h, d], DType::F32)?;
     // With guidance the model sees [x; x] with the return kept in the first half only.
     let guided = match (cfg, returns) {
         (Some(_), Some(r)) => {
@@ -159,13 +157,13 @@ pub fn sample(
     )?;
     let plan = steps(schedule, spec);
     for &(t, coefs, noisy) in &plan {
-        match &guided {
+        let eps = match &guided {
             Some((x2, r2, m2)) => {
                 ddpm::fan_out(ctx, &mut batch, &x, x2)?;
-                model.encode_eps(ctx, &mut batch, x2, t as u32, Some((r2, m2)), &eps)?;
+                model.encode_eps(ctx, &mut batch, x2, t as u32, Some((r2, m2)))?
             }
-            None => model.encode_eps(ctx, &mut batch, &x, t as u32, None, &eps)?,
-        }
+            None => model.encode_eps(ctx, &mut batch, &x, t as u32, None)?,
+        };
         let noise = if noisy {
             Noise::Counter {
                 seed,

@@ -123,6 +123,17 @@ impl TemporalUnet {
         )
     }
 
+    /// Adam's moments, one per parameter (empty before the first update), for checkpoints.
+    pub fn moments(&self) -> &[Moments] {
+        &self.moments
+    }
+
+    /// Restores the Adam state of a checkpoint: moments in parameter order and the step count.
+    pub fn set_moments(&mut self, moments: Vec<Moments>, step: u64) {
+        self.moments = moments;
+        self.step = step;
+    }
+
     /// Records one Adam update of every parameter from `grads` (the last backward pass).
     pub fn record_adam(&mut self, ctx: &GpuContext, batch: &mut Batch, opt: &Adam) -> Result<()> {
         if self.moments.is_empty() {

@@ -1,0 +1,182 @@
+//! `[diffusion]`: the planner's U-Net, its DDPM, training and sampling. Defaults are the
+//! Decision Diffuser / IROS values for highway (shared/spec/decision-diffuser.md).
+
+use super::sample::{SamplerKind, SamplerSpec};
+use crate::nn::unet::UnetConfig;
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DiffusionConfig {
+    /// U-Net base width. Default 128.
+    pub dim: usize,
+    /// Width multipliers per level. Default [1, 4, 8].
+    pub dim_mults: Vec<usize>,
+    /// Plan length H (states); divisible by 2^(levels - 1). Default 32.
+    pub horizon: usize,
+    /// Diffusion steps K. Default 100.
+    pub k: usize,
+    /// Condition on the window's return with classifier-free guidance. Default true.
+    pub returns_condition: bool,
+    /// CFG: probability of dropping the return embedding in training. Default 0.25.
+    pub cond_drop: f64,
+    /// CFG guidance weight w at sampling. Default 1.2.
+    pub guidance: f32,
+    /// Normalised target return at sampling. Default 0.9.
+    pub target_return: f32,
+    /// Discount of the return-to-go condition. Default 0.99.
+    pub return_gamma: f64,
+    /// Longest episode in steps (window starts stop at max_path_length - H); 0 = the
+    /// dataset's longest episode. Default 0.
+    pub max_path_length: usize,
+    /// Adam learning rate. Default 2e-4.
+    pub learning_rate: f64,
+    /// Windows per micro-batch. Default 32.
+    pub batch_size: usize,
+    /// Micro-batches per Adam step. Default 2.
+    pub grad_accum: usize,
+    /// Adam steps. Default 1000000 (DD / IROS).
+    pub steps: usize,
+    /// EMA decay. Default 0.995.
+    pub ema_decay: f32,
+    /// Update the EMA every this many steps. Default 10.
+    pub ema_every: usize,
+    /// Before this step the EMA is reset to the online weights. Default 2000.
+    pub ema_start: usize,
+    /// Log a loss row every this many steps. Default 100.
+    pub log_every: usize,
+    /// Write a checkpoint every this many steps (0: only at the end). Default 10000.
+    pub checkpoint_every: usize,
+    /// Sampler: "ddpm" or "ddim". Default "ddpm".
+    pub sampler: SamplerKind,
+    /// Steps of the DDIM sampler. Default 10.
+    pub ddim_steps: usize,
+    /// Multiplier of the sampling noise (0.5 in the reference code). Default 0.5.
+    pub noise_scale: f32,
+}
+
+impl Default for DiffusionConfig {
+    fn default() -> Self {
+        Self {
+            dim: 128,
+            dim_mults: vec![1, 4, 8],
+            horizon: 32,
+            k: 100,
+            returns_condition: true,
+            cond_drop: 0.25,
+            guidance: 1.2,
+            target_return: 0.9,
+            return_gamma: 0.99,
+            max_path_length: 0,
+            learning_rate: 2e-4,
+            batch_size: 32,
+            grad_accum: 2,
+            steps: 1_000_000,
+            ema_decay: 0.995,
+            ema_every: 10,
+            ema_start: 2000,
+            log_every: 100,
+            checkpoint_every: 10_000,
+            sampler: SamplerKind::Ddpm,
+            ddim_steps: 10,
+            noise_scale: 0.5,
+        }
+    }
+}
+
+impl DiffusionConfig {
+    pub fn unet(&self, obs_dim: usize) -> UnetConfig {
+        UnetConfig {
+            obs_dim,
+            dim: self.dim,
+            dim_mults: self.dim_mults.clone(),
+            horizon: self.horizon,
+            returns_condition: self.returns_condition,
+            kernel_size: crate::nn::unet::KERNEL,
+            n_groups: crate::nn::unet::GROUPS,
+        }
+    }
+
+    pub fn sampler(&self, seed: u64) -> SamplerSpec {
+        SamplerSpec {
+            kind: self.sampler,
+            ddim_steps: self.ddim_steps,
+            guidance: self.returns_condition.then_some(self.guidance),
+            noise_scale: self.noise_scale,
+            seed,
+        }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let levels = self.dim_mults.len();
+        if levels == 0 || self.dim_mults.contains(&0) {
+            bail!(
+                "key `diffusion.dim_mults`: needs one or more positive multipliers, got {:?}",
+                self.dim_mults
+            );
+        }
+        if self.dim == 0 || !self.dim.is_multiple_of(crate::nn::unet::GROUPS) {
+            bail!(
+                "key `diffusion.dim`: must be a positive multiple of {} (GroupNorm groups), got {}",
+                crate::nn::unet::GROUPS,
+                self.dim
+            );
+        }
+        let div = 1usize << (levels - 1);
+        if self.horizon == 0 || !self.horizon.is_multiple_of(div) {
+            bail!(
+                "key `diffusion.horizon`: {} is not divisible by 2^(levels - 1) = {div} for dim_mults {:?}",
+                self.horizon,
+                self.dim_mults
+            );
+        }
+        if self.horizon < 2 {
+            bail!(
+                "key `diffusion.horizon`: a plan needs at least 2 states, got {}",
+                self.horizon
+            );
+        }
+        for (k, v) in [
+            ("k", self.k),
+            ("batch_size", self.batch_size),
+            ("grad_accum", self.grad_accum),
+            ("steps", self.steps),
+            ("ema_every", self.ema_every),
+            ("log_every", self.log_every),
+            ("ddim_steps", self.ddim_steps),
+        ] {
+            if v == 0 {
+                bail!("key `diffusion.{k}`: must be at least 1");
+            }
+        }
+        if !(0.0..1.0).contains(&self.cond_drop) {
+            bail!(
+                "key `diffusion.cond_drop`: must be in [0, 1), got {}",
+                self.cond_drop
+            );
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            bail!(
+                "key `diffusion.learning_rate`: must be a positive number, got {}",
+                self.learning_rate
+            );
+        }
+        if !(0.0..=1.0).contains(&self.ema_decay) {
+            bail!(
+                "key `diffusion.ema_decay`: must be in [0, 1], got {}",
+                self.ema_decay
+            );
+        }
+        for (k, v) in [
+            ("guidance", self.guidance),
+            ("target_return", self.target_return),
+            ("noise_scale", self.noise_scale),
+        ] {
+            if !v.is_finite() {
+                bail!("key `diffusion.{k}`: must be a finite number, got {v}");
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,160 @@
+//! Diffusion training on the software adapter with a toy U-Net: the loss falls, a resumed run
+//! ends with the same bytes as a straight one, a non-finite loss stops with its step number and
+//! keeps the last checkpoint, and the trained model samples plans through the batched sampler.
+
+use adaplan::data::dataset::{Dataset, EpisodeData};
+use adaplan::data::normalizer::{NormKind, Normalizer};
+use adaplan::diffusion::DiffusionConfig;
+use adaplan::diffusion::denoiser::UnetDenoiser;
+use adaplan::diffusion::sample::sample;
+use adaplan::diffusion::schedule::Schedule;
+use adaplan::diffusion::train::{DiffusionPaths, Trainer, run};
+use adaplan::gpu::{GpuContext, GpuOptions};
+use adaplan::nn::unet::TemporalUnet;
+use adaplan::util::st::StFile;
+
+/// Straight-line trajectories in 3 dims with random slopes.
+fn lines(episodes: usize, len: usize) -> Dataset {
+    let mut ds = Dataset::new(3, 5, "{}".into());
+    let mut rng = adaplan::util::rng::Stream::new(3, &[]);
+    for e in 0..episodes {
+        let v: Vec<f32> = (0..3).map(|_| rng.uniform() as f32 - 0.5).collect();
+        let mut ep = EpisodeData {
+            seed: e as u64,
+            ..Default::default()
+        };
+        for t in 0..len {
+            ep.observations.extend(v.iter().map(|s| s * t as f32 * 0.1));
+            ep.actions.push(1);
+            ep.rewards.push(0.5);
+        }
+        ep.truncated = true;
+        ds.push(ep);
+    }
+    ds
+}
+
+fn cfg(steps: usize) -> DiffusionConfig {
+    DiffusionConfig {
+        dim: 8,
+        dim_mults: vec![1, 2],
+        horizon: 8,
+        k: 10,
+        batch_size: 8,
+        grad_accum: 2,
+        steps,
+        learning_rate: 2e-3,
+        ema_start: 4,
+        ema_every: 2,
+        log_every: 5,
+        checkpoint_every: 0,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn training_learns_resumes_exactly_guards_nan_and_samples() {
+    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
+    let ds = lines(20, 16);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+
+    // Learning: 60 steps lower the loss (means of the first and last 10 steps' rows).
+    let learn = DiffusionPaths::new(&dir.path().join("learn"));
+    let mut t = Trainer::new(
+        &ctx,
+        &DiffusionConfig {
+            log_every: 1,
+            ..cfg(60)
+        },
+        5,
+        &ds,
+        None,
+    )
+    .unwrap();
+    let mut losses = Vec::new();
+    run(&mut t, &ds, &norm, &learn, |_, l, _| losses.push(l)).unwrap();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (first, last) = (mean(&losses[..10]), mean(&losses[50..]));
+    assert!(last < 0.9 * first, "loss {first} -> {last}");
+
+    // Straight: 12 steps.
+    let straight = DiffusionPaths::new(&dir.path().join("a"));
+    let mut t = Trainer::new(&ctx, &cfg(12), 5, &ds, None).unwrap();
+    run(&mut t, &ds, &norm, &straight, |_, _, _| {}).unwrap();
+
+    // 6 steps, then resume to 12.
+    let split = DiffusionPaths::new(&dir.path().join("b"));
+    let mut t = Trainer::new(&ctx, &cfg(6), 5, &ds, None).unwrap();
+    run(&mut t, &ds, &norm, &split, |_, _, _| {}).unwrap();
+    let mut t = Trainer::new(&ctx, &cfg(12), 5, &ds, Some(&split.state())).unwrap();
+    assert_eq!(t.step, 6);
+    run(&mut t, &ds, &norm, &split, |_, _, _| {}).unwrap();
+    let a = StFile::open(&straight.state()).unwrap();
+    let b = StFile::open(&split.state()).unwrap();
+    for name in a.names() {
+        assert_eq!(
+            a.f32(&name).unwrap(),
+            b.f32(&name).unwrap(),
+            "tensor {name} differs after resume"
+        );
+    }
+    // Every logged loss of the straight run is in the resumed run's log (wall-clock aside).
+    let rows = |p: std::path::PathBuf| -> Vec<String> {
+        std::fs::read_to_string(p)
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.rsplit_once(',').unwrap().0.to_string())
+            .collect()
+    };
+    let resumed = rows(split.loss_csv());
+    for r in rows(straight.loss_csv()) {
+        assert!(resumed.contains(&r), "{r} missing from {resumed:?}");
+    }
+
+    // A NaN in the data stops the resumed run at step 13; the step-12 checkpoint survives.
+    let mut bad = ds.clone();
+    bad.observations.iter_mut().for_each(|v| *v = f32::NAN);
+    let mut t = Trainer::new(&ctx, &cfg(20), 5, &bad, Some(&split.state())).unwrap();
+    let e = run(&mut t, &bad, &norm, &split, |_, _, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("step 13"), "{e}");
+    assert_eq!(
+        StFile::open(&split.state()).unwrap().meta("step").unwrap(),
+        "12"
+    );
+
+    // The EMA model samples a batch of plans that start at the given states.
+    let net = TemporalUnet::load(&ctx, &straight.model()).unwrap();
+    let mut den = UnetDenoiser::new(net);
+    let c = cfg(12);
+    let s0 = vec![0.1f32, -0.2, 0.3, 0.0, 0.0, 0.0];
+    let (plans, stats) = sample(
+        &ctx,
+        &mut den,
+        &Schedule::cosine(c.k),
+        &c.sampler(1),
+        &s0,
+        &[0, 1],
+        Some(&[0.9, 0.9]),
+    )
+    .unwrap();
+    assert_eq!(plans.len(), 2 * 8 * 3);
+    assert_eq!(&plans[..3], &s0[..3]);
+    assert_eq!(&plans[24..27], &s0[3..]);
+    assert!(plans.iter().all(|v| v.is_finite()));
+    assert_eq!(stats.nfe, 10);
+}
+
+#[test]
+fn bad_horizons_are_named() {
+    let c = DiffusionConfig {
+        horizon: 10,
+        dim_mults: vec![1, 2, 4],
+        ..Default::default()
+    };
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("diffusion.horizon") && e.contains("10"), "{e}");
+}
