@@ -18,6 +18,10 @@ pub struct Config {
     pub seed: u64,
     /// The compute device.
     pub gpu: GpuConfig,
+    /// The highway simulator: `preset` ("highway-v0", "highway-fast-v0", "paper") plus any
+    /// highway-env keys that differ from it (see `sim::config::EnvConfig`). Default: highway-v0.
+    #[serde(deserialize_with = "crate::sim::config::deserialize_section")]
+    pub env: crate::sim::EnvConfig,
 }
 
 impl Default for Config {
@@ -26,6 +30,7 @@ impl Default for Config {
             name: "default".into(),
             seed: 0,
             gpu: GpuConfig::default(),
+            env: crate::sim::EnvConfig::default(),
         }
     }
 }
@@ -117,7 +122,12 @@ impl Config {
                 // toml appends "\nin `section`"; the path already says where.
                 let msg = e.into_inner().to_string();
                 let msg = msg.lines().next().unwrap_or_default().to_string();
-                anyhow!("config {source}: key `{key}`: {msg}")
+                // Sections that resolve themselves (`[env]`) already name the full key.
+                if msg.starts_with("key `") {
+                    anyhow!("config {source}: {msg}")
+                } else {
+                    anyhow!("config {source}: key `{key}`: {msg}")
+                }
             })?;
         cfg.validate()
             .map_err(|e| anyhow!("config {source}: {e}"))?;
@@ -199,6 +209,30 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("gpu.poll_timeout_s"), "{e}");
+    }
+
+    #[test]
+    fn env_section_takes_a_preset_and_overrides() {
+        let c = Config::load(
+            None,
+            &["env.preset=paper".into(), "env.lanes_count=3".into()],
+        )
+        .unwrap();
+        assert_eq!((c.env.vehicles_count, c.env.lanes_count), (200, 3));
+        let back = Config::from_table(toml::from_str(&c.to_toml()).unwrap(), "round trip").unwrap();
+        assert_eq!(back, c);
+        let e = Config::load(None, &["env.vehicle_count=3".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("key `env.vehicle_count`") && !e.contains('\n'),
+            "{e}"
+        );
+        let e = Config::load(None, &["env.observation.order=shuffled".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("env.observation.order"), "{e}");
+        assert_eq!(Config::default().env.preset, "highway-v0");
     }
 
     #[test]

@@ -37,3 +37,4 @@ pub mod vehicle;
 pub use config::EnvConfig;
 pub use env::{HighwayEnv, Info, Step};
 pub use reward::RewardParts;
+pub use vec_env::VecEnv;
