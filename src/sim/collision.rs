@@ -204,6 +204,24 @@ mod tests {
     }
 
     #[test]
+    fn a_predicted_collision_is_an_impact_now_and_a_crash_one_substep_later() {
+        let dt = 1.0 / 15.0;
+        let mut vs = vec![Vehicle::test_at(100.0, 0.0), Vehicle::test_at(105.5, 0.0)];
+        vs[0].speed = 30.0;
+        vs[1].speed = 10.0;
+        Sweep::default().handle_collisions(&mut vs, dt);
+        assert!(vs.iter().all(|v| v.impact.is_some() && !v.crashed));
+        let (ia, ib) = (vs[0].impact.unwrap(), vs[1].impact.unwrap());
+        assert_eq!(ia, [-ib[0], -ib[1]], "split half and half");
+        let x0 = vs[0].x;
+        for v in &mut vs {
+            v.step(dt, 4);
+        }
+        assert!(vs.iter().all(|v| v.crashed && v.impact.is_none()));
+        assert_eq!(vs[0].x, x0 + 30.0 * dt + ia[0]);
+    }
+
+    #[test]
     fn sweep_matches_all_pairs_on_dense_traffic() {
         let mut h = 99u64;
         let mut vs: Vec<Vehicle> = (0..80)

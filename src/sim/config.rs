@@ -470,26 +470,25 @@ mod tests {
 
     #[test]
     fn unknown_and_bad_keys_are_named() {
-        let e = EnvConfig::from_table(&table("lanes_cont = 3"))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("env.lanes_cont"), "{e}");
-        let e = EnvConfig::from_table(&table("[observation]\nbogus = 1"))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("env.observation.bogus"), "{e}");
-        let e = EnvConfig::from_table(&table("preset = \"nope\""))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("env.preset") && e.contains("paper"), "{e}");
-        let e = EnvConfig::from_table(&table("initial_lane_id = 4"))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("env.initial_lane_id"), "{e}");
-        let e = EnvConfig::from_table(&table("duration = \"x\""))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("env.duration"), "{e}");
+        let err = |s: &str| EnvConfig::from_table(&table(s)).unwrap_err().to_string();
+        for (text, key) in [
+            ("lanes_cont = 3", "env.lanes_cont"),
+            ("[observation]\nbogus = 1", "env.observation.bogus"),
+            ("preset = \"nope\"", "env.preset"),
+            ("initial_lane_id = 4", "env.initial_lane_id"),
+            ("duration = \"x\"", "env.duration"),
+            (
+                "[action]\ntarget_speeds = [30.0, 20.0]",
+                "env.action.target_speeds",
+            ),
+        ] {
+            let e = err(text);
+            assert!(e.contains(key) && !e.contains('\n'), "{text}: {e}");
+        }
+        assert!(
+            err("preset = \"nope\"").contains("paper"),
+            "lists the presets"
+        );
     }
 
     #[test]

@@ -111,6 +111,22 @@ impl HighwayEnv {
                 cfg.lanes_count
             );
         }
+        let finite = |v: &Vehicle| {
+            [
+                v.x,
+                v.y,
+                v.heading,
+                v.speed,
+                v.target_speed,
+                v.steering,
+                v.acceleration,
+            ]
+            .iter()
+            .all(|f| f.is_finite())
+        };
+        if let Some(i) = vehicles.iter().position(|v| !finite(v)) {
+            bail!("state: vehicle {i} has a non-finite position, heading, speed or action");
+        }
         env.vehicles = vehicles;
         env.time = 0.0;
         env.steps = 0;

@@ -184,39 +184,28 @@ mod tests {
         assert!(desired_gap(&v, &fast) < 0.0);
     }
 
-    #[test]
-    fn timer_is_strict_and_reset_only_when_checked() {
+    /// The timer after one `act` of a lone vehicle whose timer was `t`.
+    fn timer_after_act(t: f64) -> f64 {
         let mut vs = vec![idm(100.0, 4.0, 20.0)];
+        vs[0].driver = Driver::Idm {
+            timer: t,
+            delta: 4.0,
+            enable_lane_change: true,
+        };
         let mut index = LaneIndex::default();
         index.rebuild(4, &vs);
-        vs[0].driver = Driver::Idm {
-            timer: 1.0,
-            delta: 4.0,
-            enable_lane_change: true,
-        };
         idm_act(&mut vs, 0, &index, 4);
-        assert_eq!(
-            vs[0].driver,
-            Driver::Idm {
-                timer: 1.0,
-                delta: 4.0,
-                enable_lane_change: true
-            }
-        );
-        vs[0].driver = Driver::Idm {
-            timer: 1.0000001,
-            delta: 4.0,
-            enable_lane_change: true,
-        };
-        idm_act(&mut vs, 0, &index, 4);
-        assert_eq!(
-            vs[0].driver,
-            Driver::Idm {
-                timer: 0.0,
-                delta: 4.0,
-                enable_lane_change: true
-            }
-        );
+        match vs[0].driver {
+            Driver::Idm { timer, .. } => timer,
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn timer_is_strict_and_reset_only_when_checked() {
+        assert_eq!(timer_after_act(1.0), 1.0, "1.0 is not more than the delay");
+        assert_eq!(timer_after_act(1.0000001), 0.0);
+        assert_eq!(timer_after_act(0.3), 0.3);
     }
 
     #[test]
