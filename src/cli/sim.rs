@@ -12,6 +12,29 @@ pub enum SimCommand {
     Replay(ReplayArgs),
     /// Environment steps per second at 1 environment and at all cores.
     Bench(super::sim_bench::BenchArgs),
+    /// Draw an episode as an SVG time strip (lanes, vehicles, ego highlighted).
+    Render(RenderArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    pub cfg: super::ConfigArgs,
+    /// Reset seed (default: the config's `seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Policy steps to run.
+    #[arg(long, default_value_t = 20)]
+    pub steps: usize,
+    /// Panels in the strip, evenly spaced over the episode (the reset included).
+    #[arg(long, default_value_t = 5)]
+    pub frames: usize,
+    /// Action index for every step (default 1 = IDLE).
+    #[arg(long, default_value_t = 1)]
+    pub action: usize,
+    /// Output SVG file.
+    #[arg(long, default_value = "episode.svg")]
+    pub out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -29,7 +52,53 @@ pub fn run(c: &SimCommand) -> Result<()> {
     match c {
         SimCommand::Replay(a) => run_replay(a),
         SimCommand::Bench(a) => super::sim_bench::run(a),
+        SimCommand::Render(a) => run_render(a),
     }
+}
+
+fn run_render(a: &RenderArgs) -> Result<()> {
+    use crate::sim::HighwayEnv;
+    use crate::sim::render::{Frame, svg};
+    if a.frames == 0 {
+        bail!("--frames: must be at least 1");
+    }
+    let cfg = a.cfg.load()?;
+    let mut env = HighwayEnv::new(&cfg.env)?;
+    env.reset(a.seed.unwrap_or(cfg.seed));
+    // Panels at evenly spaced steps 0..=steps.
+    let wanted: Vec<usize> = (0..a.frames)
+        .map(|k| {
+            if a.frames == 1 {
+                0
+            } else {
+                k * a.steps / (a.frames - 1)
+            }
+        })
+        .collect();
+    let mut frames = Vec::new();
+    let caption = |t: usize, env: &HighwayEnv, frames: &mut Vec<Frame>| {
+        if wanted.contains(&t) {
+            let e = &env.vehicles()[0];
+            frames.push(Frame {
+                caption: format!(
+                    "step {t}  t={:.0}s  ego x={:.1} m, v={:.1} m/s{}",
+                    env.time(),
+                    e.x,
+                    e.speed,
+                    if e.crashed { "  CRASHED" } else { "" }
+                ),
+                vehicles: env.vehicles().to_vec(),
+            });
+        }
+    };
+    caption(0, &env, &mut frames);
+    for t in 1..=a.steps {
+        env.step(a.action)?;
+        caption(t, &env, &mut frames);
+    }
+    crate::util::fsx::write_atomic(&a.out, svg(&frames, cfg.env.lanes_count).as_bytes())?;
+    println!("wrote {} ({} panels)", a.out.display(), frames.len());
+    Ok(())
 }
 
 fn run_replay(a: &ReplayArgs) -> Result<()> {

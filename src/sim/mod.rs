@@ -40,6 +40,7 @@ pub mod env;
 pub mod idm;
 pub mod num;
 pub mod observe;
+pub mod render;
 pub mod reward;
 pub mod rng;
 pub mod road;
