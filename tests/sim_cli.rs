@@ -1,0 +1,91 @@
+//! The `adaplan sim` command line: replay's lines, summary and exit code; config errors.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn adaplan(args: &[&str]) -> (bool, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_adaplan"))
+        .args(args)
+        .output()
+        .unwrap();
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+fn fixture(name: &str) -> String {
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/highway")
+        .join(name);
+    p.display().to_string()
+}
+
+#[test]
+fn replay_prints_a_line_per_trace_and_exits_zero_only_when_all_match() {
+    let a = fixture("highway-fast-v0_seed0_substeps.json");
+    let b = fixture("highway-v0_default_seed3.json");
+    let (ok, out) = adaplan(&["sim", "replay", "--from-seed", &a, &b]);
+    assert!(ok, "{out}");
+    assert!(
+        out.contains("highway-fast-v0_seed0_substeps: 10 steps, 50 substeps, from seed: exact"),
+        "{out}"
+    );
+    assert!(out.contains("highway-v0_default_seed3: 30 steps"), "{out}");
+    assert!(
+        out.trim_end()
+            .lines()
+            .last()
+            .unwrap()
+            .contains("summary: 2/2"),
+        "{out}"
+    );
+
+    // A tampered copy: one speed changed in the last recorded step.
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(&b).unwrap();
+    let mut j: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let speed = &mut j["steps"][29]["vehicles"]["speed"][4];
+    *speed = serde_json::json!(speed.as_f64().unwrap() + 0.5);
+    let bad = dir.path().join("tampered.json");
+    std::fs::write(&bad, serde_json::to_string(&j).unwrap()).unwrap();
+    let (ok, out) = adaplan(&["sim", "replay", &a, bad.to_str().unwrap()]);
+    assert!(!ok, "{out}");
+    assert!(out.contains("tampered: 30 steps, 0 substeps, from snapshot: DIFFERS, first at step 30 vehicle 4 in `speed`"), "{out}");
+    assert!(out.contains("speed=5.000e-1 (1/"), "{out}");
+    assert!(out.contains("summary: 1/2"), "{out}");
+}
+
+#[test]
+fn env_config_errors_name_the_key() {
+    let (ok, out) = adaplan(&["config", "--set", "env.lanes_cont=3"]);
+    assert!(!ok && out.contains("key `env.lanes_cont`"), "{out}");
+    let (ok, out) = adaplan(&["config", "--set", "env.preset=paper"]);
+    assert!(ok && out.contains("vehicles_count = 200"), "{out}");
+}
+
+#[test]
+fn render_writes_an_svg_strip() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_path = dir.path().join("ep.svg");
+    let (ok, out) = adaplan(&[
+        "sim",
+        "render",
+        "--set",
+        "env.preset=highway-fast-v0",
+        "--seed",
+        "3",
+        "--steps",
+        "6",
+        "--frames",
+        "3",
+        "--out",
+        out_path.to_str().unwrap(),
+    ]);
+    assert!(ok, "{out}");
+    let svg = std::fs::read_to_string(&out_path).unwrap();
+    assert_eq!(svg.matches(r#"<g class="frame">"#).count(), 3);
+    assert_eq!(svg.matches(r#"class="ego""#).count(), 3);
+    assert!(svg.contains("step 6"), "the last panel is the last step");
+    let (ok, out) = adaplan(&["sim", "render", "--frames", "0"]);
+    assert!(!ok && out.contains("--frames"), "{out}");
+}
