@@ -2,7 +2,7 @@
 //! environments.
 
 use adaplan::sim::rng::Pcg64;
-use adaplan::sim::vec_env::{env_seeds, stack_obs};
+use adaplan::sim::vec_env::{Batch, env_seeds, stack_obs};
 use adaplan::sim::{EnvConfig, HighwayEnv, Step, VecEnv};
 
 /// Runs `n` environments for `steps` steps with seeded random actions, on `threads` threads.
@@ -55,6 +55,16 @@ fn each_vec_env_member_matches_a_lone_environment() {
         }
     }
     assert_eq!(stack_obs(&steps[0]).len(), 3 * 25);
+    let b = Batch::from_steps(&steps[1]);
+    assert_eq!(b.obs[25..50], steps[1][1].obs[..]);
+    assert_eq!(
+        b.reward,
+        steps[1].iter().map(|s| s.reward).collect::<Vec<_>>()
+    );
+    assert_eq!(
+        (b.terminated.len(), b.truncated.len(), b.crashed.len()),
+        (3, 3, 3)
+    );
     assert_ne!(obs[0], obs[1], "different seeds give different traffic");
 }
 
@@ -83,4 +93,59 @@ fn wrong_batch_sizes_and_actions_are_errors() {
 fn seeds_of_an_environment_do_not_depend_on_the_batch_size() {
     assert_eq!(env_seeds(3, 4)[..2], env_seeds(3, 2)[..]);
     assert_ne!(env_seeds(3, 2), env_seeds(4, 2));
+}
+
+/// highway-env 1.12.1 (`highway-fast-v0`): `reset(seed=3)`, 4 IDLE steps, `reset()`, then
+/// `reset()` again; values printed by highway-env itself (libm mode). Auto-reset relies on this.
+#[test]
+fn unseeded_resets_continue_the_generator_like_highway_env() {
+    let cfg = EnvConfig::preset("highway-fast-v0").unwrap();
+    let mut env = HighwayEnv::new(&cfg).unwrap();
+    env.reset(3);
+    for _ in 0..4 {
+        env.step(1).unwrap();
+    }
+    env.reset_unseeded();
+    let v = env.vehicles();
+    let x: Vec<f64> = v[..4].iter().map(|v| v.x).collect();
+    let speed: Vec<f64> = v[..4].iter().map(|v| v.speed).collect();
+    assert_eq!(
+        x,
+        [
+            154.76796691762308,
+            176.96419989358566,
+            198.72300876855826,
+            221.98210803012074
+        ]
+    );
+    assert_eq!(
+        v[..4].iter().map(|v| v.y).collect::<Vec<_>>(),
+        [8.0, 4.0, 8.0, 4.0]
+    );
+    assert_eq!(
+        speed,
+        [
+            25.0,
+            21.162281273612894,
+            21.580582744396544,
+            21.89027330516835
+        ]
+    );
+    let delta: Vec<f64> = v[1..4]
+        .iter()
+        .map(|v| match v.driver {
+            adaplan::sim::vehicle::Driver::Idm { delta, .. } => delta,
+            _ => unreachable!(),
+        })
+        .collect();
+    assert_eq!(
+        delta,
+        [3.584894772165468, 4.358641932165904, 4.349460411189537]
+    );
+    env.reset_unseeded();
+    let x2: Vec<f64> = env.vehicles()[..3].iter().map(|v| v.x).collect();
+    assert_eq!(
+        x2,
+        [155.87273018909502, 177.41970684296325, 200.73251918162532]
+    );
 }

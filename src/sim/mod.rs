@@ -24,7 +24,8 @@
 //!   final_obs }`; `step.done()`.
 //! - `VecEnv::new(&cfg, n)`, `.with_auto_reset(true)`, `reset(&seeds) -> Result<Vec<Vec<f32>>>`,
 //!   `step(&actions) -> Result<Vec<Step>>`; `vec_env::env_seeds(master, n)` gives per-env seeds,
-//!   `vec_env::stack_obs(&steps)` the `[N, 5, 5]` float32 batch.
+//!   `vec_env::stack_obs(&steps)` the `[N, 5, 5]` float32 batch, `vec_env::Batch::from_steps`
+//!   obs + rewards + flags as flat arrays.
 //! - `EnvConfig::preset("highway-v0" | "highway-fast-v0" | "paper")`, or `Config.env` (`[env]`).
 //!
 //! Layout, as in highway-env: `road` (lanes, neighbour index), `vehicle` (kinematic bicycle),

@@ -107,3 +107,26 @@ impl VecEnv {
 pub fn stack_obs(steps: &[Step]) -> Vec<f32> {
     steps.iter().flat_map(|s| s.obs.iter().copied()).collect()
 }
+
+/// One `VecEnv` step as flat per-environment arrays (what a learner consumes).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Batch {
+    /// `[N, rows, features]` float32, row-major (for auto-reset steps: the new episode's first).
+    pub obs: Vec<f32>,
+    pub reward: Vec<f64>,
+    pub terminated: Vec<bool>,
+    pub truncated: Vec<bool>,
+    pub crashed: Vec<bool>,
+}
+
+impl Batch {
+    pub fn from_steps(steps: &[Step]) -> Batch {
+        Batch {
+            obs: stack_obs(steps),
+            reward: steps.iter().map(|s| s.reward).collect(),
+            terminated: steps.iter().map(|s| s.terminated).collect(),
+            truncated: steps.iter().map(|s| s.truncated).collect(),
+            crashed: steps.iter().map(|s| s.info.crashed).collect(),
+        }
+    }
+}
