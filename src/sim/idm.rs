@@ -19,8 +19,11 @@ pub const DELTA_RANGE: [f64; 2] = [3.5, 4.5];
 /// `desired_gap(ego, front)`: no `max(0, ·)`, so it can be negative.
 pub fn desired_gap(ego: &Vehicle, front: &Vehicle) -> f64 {
     let ab = -COMFORT_ACC_MAX * COMFORT_ACC_MIN;
-    let (ve, vf) = (ego.velocity(), front.velocity());
-    let dv = dot2([ve[0] - vf[0], ve[1] - vf[1]], ego.direction());
+    // ego.velocity and ego.direction share one cos/sin.
+    let dir = ego.direction();
+    let ve = [ego.speed * dir[0], ego.speed * dir[1]];
+    let vf = front.velocity();
+    let dv = dot2([ve[0] - vf[0], ve[1] - vf[1]], dir);
     DISTANCE_WANTED + ego.speed * TIME_WANTED + (ego.speed * dv) / (2.0 * ab.sqrt())
 }
 

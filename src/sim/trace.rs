@@ -340,6 +340,13 @@ impl Trace {
                 "key `runtime.numpy_simd_mode`: {mode:?}; only \"libm\" traces can match bit for bit"
             );
         }
+        if let Some(d) = j.get("digits").and_then(|v| v.as_u64())
+            && d < 17
+        {
+            bail!(
+                "key `digits`: {d}; floats rounded to fewer than 17 digits cannot be compared bit for bit (record with --digits 17)"
+            );
+        }
         let env_id = get(&j, "env_id")?
             .as_str()
             .ok_or_else(|| anyhow!("key `env_id`: expected a string"))?
