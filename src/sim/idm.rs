@@ -19,8 +19,11 @@ pub const DELTA_RANGE: [f64; 2] = [3.5, 4.5];
 /// `desired_gap(ego, front)`: no `max(0, ·)`, so it can be negative.
 pub fn desired_gap(ego: &Vehicle, front: &Vehicle) -> f64 {
     let ab = -COMFORT_ACC_MAX * COMFORT_ACC_MIN;
-    let (ve, vf) = (ego.velocity(), front.velocity());
-    let dv = dot2([ve[0] - vf[0], ve[1] - vf[1]], ego.direction());
+    // ego.velocity and ego.direction share one cos/sin.
+    let dir = ego.direction();
+    let ve = [ego.speed * dir[0], ego.speed * dir[1]];
+    let vf = front.velocity();
+    let dv = dot2([ve[0] - vf[0], ve[1] - vf[1]], dir);
     DISTANCE_WANTED + ego.speed * TIME_WANTED + (ego.speed * dv) / (2.0 * ab.sqrt())
 }
 
@@ -184,39 +187,28 @@ mod tests {
         assert!(desired_gap(&v, &fast) < 0.0);
     }
 
-    #[test]
-    fn timer_is_strict_and_reset_only_when_checked() {
+    /// The timer after one `act` of a lone vehicle whose timer was `t`.
+    fn timer_after_act(t: f64) -> f64 {
         let mut vs = vec![idm(100.0, 4.0, 20.0)];
+        vs[0].driver = Driver::Idm {
+            timer: t,
+            delta: 4.0,
+            enable_lane_change: true,
+        };
         let mut index = LaneIndex::default();
         index.rebuild(4, &vs);
-        vs[0].driver = Driver::Idm {
-            timer: 1.0,
-            delta: 4.0,
-            enable_lane_change: true,
-        };
         idm_act(&mut vs, 0, &index, 4);
-        assert_eq!(
-            vs[0].driver,
-            Driver::Idm {
-                timer: 1.0,
-                delta: 4.0,
-                enable_lane_change: true
-            }
-        );
-        vs[0].driver = Driver::Idm {
-            timer: 1.0000001,
-            delta: 4.0,
-            enable_lane_change: true,
-        };
-        idm_act(&mut vs, 0, &index, 4);
-        assert_eq!(
-            vs[0].driver,
-            Driver::Idm {
-                timer: 0.0,
-                delta: 4.0,
-                enable_lane_change: true
-            }
-        );
+        match vs[0].driver {
+            Driver::Idm { timer, .. } => timer,
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn timer_is_strict_and_reset_only_when_checked() {
+        assert_eq!(timer_after_act(1.0), 1.0, "1.0 is not more than the delay");
+        assert_eq!(timer_after_act(1.0000001), 0.0);
+        assert_eq!(timer_after_act(0.3), 0.3);
     }
 
     #[test]
