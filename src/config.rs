@@ -28,6 +28,12 @@ pub struct Config {
     pub data: crate::data::DataConfig,
     /// The inverse-dynamics ensemble.
     pub ensemble: crate::ensemble::train::EnsembleConfig,
+    /// The diffusion planner's model, training and sampling.
+    pub diffusion: crate::diffusion::DiffusionConfig,
+    /// The planners.
+    pub plan: crate::eval::config::PlanConfig,
+    /// Evaluation and sweeps.
+    pub eval: crate::eval::config::EvalConfig,
 }
 
 impl Default for Config {
@@ -40,6 +46,9 @@ impl Default for Config {
             expert: Default::default(),
             data: Default::default(),
             ensemble: Default::default(),
+            diffusion: Default::default(),
+            plan: Default::default(),
+            eval: Default::default(),
         }
     }
 }
@@ -152,6 +161,9 @@ impl Config {
         self.expert.validate()?;
         self.data.validate()?;
         self.ensemble.validate()?;
+        self.diffusion.validate()?;
+        self.plan.kinds()?;
+        self.eval.validate()?;
         if self.name.is_empty() || self.name.contains(['/', '\\']) {
             bail!(
                 "key `name`: must be a non-empty file name, got {:?}",

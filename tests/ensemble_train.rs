@@ -4,10 +4,10 @@
 
 use adaplan::data::dataset::{Dataset, EpisodeData};
 use adaplan::data::normalizer::{NormKind, Normalizer};
-use adaplan::ensemble::source::EnsembleSource;
 use adaplan::ensemble::train::{EnsembleConfig, train};
 use adaplan::gpu::{GpuContext, GpuOptions};
 use adaplan::plan::planner::ActionSource;
+use adaplan::plan::sources::EnsembleSource;
 use adaplan::util::rng::Stream;
 
 /// s' = s + 0.2 * e_a for actions 0..3 (4 dims), random starting states.

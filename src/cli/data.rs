@@ -41,11 +41,16 @@ pub fn run(c: &DataCommand) -> Result<()> {
 fn gen_dataset(a: &GenArgs) -> Result<()> {
     let cfg = a.run.cfg.load()?;
     let dir = a.run.run_dir(&cfg);
-    let policy = Policy::load(
-        a.policy
-            .as_deref()
-            .unwrap_or(&ExpertPaths::new(&dir).policy()),
-    )?;
+    gen_stage(&cfg, &dir, a.policy.as_deref())
+}
+
+/// Rolls the expert into the run's dataset and fits the normaliser; shared with `adaplan run`.
+pub fn gen_stage(
+    cfg: &crate::config::Config,
+    dir: &std::path::Path,
+    policy: Option<&std::path::Path>,
+) -> Result<()> {
+    let policy = Policy::load(policy.unwrap_or(&ExpertPaths::new(dir).policy()))?;
     let d = &cfg.data;
     let bar = super::progress(d.steps as u64, "dataset");
     let t0 = std::time::Instant::now();
@@ -62,7 +67,7 @@ fn gen_dataset(a: &GenArgs) -> Result<()> {
         |k| bar.set_position(k as u64),
     )?;
     bar.finish_and_clear();
-    let paths = crate::data::DataPaths::new(&dir);
+    let paths = crate::data::DataPaths::new(dir);
     ds.save(&paths.dataset())?;
     let norm = Normalizer::fit(d.normalizer, &ds.observations, ds.obs_dim, d.knots)?;
     norm.save(&paths.normalizer())?;

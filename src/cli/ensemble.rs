@@ -11,8 +11,12 @@ use anyhow::Result;
 
 pub fn run(a: &RunArgs) -> Result<()> {
     let cfg = a.cfg.load()?;
-    let dir = a.run_dir(&cfg);
-    let data = DataPaths::new(&dir);
+    train_stage(&cfg, &a.run_dir(&cfg))
+}
+
+/// Trains the run's ensemble and reports held-out quality; shared with `adaplan run`.
+pub fn train_stage(cfg: &crate::config::Config, dir: &std::path::Path) -> Result<()> {
+    let data = DataPaths::new(dir);
     let ds = Dataset::load(&data.dataset())?;
     let norm = Normalizer::load(&data.normalizer())?;
     let ctx = GpuContext::new(&cfg.gpu.options())?;

@@ -2,9 +2,12 @@
 
 mod check;
 mod data;
+mod diffusion;
 mod ensemble;
+mod evaluate;
 mod expert;
 mod info;
+mod pipeline;
 mod sim;
 mod sim_bench;
 
@@ -78,12 +81,16 @@ pub enum TrainCommand {
     Expert(RunArgs),
     /// The inverse-dynamics action ensemble on the dataset.
     Ensemble(RunArgs),
+    /// The diffusion planner (DDPM over dataset windows).
+    Diffusion(diffusion::TrainDiffusionArgs),
 }
 
 #[derive(Subcommand, Debug)]
 pub enum EvalCommand {
     /// The expert against random and always-IDLE policies.
     Expert(expert::EvalExpertArgs),
+    /// The planners side by side (the paper's Table 1 and Figure 2).
+    Planners(evaluate::EvalArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -104,6 +111,12 @@ pub enum Command {
     /// Make or inspect the offline dataset.
     #[command(subcommand)]
     Data(data::DataCommand),
+    /// Draw a batch of plans with the trained diffusion model.
+    Sample(diffusion::SampleArgs),
+    /// Epsilon and fixed-interval grids (Figure 3, Pareto and NFE-vs-wall-clock plots).
+    Sweep(evaluate::EvalArgs),
+    /// The whole pipeline, skipping stages whose outputs match the config.
+    Run(evaluate::EvalArgs),
     /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
     Check(check::CheckArgs),
 }
@@ -120,6 +133,11 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Expert(a)) => expert::train(&a),
         Command::Train(TrainCommand::Ensemble(a)) => ensemble::run(&a),
         Command::Eval(EvalCommand::Expert(a)) => expert::eval(&a),
+        Command::Eval(EvalCommand::Planners(a)) => evaluate::eval(&a),
+        Command::Train(TrainCommand::Diffusion(a)) => diffusion::train(&a),
+        Command::Sample(a) => diffusion::sample(&a),
+        Command::Sweep(a) => evaluate::sweep(&a),
+        Command::Run(a) => pipeline::run(&a),
         Command::Data(c) => data::run(&c),
     }
 }

@@ -1,5 +1,3 @@
-//! The inverse-dynamics ensemble stage: training on dataset pairs, and the planner's view of
-//! the trained model.
+//! The inverse-dynamics ensemble stage: training on dataset pairs.
 
-pub mod source;
 pub mod train;

@@ -1,4 +1,6 @@
 //! Evaluation: episodes played by a planner, the paper's metrics and ours.
 
+pub mod config;
 pub mod episodes;
 pub mod metrics;
+pub mod suite;

@@ -177,26 +177,93 @@ pub enum Out<'a> {
     I64(&'a str, Vec<usize>, &'a [i64]),
 }
 
-/// Writes tensors and string metadata to `path` atomically.
+/// Writes tensors and string metadata to `path` atomically. The header is built here with
+/// sorted keys (metadata first, then tensors in the given order), so the same content always
+/// gives the same bytes; a HashMap-ordered header would not.
 pub fn write(path: &Path, tensors: &[Out], metadata: HashMap<String, String>) -> Result<()> {
-    let mut views = Vec::with_capacity(tensors.len());
-    for t in tensors {
-        let (name, dtype, shape, bytes): (&str, Dtype, &Vec<usize>, &[u8]) = match t {
-            Out::F32(n, s, d) => (n, Dtype::F32, s, bytemuck::cast_slice(d)),
-            Out::I64(n, s, d) => (n, Dtype::I64, s, bytemuck::cast_slice(d)),
-        };
-        let view = safetensors::tensor::TensorView::new(dtype, shape.clone(), bytes)
-            .map_err(|e| anyhow!("{}: tensor `{name}` {shape:?}: {e}", path.display()))?;
-        views.push((name.to_string(), view));
+    let mut header = serde_json::Map::new();
+    let meta: std::collections::BTreeMap<String, String> = metadata.into_iter().collect();
+    if !meta.is_empty() {
+        header.insert("__metadata__".into(), serde_json::to_value(meta)?);
     }
-    let bytes = safetensors::serialize(views, Some(metadata))
-        .map_err(|e| anyhow!("{}: serialising: {e}", path.display()))?;
+    let mut data: Vec<u8> = Vec::new();
+    let mut entries = Vec::with_capacity(tensors.len());
+    for t in tensors {
+        let (name, dtype, shape, bytes): (&str, &str, &Vec<usize>, &[u8]) = match t {
+            Out::F32(n, s, d) => (n, "F32", s, bytemuck::cast_slice(d)),
+            Out::I64(n, s, d) => (n, "I64", s, bytemuck::cast_slice(d)),
+        };
+        let want = shape.iter().product::<usize>() * if dtype == "F32" { 4 } else { 8 };
+        if bytes.len() != want {
+            bail!(
+                "{}: tensor `{name}` has {} bytes for shape {shape:?}",
+                path.display(),
+                bytes.len()
+            );
+        }
+        if entries.iter().any(|(n, _)| n == name) {
+            bail!("{}: tensor `{name}` written twice", path.display());
+        }
+        let start = data.len();
+        data.extend_from_slice(bytes);
+        entries.push((
+            name.to_string(),
+            serde_json::json!({"dtype": dtype, "shape": shape, "data_offsets": [start, data.len()]}),
+        ));
+    }
+    // The format wants tensors ordered by offset; a JSON object keeps insertion order here
+    // only with serde_json's preserve_order, so order by name and lay the data out the same way.
+    entries.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut sorted_data = Vec::with_capacity(data.len());
+    for (_, v) in entries.iter_mut() {
+        let off = v["data_offsets"].as_array().unwrap();
+        let (a, b) = (
+            off[0].as_u64().unwrap() as usize,
+            off[1].as_u64().unwrap() as usize,
+        );
+        let start = sorted_data.len();
+        sorted_data.extend_from_slice(&data[a..b]);
+        v["data_offsets"] = serde_json::json!([start, sorted_data.len()]);
+    }
+    for (n, v) in entries {
+        header.insert(n, v);
+    }
+    let mut json = serde_json::to_vec(&serde_json::Value::Object(header))?;
+    // Pad the header with spaces so the data starts 8-byte aligned.
+    while (8 + json.len()) % 8 != 0 {
+        json.push(b' ');
+    }
+    let mut bytes = Vec::with_capacity(8 + json.len() + sorted_data.len());
+    bytes.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    bytes.extend_from_slice(&json);
+    bytes.extend_from_slice(&sorted_data);
     crate::util::fsx::write_atomic(path, &bytes)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn same_content_same_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+        let meta = || {
+            (0..20)
+                .map(|i| (format!("k{i}"), i.to_string()))
+                .collect::<HashMap<_, _>>()
+        };
+        let t = [
+            Out::F32("z", vec![1], &[1.0]),
+            Out::F32("a", vec![2], &[2.0, 3.0]),
+        ];
+        write(&a, &t, meta()).unwrap();
+        write(&b, &t, meta()).unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        let f = StFile::open(&a).unwrap();
+        assert_eq!(f.f32("a").unwrap().data, vec![2.0, 3.0]);
+        assert_eq!(f.f32("z").unwrap().data, vec![1.0]);
+    }
 
     #[test]
     fn round_trip_and_named_errors() {

@@ -1,0 +1,116 @@
+//! `[plan]` and `[eval]`: which planners run, on how many episodes, and the sweep grids.
+
+use crate::plan::gate::Uncertainty;
+use crate::plan::planner::PlannerKind;
+use anyhow::{Result, bail};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlanConfig {
+    /// Planners `adaplan eval` compares: "continuous", "no-replan", "adaptive",
+    /// "fixed-interval", "epistemic". Default: all five.
+    pub planners: Vec<String>,
+    /// Replanning threshold epsilon (nats) of the adaptive planners. Default 0.1 (the paper).
+    pub epsilon: f32,
+    /// Steps between plans of the fixed-interval planner. Default 8.
+    pub fixed_k: usize,
+}
+
+impl Default for PlanConfig {
+    fn default() -> Self {
+        Self {
+            planners: [
+                "continuous",
+                "no-replan",
+                "adaptive",
+                "fixed-interval",
+                "epistemic",
+            ]
+            .map(String::from)
+            .to_vec(),
+            epsilon: 0.1,
+            fixed_k: 8,
+        }
+    }
+}
+
+impl PlanConfig {
+    pub fn kind(&self, name: &str) -> Result<PlannerKind> {
+        let k = match name {
+            "continuous" => PlannerKind::Continuous,
+            "no-replan" => PlannerKind::NoReplan,
+            "adaptive" => PlannerKind::Adaptive {
+                epsilon: self.epsilon,
+                uncertainty: Uncertainty::Total,
+            },
+            "epistemic" => PlannerKind::Adaptive {
+                epsilon: self.epsilon,
+                uncertainty: Uncertainty::Epistemic,
+            },
+            "fixed-interval" => PlannerKind::FixedInterval { k: self.fixed_k },
+            other => bail!(
+                "key `plan.planners`: unknown planner {other:?}, expected continuous, no-replan, adaptive, fixed-interval or epistemic"
+            ),
+        };
+        k.validate()
+            .map_err(|e| anyhow::anyhow!("section `plan`: {e}"))?;
+        Ok(k)
+    }
+
+    pub fn kinds(&self) -> Result<Vec<PlannerKind>> {
+        self.planners.iter().map(|p| self.kind(p)).collect()
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Episodes per planner. Default 1000.
+    pub episodes: u64,
+    /// Environments stepped (and planned for) together. Default 32.
+    pub n_envs: usize,
+    /// Epsilon grid of `adaplan sweep`. Default [0, 0.05, 0.1, 0.2, 0.4, 0.8, 1.6].
+    pub sweep_epsilons: Vec<f32>,
+    /// Fixed-interval grid of `adaplan sweep`. Default [1, 2, 4, 8, 16, 31].
+    pub sweep_intervals: Vec<usize>,
+    /// Episodes per sweep point (0: `episodes`). Default 0.
+    pub sweep_episodes: u64,
+    /// Spans kept in the Perfetto trace of the first planner's run. Default 5000.
+    pub trace_spans: usize,
+    /// Time every kernel of one extra sampling call for the per-kernel table. Default true.
+    pub kernel_profile: bool,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            episodes: 1000,
+            n_envs: 32,
+            sweep_epsilons: vec![0.0, 0.05, 0.1, 0.2, 0.4, 0.8, 1.6],
+            sweep_intervals: vec![1, 2, 4, 8, 16, 31],
+            sweep_episodes: 0,
+            trace_spans: 5000,
+            kernel_profile: true,
+        }
+    }
+}
+
+impl EvalConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.episodes == 0 || self.n_envs == 0 {
+            bail!("keys `eval.episodes` and `eval.n_envs` must be at least 1");
+        }
+        if let Some(e) = self
+            .sweep_epsilons
+            .iter()
+            .find(|e| !(e.is_finite() && **e >= 0.0))
+        {
+            bail!("key `eval.sweep_epsilons`: {e} is not a number >= 0");
+        }
+        if self.sweep_intervals.contains(&0) {
+            bail!("key `eval.sweep_intervals`: intervals must be at least 1");
+        }
+        Ok(())
+    }
+}

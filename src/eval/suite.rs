@@ -1,0 +1,150 @@
+//! Loading the trained stages and running planners over seeded episodes: what `adaplan eval`,
+//! `adaplan sweep` and `adaplan run` share.
+
+use super::episodes::{EvalRun, run_planner};
+use super::metrics::Metrics;
+use crate::config::Config;
+use crate::data::normalizer::Normalizer;
+use crate::diffusion::denoiser::UnetDenoiser;
+use crate::diffusion::sample::{SampleStats, sample};
+use crate::diffusion::schedule::Schedule;
+use crate::diffusion::train::DiffusionPaths;
+use crate::expert::env::highway_envs;
+use crate::gpu::GpuContext;
+use crate::nn::mlp_ensemble::MlpEnsemble;
+use crate::nn::unet::TemporalUnet;
+use crate::plan::planner::PlannerKind;
+use crate::plan::sources::{DiffusionSource, EnsembleSource};
+use anyhow::{Result, bail};
+use std::path::{Path, PathBuf};
+
+/// The evaluation episodes' seed stream (shared with `adaplan eval expert`).
+pub fn eval_seed(cfg: &Config) -> u64 {
+    crate::util::rng::derive(cfg.seed, &[0xE7A1])
+}
+
+pub fn ensemble_path(run_dir: &Path) -> PathBuf {
+    run_dir.join("ensemble").join("ensemble.safetensors")
+}
+
+/// The trained diffusion model, ensemble and normaliser of a run, ready to plan.
+pub struct Stack<'a> {
+    pub plans: DiffusionSource<'a>,
+    pub actions: EnsembleSource<'a>,
+    pub norm: Normalizer,
+}
+
+impl<'a> Stack<'a> {
+    pub fn load(ctx: &'a GpuContext, cfg: &Config, run_dir: &Path) -> Result<Stack<'a>> {
+        let dp = DiffusionPaths::new(run_dir);
+        let f = crate::util::st::StFile::open(&dp.model())?;
+        let net = TemporalUnet::from_st(ctx, &f)?;
+        let want = cfg.diffusion.unet(net.cfg.obs_dim);
+        if net.cfg != want {
+            bail!(
+                "{}: model {:?} does not match the config's [diffusion] {:?}; retrain or fix the config",
+                dp.model().display(),
+                net.cfg,
+                want
+            );
+        }
+        let norm = Normalizer::load(&dp.normalizer())?;
+        let ens = MlpEnsemble::load(ctx, &ensemble_path(run_dir))?;
+        if ens.shape.obs != net.cfg.obs_dim {
+            bail!(
+                "ensemble takes states of {} dims, the diffusion model {}",
+                ens.shape.obs,
+                net.cfg.obs_dim
+            );
+        }
+        let d = &cfg.diffusion;
+        // target_return is in the training condition's units: a fraction of the best window.
+        Ok(Stack {
+            plans: DiffusionSource {
+                ctx,
+                model: UnetDenoiser::new(net),
+                schedule: Schedule::cosine(d.k),
+                spec: d.sampler(crate::util::rng::derive(cfg.seed, &[0x5A3])),
+                target_return: d.target_return,
+                last: SampleStats::default(),
+            },
+            actions: EnsembleSource { ctx, ens },
+            norm,
+        })
+    }
+
+    /// Plays `episodes` seeded episodes with each planner.
+    pub fn evaluate(
+        &mut self,
+        cfg: &Config,
+        kinds: &[PlannerKind],
+        episodes: u64,
+        trace_first: bool,
+        mut progress: impl FnMut(&str, usize),
+    ) -> Result<Vec<(EvalRun, Metrics)>> {
+        let mut out = Vec::new();
+        for (i, &kind) in kinds.iter().enumerate() {
+            let envs = highway_envs(&cfg.env, cfg.eval.n_envs)?;
+            let label = kind.label();
+            let spans = if trace_first && i == 0 {
+                cfg.eval.trace_spans
+            } else {
+                0
+            };
+            let run = run_planner(
+                envs,
+                eval_seed(cfg),
+                episodes,
+                kind,
+                &self.norm,
+                &mut self.plans,
+                &mut self.actions,
+                spans,
+                |k| progress(&label, k),
+            )?;
+            let m = Metrics::from_run(&run, cfg.seed);
+            out.push((run, m));
+        }
+        Ok(out)
+    }
+
+    /// One sampling call of `batch` plans with every kernel timed: the per-kernel table.
+    pub fn kernel_profile(&mut self, batch: usize) -> Result<String> {
+        let ctx = self.plans.ctx;
+        let d = self.plans.model.net.cfg.obs_dim;
+        ctx.reset_kernel_stats();
+        ctx.set_profiling(true);
+        let s0 = vec![0f32; batch * d];
+        let req: Vec<u32> = (0..batch as u32).collect();
+        let returns = vec![self.plans.target_return; batch];
+        let cond = self
+            .plans
+            .model
+            .net
+            .cfg
+            .returns_condition
+            .then_some(&returns[..]);
+        let r = sample(
+            ctx,
+            &mut self.plans.model,
+            &self.plans.schedule,
+            &self.plans.spec,
+            &s0,
+            &req,
+            cond,
+        );
+        ctx.set_profiling(false);
+        r?;
+        Ok(format!(
+            "Per-kernel GPU time of one sampling call ({batch} plans, {} on {}):\n\n{}",
+            match self.plans.spec.kind {
+                crate::diffusion::sample::SamplerKind::Ddpm =>
+                    format!("DDPM K={}", self.plans.schedule.k),
+                crate::diffusion::sample::SamplerKind::Ddim =>
+                    format!("DDIM {} steps", self.plans.spec.ddim_steps),
+            },
+            ctx.info.name,
+            ctx.kernel_table()
+        ))
+    }
+}

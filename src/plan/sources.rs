@@ -1,0 +1,70 @@
+//! The trained models as the planner's sources: the diffusion model draws plans (one batched
+//! sampling call per step for every env that asked), the ensemble predicts actions.
+
+use crate::diffusion::denoiser::UnetDenoiser;
+use crate::diffusion::sample::{SampleStats, SamplerSpec, sample, steps};
+use crate::diffusion::schedule::Schedule;
+use crate::gpu::GpuContext;
+use crate::nn::mlp_ensemble::MlpEnsemble;
+use crate::plan::gate::Prediction;
+use crate::plan::planner::{ActionSource, PlanSource};
+use anyhow::Result;
+
+pub struct DiffusionSource<'a> {
+    pub ctx: &'a GpuContext,
+    pub model: UnetDenoiser,
+    pub schedule: Schedule,
+    pub spec: SamplerSpec,
+    /// Normalised target return of every plan (conditioned models).
+    pub target_return: f32,
+    pub last: SampleStats,
+}
+
+impl PlanSource for DiffusionSource<'_> {
+    fn horizon(&self) -> usize {
+        self.model.net.cfg.horizon
+    }
+
+    fn plan(&mut self, s0: &[f32], requests: &[u32]) -> Result<Vec<f32>> {
+        let returns = vec![self.target_return; requests.len()];
+        let cond = self.model.net.cfg.returns_condition.then_some(&returns[..]);
+        let (plans, stats) = sample(
+            self.ctx,
+            &mut self.model,
+            &self.schedule,
+            &self.spec,
+            s0,
+            requests,
+            cond,
+        )?;
+        self.last = stats;
+        Ok(plans)
+    }
+
+    fn nfe_per_call(&self) -> usize {
+        steps(&self.schedule, &self.spec).len()
+    }
+}
+
+pub struct EnsembleSource<'a> {
+    pub ctx: &'a GpuContext,
+    pub ens: MlpEnsemble,
+}
+
+impl ActionSource for EnsembleSource<'_> {
+    fn predict(&mut self, pairs: &[f32]) -> Result<Vec<Prediction>> {
+        let w = 2 * self.ens.shape.obs;
+        let n = pairs.len() / w;
+        let x = self.ctx.upload_f32("gate.pairs", &[n, w], pairs)?;
+        Ok(self
+            .ens
+            .predict(self.ctx, &x)?
+            .into_iter()
+            .map(|g| Prediction {
+                action: g.action as usize,
+                entropy: g.entropy,
+                aleatoric: g.aleatoric,
+            })
+            .collect())
+    }
+}

@@ -1,0 +1,166 @@
+//! Writing an evaluation's or a sweep's outputs into a results folder.
+
+use super::plot::{Series, bars, lines};
+use super::table::{table1, time_split};
+use crate::eval::episodes::EvalRun;
+use crate::eval::metrics::Metrics;
+use crate::util::fsx::write_atomic;
+use anyhow::Result;
+use std::path::Path;
+
+/// The git revision of the working tree, when there is one.
+pub fn git_revision() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "--short", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+/// table.md, metrics.json, the Figure 2 bar chart, the trace and the kernel table.
+pub fn write_eval(
+    dir: &Path,
+    header: &str,
+    results: &[(EvalRun, Metrics)],
+    kernels: Option<&str>,
+) -> Result<()> {
+    let metrics: Vec<&Metrics> = results.iter().map(|(_, m)| m).collect();
+    let owned: Vec<Metrics> = metrics.iter().map(|m| (*m).clone()).collect();
+    let mut md = format!(
+        "{header}\n\n{}\n### Where the time went\n\n{}",
+        table1(&owned),
+        time_split(&owned)
+    );
+    if let Some(k) = kernels {
+        md += &format!("\n### {k}");
+        write_atomic(&dir.join("kernels.md"), k.as_bytes())?;
+    }
+    write_atomic(&dir.join("table.md"), md.as_bytes())?;
+    write_atomic(
+        &dir.join("metrics.json"),
+        serde_json::to_string_pretty(&owned)?.as_bytes(),
+    )?;
+    let b: Vec<(String, f64, f64)> = owned
+        .iter()
+        .map(|m| {
+            (
+                m.planner.clone(),
+                m.length.mean,
+                (m.length.ci95.1 - m.length.ci95.0) / 2.0,
+            )
+        })
+        .collect();
+    bars(
+        &dir.join("fig2_mean_length.svg"),
+        "Mean trajectory length (95% CI)",
+        "steps",
+        &b,
+    )?;
+    if let Some(t) = results.iter().find_map(|(r, _)| r.trace.as_ref()) {
+        write_atomic(&dir.join("trace.json"), t.as_bytes())?;
+    }
+    let episodes: Vec<_> = results
+        .iter()
+        .map(|(r, _)| (&r.planner, &r.episodes))
+        .collect();
+    write_atomic(
+        &dir.join("episodes.json"),
+        serde_json::to_string(&episodes)?.as_bytes(),
+    )?;
+    Ok(())
+}
+
+fn series(
+    name: &str,
+    runs: &[Metrics],
+    x: impl Fn(&Metrics) -> f64,
+    y: impl Fn(&Metrics) -> f64,
+) -> Series {
+    Series {
+        name: name.into(),
+        points: runs.iter().map(|m| (x(m), y(m))).collect(),
+    }
+}
+
+/// Figure 3 (length, reward, collision rate against epsilon), the collision-vs-NFE Pareto plot
+/// of adaptive against fixed-interval, and NFE against wall-clock.
+pub fn write_sweep(dir: &Path, eps: &[f32], adaptive: &[Metrics], fixed: &[Metrics]) -> Result<()> {
+    let e = |i: usize| eps[i] as f64;
+    let idx: Vec<usize> = (0..adaptive.len()).collect();
+    let by_eps = |name: &str, f: &dyn Fn(&Metrics) -> f64| Series {
+        name: name.into(),
+        points: idx.iter().map(|&i| (e(i), f(&adaptive[i]))).collect(),
+    };
+    lines(
+        &dir.join("fig3_length.svg"),
+        "Mean trajectory length vs epsilon",
+        "epsilon (nats)",
+        "steps",
+        &[by_eps("adaptive", &|m| m.length.mean)],
+        false,
+    )?;
+    lines(
+        &dir.join("fig3_reward.svg"),
+        "Mean reward vs epsilon",
+        "epsilon (nats)",
+        "episode reward",
+        &[by_eps("adaptive", &|m| m.reward.mean)],
+        false,
+    )?;
+    lines(
+        &dir.join("fig3_collision.svg"),
+        "Collision rate vs epsilon",
+        "epsilon (nats)",
+        "collision rate",
+        &[by_eps("adaptive", &|m| m.collision_rate.mean)],
+        false,
+    )?;
+    let pareto = [
+        series(
+            "adaptive (epsilon grid)",
+            adaptive,
+            |m| m.nfe_per_step,
+            |m| m.collision_rate.mean,
+        ),
+        series(
+            "fixed interval (k grid)",
+            fixed,
+            |m| m.nfe_per_step,
+            |m| m.collision_rate.mean,
+        ),
+    ];
+    lines(
+        &dir.join("pareto_collision_nfe.svg"),
+        "Collision rate vs NFE per step",
+        "U-Net forwards per env step",
+        "collision rate",
+        &pareto,
+        false,
+    )?;
+    let all: Vec<Metrics> = adaptive.iter().chain(fixed).cloned().collect();
+    lines(
+        &dir.join("nfe_wallclock.svg"),
+        "NFE vs wall-clock",
+        "U-Net forwards per env step",
+        "wall-clock ms per env step",
+        &[series(
+            "all sweep runs",
+            &all,
+            |m| m.nfe_per_step,
+            |m| m.wall_ms_per_step,
+        )],
+        true,
+    )?;
+    let mut md = String::from("## Epsilon sweep (adaptive)\n\n");
+    md += &table1(adaptive);
+    md += "\n## Fixed-interval sweep\n\n";
+    md += &table1(fixed);
+    write_atomic(&dir.join("sweep.md"), md.as_bytes())?;
+    let json = serde_json::json!({"epsilons": eps, "adaptive": adaptive, "fixed": fixed});
+    write_atomic(
+        &dir.join("sweep.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )
+}
