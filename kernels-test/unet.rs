@@ -162,22 +162,27 @@ fn unet_dd_timing() {
         })
         .collect();
     let mut net = TemporalUnet::new(c, cfg, &values).unwrap();
-    let b = 2;
+    // UNET_TIMING_BATCH picks the batch (default 2)
+    let b: usize = std::env::var("UNET_TIMING_BATCH")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
     let x = c
         .upload_f32("x", &[b, 32, 25], &crate::common::data(b * 800, 1))
         .unwrap();
     let g = c
         .upload_f32("g", &[b, 32, 25], &crate::common::data(b * 800, 2))
         .unwrap();
-    let t = c.upload_u32("t", &[b], &[3, 50]).unwrap();
-    let r = c.upload_f32("r", &[b, 1], &[0.9, 0.5]).unwrap();
+    let steps: Vec<u32> = (0..b as u32).map(|i| (i * 37) % 100).collect();
+    let t = c.upload_u32("t", &[b], &steps).unwrap();
+    let r = c.upload_f32("r", &[b, 1], &vec![0.9; b]).unwrap();
     let inp = Inputs {
         x: &x,
         t: &t,
         returns: Some(&r),
         mask: None,
     };
-    for pass in 0..2 {
+    for pass in 0..3 {
         let t0 = std::time::Instant::now();
         let mut bt = c.batch("fwd");
         let y = net.record_forward(c, &mut bt, &inp).unwrap();

@@ -9,9 +9,13 @@
 //   bias_grad:   gb[c] = sum_{b,l} g[b,c,l]
 // Every sum runs in a fixed order (no atomics), so results repeat bit for bit.
 //
-// Register blocking: a thread of `forward` / `transposed` computes RB channels x LB positions in
-// registers, one of `weight_grad` RB output x LB input channels. RB and LB are override constants up to MAX_RB / MAX_LB (WGSL needs constant array
-// sizes), so one source serves a CPU adapter (small blocks) and a GPU (larger blocks).
+// Work split: a workgroup owns RB channels (from workgroup_id.y, so every weight or gradient row
+// it reads is the same across the workgroup: a broadcast load on a GPU, a scalar load on a CPU
+// adapter), and each invocation owns LB "columns" WG apart, so neighbouring invocations touch
+// neighbouring positions. Columns are (b, l) pairs for `forward` / `transposed` and (i, j) pairs
+// for `weight_grad`. A thread keeps its RB x LB outputs in registers. RB and LB are override
+// constants up to MAX_RB / MAX_LB (WGSL needs constant array sizes): small on a CPU adapter,
+// larger on a GPU.
 
 struct Params {
     b: u32,
@@ -29,11 +33,11 @@ struct Params {
     _pad2: u32,
 }
 
-const MAX_RB: u32 = 8u;
-const MAX_LB: u32 = 8u;
+const MAX_RB: u32 = 16u;
+const MAX_LB: u32 = 4u;
 override WG: u32 = 64u;
-override RB: u32 = 4u;
-override LB: u32 = 4u;
+override RB: u32 = 8u;
+override LB: u32 = 2u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> src: array<f32>;
@@ -47,66 +51,55 @@ fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * WG;
 }
 
-// Writes the register block acc into dst[b, c0.., l0..] of a [B, C, L] tensor.
-fn store_block(acc: ptr<function, array<f32, 64>>, b: u32, c0: u32, c: u32, l0: u32, l: u32) {
-    for (var u = 0u; u < RB; u++) {
-        let ch = c0 + u;
-        if ch >= c {
-            break;
-        }
-        var add = 0.0;
-        if (p.flags & 1u) != 0u {
-            add = bias[ch];
-        }
-        for (var v = 0u; v < LB; v++) {
-            let pos = l0 + v;
-            if pos >= l {
-                break;
-            }
-            let at = (b * c + ch) * l + pos;
-            var prev = 0.0;
-            if (p.flags & 2u) != 0u {
-                prev = dst[at];
-            }
-            dst[at] = prev + (*acc)[u * MAX_LB + v] + add;
-        }
-    }
+// Column v of this invocation: clamped to the last one, and whether it exists.
+fn column(wid: vec3<u32>, lid: u32, v: u32, ncol: u32) -> vec2<u32> {
+    let col = wid.x * WG * LB + v * WG + lid;
+    return vec2(min(col, ncol - 1u), u32(col < ncol));
 }
 
-// The inner loops below are branch-free: per tap j, each of the LB positions gets a clamped
-// index and an inside flag once, so the channel loop only loads and multiplies.
-
-// y side from x side; src = x [B, CX, LX], dst = y [B, CY, LY].
-@compute @workgroup_size(WG)
-fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let idx = index(gid, nwg);
-    let nlb = (p.ly + LB - 1u) / LB;
-    let nrb = (p.cy + RB - 1u) / RB;
-    if idx >= p.b * nrb * nlb {
-        return;
+// dst[(b * C + ch) * L + pos] (+)= value (+ bias[ch])
+fn store(ch: u32, at: u32, value: f32) {
+    var add = 0.0;
+    if (p.flags & 1u) != 0u {
+        add = bias[ch];
     }
-    let l0 = (idx % nlb) * LB;
-    let o0 = ((idx / nlb) % nrb) * RB;
-    let b = idx / (nlb * nrb);
+    var prev = 0.0;
+    if (p.flags & 2u) != 0u {
+        prev = dst[at];
+    }
+    dst[at] = prev + value + add;
+}
+
+// y side from x side; src = x [B, CX, LX], dst = y [B, CY, LY]. Columns are (b, l).
+@compute @workgroup_size(WG)
+fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * RB;
+    let ncol = p.b * p.ly;
     var acc: array<f32, 64>;
     var xv: array<f32, MAX_LB>;
+    var lcol: array<u32, MAX_LB>;
+    var xbase: array<u32, MAX_LB>;
     var pos: array<u32, MAX_LB>;
     var inside: array<bool, MAX_LB>;
     var wrow: array<u32, MAX_RB>;
+    for (var v = 0u; v < LB; v++) {
+        let c = column(wid, lid, v, ncol).x;
+        lcol[v] = c % p.ly;
+        xbase[v] = (c / p.ly) * p.cx * p.lx;
+    }
     for (var u = 0u; u < RB; u++) {
         wrow[u] = min(o0 + u, p.cy - 1u) * p.cx * p.k;
     }
     for (var j = 0u; j < p.k; j++) {
         for (var v = 0u; v < LB; v++) {
             // may be negative: compare in i32
-            let q = i32((l0 + v) * p.stride + j) - i32(p.pad);
+            let q = i32(lcol[v] * p.stride + j) - i32(p.pad);
             inside[v] = q >= 0 && q < i32(p.lx);
-            pos[v] = u32(clamp(q, 0, i32(p.lx) - 1));
+            pos[v] = xbase[v] + u32(clamp(q, 0, i32(p.lx) - 1));
         }
         for (var i = 0u; i < p.cx; i++) {
-            let xrow = (b * p.cx + i) * p.lx;
             for (var v = 0u; v < LB; v++) {
-                xv[v] = select(0.0, src[xrow + pos[v]], inside[v]);
+                xv[v] = select(0.0, src[pos[v] + i * p.lx], inside[v]);
             }
             for (var u = 0u; u < RB; u++) {
                 let wv = w[wrow[u] + i * p.k + j];
@@ -116,41 +109,49 @@ fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
             }
         }
     }
-    store_block(&acc, b, o0, p.cy, l0, p.ly);
+    for (var v = 0u; v < LB; v++) {
+        let c = column(wid, lid, v, ncol);
+        let b = c.x / p.ly;
+        for (var u = 0u; u < RB; u++) {
+            let o = o0 + u;
+            if c.y == 1u && o < p.cy {
+                store(o, (b * p.cy + o) * p.ly + lcol[v], acc[u * MAX_LB + v]);
+            }
+        }
+    }
 }
 
-// x side from y side; src = g [B, CY, LY], dst = [B, CX, LX].
+// x side from y side; src = g [B, CY, LY], dst = [B, CX, LX]. Columns are (b, m).
 @compute @workgroup_size(WG)
-fn transposed(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let idx = index(gid, nwg);
-    let nlb = (p.lx + LB - 1u) / LB;
-    let nrb = (p.cx + RB - 1u) / RB;
-    if idx >= p.b * nrb * nlb {
-        return;
-    }
-    let m0 = (idx % nlb) * LB;
-    let i0 = ((idx / nlb) % nrb) * RB;
-    let b = idx / (nlb * nrb);
+fn transposed(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i0 = wid.y * RB;
+    let ncol = p.b * p.lx;
     var acc: array<f32, 64>;
     var gv: array<f32, MAX_LB>;
+    var mcol: array<u32, MAX_LB>;
+    var gbase: array<u32, MAX_LB>;
     var pos: array<u32, MAX_LB>;
     var inside: array<bool, MAX_LB>;
     var wcol: array<u32, MAX_RB>;
+    for (var v = 0u; v < LB; v++) {
+        let c = column(wid, lid, v, ncol).x;
+        mcol[v] = c % p.lx;
+        gbase[v] = (c / p.lx) * p.cy * p.ly;
+    }
     for (var u = 0u; u < RB; u++) {
         wcol[u] = min(i0 + u, p.cx - 1u) * p.k;
     }
     for (var j = 0u; j < p.k; j++) {
         for (var v = 0u; v < LB; v++) {
             // m = l*STRIDE + j - PAD  <=>  l = (m + PAD - j) / STRIDE when it divides
-            let num = i32(m0 + v + p.pad) - i32(j);
+            let num = i32(mcol[v] + p.pad) - i32(j);
             let l = u32(max(num, 0)) / p.stride;
             inside[v] = num >= 0 && u32(num) % p.stride == 0u && l < p.ly;
-            pos[v] = min(l, p.ly - 1u);
+            pos[v] = gbase[v] + min(l, p.ly - 1u);
         }
         for (var o = 0u; o < p.cy; o++) {
-            let grow = (b * p.cy + o) * p.ly;
             for (var v = 0u; v < LB; v++) {
-                gv[v] = select(0.0, src[grow + pos[v]], inside[v]);
+                gv[v] = select(0.0, src[pos[v] + o * p.ly], inside[v]);
             }
             let wo = o * p.cx * p.k + j;
             for (var u = 0u; u < RB; u++) {
@@ -161,43 +162,44 @@ fn transposed(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
             }
         }
     }
-    store_block(&acc, b, i0, p.cx, m0, p.lx);
+    for (var v = 0u; v < LB; v++) {
+        let c = column(wid, lid, v, ncol);
+        let b = c.x / p.lx;
+        for (var u = 0u; u < RB; u++) {
+            let i = i0 + u;
+            if c.y == 1u && i < p.cx {
+                store(i, (b * p.cx + i) * p.lx + mcol[v], acc[u * MAX_LB + v]);
+            }
+        }
+    }
 }
 
-// dst = gw [CY, CX, K]; src = y side [B, CY, LY], other = x side [B, CX, LX]. A thread owns RB
-// output channels x LB input channels of one tap j and walks (b, l) in order, over only the
-// l whose tap lands inside the signal.
+// dst = gw [CY, CX, K]; src = y side [B, CY, LY], other = x side [B, CX, LX]. Columns are
+// (i, j), contiguous in gw; each sums over (b, l) in order.
 @compute @workgroup_size(WG)
-fn weight_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let idx = index(gid, nwg);
-    let nrb = (p.cy + RB - 1u) / RB;
-    let nib = (p.cx + LB - 1u) / LB;
-    if idx >= nrb * nib * p.k {
-        return;
-    }
-    let j = idx % p.k;
-    let i0 = ((idx / p.k) % nib) * LB;
-    let o0 = (idx / (p.k * nib)) * RB;
-    // 0 <= l*STRIDE + j - PAD < LX  <=>  l_lo <= l < l_hi
-    var l_lo = 0u;
-    if j < p.pad {
-        l_lo = (p.pad - j + p.stride - 1u) / p.stride;
-    }
-    var l_hi = 0u;
-    if p.lx + p.pad > j {
-        l_hi = min(p.ly, (p.lx + p.pad - j - 1u) / p.stride + 1u);
-    }
+fn weight_grad(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * RB;
+    let ncol = p.cx * p.k;
     var acc: array<f32, 64>;
     var gv: array<f32, MAX_RB>;
     var xv: array<f32, MAX_LB>;
+    var tap: array<u32, MAX_LB>;
+    var xrow: array<u32, MAX_LB>;
+    for (var v = 0u; v < LB; v++) {
+        let c = column(wid, lid, v, ncol).x;
+        tap[v] = c % p.k;
+        xrow[v] = (c / p.k) * p.lx;
+    }
     for (var b = 0u; b < p.b; b++) {
-        for (var l = l_lo; l < l_hi; l++) {
-            let pos = l * p.stride + j - p.pad;
+        let xb = b * p.cx * p.lx;
+        for (var l = 0u; l < p.ly; l++) {
             for (var u = 0u; u < RB; u++) {
                 gv[u] = src[(b * p.cy + min(o0 + u, p.cy - 1u)) * p.ly + l];
             }
             for (var v = 0u; v < LB; v++) {
-                xv[v] = other[(b * p.cx + min(i0 + v, p.cx - 1u)) * p.lx + pos];
+                let q = i32(l * p.stride + tap[v]) - i32(p.pad);
+                let ok = q >= 0 && q < i32(p.lx);
+                xv[v] = select(0.0, other[xb + xrow[v] + u32(clamp(q, 0, i32(p.lx) - 1))], ok);
             }
             for (var u = 0u; u < RB; u++) {
                 for (var v = 0u; v < LB; v++) {
@@ -206,12 +208,12 @@ fn weight_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
             }
         }
     }
-    for (var u = 0u; u < RB; u++) {
-        let o = o0 + u;
-        for (var v = 0u; v < LB; v++) {
-            let i = i0 + v;
-            if o < p.cy && i < p.cx {
-                let at = (o * p.cx + i) * p.k + j;
+    for (var v = 0u; v < LB; v++) {
+        let c = column(wid, lid, v, ncol);
+        for (var u = 0u; u < RB; u++) {
+            let o = o0 + u;
+            if c.y == 1u && o < p.cy {
+                let at = o * ncol + c.x;
                 var prev = 0.0;
                 if (p.flags & 2u) != 0u {
                     prev = dst[at];

@@ -6,10 +6,10 @@ use anyhow::{Result, bail};
 
 const SHADER: &str = "conv1d";
 const WG: u32 = 64;
-/// Register block (channels x positions per thread). Small blocks suit a CPU adapter; a real
-/// GPU can take up to 8 x 8 (the shader's MAX_RB / MAX_LB).
-const RB: u32 = 4;
-const LB: u32 = 4;
+/// Register block: channels per workgroup x columns per thread. Small blocks suit a CPU
+/// adapter; a real GPU can take up to 16 x 4 (the shader's MAX_RB / MAX_LB).
+const RB: u32 = 8;
+const LB: u32 = 2;
 const FLAG_BIAS: u32 = 1;
 const FLAG_ACCUMULATE: u32 = 2;
 
@@ -101,11 +101,23 @@ fn check_bias(bias: &Tensor, c: u32) -> Result<()> {
     bias.expect_shape(&[c as usize])
 }
 
-fn kernel(ctx: &GpuContext, entry: &'static str) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
+/// Invocations per workgroup for `ncol` columns: enough to cover them, from one SIMD vector of
+/// a CPU adapter (8) or a GPU warp (32) up to WG. A workgroup wider than its columns would run
+/// idle lanes through the whole loop.
+fn wg_for(ctx: &GpuContext, ncol: usize) -> u32 {
+    let min = if ctx.is_software() { 8 } else { 32 };
+    (ncol.div_ceil(LB as usize).next_power_of_two() as u32).clamp(min, WG)
+}
+
+fn kernel(
+    ctx: &GpuContext,
+    entry: &'static str,
+    wg: u32,
+) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
     ctx.kernel(
         SHADER,
         entry,
-        &[("WG", WG as f64), ("RB", RB as f64), ("LB", LB as f64)],
+        &[("WG", wg as f64), ("RB", RB as f64), ("LB", LB as f64)],
     )
 }
 
@@ -138,8 +150,9 @@ pub(crate) fn dispatch_apply(
         check_bias(bt, c)?;
     }
     p.flags = flags(bias.is_some(), accumulate);
-    let threads = p.b as usize * c.div_ceil(RB) as usize * l.div_ceil(LB) as usize;
-    let k = kernel(ctx, entry)?;
+    let ncol = p.b as usize * l as usize;
+    let k = kernel(ctx, entry, wg_for(ctx, ncol))?;
+    let groups = block_grid(ctx, ncol, wg_for(ctx, ncol), c)?;
     // Without a bias the shader never reads binding 3; any read-only buffer fills the slot.
     let bias = bias.unwrap_or(w);
     batch.dispatch(
@@ -151,8 +164,22 @@ pub(crate) fn dispatch_apply(
             (3, bias.into()),
             (4, dst.into()),
         ],
-        ctx.grid_1d(threads, WG),
+        groups,
     )
+}
+
+/// Workgroups for `ncol` columns (LB per invocation, `wg` invocations) by `channels` (RB per
+/// workgroup).
+fn block_grid(ctx: &GpuContext, ncol: usize, wg: u32, channels: u32) -> Result<[u32; 3]> {
+    let x = ncol.div_ceil((wg * LB) as usize);
+    let y = channels.div_ceil(RB) as usize;
+    let max = ctx.limits.max_compute_workgroups_per_dimension as usize;
+    if x > max || y > max {
+        bail!(
+            "conv1d: {ncol} columns x {channels} channels need more than {max} workgroups per dimension"
+        );
+    }
+    Ok([x as u32, y as u32, 1])
 }
 
 /// `weight_grad` entry: gw [CY, CX, K] from the y side `ys` and the x side `xs`.
@@ -167,13 +194,14 @@ pub(crate) fn dispatch_weight_grad(
 ) -> Result<()> {
     gw.expect_shape(&[p.cy as usize, p.cx as usize, p.k as usize])?;
     p.flags = flags(false, accumulate);
-    let threads = p.cy.div_ceil(RB) as usize * p.cx.div_ceil(LB) as usize * p.k as usize;
-    let k = kernel(ctx, "weight_grad")?;
+    let ncol = (p.cx * p.k) as usize;
+    let groups = block_grid(ctx, ncol, wg_for(ctx, ncol), p.cy)?;
+    let k = kernel(ctx, "weight_grad", wg_for(ctx, ncol))?;
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),
         &[(1, ys.into()), (4, gw.into()), (5, xs.into())],
-        ctx.grid_1d(threads, WG),
+        groups,
     )
 }
 
@@ -194,7 +222,7 @@ pub fn bias_grad(
         flags: flags(false, accumulate),
         ..bytemuck::Zeroable::zeroed()
     };
-    let k = kernel(ctx, "bias_grad")?;
+    let k = kernel(ctx, "bias_grad", WG)?;
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),
