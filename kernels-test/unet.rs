@@ -289,3 +289,61 @@ fn accumulated_backward_adds_exactly_into_the_gradients() {
         assert_eq!(a, c1, "{name}: overwritten again");
     }
 }
+
+#[test]
+fn bad_unet_inputs_are_named_errors() {
+    use adaplan::gpu::DType;
+    use adaplan::nn::unet::{Inputs, TemporalUnet};
+    let c = ctx();
+    let f = crate::common::fixture("unet_C");
+    let mut net = TemporalUnet::from_st(c, &f).unwrap();
+    let mut b = c.batch("bad");
+    let g = c.zeros("gy", &[3, 8, 7], DType::F32).unwrap();
+    let e = net
+        .record_backward(c, &mut b, &g)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("forward"), "{e}");
+    let x = c.zeros("plans", &[3, 9, 7], DType::F32).unwrap();
+    let t = c.upload_u32("steps", &[3], &[0, 1, 2]).unwrap();
+    let r = c.zeros("returns", &[3, 1], DType::F32).unwrap();
+    let inp = Inputs {
+        x: &x,
+        t: &t,
+        returns: Some(&r),
+        mask: None,
+    };
+    let e = net
+        .record_forward(c, &mut b, &inp)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("plans") && e.contains("[3, 8, 7]"), "{e}");
+    let x = c.zeros("plans", &[3, 8, 7], DType::F32).unwrap();
+    let inp = Inputs {
+        x: &x,
+        t: &t,
+        returns: None,
+        mask: None,
+    };
+    let e = net
+        .record_forward(c, &mut b, &inp)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("returns"), "{e}");
+    let tf = c.zeros("steps_f32", &[3], DType::F32).unwrap();
+    let inp = Inputs {
+        x: &x,
+        t: &tf,
+        returns: Some(&r),
+        mask: None,
+    };
+    let e = net
+        .record_forward(c, &mut b, &inp)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("steps_f32") && e.contains("U32"), "{e}");
+}
