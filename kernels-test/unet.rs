@@ -347,3 +347,86 @@ fn bad_unet_inputs_are_named_errors() {
         .to_string();
     assert!(e.contains("steps_f32") && e.contains("U32"), "{e}");
 }
+
+/// One level (no down/up sampling), odd horizon, batch 2 with one masked row: gradients of a
+/// few parameters from every part of the net against central differences of the GPU forward.
+#[test]
+fn one_level_unet_gradients_match_finite_differences() {
+    use adaplan::nn::unet::{Inputs, TemporalUnet, UnetConfig};
+    let c = ctx();
+    let cfg = UnetConfig::from_json(
+        r#"{"obs_dim": 3, "dim": 8, "dim_mults": [1], "horizon": 5, "returns_condition": true}"#,
+        "tiny",
+    )
+    .unwrap();
+    let specs = cfg.param_shapes();
+    let mut values: Vec<Vec<f32>> = specs
+        .iter()
+        .enumerate()
+        .map(|(i, (name, s))| {
+            let v = crate::common::data(s.iter().product(), 100 + i as u64);
+            let gn_weight = name.ends_with("norm.weight");
+            v.iter()
+                .map(|x| if gn_weight { 1.0 + 0.3 * x } else { 0.4 * x })
+                .collect()
+        })
+        .collect();
+    let x = c
+        .upload_f32("x", &[2, 5, 3], &crate::common::data(30, 1))
+        .unwrap();
+    let gd = crate::common::data(30, 2);
+    let g = c.upload_f32("g", &[2, 5, 3], &gd).unwrap();
+    let t = c.upload_u32("t", &[2], &[4, 17]).unwrap();
+    let r = c.upload_f32("r", &[2, 1], &[0.7, -0.3]).unwrap();
+    let m = c.upload_f32("m", &[2], &[1.0, 0.0]).unwrap();
+    let inp = Inputs {
+        x: &x,
+        t: &t,
+        returns: Some(&r),
+        mask: Some(&m),
+    };
+    let mut net = TemporalUnet::new(c, cfg.clone(), &values).unwrap();
+    let mut b = c.batch("fwd+bwd");
+    net.record_forward(c, &mut b, &inp).unwrap();
+    let gin = net.record_backward(c, &mut b, &g).unwrap();
+    b.run().unwrap();
+    let grads = net.grads.read_all(c).unwrap();
+    let loss = |values: &[Vec<f32>]| -> f64 {
+        let mut n = TemporalUnet::new(c, cfg.clone(), values).unwrap();
+        let mut b = c.batch("fd");
+        let y = n.record_forward(c, &mut b, &inp).unwrap();
+        b.run().unwrap();
+        let y = c.read_f32(&y).unwrap();
+        y.iter().zip(&gd).map(|(a, b)| *a as f64 * *b as f64).sum()
+    };
+    let h = 1e-2f32;
+    for name in [
+        "time_mlp.lin0.weight",
+        "returns_mlp.lin0.weight",
+        "down.0.res0.block0.conv.weight",
+        "down.0.res0.block0.norm.weight",
+        "down.0.res0.emb.bias",
+        "down.0.res0.residual.weight",
+        "mid.res1.block1.conv.bias",
+        "final.block.norm.bias",
+        "final.out.weight",
+    ] {
+        let pi = specs.iter().position(|(n, _)| n == name).unwrap();
+        let k = values[pi].len() / 2;
+        let orig = values[pi][k];
+        values[pi][k] = orig + h;
+        let up = loss(&values);
+        values[pi][k] = orig - h;
+        let down = loss(&values);
+        values[pi][k] = orig;
+        let fd = (up - down) / (2.0 * h as f64);
+        let got = grads[pi][k] as f64;
+        assert!(
+            (got - fd).abs() <= 2e-2 * fd.abs().max(0.05),
+            "{name}[{k}]: backward {got}, finite difference {fd}"
+        );
+    }
+    // the masked row gets no gradient through the returns MLP
+    let gr = c.read_f32(gin.returns.as_ref().unwrap()).unwrap();
+    assert!(gr[0] != 0.0 && gr[1] == 0.0, "{gr:?}");
+}
