@@ -27,6 +27,12 @@ impl TemporalUnet {
             (false, None) => {}
         }
         if let Some(m) = inp.mask {
+            if !c.returns_condition {
+                bail!(
+                    "U-Net: mask `{}` given to a model without returns conditioning",
+                    m.name
+                );
+            }
             m.expect_shape(&[b])?;
         }
         Ok(b)
@@ -183,7 +189,9 @@ impl TemporalUnet {
         h = self.res_fwd(ctx, batch, &cfg.mid_res(1), &h, &me)?;
         for j in 0..n - 1 {
             // the deepest unused skip first; the full-resolution skip is never popped
-            let skip = skips.pop().unwrap_or_else(|| h.clone());
+            let skip = skips
+                .pop()
+                .ok_or_else(|| anyhow::anyhow!("U-Net: no skip left for up level {j}"))?;
             let (ci, co) = cfg.up_channels(j);
             let l = h.shape[2];
             let cat = self.buf(ctx, &format!("up.{j}.cat"), &[b, 2 * co, l])?;
