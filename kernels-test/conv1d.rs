@@ -255,3 +255,49 @@ fn bad_conv_shapes_are_named_errors() {
         .to_string();
     assert!(e.contains("out_y") && e.contains("length 8"), "{e}");
 }
+
+/// GFLOP/s of the three conv entries at a U-Net shape, best of 5: run by hand with
+/// `CONV_BENCH=B,C,L cargo test --test kernels conv_bench -- --ignored --nocapture`.
+#[test]
+#[ignore = "a timing probe, not a check"]
+fn conv_bench() {
+    let spec = std::env::var("CONV_BENCH").unwrap_or_else(|_| "16,512,8".into());
+    let v: Vec<usize> = spec.split(',').map(|s| s.parse().unwrap()).collect();
+    let (b, ch, l) = (v[0], v[1], v[2]);
+    let cx = ctx();
+    let up = |n: &str, s: &[usize]| cx.upload_f32(n, s, &data(s.iter().product(), 3)).unwrap();
+    let (x, w, y) = (
+        up("x", &[b, ch, l]),
+        up("w", &[ch, ch, 5]),
+        up("y", &[b, ch, l]),
+    );
+    let flops = 2.0 * (b * ch * ch * 5 * l) as f64;
+    type Rec<'a> = Box<dyn Fn(&mut adaplan::gpu::Batch) + 'a>;
+    let runs: [(&str, Rec); 3] = [
+        (
+            "forward",
+            Box::new(|bt| conv1d::forward(cx, bt, &x, &w, None, &y, 1, 2).unwrap()),
+        ),
+        (
+            "input_grad",
+            Box::new(|bt| conv1d::input_grad(cx, bt, &y, &w, &x, 1, 2, false).unwrap()),
+        ),
+        (
+            "weight_grad",
+            Box::new(|bt| conv1d::weight_grad(cx, bt, &y, &x, &w, 1, 2, false).unwrap()),
+        ),
+    ];
+    for (name, rec) in runs {
+        let mut best = f64::MAX;
+        for _ in 0..5 {
+            let t0 = std::time::Instant::now();
+            run(name, |bt| rec(bt));
+            best = best.min(t0.elapsed().as_secs_f64());
+        }
+        eprintln!(
+            "{name:12} B {b} C {ch} L {l}: {:.1} ms, {:.2} GFLOP/s",
+            best * 1e3,
+            flops / best / 1e9
+        );
+    }
+}

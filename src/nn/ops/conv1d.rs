@@ -8,8 +8,8 @@ const SHADER: &str = "conv1d";
 const WG: u32 = 64;
 /// Register block: channels per workgroup x columns per thread. Small blocks suit a CPU
 /// adapter; a real GPU can take up to 16 x 4 (the shader's MAX_RB / MAX_LB).
-const RB: u32 = 8;
-const LB: u32 = 2;
+const RB: u32 = 4;
+const LB: u32 = 4;
 const FLAG_BIAS: u32 = 1;
 const FLAG_ACCUMULATE: u32 = 2;
 
