@@ -140,27 +140,38 @@ fn check_command_passes_unet_c_and_names_unsupported_kinds() {
     );
 }
 
+fn config(json: &str) -> adaplan::nn::unet::UnetConfig {
+    adaplan::nn::unet::UnetConfig::from_json(json, "test config").unwrap()
+}
+
+/// LCG parameters times `scale`; GroupNorm weights 1 + scale * noise.
+fn random_params(cfg: &adaplan::nn::unet::UnetConfig, seed: u64, scale: f32) -> Vec<Vec<f32>> {
+    cfg.param_shapes()
+        .iter()
+        .enumerate()
+        .map(|(i, (name, s))| {
+            let v = crate::common::data(s.iter().product(), seed + i as u64);
+            let one = if name.ends_with("norm.weight") {
+                1.0
+            } else {
+                0.0
+            };
+            v.iter().map(|x| one + scale * x).collect()
+        })
+        .collect()
+}
+
 /// Timing at the paper's size (obs 25, dim 128, mults 1-4-8, H 32, batch 2): run by hand with
 /// `cargo test --release --test kernels unet_dd_timing -- --ignored --nocapture`.
 #[test]
 #[ignore = "minutes on lavapipe; a timing probe, not a check"]
 fn unet_dd_timing() {
-    use adaplan::nn::unet::{Inputs, TemporalUnet, UnetConfig};
+    use adaplan::nn::unet::{Inputs, TemporalUnet};
     let c = ctx();
-    let cfg = UnetConfig::from_json(
+    let cfg = config(
         r#"{"obs_dim": 25, "dim": 128, "dim_mults": [1, 4, 8], "horizon": 32, "returns_condition": true}"#,
-        "dd",
-    )
-    .unwrap();
-    let values: Vec<Vec<f32>> = cfg
-        .param_shapes()
-        .iter()
-        .enumerate()
-        .map(|(i, (_, s))| {
-            let v = crate::common::data(s.iter().product(), i as u64);
-            v.iter().map(|x| x * 0.05).collect()
-        })
-        .collect();
+    );
+    let values = random_params(&cfg, 0, 0.05);
     let mut net = TemporalUnet::new(c, cfg, &values).unwrap();
     // UNET_TIMING_BATCH picks the batch (default 2)
     let b: usize = std::env::var("UNET_TIMING_BATCH")
@@ -305,46 +316,28 @@ fn bad_unet_inputs_are_named_errors() {
         .unwrap()
         .to_string();
     assert!(e.contains("forward"), "{e}");
-    let x = c.zeros("plans", &[3, 9, 7], DType::F32).unwrap();
-    let t = c.upload_u32("steps", &[3], &[0, 1, 2]).unwrap();
-    let r = c.zeros("returns", &[3, 1], DType::F32).unwrap();
-    let inp = Inputs {
-        x: &x,
-        t: &t,
-        returns: Some(&r),
-        mask: None,
+    let mut fwd_err = |x: &adaplan::gpu::Tensor, t: &adaplan::gpu::Tensor, returns| {
+        let inp = Inputs {
+            x,
+            t,
+            returns,
+            mask: None,
+        };
+        net.record_forward(c, &mut b, &inp)
+            .err()
+            .unwrap()
+            .to_string()
     };
-    let e = net
-        .record_forward(c, &mut b, &inp)
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(e.contains("plans") && e.contains("[3, 8, 7]"), "{e}");
+    let bad_x = c.zeros("plans", &[3, 9, 7], DType::F32).unwrap();
     let x = c.zeros("plans", &[3, 8, 7], DType::F32).unwrap();
-    let inp = Inputs {
-        x: &x,
-        t: &t,
-        returns: None,
-        mask: None,
-    };
-    let e = net
-        .record_forward(c, &mut b, &inp)
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(e.contains("returns"), "{e}");
+    let t = c.upload_u32("steps", &[3], &[0, 1, 2]).unwrap();
     let tf = c.zeros("steps_f32", &[3], DType::F32).unwrap();
-    let inp = Inputs {
-        x: &x,
-        t: &tf,
-        returns: Some(&r),
-        mask: None,
-    };
-    let e = net
-        .record_forward(c, &mut b, &inp)
-        .err()
-        .unwrap()
-        .to_string();
+    let r = c.zeros("returns", &[3, 1], DType::F32).unwrap();
+    let e = fwd_err(&bad_x, &t, Some(&r));
+    assert!(e.contains("plans") && e.contains("[3, 8, 7]"), "{e}");
+    let e = fwd_err(&x, &t, None);
+    assert!(e.contains("returns"), "{e}");
+    let e = fwd_err(&x, &tf, Some(&r));
     assert!(e.contains("steps_f32") && e.contains("U32"), "{e}");
 }
 
@@ -352,25 +345,13 @@ fn bad_unet_inputs_are_named_errors() {
 /// few parameters from every part of the net against central differences of the GPU forward.
 #[test]
 fn one_level_unet_gradients_match_finite_differences() {
-    use adaplan::nn::unet::{Inputs, TemporalUnet, UnetConfig};
+    use adaplan::nn::unet::{Inputs, TemporalUnet};
     let c = ctx();
-    let cfg = UnetConfig::from_json(
+    let cfg = config(
         r#"{"obs_dim": 3, "dim": 8, "dim_mults": [1], "horizon": 5, "returns_condition": true}"#,
-        "tiny",
-    )
-    .unwrap();
+    );
     let specs = cfg.param_shapes();
-    let mut values: Vec<Vec<f32>> = specs
-        .iter()
-        .enumerate()
-        .map(|(i, (name, s))| {
-            let v = crate::common::data(s.iter().product(), 100 + i as u64);
-            let gn_weight = name.ends_with("norm.weight");
-            v.iter()
-                .map(|x| if gn_weight { 1.0 + 0.3 * x } else { 0.4 * x })
-                .collect()
-        })
-        .collect();
+    let mut values = random_params(&cfg, 100, 0.4);
     let x = c
         .upload_f32("x", &[2, 5, 3], &crate::common::data(30, 1))
         .unwrap();

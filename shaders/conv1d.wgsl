@@ -57,17 +57,28 @@ fn column(wid: vec3<u32>, lid: u32, v: u32, ncol: u32) -> vec2<u32> {
     return vec2(min(col, ncol - 1u), u32(col < ncol));
 }
 
-// dst[(b * C + ch) * L + pos] (+)= value (+ bias[ch])
-fn store(ch: u32, at: u32, value: f32) {
-    var add = 0.0;
-    if (p.flags & 1u) != 0u {
-        add = bias[ch];
+// Writes the register block of a (b, l)-column entry into dst [B, C, L]: channels c0.. of
+// this workgroup, (+)= acc (+ bias[ch]).
+fn store_block(acc: ptr<function, array<f32, 64>>, wid: vec3<u32>, lid: u32, c0: u32, c: u32, l: u32) {
+    let ncol = p.b * l;
+    for (var v = 0u; v < LB; v++) {
+        let col = column(wid, lid, v, ncol);
+        for (var u = 0u; u < RB; u++) {
+            let ch = c0 + u;
+            if col.y == 1u && ch < c {
+                let at = ((col.x / l) * c + ch) * l + col.x % l;
+                var add = 0.0;
+                if (p.flags & 1u) != 0u {
+                    add = bias[ch];
+                }
+                var prev = 0.0;
+                if (p.flags & 2u) != 0u {
+                    prev = dst[at];
+                }
+                dst[at] = prev + (*acc)[u * MAX_LB + v] + add;
+            }
+        }
     }
-    var prev = 0.0;
-    if (p.flags & 2u) != 0u {
-        prev = dst[at];
-    }
-    dst[at] = prev + value + add;
 }
 
 // y side from x side; src = x [B, CX, LX], dst = y [B, CY, LY]. Columns are (b, l).
@@ -109,16 +120,7 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
             }
         }
     }
-    for (var v = 0u; v < LB; v++) {
-        let c = column(wid, lid, v, ncol);
-        let b = c.x / p.ly;
-        for (var u = 0u; u < RB; u++) {
-            let o = o0 + u;
-            if c.y == 1u && o < p.cy {
-                store(o, (b * p.cy + o) * p.ly + lcol[v], acc[u * MAX_LB + v]);
-            }
-        }
-    }
+    store_block(&acc, wid, lid, o0, p.cy, p.ly);
 }
 
 // x side from y side; src = g [B, CY, LY], dst = [B, CX, LX]. Columns are (b, m).
@@ -162,16 +164,7 @@ fn transposed(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
             }
         }
     }
-    for (var v = 0u; v < LB; v++) {
-        let c = column(wid, lid, v, ncol);
-        let b = c.x / p.lx;
-        for (var u = 0u; u < RB; u++) {
-            let i = i0 + u;
-            if c.y == 1u && i < p.cx {
-                store(i, (b * p.cx + i) * p.lx + mcol[v], acc[u * MAX_LB + v]);
-            }
-        }
-    }
+    store_block(&acc, wid, lid, i0, p.cx, p.lx);
 }
 
 // dst = gw [CY, CX, K]; src = y side [B, CY, LY], other = x side [B, CX, LX]. Columns are
