@@ -161,8 +161,8 @@ fn random_params(cfg: &adaplan::nn::unet::UnetConfig, seed: u64, scale: f32) -> 
         .collect()
 }
 
-/// Timing at the paper's size (obs 25, dim 128, mults 1-4-8, H 32, batch 2): run by hand with
-/// `cargo test --release --test kernels unet_dd_timing -- --ignored --nocapture`.
+/// Timing at the paper's size (obs 25, dim 128, mults 1-4-8, H 32): run by hand with
+/// `UNET_TIMING_BATCH=2 cargo test --test kernels unet_dd_timing -- --ignored --nocapture`.
 #[test]
 #[ignore = "minutes on lavapipe; a timing probe, not a check"]
 fn unet_dd_timing() {
