@@ -1,8 +1,9 @@
 //! Host side of `shaders/conv1d.wgsl`: Conv1d forward and its gradients. ConvTranspose1d
 //! (`conv_transpose1d.rs`) runs on the same kernels with the roles of the two sides swapped.
 
-use crate::gpu::{Batch, GpuContext, Tensor};
+use crate::gpu::{Batch, GpuContext, Kernel, Tensor};
 use anyhow::{Result, bail};
+use std::sync::Arc;
 
 const SHADER: &str = "conv1d";
 const WG: u32 = 64;
@@ -101,24 +102,48 @@ fn check_bias(bias: &Tensor, c: u32) -> Result<()> {
     bias.expect_shape(&[c as usize])
 }
 
-/// Invocations per workgroup for `ncol` columns: enough to cover them, from one SIMD vector of
-/// a CPU adapter (8) or a GPU warp (32) up to WG. A workgroup wider than its columns would run
-/// idle lanes through the whole loop.
-fn wg_for(ctx: &GpuContext, ncol: usize) -> u32 {
-    let min = if ctx.is_software() { 8 } else { 32 };
-    (ncol.div_ceil(LB as usize).next_power_of_two() as u32).clamp(min, WG)
+/// Workgroup width and columns per invocation for one dispatch over `ncol` columns.
+#[derive(Clone, Copy)]
+struct Launch {
+    wg: u32,
+    lb: u32,
 }
 
-fn kernel(
-    ctx: &GpuContext,
-    entry: &'static str,
-    wg: u32,
-) -> Result<std::sync::Arc<crate::gpu::Kernel>> {
-    ctx.kernel(
-        SHADER,
-        entry,
-        &[("WG", wg as f64), ("RB", RB as f64), ("LB", LB as f64)],
-    )
+impl Launch {
+    /// LB columns per invocation unless that leaves fewer invocations than one SIMD vector of a
+    /// CPU adapter (8) or a GPU warp (32); then a workgroup just wide enough, up to WG. Idle
+    /// lanes would run the whole loop for nothing.
+    fn new(ctx: &GpuContext, ncol: usize) -> Launch {
+        let min = if ctx.is_software() { 8 } else { 32 };
+        let mut lb = LB;
+        while lb > 1 && ncol.div_ceil(lb as usize) < min as usize {
+            lb /= 2;
+        }
+        let wg = (ncol.div_ceil(lb as usize).next_power_of_two() as u32).clamp(min, WG);
+        Launch { wg, lb }
+    }
+
+    fn kernel(self, ctx: &GpuContext, entry: &'static str) -> Result<Arc<Kernel>> {
+        let c = [
+            ("WG", self.wg as f64),
+            ("RB", RB as f64),
+            ("LB", self.lb as f64),
+        ];
+        ctx.kernel(SHADER, entry, &c)
+    }
+
+    /// Workgroups for `ncol` columns by `channels` (RB per workgroup).
+    fn grid(self, ctx: &GpuContext, ncol: usize, channels: u32) -> Result<[u32; 3]> {
+        let x = ncol.div_ceil((self.wg * self.lb) as usize);
+        let y = channels.div_ceil(RB) as usize;
+        let max = ctx.limits.max_compute_workgroups_per_dimension as usize;
+        if x > max || y > max {
+            bail!(
+                "conv1d: {ncol} columns x {channels} channels need more than {max} workgroups per dimension"
+            );
+        }
+        Ok([x as u32, y as u32, 1])
+    }
 }
 
 /// Which way a conv entry maps: `Forward` writes the y side from the x side (bias over CY),
@@ -151,8 +176,8 @@ pub(crate) fn dispatch_apply(
     }
     p.flags = flags(bias.is_some(), accumulate);
     let ncol = p.b as usize * l as usize;
-    let k = kernel(ctx, entry, wg_for(ctx, ncol))?;
-    let groups = block_grid(ctx, ncol, wg_for(ctx, ncol), c)?;
+    let launch = Launch::new(ctx, ncol);
+    let (k, groups) = (launch.kernel(ctx, entry)?, launch.grid(ctx, ncol, c)?);
     // Without a bias the shader never reads binding 3; any read-only buffer fills the slot.
     let bias = bias.unwrap_or(w);
     batch.dispatch(
@@ -168,20 +193,6 @@ pub(crate) fn dispatch_apply(
     )
 }
 
-/// Workgroups for `ncol` columns (LB per invocation, `wg` invocations) by `channels` (RB per
-/// workgroup).
-fn block_grid(ctx: &GpuContext, ncol: usize, wg: u32, channels: u32) -> Result<[u32; 3]> {
-    let x = ncol.div_ceil((wg * LB) as usize);
-    let y = channels.div_ceil(RB) as usize;
-    let max = ctx.limits.max_compute_workgroups_per_dimension as usize;
-    if x > max || y > max {
-        bail!(
-            "conv1d: {ncol} columns x {channels} channels need more than {max} workgroups per dimension"
-        );
-    }
-    Ok([x as u32, y as u32, 1])
-}
-
 /// `weight_grad` entry: gw [CY, CX, K] from the y side `ys` and the x side `xs`.
 pub(crate) fn dispatch_weight_grad(
     ctx: &GpuContext,
@@ -195,8 +206,11 @@ pub(crate) fn dispatch_weight_grad(
     gw.expect_shape(&[p.cy as usize, p.cx as usize, p.k as usize])?;
     p.flags = flags(false, accumulate);
     let ncol = (p.cx * p.k) as usize;
-    let groups = block_grid(ctx, ncol, wg_for(ctx, ncol), p.cy)?;
-    let k = kernel(ctx, "weight_grad", wg_for(ctx, ncol))?;
+    let launch = Launch::new(ctx, ncol);
+    let (k, groups) = (
+        launch.kernel(ctx, "weight_grad")?,
+        launch.grid(ctx, ncol, p.cy)?,
+    );
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),
@@ -222,7 +236,7 @@ pub fn bias_grad(
         flags: flags(false, accumulate),
         ..bytemuck::Zeroable::zeroed()
     };
-    let k = kernel(ctx, "bias_grad", WG)?;
+    let k = Launch { wg: WG, lb: 1 }.kernel(ctx, "bias_grad")?;
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),
