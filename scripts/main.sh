@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# The README's main job: set up, build, run the pipeline on a config (default: configs/quick.toml).
+# The README's main job: set up, build, run the whole pipeline on a config
+# (default configs/quick.toml; about 15-20 minutes on 2 cores with the software adapter).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
 cargo build --release --quiet
-./target/release/adaplan info --selftest
+./target/release/adaplan info
+./target/release/adaplan run -c "${1:-configs/quick.toml}"
