@@ -29,6 +29,18 @@ fn stage(name: &str, dir: &Path, key: &Value, f: impl FnOnce() -> Result<()>) ->
         return Ok(());
     }
     eprintln!("== {name}");
+    // A partial result made under another config (e.g. a half-trained model) is dropped, not
+    // resumed; one made under this config is resumed by the stage itself.
+    let started = dir.join("stage.started.json");
+    let same_start = std::fs::read_to_string(&started)
+        .ok()
+        .and_then(|s| serde_json::from_str::<Value>(&s).ok())
+        .is_some_and(|v| &v == key);
+    if dir.exists() && !same_start {
+        std::fs::remove_dir_all(dir)?;
+    }
+    std::fs::create_dir_all(dir)?;
+    crate::util::fsx::write_atomic(&started, serde_json::to_string_pretty(key)?.as_bytes())?;
     let t0 = std::time::Instant::now();
     f()?;
     std::fs::create_dir_all(dir)?;
