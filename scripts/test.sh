@@ -4,4 +4,4 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh
-cargo test --no-fail-fast 2>&1
+cargo test --release --no-fail-fast 2>&1

@@ -31,8 +31,9 @@ pub enum PlannerKind {
 impl PlannerKind {
     pub fn validate(&self) -> Result<()> {
         match *self {
-            PlannerKind::Adaptive { epsilon, .. } if epsilon.is_nan() || epsilon < 0.0 => {
-                bail!("planner epsilon must be a number >= 0, got {epsilon}")
+            // A negative epsilon is allowed: it replans every step (the continuous extreme).
+            PlannerKind::Adaptive { epsilon, .. } if epsilon.is_nan() => {
+                bail!("planner epsilon must be a number, got {epsilon}")
             }
             PlannerKind::FixedInterval { k: 0 } => {
                 bail!("planner fixed-interval k must be at least 1")
