@@ -24,76 +24,52 @@ pub struct Trace {
     n: usize,
 }
 
-/// c[n, m] (+)= a[n, k] * b^T where b is [m, k] row-major.
-fn gemm_abt(n: usize, k: usize, m: usize, a: &[f32], b: &[f32], c: &mut [f32], beta: f32) {
-    // SAFETY: the slices are at least as long as the strides and sizes imply (checked below).
-    assert!(a.len() >= n * k && b.len() >= m * k && c.len() >= n * m);
+/// A matrix operand: data and its (row, column) strides.
+type Op<'a> = (&'a [f32], isize, isize);
+
+/// c[m, n] = a[m, k] b[k, n] + beta c, row-major c, with strided operands.
+fn sgemm(m: usize, k: usize, n: usize, a: Op, b: Op, beta: f32, c: &mut [f32]) {
+    let last = |(d, rs, cs): Op, r: usize, cols: usize| {
+        d.len() as isize > (r as isize - 1) * rs + (cols as isize - 1) * cs
+    };
+    assert!(
+        last(a, m, k) && last(b, k, n) && c.len() >= m * n,
+        "operand shorter than its shape"
+    );
+    // SAFETY: the asserts above keep every strided access inside the slices.
     unsafe {
         matrixmultiply::sgemm(
-            n,
-            k,
             m,
+            k,
+            n,
             1.0,
-            a.as_ptr(),
-            k as isize,
-            1,
-            b.as_ptr(),
-            1,
-            k as isize,
+            a.0.as_ptr(),
+            a.1,
+            a.2,
+            b.0.as_ptr(),
+            b.1,
+            b.2,
             beta,
             c.as_mut_ptr(),
-            m as isize,
+            n as isize,
             1,
         );
     }
+}
+
+/// c[n, m] (+)= a[n, k] * b^T where b is [m, k] row-major.
+fn gemm_abt(n: usize, k: usize, m: usize, a: &[f32], b: &[f32], c: &mut [f32], beta: f32) {
+    sgemm(n, k, m, (a, k as isize, 1), (b, 1, k as isize), beta, c);
 }
 
 /// c[m, k] += a^T[m, n] * b[n, k] for a [n, m], b [n, k].
 fn gemm_atb(n: usize, m: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    assert!(a.len() >= n * m && b.len() >= n * k && c.len() >= m * k);
-    // SAFETY: as above.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            n,
-            k,
-            1.0,
-            a.as_ptr(),
-            1,
-            m as isize,
-            b.as_ptr(),
-            k as isize,
-            1,
-            1.0,
-            c.as_mut_ptr(),
-            k as isize,
-            1,
-        );
-    }
+    sgemm(m, n, k, (a, 1, m as isize), (b, k as isize, 1), 1.0, c);
 }
 
 /// c[n, k] = a[n, m] * b[m, k].
 fn gemm_ab(n: usize, m: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    assert!(a.len() >= n * m && b.len() >= m * k && c.len() >= n * k);
-    // SAFETY: as above.
-    unsafe {
-        matrixmultiply::sgemm(
-            n,
-            m,
-            k,
-            1.0,
-            a.as_ptr(),
-            m as isize,
-            1,
-            b.as_ptr(),
-            k as isize,
-            1,
-            0.0,
-            c.as_mut_ptr(),
-            k as isize,
-            1,
-        );
-    }
+    sgemm(n, m, k, (a, m as isize, 1), (b, k as isize, 1), 0.0, c);
 }
 
 /// An orthogonal matrix [rows, cols] scaled by `gain` (Gram-Schmidt on Gaussian rows or

@@ -76,83 +76,66 @@ impl StFile {
             .map_err(|_| anyhow!("{}: no tensor `{name}`", self.path.display()))
     }
 
-    /// Any float or integer tensor as f32 (F64 and I64 are rounded).
-    pub fn f32(&self, name: &str) -> Result<Loaded<f32>> {
+    /// Every element of `name` as f64, for the dtypes in `allowed` (`kind` names them in
+    /// the error). Integers up to 2^53 and every float convert exactly.
+    fn decoded(&self, name: &str, allowed: &[Dtype], kind: &str) -> Result<Loaded<f64>> {
         let v = self.tensor_view(name)?;
-        let d = v.data();
-        let data: Vec<f32> = match v.dtype() {
-            Dtype::F32 => d
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-                .collect(),
-            Dtype::F64 => d
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
-                .collect(),
-            Dtype::I64 => d
-                .chunks_exact(8)
-                .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f32)
-                .collect(),
-            other => bail!(
-                "{}: tensor `{name}` has dtype {other:?}, expected a float",
+        let dtype = v.dtype();
+        if !allowed.contains(&dtype) {
+            bail!(
+                "{}: tensor `{name}` has dtype {dtype:?}, expected {kind}",
                 self.path.display()
-            ),
+            );
+        }
+        let width = dtype.bitsize() / 8;
+        let word = |c: &[u8]| -> f64 {
+            match dtype {
+                Dtype::F32 => f32::from_le_bytes(c.try_into().unwrap()) as f64,
+                Dtype::F64 => f64::from_le_bytes(c.try_into().unwrap()),
+                Dtype::I64 => i64::from_le_bytes(c.try_into().unwrap()) as f64,
+                Dtype::I32 => i32::from_le_bytes(c.try_into().unwrap()) as f64,
+                _ => u32::from_le_bytes(c.try_into().unwrap()) as f64,
+            }
         };
         Ok(Loaded {
             shape: v.shape().to_vec(),
-            data,
+            data: v.data().chunks_exact(width).map(word).collect(),
+        })
+    }
+
+    /// Any float or integer tensor as f32 (F64 and I64 are rounded).
+    pub fn f32(&self, name: &str) -> Result<Loaded<f32>> {
+        let t = self.decoded(name, &[Dtype::F32, Dtype::F64, Dtype::I64], "a float")?;
+        Ok(Loaded {
+            shape: t.shape,
+            data: t.data.iter().map(|&x| x as f32).collect(),
         })
     }
 
     /// Any float tensor as f64.
     pub fn f64(&self, name: &str) -> Result<Loaded<f64>> {
-        let v = self.tensor_view(name)?;
-        let d = v.data();
-        let data: Vec<f64> = match v.dtype() {
-            Dtype::F32 => d
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
-                .collect(),
-            Dtype::F64 => d
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
-                .collect(),
-            other => bail!(
-                "{}: tensor `{name}` has dtype {other:?}, expected a float",
-                self.path.display()
-            ),
-        };
-        Ok(Loaded {
-            shape: v.shape().to_vec(),
-            data,
-        })
+        self.decoded(name, &[Dtype::F32, Dtype::F64], "a float")
     }
 
     /// An integer tensor (I64, I32 or U32) as i64.
     pub fn i64(&self, name: &str) -> Result<Loaded<i64>> {
         let v = self.tensor_view(name)?;
-        let d = v.data();
-        let data: Vec<i64> = match v.dtype() {
-            Dtype::I64 => d
+        if v.dtype() == Dtype::I64 {
+            // Exact for the whole range (the f64 path would round above 2^53).
+            let data = v
+                .data()
                 .chunks_exact(8)
                 .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
-                .collect(),
-            Dtype::I32 => d
-                .chunks_exact(4)
-                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64)
-                .collect(),
-            Dtype::U32 => d
-                .chunks_exact(4)
-                .map(|c| u32::from_le_bytes(c.try_into().unwrap()) as i64)
-                .collect(),
-            other => bail!(
-                "{}: tensor `{name}` has dtype {other:?}, expected an integer",
-                self.path.display()
-            ),
-        };
+                .collect();
+            return Ok(Loaded {
+                shape: v.shape().to_vec(),
+                data,
+            });
+        }
+        let t = self.decoded(name, &[Dtype::I32, Dtype::U32], "an integer")?;
         Ok(Loaded {
-            shape: v.shape().to_vec(),
-            data,
+            shape: t.shape,
+            data: t.data.iter().map(|&x| x as i64).collect(),
         })
     }
 
