@@ -144,6 +144,8 @@ impl<'a> Stack<'a> {
                     format!("DDIM {} steps", self.plans.spec.ddim_steps),
             },
             ctx.info.name,
+            gpu_ns / 1e6 / stats.nfe.max(1) as f64,
+            stats.nfe,
             ctx.kernel_table()
         ))
     }
