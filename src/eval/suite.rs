@@ -134,9 +134,10 @@ impl<'a> Stack<'a> {
             cond,
         );
         ctx.set_profiling(false);
-        r?;
+        let (_, stats) = r?;
+        let gpu_ns: f64 = ctx.kernel_stats().iter().map(|(_, k)| k.total_ns).sum();
         Ok(format!(
-            "Per-kernel GPU time of one sampling call ({batch} plans, {} on {}):\n\n{}",
+            "Per-kernel GPU time of one sampling call ({batch} plans, {} on {}): {:.2} ms of kernel time per NFE ({} NFE)\n\n{}",
             match self.plans.spec.kind {
                 crate::diffusion::sample::SamplerKind::Ddpm =>
                     format!("DDPM K={}", self.plans.schedule.k),
