@@ -23,3 +23,4 @@ mod optim;
 mod runtime;
 mod sampler;
 mod softmax_ce;
+mod unet;

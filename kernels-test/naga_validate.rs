@@ -62,7 +62,6 @@ pub fn wgsl_struct_size(shader: &str, ty: &str) -> u32 {
 #[test]
 fn host_structs_match_wgsl_layout() {
     use adaplan::nn::ops::*;
-    use std::mem::size_of;
     let sizes = [
         ("activation", size_of::<activation::Params>()),
         ("conv1d", size_of::<conv1d::Params>()),

@@ -1,5 +1,6 @@
 //! The command line: argument types and one handler per subcommand group.
 
+mod check;
 mod info;
 mod sim;
 mod sim_bench;
@@ -45,11 +46,14 @@ pub enum Command {
     /// The highway simulator: golden-trace replay, speed.
     #[command(subcommand)]
     Sim(sim::SimCommand),
+    /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
+    Check(check::CheckArgs),
 }
 
 pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Info(a) => info::run(&a),
+        Command::Check(a) => check::run(&a),
         Command::Config(a) => {
             print!("{}", a.load()?.to_toml());
             Ok(())

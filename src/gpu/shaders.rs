@@ -9,15 +9,15 @@ pub const SHADERS: &[(&str, &str)] = &[
         "elementwise",
         include_str!("../../shaders/elementwise.wgsl"),
     ),
+    ("embed", include_str!("../../shaders/embed.wgsl")),
+    ("group_norm", include_str!("../../shaders/group_norm.wgsl")),
+    ("loss", include_str!("../../shaders/loss.wgsl")),
+    ("mish", include_str!("../../shaders/mish.wgsl")),
     ("linear", include_str!("../../shaders/linear.wgsl")),
     ("activation", include_str!("../../shaders/activation.wgsl")),
     ("optim", include_str!("../../shaders/optim.wgsl")),
     ("softmax_ce", include_str!("../../shaders/softmax_ce.wgsl")),
     ("ensemble", include_str!("../../shaders/ensemble.wgsl")),
-    ("embed", include_str!("../../shaders/embed.wgsl")),
-    ("group_norm", include_str!("../../shaders/group_norm.wgsl")),
-    ("loss", include_str!("../../shaders/loss.wgsl")),
-    ("mish", include_str!("../../shaders/mish.wgsl")),
 ];
 
 pub fn source(name: &str) -> Option<&'static str> {
