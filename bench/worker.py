@@ -1,0 +1,220 @@
+"""The Python side of `adaplan bench all`: highway-env and eager PyTorch doing the same work as
+adaplan, timed one repetition at a time so the two sides can alternate (A/B).
+
+    python3 bench/worker.py        # makes or reuses bench/.venv, then serves stdin/stdout
+
+Protocol: one JSON object per line each way. Requests:
+  {"op": "hello"}                                -> versions, threads
+  {"op": "setup", "case": ..., ...}              -> {"ok": true, ...}  (builds the case)
+  {"op": "rep"}                                  -> {"seconds": s}     (one timed repetition)
+  {"op": "quit"}
+Any failure answers {"error": "..."}. Cases (fields beyond "case"):
+  sim           preset, envs, steps, seed     highway-env steps (envs > 1: AsyncVectorEnv)
+  unet_forward  weights, inputs, output        forward over inputs' x, t, returns, mask; writes y
+  unet_train    weights, inputs                weighted-MSE step (fwd + bwd + Adam); first loss
+  unet_sample   weights, batch, k, guidance, seed   the full K-step CFG sampling call
+  ensemble      weights, inputs, output        5 action MLPs + gate statistics; writes p_mean
+"""
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import bootstrap  # noqa: E402
+
+bootstrap.ensure()
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from safetensors.torch import load_file, save_file  # noqa: E402
+
+import torch_unet  # noqa: E402
+
+PRESETS = {
+    "highway-v0": ("highway-v0", {}),
+    "paper": ("highway-v0", {"lanes_count": 4, "vehicles_count": 200, "duration": 100}),
+}
+# Meta-action weights of the golden traces (LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER).
+ACTION_WEIGHTS = [0.15, 0.35, 0.15, 0.20, 0.15]
+
+
+def _make_env(preset):
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the environments)
+
+    env_id, cfg = PRESETS[preset]
+    return gym.make(env_id, config=dict(cfg), disable_env_checker=True)
+
+
+class SimCase:
+    def __init__(self, req):
+        import gymnasium as gym
+
+        self.envs, self.steps = int(req["envs"]), int(req["steps"])
+        self.rng = np.random.default_rng(int(req["seed"]))
+        preset = req["preset"]
+        if preset not in PRESETS:
+            raise ValueError(f"sim: unknown preset {preset!r}, expected one of {list(PRESETS)}")
+        if self.envs == 1:
+            self.env = _make_env(preset)
+            self.env.reset(seed=int(req["seed"]))
+        else:
+            self.env = gym.vector.AsyncVectorEnv([lambda: _make_env(preset)] * self.envs)
+            self.env.reset(seed=[int(req["seed"]) + i for i in range(self.envs)])
+
+    def rep(self):
+        t0 = time.perf_counter()
+        for _ in range(self.steps):
+            if self.envs == 1:
+                a = int(self.rng.choice(5, p=ACTION_WEIGHTS))
+                _, _, term, trunc, _ = self.env.step(a)
+                if term or trunc:
+                    self.env.reset()
+            else:  # the vector env resets finished environments itself
+                self.env.step(self.rng.choice(5, size=self.envs, p=ACTION_WEIGHTS))
+        return time.perf_counter() - t0
+
+    def close(self):
+        self.env.close()
+
+
+def _unet_inputs(path):
+    d = load_file(path)
+    ret = d.get("returns")
+    mask = d.get("mask")
+    return d["x"], d["t"].round().long(), ret, mask, d
+
+
+class UnetForward:
+    def __init__(self, req):
+        self.model = torch_unet.load(req["weights"]).eval()
+        self.x, self.t, self.r, self.m, _ = _unet_inputs(req["inputs"])
+        with torch.no_grad():
+            y = self.model(self.x, self.t, self.r, self.m)
+        save_file({"y": y.contiguous()}, req["output"])
+        self.answer = {"output": req["output"]}
+
+    def rep(self):
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            self.model(self.x, self.t, self.r, self.m)
+        return time.perf_counter() - t0
+
+
+class UnetTrain:
+    def __init__(self, req):
+        self.model = torch_unet.load(req["weights"]).train()
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=2e-4)
+        self.x, self.t, self.r, self.m, d = _unet_inputs(req["inputs"])
+        self.target = d["target"]
+        loss = torch_unet.train_step(self.model, self.opt, self.x, self.t, self.r, self.m, self.target)
+        self.answer = {"first_loss": float(loss)}
+
+    def rep(self):
+        t0 = time.perf_counter()
+        torch_unet.train_step(self.model, self.opt, self.x, self.t, self.r, self.m, self.target)
+        return time.perf_counter() - t0
+
+
+class UnetSample:
+    def __init__(self, req):
+        self.model = torch_unet.load(req["weights"]).eval()
+        b, obs = int(req["batch"]), self.model.cfg["obs_dim"]
+        self.k, self.w = int(req["k"]), float(req["guidance"])
+        self.gen = torch.Generator().manual_seed(int(req["seed"]))
+        self.s0 = torch.rand(b, obs, generator=self.gen) * 2 - 1
+        self.returns = torch.full((b, 1), 0.9)
+
+    def rep(self):
+        t0 = time.perf_counter()
+        torch_unet.sample_cfg(self.model, self.s0, self.returns, self.k, self.w, self.gen)
+        return time.perf_counter() - t0
+
+
+class Ensemble:
+    """M MLPs 2obs -> h -> h -> classes as batched matmuls over the member axis, then the
+    mean probabilities, their entropy, the mean member entropy and the argmax."""
+
+    def __init__(self, req):
+        p = load_file(req["weights"])
+        self.w = [p[f"lin{j}.weight"].transpose(1, 2).contiguous() for j in range(3)]
+        self.b = [p[f"lin{j}.bias"][:, None, :] for j in range(3)]
+        self.x = load_file(req["inputs"])["x"]
+        with torch.no_grad():
+            p_mean = self.forward()[0]
+        save_file({"p_mean": p_mean.contiguous()}, req["output"])
+        self.answer = {"output": req["output"]}
+
+    def forward(self):
+        h = self.x.expand(self.w[0].shape[0], *self.x.shape)
+        for j in range(3):
+            h = torch.baddbmm(self.b[j], h, self.w[j])
+            if j < 2:
+                h = torch.relu(h)
+        probs = torch.softmax(h, dim=-1)
+        p_mean = probs.mean(0)
+        ent = -(p_mean * torch.log(p_mean.clamp_min(1e-30))).sum(-1)
+        alea = -(probs * torch.log(probs.clamp_min(1e-30))).sum(-1).mean(0)
+        return p_mean, ent, alea, ent - alea, p_mean.argmax(-1)
+
+    def rep(self):
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            self.forward()
+        return time.perf_counter() - t0
+
+
+CASES = {"sim": SimCase, "unet_forward": UnetForward, "unet_train": UnetTrain,
+         "unet_sample": UnetSample, "ensemble": Ensemble}
+
+
+def hello():
+    import highway_env
+
+    return {"python": platform.python_version(), "torch": torch.__version__,
+            "highway_env": getattr(highway_env, "__version__", "?"), "numpy": np.__version__,
+            "torch_threads": torch.get_num_threads()}
+
+
+def main():
+    case = None
+    # The protocol keeps the real stdout; anything else printed (pygame's banner, subprocesses
+    # of the vector env) goes to stderr.
+    out = os.fdopen(os.dup(1), "w")
+    os.dup2(2, 1)
+    for line in sys.stdin:
+        if not line.strip():
+            continue
+        try:
+            req = json.loads(line)
+            op = req.get("op")
+            if op == "quit":
+                break
+            if op == "hello":
+                ans = hello()
+            elif op == "setup":
+                if case is not None and hasattr(case, "close"):
+                    case.close()
+                kind = req.get("case")
+                if kind not in CASES:
+                    raise ValueError(f"unknown case {kind!r}, expected one of {list(CASES)}")
+                case = CASES[kind](req)
+                ans = {"ok": True, **getattr(case, "answer", {})}
+            elif op == "rep":
+                if case is None:
+                    raise ValueError("rep before setup")
+                ans = {"seconds": case.rep()}
+            else:
+                raise ValueError(f"unknown op {op!r}")
+        except Exception as e:  # answered, not raised: the Rust side names the case
+            ans = {"error": f"{type(e).__name__}: {e}"}
+        out.write(json.dumps(ans) + "\n")
+        out.flush()
+    if case is not None and hasattr(case, "close"):
+        case.close()
+
+
+if __name__ == "__main__":
+    main()
