@@ -5,6 +5,7 @@
 //! `eval` -> `report`. Network math goes through `gpu` (device, tensors, pipelines, timing) and
 //! `nn` (ops and models built from them).
 
+pub mod bench;
 pub mod cli;
 pub mod config;
 pub mod data;

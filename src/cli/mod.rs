@@ -1,5 +1,6 @@
 //! The command line: argument types and one handler per subcommand group.
 
+mod bench;
 mod check;
 mod info;
 mod sim;
@@ -46,6 +47,9 @@ pub enum Command {
     /// The highway simulator: golden-trace replay, speed.
     #[command(subcommand)]
     Sim(sim::SimCommand),
+    /// Benchmarks beside highway-env and PyTorch (results/bench.md, bench.json).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
     Check(check::CheckArgs),
 }
@@ -59,5 +63,6 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sim(c) => sim::run(&c),
+        Command::Bench(c) => bench::run(&c),
     }
 }

@@ -1,0 +1,81 @@
+//! The action ensemble: 5 MLPs (2 obs -> 256 -> 256 -> 5) on 4096 state pairs, with the gate's
+//! statistics (mean probabilities, entropy, aleatoric and epistemic parts, argmax). adaplan's
+//! repetition is `MlpEnsemble::predict` (one submission, one packed readback), PyTorch's the
+//! same maths as batched matmuls. Both load the same checkpoint and inputs.
+
+use super::ab::{self, alternate};
+use super::plan::Plan;
+use super::py::PyWorker;
+use super::report::{Row, Side};
+use super::{flops, unet::compare};
+use crate::gpu::GpuContext;
+use crate::nn::mlp_ensemble::{MlpEnsemble, Shape};
+use crate::util::st;
+use anyhow::{Context, Result};
+use serde_json::json;
+use std::collections::HashMap;
+use std::path::Path;
+
+pub fn rows(
+    ctx: &GpuContext,
+    plan: &Plan,
+    py: Option<&mut PyWorker>,
+    work: &Path,
+    seed: u64,
+) -> Result<Vec<Row>> {
+    let [members, n, obs, hidden, classes] = plan.ensemble;
+    let name = format!("ensemble {members} x {n} pairs");
+    let shape = Shape {
+        members,
+        obs,
+        hidden,
+        classes,
+    };
+    let mut ens = MlpEnsemble::new(ctx, shape, seed)?;
+    let weights = work.join("ensemble.safetensors");
+    ens.save(ctx, &weights)?;
+    let xs = crate::bench::unet::uniform(n * 2 * obs, seed ^ 0xe5, 1.0);
+    let inputs = work.join("ensemble_inputs.safetensors");
+    st::write(
+        &inputs,
+        &[st::Out::F32("x", vec![n, 2 * obs], &xs)],
+        HashMap::new(),
+    )?;
+    let x = ctx.upload_f32("bench.pairs", &[n, 2 * obs], &xs)?;
+    let ours = ens.evaluate(ctx, &x)?;
+    let mut theirs = None;
+    let mut check = None;
+    if let Some(p) = py {
+        let out = work.join("ensemble_py.safetensors");
+        p.setup(
+            &name,
+            json!({"case": "ensemble", "weights": weights, "inputs": inputs, "output": out}),
+        )?;
+        check = Some(compare("p_mean", &ours.p_mean, &out)?);
+        theirs = Some(p);
+    }
+    let mut a = || Ok(ab::seconds(|| ens.predict(ctx, &x))?.0);
+    let mut b = theirs.as_mut().map(|p| move || p.rep());
+    let (ta, tb) = alternate(
+        &mut a,
+        b.as_mut().map(|f| f as &mut ab::RepFn),
+        plan.warmup,
+        plan.reps,
+    )
+    .with_context(|| format!("case {name}"))?;
+    Ok(vec![Row {
+        family: "ensemble".into(),
+        case: format!("{members} action MLPs (hidden {hidden}), {n} state pairs"),
+        unit: "calls".into(),
+        flops_per_unit: Some(flops::ensemble(members, n, obs, hidden, classes)),
+        adaplan: Side {
+            timing: ta,
+            work: 1.0,
+        },
+        reference: tb.map(|t| Side {
+            timing: t,
+            work: 1.0,
+        }),
+        check,
+    }])
+}

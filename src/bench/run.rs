@@ -1,0 +1,110 @@
+//! `adaplan bench all`: every case family in turn, the Python side in one worker process.
+
+use super::plan::{Plan, Size};
+use super::py::PyWorker;
+use super::report::{self, Report, Row};
+use super::{ensemble, sim, unet};
+use crate::gpu::GpuContext;
+use crate::gpu::context::describe;
+use anyhow::{Context, Result, bail};
+use std::path::PathBuf;
+
+/// The case families, in the order they run (the most informative first).
+pub const FAMILIES: [&str; 3] = ["sim", "ensemble", "unet"];
+
+pub struct Options {
+    /// Tiny shapes (a smoke run of every case).
+    pub small: bool,
+    /// The Python side's command (program, then arguments); None runs adaplan alone.
+    pub python: Option<Vec<String>>,
+    /// Families to run (empty: all).
+    pub only: Vec<String>,
+    /// Overrides the plan's number of timed repetitions.
+    pub reps: Option<usize>,
+    pub seed: u64,
+    /// The command line, for the report.
+    pub command: String,
+    /// Where checkpoints and inputs shared with the Python side go (removed afterwards).
+    pub work: PathBuf,
+}
+
+/// Why a family is left out of every run so far.
+const OMITTED_EVAL: &str = "end to end (`adaplan eval` wall-clock per planner per 1000 env \
+    steps): there is no `adaplan eval` command yet (src/eval has the episode runner, but no \
+    command line and no trained checkpoints to plan with), so nothing end to end can be timed";
+
+pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
+    for f in &o.only {
+        if !FAMILIES.contains(&f.as_str()) {
+            bail!("--only {f}: unknown case family, expected one of {FAMILIES:?}");
+        }
+    }
+    let wanted = |f: &str| o.only.is_empty() || o.only.iter().any(|x| x == f);
+    let size = if o.small {
+        Size::Small
+    } else if ctx.is_software() {
+        Size::Software
+    } else {
+        Size::Gpu
+    };
+    let mut plan = Plan::new(size);
+    if let Some(r) = o.reps {
+        plan.reps = r;
+    }
+    let (mut py, reference) = match &o.python {
+        None => (None, Err("--no-python".to_string())),
+        Some(cmd) => match PyWorker::start(&cmd[0], &cmd[1..]) {
+            Ok(w) => {
+                let v = w.versions.clone();
+                (Some(w), Ok(v))
+            }
+            Err(e) => {
+                eprintln!("bench: running adaplan alone: {e:#}");
+                (None, Err(format!("{e:#}")))
+            }
+        },
+    };
+    std::fs::create_dir_all(&o.work).with_context(|| format!("creating {}", o.work.display()))?;
+    let mut rows: Vec<Row> = Vec::new();
+    for fam in FAMILIES.iter().filter(|f| wanted(f)) {
+        eprintln!("bench: {fam} ...");
+        let new = match *fam {
+            "sim" => sim::rows(&plan, py.as_mut(), o.seed)?,
+            "ensemble" => ensemble::rows(ctx, &plan, py.as_mut(), &o.work, o.seed)?,
+            _ => unet::rows(ctx, &plan, py.as_mut(), &o.work, o.seed)?,
+        };
+        for r in &new {
+            eprintln!(
+                "bench:   {}: {}: adaplan {:.4} s{}",
+                r.family,
+                r.case,
+                r.adaplan.timing.median_s,
+                r.reference.as_ref().map_or(String::new(), |s| format!(
+                    ", reference {:.4} s",
+                    s.timing.median_s
+                ))
+            );
+        }
+        rows.extend(new);
+    }
+    drop(py);
+    let _ = std::fs::remove_dir_all(&o.work);
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    Ok(Report {
+        command: o.command.clone(),
+        date_utc: report::utc(secs),
+        adapter: describe(&ctx.info),
+        software_adapter: ctx.is_software(),
+        cpu: report::cpu_name(),
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        size,
+        sizes_note: plan.note.clone(),
+        reps: plan.reps,
+        warmup: plan.warmup,
+        reference,
+        rows,
+        omitted: vec![OMITTED_EVAL.to_string()],
+    })
+}

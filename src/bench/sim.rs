@@ -1,0 +1,128 @@
+//! Simulator cases: policy steps per second of adaplan's highway-env port beside highway-env
+//! itself, one environment and one per core (adaplan: rayon threads; highway-env: gymnasium's
+//! AsyncVectorEnv, one process per environment). Both draw the golden traces' weighted random
+//! meta-actions from a seeded stream per environment and reset finished episodes inside the
+//! timed loop.
+
+use super::ab::{self, alternate};
+use super::plan::Plan;
+use super::py::PyWorker;
+use super::report::{Row, Side};
+use crate::sim::{EnvConfig, HighwayEnv};
+use anyhow::{Context, Result};
+use rand::RngExt;
+use rayon::prelude::*;
+use serde_json::json;
+
+/// P(action) of the golden traces: LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER.
+const ACTION_WEIGHTS: [f64; 5] = [0.15, 0.35, 0.15, 0.20, 0.15];
+
+fn weighted_action(rng: &mut rand_pcg::Pcg64) -> usize {
+    let mut u: f64 = rng.random();
+    for (a, w) in ACTION_WEIGHTS.iter().enumerate() {
+        if u < *w {
+            return a;
+        }
+        u -= w;
+    }
+    ACTION_WEIGHTS.len() - 1
+}
+
+/// `n` environments of one preset, each with its own action stream, stepped in parallel.
+pub struct SimRunner {
+    envs: Vec<(HighwayEnv, rand_pcg::Pcg64)>,
+    pool: rayon::ThreadPool,
+    /// Policy steps per environment per repetition.
+    pub steps: usize,
+}
+
+impl SimRunner {
+    pub fn new(preset: &str, n: usize, steps: usize, seed: u64) -> Result<SimRunner> {
+        let cfg = EnvConfig::preset(preset)?;
+        let envs = (0..n)
+            .map(|i| {
+                let mut env = HighwayEnv::new(&cfg)?;
+                env.reset(seed + i as u64);
+                Ok((env, rand_pcg::Pcg64::new(seed as u128, 0x5eed + i as u128)))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build()
+            .context("building the simulator thread pool")?;
+        Ok(SimRunner { envs, pool, steps })
+    }
+
+    /// Steps every environment `steps` times; the seconds it took.
+    pub fn rep(&mut self) -> Result<f64> {
+        let steps = self.steps;
+        let envs = &mut self.envs;
+        let (s, ()) = ab::seconds(|| {
+            self.pool.install(|| {
+                envs.par_iter_mut().try_for_each(|(env, rng)| {
+                    for _ in 0..steps {
+                        if env.step(weighted_action(rng))?.done() {
+                            env.reset_unseeded();
+                        }
+                    }
+                    anyhow::Ok(())
+                })
+            })
+        })?;
+        Ok(s)
+    }
+}
+
+/// The simulator rows: each preset at 1 environment and at one per core.
+pub fn rows(plan: &Plan, mut py: Option<&mut PyWorker>, seed: u64) -> Result<Vec<Row>> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut rows = Vec::new();
+    for (i, preset) in plan.sim.presets.iter().enumerate() {
+        for n in [1, cores] {
+            let label = format!("{preset}, {n} env{}", if n == 1 { "" } else { "s" });
+            let name = format!("sim {label}");
+            let mut ours = SimRunner::new(preset, n, plan.sim.steps[i], seed)
+                .with_context(|| format!("case {name}"))?;
+            let ref_steps = plan.sim.ref_steps[i];
+            let mut theirs = match py.as_deref_mut() {
+                Some(p) => {
+                    p.setup(
+                        &name,
+                        json!({"case": "sim", "preset": preset, "envs": n,
+                               "steps": ref_steps, "seed": seed}),
+                    )?;
+                    Some(p)
+                }
+                None => None,
+            };
+            let mut a = || ours.rep();
+            let mut b = theirs.as_mut().map(|p| move || p.rep());
+            let (ta, tb) = alternate(
+                &mut a,
+                b.as_mut().map(|f| f as &mut ab::RepFn),
+                plan.warmup,
+                plan.reps,
+            )
+            .with_context(|| format!("case {name}"))?;
+            rows.push(Row {
+                family: "simulator".into(),
+                case: label,
+                unit: "env steps".into(),
+                flops_per_unit: None,
+                adaplan: Side {
+                    timing: ta,
+                    work: (n * plan.sim.steps[i]) as f64,
+                },
+                reference: tb.map(|t| Side {
+                    timing: t,
+                    work: (n * ref_steps) as f64,
+                }),
+                check: None,
+            });
+            if n == cores {
+                break; // a 1-core machine has one row per preset
+            }
+        }
+    }
+    Ok(rows)
+}

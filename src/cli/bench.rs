@@ -1,0 +1,68 @@
+//! `adaplan bench all`: adaplan beside highway-env and PyTorch, written to results/bench.md and
+//! bench.json.
+
+use crate::bench::run::{self, Options};
+use crate::gpu::GpuContext;
+use anyhow::Result;
+use clap::{Args, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Every case, adaplan and (where Python is available) the reference side, alternating.
+    All(AllArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct AllArgs {
+    /// Tiny shapes: every case end to end in about a minute (also on a software adapter).
+    #[arg(long)]
+    pub small: bool,
+    /// Folder for bench.md and bench.json.
+    #[arg(long, default_value = "results")]
+    pub out: PathBuf,
+    /// Interpreter for bench/worker.py (which makes or reuses bench/.venv on first use).
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// Run adaplan's side only.
+    #[arg(long)]
+    pub no_python: bool,
+    /// Only these case families (repeatable): sim, ensemble, unet.
+    #[arg(long)]
+    pub only: Vec<String>,
+    /// Timed repetitions per side (default: 5 on a GPU, 3 on a software adapter, 2 with --small).
+    #[arg(long)]
+    pub reps: Option<usize>,
+    /// Seed of every weight, input and action stream.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    #[command(flatten)]
+    pub cfg: super::ConfigArgs,
+}
+
+pub fn run(c: &BenchCommand) -> Result<()> {
+    let BenchCommand::All(a) = c;
+    let cfg = a.cfg.load()?;
+    let ctx = GpuContext::new(&cfg.gpu.options())?;
+    // bench/worker.py next to the working directory's checkout, where the command is run from
+    let worker = PathBuf::from("bench").join("worker.py");
+    let python = (!a.no_python).then(|| vec![a.python.clone(), worker.display().to_string()]);
+    let opts = Options {
+        small: a.small,
+        python,
+        only: a.only.clone(),
+        reps: a.reps,
+        seed: a.seed,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        work: std::env::temp_dir().join(format!("adaplan-bench-{}", std::process::id())),
+    };
+    let report = run::run_all(&ctx, &opts)?;
+    report.write(&a.out)?;
+    print!("{}", report.markdown());
+    eprintln!(
+        "bench: wrote {} and {}",
+        a.out.join("bench.md").display(),
+        a.out.join("bench.json").display()
+    );
+    Ok(())
+}
