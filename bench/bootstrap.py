@@ -3,6 +3,7 @@ script inside it. Progress goes to stderr: stdout belongs to the calling script.
 
     import bootstrap; bootstrap.ensure()   # first lines of every bench entry script
 """
+import importlib.util
 import os
 import subprocess
 import sys
@@ -21,9 +22,14 @@ def _missing(python):
     return out.stdout.split()
 
 
-def ensure():
-    """Returns inside the venv with every module importable (re-executing if needed)."""
+def ensure(needed=("numpy", "safetensors", "torch")):
+    """Returns inside the venv with every module importable (re-executing there, installing
+    once); where there is no venv but this interpreter has `needed` (a GPU machine's own
+    PyTorch, with no network to install from), returns at once and runs there."""
     inside = os.path.realpath(sys.prefix) == os.path.realpath(VENV)
+    have = not [m for m in needed if importlib.util.find_spec(m) is None]
+    if not inside and not os.path.exists(PYTHON) and have:
+        return
     if not os.path.exists(PYTHON):
         print(f"bench: creating {VENV}", file=sys.stderr)
         subprocess.check_call([sys.executable, "-m", "venv", VENV])

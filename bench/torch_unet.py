@@ -153,25 +153,26 @@ def sample_cfg(model, s0, returns, k, w, gen, noise_scale=0.5):
     c1 = (betas * ac_prev.sqrt() / (1 - ac)).float()
     c2 = ((1 - ac_prev) * (1 - betas).sqrt() / (1 - ac)).float()
     std = (0.5 * torch.log(torch.clamp(betas * (1 - ac_prev) / (1 - ac), min=1e-20))).exp().float()
+    dev = s0.device
     r2 = torch.cat([returns, returns])
-    mask = torch.cat([torch.ones(b), torch.zeros(b)])
-    x = noise_scale * torch.randn(b, h, obs, generator=gen)
+    mask = torch.cat([torch.ones(b, device=dev), torch.zeros(b, device=dev)])
+    x = noise_scale * torch.randn(b, h, obs, generator=gen, device=dev)
     x[:, 0] = s0
     for t in range(k - 1, -1, -1):
-        tt = torch.full((2 * b,), t, dtype=torch.long)
+        tt = torch.full((2 * b,), t, dtype=torch.long, device=dev)
         eps2 = model(torch.cat([x, x]), tt, r2, mask)
         eps = eps2[b:] + w * (eps2[:b] - eps2[b:])
         x0 = ((1 / ac[t]).sqrt().float() * x - (1 / ac[t] - 1).sqrt().float() * eps).clamp(-1, 1)
         x = c1[t] * x0 + c2[t] * x
         if t > 0:
-            x = x + noise_scale * std[t] * torch.randn(x.shape, generator=gen)
+            x = x + noise_scale * std[t] * torch.randn(x.shape, generator=gen, device=dev)
         x[:, 0] = s0
     return x
 
 
 def train_step(model, opt, x, t, returns, mask, target):
     """One step of the diffusion loss (weighted MSE, weight 0 on plan row 0): fwd, bwd, Adam."""
-    weights = torch.ones(x.shape[1:])
+    weights = torch.ones(x.shape[1:], device=x.device)
     weights[0] = 0
     opt.zero_grad(set_to_none=False)
     loss = (weights * (model(x, t, returns, mask) - target) ** 2).mean()

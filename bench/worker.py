@@ -5,7 +5,8 @@ adaplan, timed one repetition at a time so the two sides can alternate (A/B).
 
 Protocol: one JSON object per line each way. Requests:
   {"op": "hello"}                                -> versions, threads
-  {"op": "setup", "case": ..., ...}              -> {"ok": true, ...}  (builds the case)
+  {"op": "setup", "case": ..., ...}              -> {"ok": true, ...}  (builds the case;
+                                                    "device": "cuda" runs PyTorch on the GPU)
   {"op": "rep"}                                  -> {"seconds": s}     (one timed repetition)
   {"op": "quit"}
 Any failure answers {"error": "..."}. Cases (fields beyond "case"):
@@ -80,57 +81,68 @@ class SimCase:
         self.env.close()
 
 
-def _unet_inputs(path):
-    d = load_file(path)
-    ret = d.get("returns")
-    mask = d.get("mask")
-    return d["x"], d["t"].round().long(), ret, mask, d
+def _unet_inputs(path, dev):
+    """x, t, returns, mask (None where absent), target."""
+    d = {k: v.to(dev) for k, v in load_file(path).items()}
+    return d["x"], d["t"].round().long(), d.get("returns"), d.get("mask"), d["target"]
+
+
+def _device(req):
+    return torch.device(req.get("device", "cpu"))
+
+
+def _timed(device, fn):
+    """Seconds of fn(), the device's queue drained at both ends."""
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync()
+    t0 = time.perf_counter()
+    fn()
+    sync()
+    return time.perf_counter() - t0
 
 
 class UnetForward:
     def __init__(self, req):
-        self.model = torch_unet.load(req["weights"]).eval()
-        self.x, self.t, self.r, self.m, _ = _unet_inputs(req["inputs"])
+        self.dev = _device(req)
+        self.model = torch_unet.load(req["weights"]).eval().to(self.dev)
+        self.inp = _unet_inputs(req["inputs"], self.dev)[:4]
         with torch.no_grad():
-            y = self.model(self.x, self.t, self.r, self.m)
-        save_file({"y": y.contiguous()}, req["output"])
+            y = self.model(*self.inp)
+        save_file({"y": y.cpu().contiguous()}, req["output"])
         self.answer = {"output": req["output"]}
 
+    @torch.no_grad()
     def rep(self):
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            self.model(self.x, self.t, self.r, self.m)
-        return time.perf_counter() - t0
+        return _timed(self.dev, lambda: self.model(*self.inp))
 
 
 class UnetTrain:
     def __init__(self, req):
-        self.model = torch_unet.load(req["weights"]).train()
+        self.dev = _device(req)
+        self.model = torch_unet.load(req["weights"]).train().to(self.dev)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=2e-4)
-        self.x, self.t, self.r, self.m, d = _unet_inputs(req["inputs"])
-        self.target = d["target"]
-        loss = torch_unet.train_step(self.model, self.opt, self.x, self.t, self.r, self.m, self.target)
+        self.inp = _unet_inputs(req["inputs"], self.dev)
+        loss = torch_unet.train_step(self.model, self.opt, *self.inp)
         self.answer = {"first_loss": float(loss)}
 
     def rep(self):
-        t0 = time.perf_counter()
-        torch_unet.train_step(self.model, self.opt, self.x, self.t, self.r, self.m, self.target)
-        return time.perf_counter() - t0
+        return _timed(self.dev, lambda: torch_unet.train_step(self.model, self.opt, *self.inp))
 
 
 class UnetSample:
     def __init__(self, req):
-        self.model = torch_unet.load(req["weights"]).eval()
+        self.dev = _device(req)
+        self.model = torch_unet.load(req["weights"]).eval().to(self.dev)
         b, obs = int(req["batch"]), self.model.cfg["obs_dim"]
         self.k, self.w = int(req["k"]), float(req["guidance"])
-        self.gen = torch.Generator().manual_seed(int(req["seed"]))
-        self.s0 = torch.rand(b, obs, generator=self.gen) * 2 - 1
-        self.returns = torch.full((b, 1), 0.9)
+        self.gen = torch.Generator(self.dev).manual_seed(int(req["seed"]))
+        self.s0 = torch.rand(b, obs, generator=self.gen, device=self.dev) * 2 - 1
+        self.returns = torch.full((b, 1), 0.9, device=self.dev)
 
     def rep(self):
-        t0 = time.perf_counter()
-        torch_unet.sample_cfg(self.model, self.s0, self.returns, self.k, self.w, self.gen)
-        return time.perf_counter() - t0
+        # the plans come back to the host, as adaplan's sampling call returns them
+        return _timed(self.dev, lambda: torch_unet.sample_cfg(
+            self.model, self.s0, self.returns, self.k, self.w, self.gen).cpu())
 
 
 class Ensemble:
@@ -138,13 +150,14 @@ class Ensemble:
     mean probabilities, their entropy, the mean member entropy and the argmax."""
 
     def __init__(self, req):
-        p = load_file(req["weights"])
+        self.dev = _device(req)
+        p = {k: v.to(self.dev) for k, v in load_file(req["weights"]).items()}
         self.w = [p[f"lin{j}.weight"].transpose(1, 2).contiguous() for j in range(3)]
         self.b = [p[f"lin{j}.bias"][:, None, :] for j in range(3)]
-        self.x = load_file(req["inputs"])["x"]
+        self.x = load_file(req["inputs"])["x"].to(self.dev)
         with torch.no_grad():
             p_mean = self.forward()[0]
-        save_file({"p_mean": p_mean.contiguous()}, req["output"])
+        save_file({"p_mean": p_mean.cpu().contiguous()}, req["output"])
         self.answer = {"output": req["output"]}
 
     def forward(self):
@@ -159,11 +172,10 @@ class Ensemble:
         alea = -(probs * torch.log(probs.clamp_min(1e-30))).sum(-1).mean(0)
         return p_mean, ent, alea, ent - alea, p_mean.argmax(-1)
 
+    @torch.no_grad()
     def rep(self):
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            self.forward()
-        return time.perf_counter() - t0
+        # the gate's values come back to the host, as adaplan's predict returns them
+        return _timed(self.dev, lambda: [v.cpu() for v in self.forward()])
 
 
 CASES = {"sim": SimCase, "unet_forward": UnetForward, "unet_train": UnetTrain,
@@ -171,11 +183,15 @@ CASES = {"sim": SimCase, "unet_forward": UnetForward, "unet_train": UnetTrain,
 
 
 def hello():
-    import highway_env
+    try:
+        import highway_env
 
+        hw = getattr(highway_env, "__version__", "?")
+    except ImportError:  # a GPU machine's own Python: the simulator cases answer errors
+        hw = "not installed"
     return {"python": platform.python_version(), "torch": torch.__version__,
-            "highway_env": getattr(highway_env, "__version__", "?"), "numpy": np.__version__,
-            "torch_threads": torch.get_num_threads()}
+            "highway_env": hw, "numpy": np.__version__,
+            "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
 def main():

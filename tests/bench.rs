@@ -4,7 +4,7 @@
 use adaplan::bench::ab::{Timing, alternate};
 use adaplan::bench::flops;
 use adaplan::bench::plan::{Plan, Size};
-use adaplan::bench::py::PyWorker;
+use adaplan::bench::py::{self, PyWorker};
 use adaplan::bench::report::{Report, Row, Side};
 use adaplan::nn::unet::UnetConfig;
 use anyhow::bail;
@@ -113,6 +113,7 @@ fn the_python_worker_protocol() {
           case "$line" in
             *hello*) echo '{"python": "3.x", "torch": "t"}' ;;
             *'"case":"bad"'*) echo '{"error": "ValueError: no such preset"}' ;;
+            *'"device":"cuda"'*) echo '{"ok": true, "on": "cuda"}' ;;
             *setup*) echo '{"ok": true, "first_loss": 0.5}' ;;
             *rep*) echo '{"seconds": 0.25}' ;;
             *quit*) exit 0 ;;

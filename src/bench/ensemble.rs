@@ -5,7 +5,7 @@
 
 use super::ab::{self, alternate};
 use super::plan::Plan;
-use super::py::PyWorker;
+use super::py::{self, PyWorker};
 use super::report::{Row, Side};
 use super::{flops, unet::compare};
 use crate::gpu::GpuContext;
@@ -43,19 +43,15 @@ pub fn rows(
     )?;
     let x = ctx.upload_f32("bench.pairs", &[n, 2 * obs], &xs)?;
     let ours = ens.evaluate(ctx, &x)?;
-    let mut theirs = None;
-    let mut check = None;
-    if let Some(p) = py {
-        let out = work.join("ensemble_py.safetensors");
-        p.setup(
-            &name,
-            json!({"case": "ensemble", "weights": weights, "inputs": inputs, "output": out}),
-        )?;
-        check = Some(compare("p_mean", &ours.p_mean, &out)?);
-        theirs = Some(p);
-    }
+    let out = work.join("ensemble_py.safetensors");
+    let req = json!({"case": "ensemble", "weights": weights, "inputs": inputs, "output": out});
+    let mut theirs = py::setup(py, &name, req);
+    let check = match theirs.worker {
+        Some(_) => Some(compare("p_mean", &ours.p_mean, &out)?),
+        None => theirs.failed.take(),
+    };
     let mut a = || Ok(ab::seconds(|| ens.predict(ctx, &x))?.0);
-    let mut b = theirs.as_mut().map(|p| move || p.rep());
+    let mut b = theirs.worker.as_mut().map(|p| move || p.rep());
     let (ta, tb) = alternate(
         &mut a,
         b.as_mut().map(|f| f as &mut ab::RepFn),

@@ -14,6 +14,43 @@ pub struct PyWorker {
     pub versions: Value,
     /// The case set up last, named in errors.
     case: String,
+    /// Fields added to every setup request (e.g. `device`).
+    pub defaults: serde_json::Map<String, Value>,
+}
+
+/// A case on the Python side: the worker (set up) and its answer, or why there is none.
+pub struct Setup<'a> {
+    pub worker: Option<&'a mut PyWorker>,
+    pub answer: Value,
+    /// Why the Python side does not run this case (None: it does, or there is no Python side).
+    pub failed: Option<String>,
+}
+
+/// Sets a case up where there is a Python side. A case it cannot run (highway-env missing on
+/// a GPU machine's own Python, say) leaves adaplan's side to run alone, and says why.
+pub fn setup<'a>(py: Option<&'a mut PyWorker>, name: &str, req: Value) -> Setup<'a> {
+    let Some(w) = py else {
+        return Setup {
+            worker: None,
+            answer: Value::Null,
+            failed: None,
+        };
+    };
+    match w.setup(name, req) {
+        Ok(answer) => Setup {
+            worker: Some(w),
+            answer,
+            failed: None,
+        },
+        Err(e) => {
+            eprintln!("bench: {name}: running adaplan's side alone: {e:#}");
+            Setup {
+                worker: None,
+                answer: Value::Null,
+                failed: Some(format!("reference not run: {e:#}")),
+            }
+        }
+    }
 }
 
 impl PyWorker {
@@ -36,6 +73,7 @@ impl PyWorker {
             stdout: BufReader::new(stdout),
             versions: Value::Null,
             case: "hello".into(),
+            defaults: serde_json::Map::new(),
         };
         w.versions = w
             .call(&json!({"op": "hello"}))
@@ -73,6 +111,9 @@ impl PyWorker {
     pub fn setup(&mut self, name: &str, req: Value) -> Result<Value> {
         self.case = name.to_string();
         let mut req = req;
+        for (k, v) in &self.defaults {
+            req[k] = v.clone();
+        }
         req["op"] = json!("setup");
         self.call(&req)
     }

@@ -114,11 +114,12 @@ impl Report {
                 let g = |k: &str| v.get(k).map_or("?".into(), |x| x.to_string());
                 let _ = writeln!(
                     m,
-                    "Reference side: Python {}, highway-env {}, PyTorch {} (eager, CPU, {} \
-                     threads), numpy {}.\n",
+                    "Reference side: Python {}, highway-env {}, PyTorch {} (eager, on {}, {} \
+                     CPU threads), numpy {}.\n",
                     g("python").trim_matches('"'),
                     g("highway_env").trim_matches('"'),
                     g("torch").trim_matches('"'),
+                    g("device").trim_matches('"'),
                     g("torch_threads"),
                     g("numpy").trim_matches('"'),
                 );

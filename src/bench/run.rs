@@ -19,6 +19,8 @@ pub struct Options {
     pub python: Option<Vec<String>>,
     /// Families to run (empty: all).
     pub only: Vec<String>,
+    /// Where PyTorch runs: "cpu", or "cuda" on a machine whose Python has it.
+    pub torch_device: String,
     /// Overrides the plan's number of timed repetitions.
     pub reps: Option<usize>,
     pub seed: u64,
@@ -54,8 +56,11 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
     let (mut py, reference) = match &o.python {
         None => (None, Err("--no-python".to_string())),
         Some(cmd) => match PyWorker::start(&cmd[0], &cmd[1..]) {
-            Ok(w) => {
-                let v = w.versions.clone();
+            Ok(mut w) => {
+                w.defaults
+                    .insert("device".into(), o.torch_device.clone().into());
+                let mut v = w.versions.clone();
+                v["device"] = o.torch_device.clone().into();
                 (Some(w), Ok(v))
             }
             Err(e) => {

@@ -6,7 +6,7 @@
 
 use super::ab::{self, alternate};
 use super::plan::Plan;
-use super::py::PyWorker;
+use super::py::{self, PyWorker};
 use super::report::{Row, Side};
 use crate::sim::{EnvConfig, HighwayEnv};
 use anyhow::{Context, Result};
@@ -84,19 +84,11 @@ pub fn rows(plan: &Plan, mut py: Option<&mut PyWorker>, seed: u64) -> Result<Vec
             let mut ours = SimRunner::new(preset, n, plan.sim.steps[i], seed)
                 .with_context(|| format!("case {name}"))?;
             let ref_steps = plan.sim.ref_steps[i];
-            let mut theirs = match py.as_deref_mut() {
-                Some(p) => {
-                    p.setup(
-                        &name,
-                        json!({"case": "sim", "preset": preset, "envs": n,
-                               "steps": ref_steps, "seed": seed}),
-                    )?;
-                    Some(p)
-                }
-                None => None,
-            };
+            let req = json!({"case": "sim", "preset": preset, "envs": n,
+                             "steps": ref_steps, "seed": seed});
+            let mut theirs = py::setup(py.as_deref_mut(), &name, req);
             let mut a = || ours.rep();
-            let mut b = theirs.as_mut().map(|p| move || p.rep());
+            let mut b = theirs.worker.as_mut().map(|p| move || p.rep());
             let (ta, tb) = alternate(
                 &mut a,
                 b.as_mut().map(|f| f as &mut ab::RepFn),
@@ -117,7 +109,7 @@ pub fn rows(plan: &Plan, mut py: Option<&mut PyWorker>, seed: u64) -> Result<Vec
                     timing: t,
                     work: (n * ref_steps) as f64,
                 }),
-                check: None,
+                check: theirs.failed.take(),
             });
             if n == cores {
                 break; // a 1-core machine has one row per preset

@@ -5,7 +5,7 @@
 use super::ab::{self, alternate};
 use super::flops;
 use super::plan::Plan;
-use super::py::PyWorker;
+use super::py::{self, PyWorker};
 use super::report::{Row, Side};
 use crate::diffusion::sample::{Denoiser, SamplerKind, SamplerSpec, sample};
 use crate::diffusion::schedule::Schedule;
@@ -16,7 +16,7 @@ use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
 use crate::util::st::{self, StFile};
 use anyhow::{Context, Result, bail};
 use rand::RngExt;
-use serde_json::{Value, json};
+use serde_json::json;
 use std::cell::RefCell;
 use std::collections::HashMap;
 use std::path::Path;
@@ -314,12 +314,11 @@ pub fn rows(
         let out = work.join(format!("unet_y_{b}.safetensors"));
         let setup = json!({"case": "unet_forward", "weights": weights, "inputs": inputs,
                            "output": out});
-        let mut check = None;
-        let mut py_b = py.as_deref_mut();
-        if let Some(p) = py_b.as_deref_mut() {
-            p.setup(&name, setup)?;
-            check = Some(compare("y", &y, &out)?);
-        }
+        let mut theirs = py::setup(py.as_deref_mut(), &name, setup);
+        let check = match theirs.worker {
+            Some(_) => Some(compare("y", &y, &out)?),
+            None => theirs.failed.take(),
+        };
         let case = Case {
             plan,
             name,
@@ -327,7 +326,7 @@ pub fn rows(
             check,
         };
         let mut a = || Ok(ab::seconds(|| fwd(&mut net))?.0);
-        rows.push(case.row(&mut a, py_b)?);
+        rows.push(case.row(&mut a, theirs.worker)?);
     }
     // training: the first step's loss on both sides, then timed steps
     let b = plan.train_batch;
@@ -343,13 +342,12 @@ pub fn rows(
     let setup = json!({"case": "unet_train", "weights": weights, "inputs": inputs});
     // the Python side's setup takes its first step too
     let mut check = Some(format!("first loss {first:.6}"));
-    let mut py_t = py.as_deref_mut();
-    if let Some(p) = py_t.as_deref_mut() {
-        let v = p.setup(&name, setup)?;
-        let theirs = v
-            .get("first_loss")
-            .and_then(Value::as_f64)
-            .unwrap_or(f64::NAN);
+    let mut py_t = py::setup(py.as_deref_mut(), &name, setup);
+    if let Some(f) = py_t.failed.take() {
+        check = Some(f);
+    }
+    if py_t.worker.is_some() {
+        let theirs = py_t.answer["first_loss"].as_f64().unwrap_or(f64::NAN);
         let rel = (first as f64 - theirs).abs() / theirs.abs().max(1e-12);
         let verdict = if rel <= 1e-4 { "agree" } else { "DIFFER" };
         check = Some(format!(
@@ -363,7 +361,7 @@ pub fn rows(
         check,
     };
     let mut a = || Ok(ab::seconds(|| trainer.step(ctx, &mut train_net, &dev))?.0);
-    rows.push(case.row(&mut a, py_t)?);
+    rows.push(case.row(&mut a, py_t.worker)?);
     drop(train_net);
     // sampling: the whole call, uploads and the plan's readback included
     let den = UnetDenoiser(RefCell::new(net));
@@ -383,21 +381,18 @@ pub fn rows(
         let name = format!("sample, K {} CFG, batch {b}", plan.k);
         let setup = json!({"case": "unet_sample", "weights": weights, "batch": b,
                            "k": plan.k, "guidance": plan.guidance, "seed": seed});
-        let mut py_s = py.as_deref_mut();
-        if let Some(p) = py_s.as_deref_mut() {
-            p.setup(&name, setup)?;
-        }
+        let mut py_s = py::setup(py.as_deref_mut(), &name, setup);
         let case = Case {
             plan,
             name,
             flops: flops::unet_sample(&cfg, b, plan.k),
-            check: None,
+            check: py_s.failed.take(),
         };
         let mut a = || {
             let (s, _) = ab::seconds(|| sample(ctx, &den, &schedule, &spec, &s0, &requests, ret))?;
             Ok(s)
         };
-        rows.push(case.row(&mut a, py_s)?);
+        rows.push(case.row(&mut a, py_s.worker)?);
     }
     Ok(rows)
 }

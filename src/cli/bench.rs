@@ -27,6 +27,9 @@ pub struct AllArgs {
     /// Run adaplan's side only.
     #[arg(long)]
     pub no_python: bool,
+    /// Where PyTorch runs: cpu, or cuda (a GPU machine whose Python has CUDA).
+    #[arg(long, default_value = "cpu")]
+    pub torch_device: String,
     /// Only these case families (repeatable): sim, ensemble, unet.
     #[arg(long)]
     pub only: Vec<String>,
@@ -51,6 +54,7 @@ pub fn run(c: &BenchCommand) -> Result<()> {
         small: a.small,
         python,
         only: a.only.clone(),
+        torch_device: a.torch_device.clone(),
         reps: a.reps,
         seed: a.seed,
         command: std::env::args().collect::<Vec<_>>().join(" "),
