@@ -6,7 +6,8 @@ adaplan, timed one repetition at a time so the two sides can alternate (A/B).
 Protocol: one JSON object per line each way. Requests:
   {"op": "hello"}                                -> versions, threads
   {"op": "setup", "case": ..., ...}              -> {"ok": true, ...}  (builds the case;
-                                                    "device": "cuda" runs PyTorch on the GPU)
+                                                    "device": "cuda" runs PyTorch on the GPU,
+                                                    "threads": N sets its CPU threads)
   {"op": "rep"}                                  -> {"seconds": s}     (one timed repetition)
   {"op": "quit"}
 Any failure answers {"error": "..."}. Cases (fields beyond "case"):
@@ -216,6 +217,8 @@ def main():
                 kind = req.get("case")
                 if kind not in CASES:
                     raise ValueError(f"unknown case {kind!r}, expected one of {list(CASES)}")
+                if "threads" in req:  # PyTorch's intra-op threads
+                    torch.set_num_threads(int(req["threads"]))
                 case = CASES[kind](req)
                 ans = {"ok": True, **getattr(case, "answer", {})}
             elif op == "rep":

@@ -134,6 +134,29 @@ fn the_python_worker_protocol() {
             .contains("case sim paper: ValueError: no such preset"),
         "{e}"
     );
+    // a case the Python side cannot run leaves adaplan alone on it, with the reason
+    let s = py::setup(
+        Some(&mut w),
+        "sim paper",
+        serde_json::json!({"case": "bad"}),
+    );
+    assert!(s.worker.is_none());
+    assert!(
+        s.failed
+            .unwrap()
+            .contains("reference not run: Python side, case sim paper")
+    );
+    let s = py::setup(None, "x", serde_json::json!({}));
+    assert!(s.worker.is_none() && s.failed.is_none());
+    // defaults go into every setup request
+    w.defaults.insert("device".into(), "cuda".into());
+    let s = py::setup(
+        Some(&mut w),
+        "fwd",
+        serde_json::json!({"case": "unet_forward"}),
+    );
+    assert_eq!(s.answer["on"], "cuda");
+    assert!(s.worker.is_some());
     drop(w);
 
     // garbage, a missing field, and a worker that dies
@@ -197,6 +220,7 @@ fn report_rates_speedups_and_files() {
         reps: 3,
         warmup: 1,
         reference: Err("--no-python".into()),
+        load_average: [1.5, 2.25],
         rows,
         omitted: vec!["end to end: no eval command".into()],
     };
@@ -207,6 +231,7 @@ fn report_rates_speedups_and_files() {
     assert!(md.contains("| 400x |") && md.contains("| 0.250x |"), "{md}");
     assert!(md.contains("55x fewer FLOPs"), "{md}");
     assert!(md.contains("- end to end: no eval command"));
+    assert!(md.contains("load average 1.5 before, 2.2 after"), "{md}");
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("nested");
     report.write(&out).unwrap();

@@ -63,6 +63,8 @@ pub struct Report {
     pub warmup: usize,
     /// The Python side's versions, or why it did not run.
     pub reference: Result<serde_json::Value, String>,
+    /// The machine's 1-minute load average before and after (other processes compete).
+    pub load_average: [f64; 2],
     pub rows: Vec<Row>,
     /// Cases left out, and why.
     pub omitted: Vec<String>,
@@ -95,8 +97,9 @@ impl Report {
         let _ = writeln!(m, "Command: `{}` ({} UTC)\n", self.command, self.date_utc);
         let _ = writeln!(
             m,
-            "Machine: {} ({} cores); adapter: {}\n",
-            self.cpu, self.cores, self.adapter
+            "Machine: {} ({} cores; 1-minute load average {:.1} before, {:.1} after: other \
+             processes share the cores); adapter: {}\n",
+            self.cpu, self.cores, self.load_average[0], self.load_average[1], self.adapter
         );
         if self.software_adapter {
             let _ = writeln!(
@@ -207,6 +210,14 @@ pub fn cpu_name() -> String {
                 .map(|(_, v)| v.trim().to_string())
         })
         .unwrap_or_else(|| "unknown CPU".into())
+}
+
+/// The 1-minute load average from /proc/loadavg (NaN where there is none).
+pub fn load_average() -> f64 {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .unwrap_or(f64::NAN)
 }
 
 /// `YYYY-MM-DD HH:MM` (UTC) of a Unix time.

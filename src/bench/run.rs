@@ -21,6 +21,8 @@ pub struct Options {
     pub only: Vec<String>,
     /// Where PyTorch runs: "cpu", or "cuda" on a machine whose Python has it.
     pub torch_device: String,
+    /// PyTorch's CPU threads (None: its default, one per core).
+    pub torch_threads: Option<usize>,
     /// Overrides the plan's number of timed repetitions.
     pub reps: Option<usize>,
     pub seed: u64,
@@ -61,6 +63,10 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
                     .insert("device".into(), o.torch_device.clone().into());
                 let mut v = w.versions.clone();
                 v["device"] = o.torch_device.clone().into();
+                if let Some(t) = o.torch_threads {
+                    w.defaults.insert("threads".into(), t.into());
+                    v["torch_threads"] = t.into();
+                }
                 (Some(w), Ok(v))
             }
             Err(e) => {
@@ -70,6 +76,7 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
         },
     };
     std::fs::create_dir_all(&o.work).with_context(|| format!("creating {}", o.work.display()))?;
+    let load_before = report::load_average();
     let mut rows: Vec<Row> = Vec::new();
     for fam in FAMILIES.iter().filter(|f| wanted(f)) {
         eprintln!("bench: {fam} ...");
@@ -109,6 +116,7 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
         reps: plan.reps,
         warmup: plan.warmup,
         reference,
+        load_average: [load_before, report::load_average()],
         rows,
         omitted: vec![OMITTED_EVAL.to_string()],
     })

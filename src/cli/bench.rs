@@ -30,6 +30,10 @@ pub struct AllArgs {
     /// Where PyTorch runs: cpu, or cuda (a GPU machine whose Python has CUDA).
     #[arg(long, default_value = "cpu")]
     pub torch_device: String,
+    /// PyTorch's CPU threads (default: its own, one per core). On cores shared with other
+    /// work, 1 avoids its threads waiting on each other at every operation.
+    #[arg(long)]
+    pub torch_threads: Option<usize>,
     /// Only these case families (repeatable): sim, ensemble, unet.
     #[arg(long)]
     pub only: Vec<String>,
@@ -55,6 +59,7 @@ pub fn run(c: &BenchCommand) -> Result<()> {
         python,
         only: a.only.clone(),
         torch_device: a.torch_device.clone(),
+        torch_threads: a.torch_threads,
         reps: a.reps,
         seed: a.seed,
         command: std::env::args().collect::<Vec<_>>().join(" "),
