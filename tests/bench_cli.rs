@@ -9,26 +9,21 @@ use adaplan::nn::unet::{Inputs, TemporalUnet};
 use std::path::Path;
 use std::process::Command;
 
-fn adaplan() -> Command {
+/// `adaplan bench all ARGS --out DIR`.
+fn bench_all(args: &[&str], dir: &Path) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_adaplan"))
+        .args(["bench", "all"])
+        .args(args)
+        .arg("--out")
+        .arg(dir)
+        .output()
+        .unwrap()
 }
 
 #[test]
 fn bench_all_small_writes_every_case() {
     let dir = tempfile::tempdir().unwrap();
-    let out = adaplan()
-        .args([
-            "bench",
-            "all",
-            "--small",
-            "--no-python",
-            "--reps",
-            "1",
-            "--out",
-        ])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let out = bench_all(&["--small", "--no-python", "--reps", "1"], dir.path());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let md = std::fs::read_to_string(dir.path().join("bench.md")).unwrap();
@@ -63,30 +58,17 @@ fn bench_all_small_writes_every_case() {
 #[test]
 fn bench_all_names_bad_arguments() {
     let dir = tempfile::tempdir().unwrap();
-    let out = adaplan()
-        .args([
-            "bench",
-            "all",
-            "--small",
-            "--no-python",
-            "--only",
-            "gpu",
-            "--out",
-        ])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let out = bench_all(&["--small", "--no-python", "--only", "gpu"], dir.path());
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(e.contains("--only gpu: unknown case family"), "{e}");
     assert!(!dir.path().join("bench.md").exists());
     // a Python side that cannot start leaves adaplan's side running alone, and says why
-    let out = adaplan()
-        .args(["bench", "all", "--small", "--only", "sim", "--reps", "1"])
-        .args(["--python", "/nonexistent/python3", "--out"])
-        .arg(dir.path())
-        .output()
-        .unwrap();
+    let args = ["--small", "--only", "sim", "--reps", "1"];
+    let out = bench_all(
+        &[&args[..], &["--python", "/nonexistent/python3"]].concat(),
+        dir.path(),
+    );
     assert!(
         out.status.success(),
         "{}",

@@ -3,15 +3,15 @@
 //! repetition is `MlpEnsemble::predict` (one submission, one packed readback), PyTorch's the
 //! same maths as batched matmuls. Both load the same checkpoint and inputs.
 
-use super::ab::{self, alternate};
+use super::ab;
 use super::plan::Plan;
 use super::py::{self, PyWorker};
-use super::report::{Row, Side};
+use super::report::Row;
 use super::{flops, unet::compare};
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::{MlpEnsemble, Shape};
 use crate::util::st;
-use anyhow::{Context, Result};
+use anyhow::Result;
 use serde_json::json;
 use std::collections::HashMap;
 use std::path::Path;
@@ -51,27 +51,12 @@ pub fn rows(
         None => theirs.failed.take(),
     };
     let mut a = || Ok(ab::seconds(|| ens.predict(ctx, &x))?.0);
-    let mut b = theirs.worker.as_mut().map(|p| move || p.rep());
-    let (ta, tb) = alternate(
-        &mut a,
-        b.as_mut().map(|f| f as &mut ab::RepFn),
-        plan.warmup,
-        plan.reps,
-    )
-    .with_context(|| format!("case {name}"))?;
-    Ok(vec![Row {
-        family: "ensemble".into(),
-        case: format!("{members} action MLPs (hidden {hidden}), {n} state pairs"),
-        unit: "calls".into(),
-        flops_per_unit: Some(flops::ensemble(members, n, obs, hidden, classes)),
-        adaplan: Side {
-            timing: ta,
-            work: 1.0,
-        },
-        reference: tb.map(|t| Side {
-            timing: t,
-            work: 1.0,
-        }),
+    let times = py::time_against(&mut a, theirs.worker, plan, &name)?;
+    Ok(vec![Row::calls(
+        "ensemble",
+        format!("{members} action MLPs (hidden {hidden}), {n} state pairs"),
+        flops::ensemble(members, n, obs, hidden, classes),
+        times,
         check,
-    }])
+    )])
 }

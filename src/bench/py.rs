@@ -53,6 +53,24 @@ pub fn setup<'a>(py: Option<&'a mut PyWorker>, name: &str, req: Value) -> Setup<
     }
 }
 
+/// Times a case both ways: adaplan's repetition `a` and, where given, the Python side (its case
+/// set up already), alternating; errors name the case.
+pub fn time_against(
+    a: &mut super::ab::RepFn,
+    py: Option<&mut PyWorker>,
+    plan: &super::Plan,
+    name: &str,
+) -> Result<(super::Timing, Option<super::Timing>)> {
+    let mut b = py.map(|p| move || p.rep());
+    super::alternate(
+        a,
+        b.as_mut().map(|f| f as &mut super::ab::RepFn),
+        plan.warmup,
+        plan.reps,
+    )
+    .with_context(|| format!("case {name}"))
+}
+
 impl PyWorker {
     /// Starts `program args...` (e.g. `python3 bench/worker.py`) and greets it.
     pub fn start(program: &str, args: &[String]) -> Result<PyWorker> {

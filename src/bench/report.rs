@@ -37,6 +37,26 @@ pub struct Row {
 }
 
 impl Row {
+    /// A row whose unit of work is one call on both sides.
+    pub fn calls(
+        family: &str,
+        case: String,
+        flops: f64,
+        (a, b): (Timing, Option<Timing>),
+        check: Option<String>,
+    ) -> Row {
+        let side = |timing| Side { timing, work: 1.0 };
+        Row {
+            family: family.into(),
+            case,
+            unit: "calls".into(),
+            flops_per_unit: Some(flops),
+            adaplan: side(a),
+            reference: b.map(side),
+            check,
+        }
+    }
+
     pub fn gflops(&self, s: &Side) -> Option<f64> {
         self.flops_per_unit.map(|f| f * s.rate() / 1e9)
     }

@@ -4,7 +4,7 @@
 //! meta-actions from a seeded stream per environment and reset finished episodes inside the
 //! timed loop.
 
-use super::ab::{self, alternate};
+use super::ab;
 use super::plan::Plan;
 use super::py::{self, PyWorker};
 use super::report::{Row, Side};
@@ -88,14 +88,7 @@ pub fn rows(plan: &Plan, mut py: Option<&mut PyWorker>, seed: u64) -> Result<Vec
                              "steps": ref_steps, "seed": seed});
             let mut theirs = py::setup(py.as_deref_mut(), &name, req);
             let mut a = || ours.rep();
-            let mut b = theirs.worker.as_mut().map(|p| move || p.rep());
-            let (ta, tb) = alternate(
-                &mut a,
-                b.as_mut().map(|f| f as &mut ab::RepFn),
-                plan.warmup,
-                plan.reps,
-            )
-            .with_context(|| format!("case {name}"))?;
+            let (ta, tb) = py::time_against(&mut a, theirs.worker.as_deref_mut(), plan, &name)?;
             rows.push(Row {
                 family: "simulator".into(),
                 case: label,

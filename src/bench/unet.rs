@@ -2,11 +2,11 @@
 //! backward, Adam) and the full K-step CFG sampling call, adaplan's WGSL on the adapter in use
 //! beside eager PyTorch (bench/torch_unet.py) on the same checkpoint and inputs.
 
-use super::ab::{self, alternate};
+use super::ab;
 use super::flops;
 use super::plan::Plan;
 use super::py::{self, PyWorker};
-use super::report::{Row, Side};
+use super::report::Row;
 use crate::diffusion::sample::{Denoiser, SamplerKind, SamplerSpec, sample};
 use crate::diffusion::schedule::Schedule;
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
@@ -14,7 +14,7 @@ use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::nn::ops::{elementwise, loss};
 use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
 use crate::util::st::{self, StFile};
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use rand::RngExt;
 use serde_json::json;
 use std::cell::RefCell;
@@ -249,7 +249,7 @@ impl Trainer {
     }
 }
 
-/// Runs one case both ways and makes its row.
+/// What a U-Net case reports beside its timings.
 struct Case<'a> {
     plan: &'a Plan,
     name: String,
@@ -259,30 +259,11 @@ struct Case<'a> {
 
 impl Case<'_> {
     /// `a` is adaplan's repetition; `py` has this case set up already.
-    fn row(self, a: &mut ab::RepFn, mut py: Option<&mut PyWorker>) -> Result<Row> {
-        let mut b = py.as_mut().map(|p| move || p.rep());
-        let (ta, tb) = alternate(
-            a,
-            b.as_mut().map(|f| f as &mut ab::RepFn),
-            self.plan.warmup,
-            self.plan.reps,
-        )
-        .with_context(|| format!("case {}", self.name))?;
-        Ok(Row {
-            family: "U-Net".into(),
-            case: self.name,
-            unit: "calls".into(),
-            flops_per_unit: Some(self.flops),
-            adaplan: Side {
-                timing: ta,
-                work: 1.0,
-            },
-            reference: tb.map(|t| Side {
-                timing: t,
-                work: 1.0,
-            }),
-            check: self.check,
-        })
+    fn row(self, a: &mut ab::RepFn, py: Option<&mut PyWorker>) -> Result<Row> {
+        let times = py::time_against(a, py, self.plan, &self.name)?;
+        Ok(Row::calls(
+            "U-Net", self.name, self.flops, times, self.check,
+        ))
     }
 }
 
