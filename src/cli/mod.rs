@@ -1,5 +1,6 @@
 //! The command line: argument types and one handler per subcommand group.
 
+mod bench;
 mod check;
 mod data;
 mod diffusion;
@@ -117,6 +118,9 @@ pub enum Command {
     Sweep(evaluate::EvalArgs),
     /// The whole pipeline, skipping stages whose outputs match the config.
     Run(evaluate::EvalArgs),
+    /// Benchmarks beside highway-env and PyTorch (results/bench.md, bench.json).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
     Check(check::CheckArgs),
 }
@@ -139,5 +143,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sweep(a) => evaluate::sweep(&a),
         Command::Run(a) => pipeline::run(&a),
         Command::Data(c) => data::run(&c),
+        Command::Bench(c) => bench::run(&c),
     }
 }
