@@ -2,7 +2,7 @@
 //! noise-model adapter the sampling case uses, and, where bench/.venv exists, the PyTorch side's
 //! U-Net against the fixtures.
 
-use adaplan::bench::unet::UnetDenoiser;
+use adaplan::diffusion::denoiser::UnetDenoiser;
 use adaplan::diffusion::sample::Denoiser;
 use adaplan::gpu::{GpuContext, GpuOptions};
 use adaplan::nn::unet::{Inputs, TemporalUnet};
@@ -110,21 +110,19 @@ fn the_sampler_adapter_is_the_unet_forward() {
     let y = net.record_forward(&ctx, &mut batch, &inp).unwrap();
     batch.run().unwrap();
     let want = ctx.read_f32(&y).unwrap();
-    let den = UnetDenoiser(std::cell::RefCell::new(net));
+    let mut den = UnetDenoiser::new(net);
     assert_eq!(den.shape(), (h, d));
     assert!(den.conditional());
-    let eps = ctx
-        .zeros("eps", &[b, h, d], adaplan::gpu::DType::F32)
-        .unwrap();
-    ctx.write_f32(&eps, &vec![f32::NAN; b * h * d]).unwrap();
     let mut batch = ctx.batch("adapter");
-    den.encode_eps(&ctx, &mut batch, &x, 7, Some((&r, &m)), &eps)
+    let eps = den
+        .encode_eps(&ctx, &mut batch, &x, 7, Some((&r, &m)))
         .unwrap();
     batch.run().unwrap();
     assert_eq!(ctx.read_f32(&eps).unwrap(), want);
     // another step index gives another output (t reaches the network)
     let mut batch = ctx.batch("adapter t=3");
-    den.encode_eps(&ctx, &mut batch, &x, 3, Some((&r, &m)), &eps)
+    let eps = den
+        .encode_eps(&ctx, &mut batch, &x, 3, Some((&r, &m)))
         .unwrap();
     batch.run().unwrap();
     assert_ne!(ctx.read_f32(&eps).unwrap(), want);
