@@ -162,7 +162,7 @@ impl Config {
         self.data.validate()?;
         self.ensemble.validate()?;
         self.diffusion.validate()?;
-        self.plan.kinds()?;
+        self.plan.validate()?;
         self.eval.validate()?;
         if self.name.is_empty() || self.name.contains(['/', '\\']) {
             bail!(

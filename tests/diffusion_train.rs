@@ -8,7 +8,7 @@ use adaplan::diffusion::DiffusionConfig;
 use adaplan::diffusion::denoiser::UnetDenoiser;
 use adaplan::diffusion::sample::sample;
 use adaplan::diffusion::schedule::Schedule;
-use adaplan::diffusion::train::{DiffusionPaths, Trainer, run};
+use adaplan::diffusion::train::{DiffusionPaths, INTERRUPTED, Trainer, run};
 use adaplan::gpu::{GpuContext, GpuOptions};
 use adaplan::nn::unet::TemporalUnet;
 use adaplan::util::st::StFile;
@@ -113,6 +113,8 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
         assert!(resumed.contains(&r), "{r} missing from {resumed:?}");
     }
 
+    interrupt_checkpoints_and_resumes(&ctx, &ds, &norm, dir.path(), &straight);
+
     // A NaN in the data stops the resumed run at step 13; the step-12 checkpoint survives.
     let mut bad = ds.clone();
     bad.observations.iter_mut().for_each(|v| *v = f32::NAN);
@@ -146,6 +148,51 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
     assert_eq!(&plans[24..27], &s0[3..]);
     assert!(plans.iter().all(|v| v.is_finite()));
     assert_eq!(stats.nfe, 10);
+}
+
+/// Ctrl-C's path: the flag set during step 4 stops the run after that step with a checkpoint
+/// and an error that says how to continue; `--resume` then ends with the straight run's bytes.
+/// Lives inside the one training test because the flag is process-wide.
+fn interrupt_checkpoints_and_resumes(
+    ctx: &GpuContext,
+    ds: &Dataset,
+    norm: &Normalizer,
+    dir: &std::path::Path,
+    straight: &DiffusionPaths,
+) {
+    use std::sync::atomic::Ordering;
+    let paths = DiffusionPaths::new(&dir.join("interrupted"));
+    let c = DiffusionConfig {
+        log_every: 1,
+        ..cfg(12)
+    };
+    let mut t = Trainer::new(ctx, &c, 5, ds, None).unwrap();
+    let e = run(&mut t, ds, norm, &paths, |s, _, _| {
+        if s == 4 {
+            INTERRUPTED.store(true, Ordering::SeqCst);
+        }
+    })
+    .unwrap_err()
+    .to_string();
+    INTERRUPTED.store(false, Ordering::SeqCst);
+    let state = paths.state();
+    assert!(
+        e.contains("interrupted at step 4")
+            && e.contains(&state.display().to_string())
+            && e.contains("--resume"),
+        "{e}"
+    );
+    assert_eq!(StFile::open(&state).unwrap().meta("step").unwrap(), "4");
+    let mut t = Trainer::new(ctx, &cfg(12), 5, ds, Some(&state)).unwrap();
+    assert_eq!(t.step, 4);
+    run(&mut t, ds, norm, &paths, |_, _, _| {}).unwrap();
+    let (a, b) = (
+        StFile::open(&straight.state()).unwrap(),
+        StFile::open(&state).unwrap(),
+    );
+    for name in a.names() {
+        assert_eq!(a.f32(&name).unwrap(), b.f32(&name).unwrap(), "{name}");
+    }
 }
 
 #[test]

@@ -3,7 +3,6 @@
 use super::RunArgs;
 use crate::data::DataPaths;
 use crate::data::dataset::Dataset;
-use crate::data::normalizer::Normalizer;
 use crate::diffusion::train::{DiffusionPaths, INTERRUPTED, Trainer, run};
 use crate::eval::suite::Stack;
 use crate::gpu::GpuContext;
@@ -22,9 +21,7 @@ pub struct TrainDiffusionArgs {
 
 /// Trains (or resumes) the diffusion model of a run; shared with `adaplan run`.
 pub fn train_stage(cfg: &crate::config::Config, dir: &std::path::Path, resume: bool) -> Result<()> {
-    let data = DataPaths::new(dir);
-    let ds = Dataset::load(&data.dataset())?;
-    let norm = Normalizer::load(&data.normalizer())?;
+    let (ds, norm) = crate::data::load_for(cfg, dir)?;
     let ctx = GpuContext::new(&cfg.gpu.options())?;
     let paths = DiffusionPaths::new(dir);
     let state = paths.state();

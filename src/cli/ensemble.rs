@@ -1,9 +1,6 @@
 //! `adaplan train ensemble`.
 
 use super::RunArgs;
-use crate::data::DataPaths;
-use crate::data::dataset::Dataset;
-use crate::data::normalizer::Normalizer;
 use crate::ensemble::train::train;
 use crate::gpu::GpuContext;
 use crate::util::fsx::write_atomic;
@@ -16,9 +13,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
 
 /// Trains the run's ensemble and reports held-out quality; shared with `adaplan run`.
 pub fn train_stage(cfg: &crate::config::Config, dir: &std::path::Path) -> Result<()> {
-    let data = DataPaths::new(dir);
-    let ds = Dataset::load(&data.dataset())?;
-    let norm = Normalizer::load(&data.normalizer())?;
+    let (ds, norm) = crate::data::load_for(cfg, dir)?;
     let ctx = GpuContext::new(&cfg.gpu.options())?;
     let bar = super::progress(cfg.ensemble.steps as u64, "ensemble");
     let (ens, report) = train(&ctx, &cfg.ensemble, cfg.seed, &ds, &norm, |step, loss| {

@@ -176,6 +176,9 @@ impl Normalizer {
             .meta("norm.dim")?
             .parse()
             .map_err(|_| anyhow::anyhow!("{p}: metadata `norm.dim` is not a count"))?;
+        if dim == 0 {
+            bail!("{p}: metadata `norm.dim` is 0; a normaliser needs at least one dimension");
+        }
         let tables = (0..dim)
             .map(|d| {
                 let x = f.f32(&format!("norm.x.{d}"))?.data;

@@ -123,7 +123,8 @@ impl DiffusionConfig {
                 self.dim
             );
         }
-        let div = 1usize << (levels - 1);
+        // Checked: a long dim_mults list must be an error, not a shift overflow.
+        let div = 1usize.checked_shl(levels as u32 - 1).unwrap_or(usize::MAX);
         if self.horizon == 0 || !self.horizon.is_multiple_of(div) {
             bail!(
                 "key `diffusion.horizon`: {} is not divisible by 2^(levels - 1) = {div} for dim_mults {:?}",

@@ -58,6 +58,20 @@ impl PlanConfig {
         Ok(k)
     }
 
+    /// Checks every key, also those the listed planners do not use (a sweep may).
+    pub fn validate(&self) -> Result<()> {
+        if !(self.epsilon.is_finite() && self.epsilon >= 0.0) {
+            bail!(
+                "key `plan.epsilon`: must be a finite number >= 0 (nats), got {}",
+                self.epsilon
+            );
+        }
+        if self.fixed_k == 0 {
+            bail!("key `plan.fixed_k`: must be at least 1");
+        }
+        self.kinds().map(|_| ())
+    }
+
     pub fn kinds(&self) -> Result<Vec<PlannerKind>> {
         self.planners.iter().map(|p| self.kind(p)).collect()
     }

@@ -12,7 +12,7 @@ use crate::diffusion::train::DiffusionPaths;
 use crate::expert::env::highway_envs;
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::MlpEnsemble;
-use crate::nn::unet::TemporalUnet;
+use crate::nn::unet::{TemporalUnet, UnetConfig};
 use crate::plan::planner::PlannerKind;
 use crate::plan::sources::{DiffusionSource, EnsembleSource};
 use anyhow::{Result, bail};
@@ -27,6 +27,33 @@ pub fn ensemble_path(run_dir: &Path) -> PathBuf {
     run_dir.join("ensemble").join("ensemble.safetensors")
 }
 
+/// Checks a saved U-Net against the model the config describes: the first parameter whose
+/// shape differs is named with both shapes, so a config edit after training is caught before
+/// anything is uploaded.
+fn check_model_matches(f: &crate::util::st::StFile, want: &UnetConfig) -> Result<()> {
+    let p = f.path.display();
+    let fix = "retrain or fix the config";
+    for (name, shape) in want.param_shapes() {
+        let key = format!("{}{name}", crate::nn::unet::PARAM_PREFIX);
+        if !f.contains(&key) {
+            bail!(
+                "{p}: tensor `{key}` is missing, the config's [diffusion] model has it with shape {shape:?}; {fix}"
+            );
+        }
+        let got = f.shape(&key)?;
+        if got != shape {
+            bail!(
+                "{p}: tensor `{key}` has shape {got:?}, the config's [diffusion] wants {shape:?}; {fix}"
+            );
+        }
+    }
+    let saved = UnetConfig::from_json(f.meta("config")?, &p.to_string())?;
+    if &saved != want {
+        bail!("{p}: model {saved:?} does not match the config's [diffusion] {want:?}; {fix}");
+    }
+    Ok(())
+}
+
 /// The trained diffusion model, ensemble and normaliser of a run, ready to plan.
 pub struct Stack<'a> {
     pub plans: DiffusionSource<'a>,
@@ -38,23 +65,24 @@ impl<'a> Stack<'a> {
     pub fn load(ctx: &'a GpuContext, cfg: &Config, run_dir: &Path) -> Result<Stack<'a>> {
         let dp = DiffusionPaths::new(run_dir);
         let f = crate::util::st::StFile::open(&dp.model())?;
+        let obs_dim = crate::data::env_obs_dim(cfg)?;
+        check_model_matches(&f, &cfg.diffusion.unet(obs_dim))?;
         let net = TemporalUnet::from_st(ctx, &f)?;
-        let want = cfg.diffusion.unet(net.cfg.obs_dim);
-        if net.cfg != want {
+        let norm = Normalizer::load(&dp.normalizer())?;
+        if norm.dim() != obs_dim {
             bail!(
-                "{}: model {:?} does not match the config's [diffusion] {:?}; retrain or fix the config",
-                dp.model().display(),
-                net.cfg,
-                want
+                "{}: normaliser of {} dims, but the config's [env] observes {obs_dim}",
+                dp.normalizer().display(),
+                norm.dim()
             );
         }
-        let norm = Normalizer::load(&dp.normalizer())?;
-        let ens = MlpEnsemble::load(ctx, &ensemble_path(run_dir))?;
-        if ens.shape.obs != net.cfg.obs_dim {
+        let ens_path = ensemble_path(run_dir);
+        let ens = MlpEnsemble::load(ctx, &ens_path)?;
+        if ens.shape.obs != obs_dim {
             bail!(
-                "ensemble takes states of {} dims, the diffusion model {}",
-                ens.shape.obs,
-                net.cfg.obs_dim
+                "{}: ensemble takes states of {} dims, but the config's [env] observes {obs_dim}",
+                ens_path.display(),
+                ens.shape.obs
             );
         }
         let d = &cfg.diffusion;

@@ -42,7 +42,11 @@ const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
 impl GpuContext {
     /// Checks a tensor's byte size against the adapter's limits before allocating it.
     pub fn check_size(&self, name: &str, shape: &[usize], dtype: DType) -> Result<u64> {
-        let bytes = (numel(shape) * dtype.size()) as u64;
+        // Checked: sizes come from configs and files, and a wrapped product would pass.
+        let bytes = shape
+            .iter()
+            .try_fold(dtype.size() as u64, |acc, &d| acc.checked_mul(d as u64))
+            .ok_or_else(|| anyhow!("tensor `{name}` {shape:?}: the byte size overflows 64 bits"))?;
         let max_buf = self.limits.max_buffer_size;
         let max_bind = self.limits.max_storage_buffer_binding_size;
         if bytes > max_buf {
@@ -82,6 +86,8 @@ impl GpuContext {
         dtype: DType,
         bytes: &[u8],
     ) -> Result<Tensor> {
+        // Limits (and overflow) first, so the product below cannot wrap.
+        self.check_size(name, shape, dtype)?;
         let want = numel(shape) * dtype.size();
         if bytes.len() != want {
             bail!(

@@ -79,7 +79,9 @@ impl UnetConfig {
                 self.dim
             );
         }
-        let down = 1usize << (self.levels() - 1);
+        let down = 1usize
+            .checked_shl(self.levels() as u32 - 1)
+            .unwrap_or(usize::MAX);
         if self.horizon == 0 || !self.horizon.is_multiple_of(down) {
             bail!(
                 "horizon {} must be a positive multiple of 2^(levels-1) = {down}",
