@@ -176,7 +176,7 @@ fn safetensors_reader_never_panics() {
 #[test]
 fn dataset_loader_never_panics() {
     let c = corpus();
-    fuzz("dataset", &[c.dataset.clone()], |p, _| {
+    fuzz("dataset", std::slice::from_ref(&c.dataset), |p, _| {
         if let Ok(d) = Dataset::load(p) {
             // What loading promises: every episode range and observation row is in bounds.
             for e in 0..d.n_episodes() {
