@@ -192,7 +192,7 @@ fn dataset_loader_never_panics() {
 #[test]
 fn normaliser_loader_never_panics() {
     let c = corpus();
-    fuzz("normaliser", &[c.normalizer.clone()], |p, _| {
+    fuzz("normaliser", std::slice::from_ref(&c.normalizer), |p, _| {
         if let Ok(n) = Normalizer::load(p) {
             let mut x = vec![0.3f32; 2 * n.dim()];
             n.normalize(&mut x);
@@ -204,7 +204,7 @@ fn normaliser_loader_never_panics() {
 #[test]
 fn policy_loader_never_panics() {
     let c = corpus();
-    fuzz("policy", &[c.policy.clone()], |p, _| {
+    fuzz("policy", std::slice::from_ref(&c.policy), |p, _| {
         if let Ok(pol) = Policy::load(p) {
             let _ = pol.probs(&vec![0.1; pol.obs_dim()], 1);
         }
