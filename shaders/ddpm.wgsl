@@ -122,8 +122,9 @@ fn fan_out(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
     x2[i + p.n] = v;
 }
 
-// Training input: noise_out = N(0, I) (counter-based), x = sqrt(acp[t_b]) x0 + sqrt(1 - acp[t_b])
-// noise with the per-row coefficients in coef[2b], coef[2b + 1]; row 0 := x0's row 0.
+// Training input: noise_out = N(0, I) (counter-based, or `z` when given), x = sqrt(acp[t_b]) x0
+// + sqrt(1 - acp[t_b]) noise with the per-row coefficients in coef[2b], coef[2b + 1]; row 0 :=
+// x0's row 0.
 @compute @workgroup_size(WG)
 fn q_sample(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
@@ -132,7 +133,7 @@ fn q_sample(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     }
     let b = i / p.row;
     let e = i % p.row;
-    let nz = normal(p.seed, request[b], p.step, e);
+    let nz = noise_at(i, b, e);
     noise_out[i] = nz;
     if e < p.dim {
         x[i] = x0[i];

@@ -2,8 +2,7 @@
 //! prints the error of every output and gradient against its float64 values.
 
 use crate::gpu::GpuContext;
-use crate::nn::verify::{self, Report};
-use crate::util::st::StFile;
+use crate::nn::verify::{self, Report, Verdict};
 use anyhow::{Result, bail};
 use clap::Args;
 use std::path::PathBuf;
@@ -71,32 +70,20 @@ pub fn run(a: &CheckArgs) -> Result<()> {
     );
     let (mut failed, mut unchecked) = (Vec::new(), Vec::new());
     for path in &a.files {
-        let f = StFile::open(path)?;
-        let kind = f.meta("kind").unwrap_or("unknown").to_string();
-        let op = f.meta("op").unwrap_or_default().to_string();
         let name = path.display().to_string();
-        let report = match kind.as_str() {
-            "temporal_unet" => verify::unet::verify_fixture(&ctx, path)?,
-            "op" if verify::ops::OPS.contains(&op.as_str()) => {
-                verify::ops::verify_op_fixture(&ctx, &f)?
+        match verify::verify_file(&ctx, path)? {
+            Verdict::Checked(report) => {
+                if !print_report(&name, &report, a.quiet) {
+                    failed.push(name);
+                }
             }
-            "temporal_unet_f64grad" => {
-                println!("{name}: float64 gradients, read with the U-Net file beside it");
-                continue;
+            Verdict::Companion => {
+                println!("{name}: float64 gradients, read with the U-Net file beside it")
             }
-            _ => {
-                let what = if op.is_empty() {
-                    kind
-                } else {
-                    format!("{kind} `{op}`")
-                };
-                println!("{name}: {what}: not checked yet");
+            Verdict::Unknown(what) => {
+                println!("{name}: {what}: no check for this kind");
                 unchecked.push(name);
-                continue;
             }
-        };
-        if !print_report(&name, &report, a.quiet) {
-            failed.push(name);
         }
     }
     if !failed.is_empty() {
@@ -104,7 +91,8 @@ pub fn run(a: &CheckArgs) -> Result<()> {
     }
     if !unchecked.is_empty() {
         bail!(
-            "no check for {} (this command runs temporal_unet fixtures and the ops {})",
+            "no check for {} (this command runs the temporal_unet, action_ensemble, \
+             ddpm_schedule, ddpm_step and ddpm_sample fixtures and the ops {})",
             unchecked.join(", "),
             verify::ops::OPS.join(", ")
         );

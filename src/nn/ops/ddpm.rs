@@ -198,15 +198,37 @@ pub fn q_sample(
     noise_out: &Tensor,
     x_noisy: &Tensor,
 ) -> Result<()> {
+    let noise = Noise::Counter { seed, step };
+    q_sample_with(ctx, batch, x0, coef, request, noise, noise_out, x_noisy)
+}
+
+/// [`q_sample`] with any noise source: `Noise::Given` replays a fixture's noise (copied into
+/// `noise_out`), `Noise::None` leaves `coef[b,0] x0`.
+#[allow(clippy::too_many_arguments)]
+pub fn q_sample_with(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    x0: &Tensor,
+    coef: &Tensor,
+    request: &Tensor,
+    noise: Noise,
+    noise_out: &Tensor,
+    x_noisy: &Tensor,
+) -> Result<()> {
     let (b, _, _) = dims(x0)?;
     coef.expect_shape(&[b, 2])?;
     request.expect_shape(&[b])?;
     noise_out.expect_shape(&x0.shape)?;
     x_noisy.expect_shape(&x0.shape)?;
-    let p = base(x0, Noise::Counter { seed, step }, false)?;
+    let p = base(x0, noise, true)?;
+    let z = match noise {
+        Noise::Given(z) => z,
+        _ => x0,
+    };
     let k = ctx.kernel(SHADER, "q_sample", &[])?;
     let binds = [
         (2, request.into()),
+        (4, z.into()),
         (5, x_noisy.into()),
         (7, x0.into()),
         (8, coef.into()),

@@ -2,10 +2,17 @@
 //! measuring each output and gradient against the fixture's float64 values: what `adaplan
 //! check` prints and the kernel tests assert.
 
+pub mod ddpm;
+pub mod invdyn;
 pub mod ops;
+mod ops_mlp;
+pub mod sample;
 pub mod unet;
 
+use crate::gpu::GpuContext;
+use crate::util::st::StFile;
 use anyhow::{Result, bail};
+use std::path::Path;
 
 /// README's acceptance bars for a float32 port: forward values within 1e-4 of the tensor's max
 /// |f64|, gradients within 1e-3 of max(tensor max, 1e-3 x the model's largest gradient). That is
@@ -13,6 +20,11 @@ use anyhow::{Result, bail};
 pub const FORWARD_TOL: f64 = 1e-4;
 pub const GRAD_TOL: f64 = 1e-3;
 pub const GRAD_FLOOR: f64 = 1e-3;
+/// The README treats the 20-step sampling chain about 10x looser than a single forward: each
+/// step feeds its rounding into the next U-Net call.
+pub const CHAIN_TOL: f64 = 1e-3;
+/// The schedule is built in f64 on the host: only the order of f64 operations may differ.
+pub const SCHEDULE_TOL: f64 = 1e-10;
 
 /// One compared tensor.
 #[derive(Clone, Debug)]
@@ -32,6 +44,12 @@ impl Row {
 }
 
 pub(crate) fn row(name: &str, got: &[f32], want: &[f64], floor: f64, tol: f64) -> Result<Row> {
+    let got: Vec<f64> = got.iter().map(|&v| v as f64).collect();
+    row64(name, &got, want, floor, tol)
+}
+
+/// [`row`] for values computed in f64 (host-side quantities such as the schedule).
+pub(crate) fn row64(name: &str, got: &[f64], want: &[f64], floor: f64, tol: f64) -> Result<Row> {
     if got.len() != want.len() {
         bail!(
             "`{name}`: {} values computed, {} in the fixture",
@@ -42,7 +60,7 @@ pub(crate) fn row(name: &str, got: &[f32], want: &[f64], floor: f64, tol: f64) -
     let mut max_abs = 0.0f64;
     let mut max_ref = 0.0f64;
     for (g, w) in got.iter().zip(want) {
-        let d = (*g as f64 - w).abs();
+        let d = (g - w).abs();
         // NaN must fail, not vanish in max()
         max_abs = if d.is_nan() {
             f64::INFINITY
@@ -71,6 +89,45 @@ pub struct Report {
     pub rows: Vec<Row>,
     /// Whether the parameter gradients were compared with true float64 values.
     pub f64_param_grads: bool,
+}
+
+/// What [`verify_file`] made of one file.
+pub enum Verdict {
+    Checked(Report),
+    /// A `*.f64grad` companion, read with the U-Net fixture beside it.
+    Companion,
+    /// A kind (or op) this module has no check for, as `kind` or ``kind `op` ``.
+    Unknown(String),
+}
+
+/// Runs the fixture at `path` on `ctx`, told apart by its `kind` (and `op`) metadata.
+pub fn verify_file(ctx: &GpuContext, path: &Path) -> Result<Verdict> {
+    let f = StFile::open(path)?;
+    let kind = f.meta("kind").unwrap_or("unknown").to_string();
+    let op = f.meta("op").unwrap_or_default().to_string();
+    let report = match kind.as_str() {
+        "temporal_unet" => unet::verify_fixture(ctx, path)?,
+        "temporal_unet_f64grad" => return Ok(Verdict::Companion),
+        "op" if ops::OPS.contains(&op.as_str()) => ops::verify_op_fixture(ctx, &f)?,
+        "action_ensemble" => invdyn::verify_fixture(ctx, &f)?,
+        "ddpm_schedule" => ddpm::verify_schedule(&f)?,
+        "ddpm_step" => ddpm::verify_step(ctx, &f)?,
+        "ddpm_sample" => sample::verify_fixture(ctx, &f)?,
+        _ if op.is_empty() => return Ok(Verdict::Unknown(kind)),
+        _ => return Ok(Verdict::Unknown(format!("{kind} `{op}`"))),
+    };
+    Ok(Verdict::Checked(report))
+}
+
+/// Named errors for a fixture tensor that is not what the check expects.
+pub(crate) fn expect_len(f: &StFile, key: &str, got: usize, want: usize) -> Result<()> {
+    if got != want {
+        bail!(
+            "{}: `{key}` has {got} values, expected {want}",
+            f.path.display()
+        );
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -1,8 +1,10 @@
-//! Single-op fixtures (`kind = op`) for the U-Net's kernels: every case's output and gradients
-//! against its float64 values. Gradient tolerances use a floor of GRAD_FLOOR x the case's
-//! largest float64 gradient; GroupNorm's degenerate cases (zero variance) are compared in
-//! absolute terms, as the fixtures' README advises.
+//! Single-op fixtures (`kind = op`): every case's output and gradients against its float64
+//! values (the ensemble's linear, softmax / CE and Adam cases are in ops_mlp.rs). Gradient
+//! tolerances use a floor of GRAD_FLOOR x the case's largest float64 gradient; GroupNorm's
+//! degenerate cases (zero variance) are compared in absolute terms, as the fixtures' README
+//! advises.
 
+use super::ops_mlp;
 use super::{FORWARD_TOL, GRAD_FLOOR, GRAD_TOL, Report, Row, row};
 use crate::gpu::{GpuContext, Tensor};
 use crate::nn::ops::{conv_transpose1d, conv1d, embed, group_norm, loss, mish};
@@ -19,32 +21,37 @@ pub const OPS: &[&str] = &[
     "mish",
     "sinusoidal_embedding",
     "weighted_mse",
+    "linear",
+    "softmax_cross_entropy",
+    "adam",
 ];
 
-struct Case<'a> {
-    ctx: &'a GpuContext,
-    f: &'a StFile,
-    name: String,
+/// One case of an op fixture: its keys are `<name>.<tensor>`.
+pub(super) struct Case<'a> {
+    pub ctx: &'a GpuContext,
+    pub f: &'a StFile,
+    pub name: String,
 }
 
 impl Case<'_> {
-    fn key(&self, s: &str) -> String {
+    pub fn key(&self, s: &str) -> String {
         format!("{}.{s}", self.name)
     }
 
-    fn input(&self, s: &str) -> Result<Tensor> {
+    pub fn input(&self, s: &str) -> Result<Tensor> {
         let l = self.f.f32(&self.key(s))?;
         self.ctx.upload_f32(&self.key(s), &l.shape, &l.data)
     }
 
-    fn out(&self, s: &str, like: &[usize]) -> Result<Tensor> {
+    /// An output tensor filled with NaN, so an element the kernel misses fails the check.
+    pub fn out(&self, s: &str, like: &[usize]) -> Result<Tensor> {
         let n: usize = like.iter().product();
         self.ctx.upload_f32(&self.key(s), like, &vec![f32::NAN; n])
     }
 
     /// Rows for (tensor, fixture key) pairs: the first is the forward output, the rest
     /// gradients; `absolute` compares gradients in absolute terms.
-    fn rows(&self, outs: &[(&Tensor, &str)], absolute: bool) -> Result<Vec<Row>> {
+    pub fn rows(&self, outs: &[(&Tensor, &str)], absolute: bool) -> Result<Vec<Row>> {
         let want: Vec<Vec<f64>> = outs
             .iter()
             .map(|(_, k)| Ok(self.f.f64(&self.key(k))?.data))
@@ -69,7 +76,7 @@ impl Case<'_> {
 }
 
 /// Case names: the `cases` metadata, else every `<case>.gy` / `<case>.y` prefix.
-fn case_names(f: &StFile) -> Vec<String> {
+pub(super) fn case_names(f: &StFile) -> Vec<String> {
     if let Ok(serde_json::Value::Object(m)) = f.meta_json("cases") {
         return m.keys().cloned().collect();
     }
@@ -233,6 +240,10 @@ pub fn verify_op_fixture(ctx: &GpuContext, f: &StFile) -> Result<Report> {
     let mut rows = Vec::new();
     if op == "sinusoidal_embedding" {
         rows = sinusoidal_rows(ctx, f)?;
+    } else if op == "adam" {
+        rows = ops_mlp::adam_rows(ctx, f)?;
+    } else if op == "softmax_cross_entropy" {
+        rows = ops_mlp::softmax_ce_rows(ctx, f)?;
     } else {
         for name in case_names(f) {
             let c = Case { ctx, f, name };
@@ -244,6 +255,7 @@ pub fn verify_op_fixture(ctx: &GpuContext, f: &StFile) -> Result<Report> {
                 "group_norm" => group_norm_case(&c)?,
                 "mish" => mish_case(&c)?,
                 "weighted_mse" => mse_case(&c)?,
+                "linear" => ops_mlp::linear_case(&c)?,
                 other => bail!(
                     "{}: op `{other}` is not checked here (known: {})",
                     f.path.display(),
