@@ -160,3 +160,53 @@ fn shape_errors_name_the_tensor() {
         "{e}"
     );
 }
+
+#[test]
+fn q_sample_with_given_noise_copies_and_mixes_it() {
+    let c = ctx();
+    let (b, h, d) = (3, 2, 5);
+    let n = b * h * d;
+    let (x0v, zv) = (data(n, 8), data(n, 9));
+    let x0 = c.upload_f32("x0", &[b, h, d], &x0v).unwrap();
+    let z = c.upload_f32("z", &[b, h, d], &zv).unwrap();
+    let coefv = [0.8f32, 0.6, 0.1, 0.995, 1.0, 0.0];
+    let coef = c.upload_f32("coef", &[b, 2], &coefv).unwrap();
+    let req = c.upload_u32("req", &[b], &[0, 1, 2]).unwrap();
+    let nz = c
+        .upload_f32("noise", &[b, h, d], &vec![f32::NAN; n])
+        .unwrap();
+    let xn = c
+        .upload_f32("x_noisy", &[b, h, d], &vec![f32::NAN; n])
+        .unwrap();
+    let mut batch = c.batch("q_sample given");
+    ddpm::q_sample_with(c, &mut batch, &x0, &coef, &req, Noise::Given(&z), &nz, &xn).unwrap();
+    batch.run().unwrap();
+    assert_eq!(c.read_f32(&nz).unwrap(), zv);
+    let want: Vec<f32> = (0..n)
+        .map(|i| {
+            let (r, e) = (i / (h * d), i % (h * d));
+            if e < d {
+                x0v[i]
+            } else {
+                coefv[2 * r] * x0v[i] + coefv[2 * r + 1] * zv[i]
+            }
+        })
+        .collect();
+    assert_close("x_noisy", &c.read_f32(&xn).unwrap(), &want, 2e-6, 1e-5);
+    // A given noise tensor of the wrong shape is a named error.
+    let bad = c.zeros("short_noise", &[b, h, d - 1], DType::F32).unwrap();
+    let mut batch = c.batch("q_sample bad");
+    let e = ddpm::q_sample_with(
+        c,
+        &mut batch,
+        &x0,
+        &coef,
+        &req,
+        Noise::Given(&bad),
+        &nz,
+        &xn,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("short_noise"), "{e}");
+}

@@ -24,3 +24,4 @@ mod runtime;
 mod sampler;
 mod softmax_ce;
 mod unet;
+mod verify_fixtures;
