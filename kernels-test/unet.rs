@@ -127,15 +127,33 @@ fn check_command_passes_unet_c_and_names_unsupported_kinds() {
         stdout.contains("PASS") && stdout.contains("0 beyond tolerance"),
         "{stdout}"
     );
+    // Every fixture kind has a check now; a file of another kind fails by name.
+    let dir = tempfile::tempdir().unwrap();
+    let odd = dir.path().join("mystery.safetensors");
+    let meta = std::collections::HashMap::from([("kind".to_string(), "mystery".to_string())]);
+    adaplan::util::st::write(
+        &odd,
+        &[adaplan::util::st::Out::F32("x", vec![1], &[0.0])],
+        meta,
+    )
+    .unwrap();
     let out = std::process::Command::new(bin)
         .arg("check")
         .arg(fixture_path("ddpm_step"))
+        .arg(&odd)
         .output()
         .unwrap();
     assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let (stdout, err) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
     assert!(
-        err.contains("ddpm_step") && err.contains("no check"),
+        stdout.contains("ddpm_step.safetensors: 4 tensors, 0 beyond tolerance"),
+        "{stdout}"
+    );
+    assert!(
+        err.contains("mystery.safetensors") && err.contains("no check"),
         "{err}"
     );
 }
