@@ -107,6 +107,21 @@ fn counter_noise_matches_cpu_reference_and_ignores_batch_layout() {
     assert_eq!(c.read_f32(&x1).unwrap(), got[h * d..2 * h * d].to_vec());
 }
 
+/// q_sample by a plain loop: coef[2r] x0 + coef[2r+1] noise, the state row (the first `d`
+/// values of each `row`) kept from x0.
+fn q_sample_loop(x0: &[f32], noise: &[f32], coef: &[f32], row: usize, d: usize) -> Vec<f32> {
+    (0..x0.len())
+        .map(|i| {
+            let (r, e) = (i / row, i % row);
+            if e < d {
+                x0[i]
+            } else {
+                coef[2 * r] * x0[i] + coef[2 * r + 1] * noise[i]
+            }
+        })
+        .collect()
+}
+
 #[test]
 fn fan_out_and_q_sample_match_loops() {
     let c = ctx();
@@ -132,16 +147,7 @@ fn fan_out_and_q_sample_match_loops() {
         .map(|i| noise::normal(3, [5, 6][i / (h * d)], 17, (i % (h * d)) as u32))
         .collect();
     assert_close("noise", &c.read_f32(&nz).unwrap(), &noise_v, 2e-6, 1e-5);
-    let want: Vec<f32> = (0..n)
-        .map(|i| {
-            let (r, e) = (i / (h * d), i % (h * d));
-            if e < d {
-                x0v[i]
-            } else {
-                coefv[2 * r] * x0v[i] + coefv[2 * r + 1] * noise_v[i]
-            }
-        })
-        .collect();
+    let want = q_sample_loop(&x0v, &noise_v, &coefv, h * d, d);
     assert_close("x_noisy", &c.read_f32(&xn).unwrap(), &want, 2e-6, 1e-5);
 }
 
@@ -182,16 +188,7 @@ fn q_sample_with_given_noise_copies_and_mixes_it() {
     ddpm::q_sample_with(c, &mut batch, &x0, &coef, &req, Noise::Given(&z), &nz, &xn).unwrap();
     batch.run().unwrap();
     assert_eq!(c.read_f32(&nz).unwrap(), zv);
-    let want: Vec<f32> = (0..n)
-        .map(|i| {
-            let (r, e) = (i / (h * d), i % (h * d));
-            if e < d {
-                x0v[i]
-            } else {
-                coefv[2 * r] * x0v[i] + coefv[2 * r + 1] * zv[i]
-            }
-        })
-        .collect();
+    let want = q_sample_loop(&x0v, &zv, &coefv, h * d, d);
     assert_close("x_noisy", &c.read_f32(&xn).unwrap(), &want, 2e-6, 1e-5);
     // A given noise tensor of the wrong shape is a named error.
     let bad = c.zeros("short_noise", &[b, h, d - 1], DType::F32).unwrap();

@@ -3,11 +3,47 @@
 //! overwrite, run by the sampler's kernel with the fixture's noise).
 
 use super::{FORWARD_TOL, Report, Row, SCHEDULE_TOL, row, row64};
-use crate::diffusion::schedule::Schedule;
-use crate::gpu::GpuContext;
+use crate::diffusion::schedule::{Schedule, StepCoefs};
+use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::ops::ddpm::{self, Noise};
 use crate::util::st::StFile;
 use anyhow::{Result, bail};
+
+/// What a guided reverse step takes besides the plan: the states, request ids (unused with
+/// given noise), guidance weight w and noise scale. Both DDPM checks step through this.
+pub(super) struct Guided<'a> {
+    pub s0: &'a Tensor,
+    pub request: &'a Tensor,
+    pub w: f32,
+    pub scale: f32,
+}
+
+impl Guided<'_> {
+    /// `ddpm::step` on x with eps = [cond; uncond] rows.
+    pub fn step(
+        &self,
+        ctx: &GpuContext,
+        bt: &mut Batch,
+        x: &Tensor,
+        eps: &Tensor,
+        coefs: StepCoefs,
+        noise: Noise,
+    ) -> Result<()> {
+        let (s0, req) = (self.s0, self.request);
+        ddpm::step(
+            ctx,
+            bt,
+            x,
+            eps,
+            s0,
+            req,
+            coefs,
+            Some(self.w),
+            noise,
+            self.scale,
+        )
+    }
+}
 
 /// The `K{k}` prefixes present: from the `K` metadata when it lists them, else the tensors.
 fn ks(f: &StFile, probe: &str) -> Result<Vec<usize>> {
@@ -104,18 +140,13 @@ pub fn verify_step(ctx: &GpuContext, f: &StFile) -> Result<Report> {
             let coefs = sched.step(tr as usize);
             std.push(coefs.std);
             let mut bt = ctx.batch("ddpm step check");
-            ddpm::step(
-                ctx,
-                &mut bt,
-                &x,
-                &eps,
-                &s0r,
-                &req,
-                coefs,
-                Some(w),
-                noise,
+            let guided = Guided {
+                s0: &s0r,
+                request: &req,
+                w,
                 scale,
-            )?;
+            };
+            guided.step(ctx, &mut bt, &x, &eps, coefs, noise)?;
             bt.run()?;
             got.extend(ctx.read_f32(&x)?);
         }

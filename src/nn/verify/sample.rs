@@ -2,6 +2,7 @@
 //! fixture's U-Net and noise, run by the sampler's kernels step by step so every intermediate
 //! plan is compared, then one training loss forward and backward.
 
+use super::ddpm::Guided;
 use super::{CHAIN_TOL, FORWARD_TOL, GRAD_FLOOR, GRAD_TOL, Report, Row, expect_len, row};
 use crate::diffusion::denoiser::UnetDenoiser;
 use crate::diffusion::sample::Denoiser;
@@ -75,6 +76,12 @@ fn chain_rows(ctx: &GpuContext, f: &StFile, model: &mut UnetDenoiser) -> Result<
     let x2 = ctx.zeros("plan2", &[2 * b, h, d], DType::F32)?;
     let z = ctx.zeros("z", &[b, h, d], DType::F32)?;
     let sched = Schedule::cosine(k);
+    let guided = Guided {
+        s0: &s0,
+        request: &req,
+        w,
+        scale,
+    };
     let mut bt = ctx.batch("sample check init");
     ddpm::init(ctx, &mut bt, &x, &s0, &req, Noise::Given(&z_init), scale)?;
     bt.run()?;
@@ -91,19 +98,7 @@ fn chain_rows(ctx: &GpuContext, f: &StFile, model: &mut UnetDenoiser) -> Result<
         } else {
             Noise::None
         };
-        let coefs = sched.step(t);
-        ddpm::step(
-            ctx,
-            &mut bt,
-            &x,
-            &eps,
-            &s0,
-            &req,
-            coefs,
-            Some(w),
-            noise,
-            scale,
-        )?;
+        guided.step(ctx, &mut bt, &x, &eps, sched.step(t), noise)?;
         bt.run()?;
         if t == k - 1 {
             let e = ctx.read_f32(&eps)?;
