@@ -2,7 +2,7 @@
 //! float64) and `ddpm_step` (one reverse step with CFG, clamping, 0.5 noise and the row-0
 //! overwrite, run by the sampler's kernel with the fixture's noise).
 
-use super::{FORWARD_TOL, Report, Row, SCHEDULE_TOL, row, row64};
+use super::{FORWARD_TOL, Report, Row, SCHEDULE_TOL, meta_num, row, row64};
 use crate::diffusion::schedule::{Schedule, StepCoefs};
 use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::ops::ddpm::{self, Noise};
@@ -45,7 +45,7 @@ impl Guided<'_> {
     }
 }
 
-/// The `K{k}` prefixes present: from the `K` metadata when it lists them, else the tensors.
+/// The K values present, from the `K<k><probe>` tensor names.
 fn ks(f: &StFile, probe: &str) -> Result<Vec<usize>> {
     let mut ks: Vec<usize> = f
         .names()
@@ -86,15 +86,8 @@ pub fn verify_schedule(f: &StFile) -> Result<Report> {
 /// kernel takes one t per dispatch), compared as a whole with `f64.x_prev_cond`; and the
 /// per-row noise std the host derives from the schedule against `f64.std`.
 pub fn verify_step(ctx: &GpuContext, f: &StFile) -> Result<Report> {
-    let w: f32 =
-        f.meta("w")?.trim().parse().map_err(|e| {
-            anyhow::anyhow!("{}: metadata `w` is not a number: {e}", f.path.display())
-        })?;
-    let scale: f32 = f
-        .meta("noise_scale")?
-        .trim()
-        .parse()
-        .map_err(|e| anyhow::anyhow!("{}: metadata `noise_scale`: {e}", f.path.display()))?;
+    let w: f32 = meta_num(f, "w")?;
+    let scale: f32 = meta_num(f, "noise_scale")?;
     let mut rows = Vec::new();
     for k in ks(f, ".input.x_t")? {
         let key = |s: &str| format!("K{k}.{s}");

@@ -119,6 +119,20 @@ pub fn verify_file(ctx: &GpuContext, path: &Path) -> Result<Verdict> {
     Ok(Verdict::Checked(report))
 }
 
+/// A number from the fixture's metadata, with an error naming the file and the key.
+pub(crate) fn meta_num<T: std::str::FromStr>(f: &StFile, key: &str) -> Result<T>
+where
+    T::Err: std::fmt::Display,
+{
+    let raw = f.meta(key)?;
+    raw.trim().parse().map_err(|e| {
+        anyhow::anyhow!(
+            "{}: metadata `{key}` = `{raw}` is not a number: {e}",
+            f.path.display()
+        )
+    })
+}
+
 /// Named errors for a fixture tensor that is not what the check expects.
 pub(crate) fn expect_len(f: &StFile, key: &str, got: usize, want: usize) -> Result<()> {
     if got != want {
@@ -144,5 +158,22 @@ mod tests {
         let r = row("c", &[1.1], &[1.0], 0.0, 1e-3).unwrap();
         assert!(!r.ok());
         assert!(row("d", &[1.0], &[1.0, 2.0], 0.0, 1.0).is_err());
+    }
+
+    #[test]
+    fn metadata_numbers_fail_by_file_and_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("fx.safetensors");
+        let meta = [("w", "1.2"), ("K", "twenty")]
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .into();
+        crate::util::st::write(&p, &[crate::util::st::Out::F32("x", vec![1], &[0.0])], meta)
+            .unwrap();
+        let f = StFile::open(&p).unwrap();
+        assert_eq!(meta_num::<f32>(&f, "w").unwrap(), 1.2);
+        for key in ["K", "noise_scale"] {
+            let e = meta_num::<usize>(&f, key).unwrap_err().to_string();
+            assert!(e.contains("fx.safetensors") && e.contains(key), "{e}");
+        }
     }
 }

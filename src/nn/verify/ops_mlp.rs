@@ -3,7 +3,7 @@
 //! with their logit gradients) and `adam` (three steps from zero moments).
 
 use super::ops::{Case, case_names};
-use super::{FORWARD_TOL, GRAD_TOL, Row, expect_len, row};
+use super::{FORWARD_TOL, GRAD_TOL, Row, expect_len, meta_num, row};
 use crate::gpu::{GpuContext, Tensor};
 use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::nn::ops::{linear, softmax_ce};
@@ -113,13 +113,6 @@ pub(super) fn softmax_ce_rows(ctx: &GpuContext, f: &StFile) -> Result<Vec<Row>> 
     Ok(rows)
 }
 
-fn meta_f64(f: &StFile, key: &str) -> Result<f64> {
-    f.meta(key)?
-        .trim()
-        .parse()
-        .with_context(|| format!("{}: metadata `{key}` is not a number", f.path.display()))
-}
-
 /// Adam from `p0` with zero moments over the steps in `grads` [S, n]; after each step the
 /// parameters and both moments against `f64.*[s]`, and the update p - p0 on its own: the
 /// parameters alone would hide a wrong update of 2e-4 under their own magnitude. The update is
@@ -134,10 +127,10 @@ pub(super) fn adam_rows(ctx: &GpuContext, f: &StFile) -> Result<Vec<Row>> {
         );
     };
     let opt = Adam {
-        lr: meta_f64(f, "lr")?,
+        lr: meta_num(f, "lr")?,
         beta1,
         beta2,
-        eps: meta_f64(f, "eps")?,
+        eps: meta_num(f, "eps")?,
     };
     let p0 = f.f32("p0")?.data;
     let grads = f.f32("grads")?;

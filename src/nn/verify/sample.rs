@@ -3,7 +3,7 @@
 //! plan is compared, then one training loss forward and backward.
 
 use super::ddpm::Guided;
-use super::{CHAIN_TOL, FORWARD_TOL, GRAD_FLOOR, GRAD_TOL, Report, Row, expect_len, row};
+use super::{CHAIN_TOL, FORWARD_TOL, GRAD_FLOOR, GRAD_TOL, Report, Row, expect_len, meta_num, row};
 use crate::diffusion::denoiser::UnetDenoiser;
 use crate::diffusion::sample::Denoiser;
 use crate::diffusion::schedule::Schedule;
@@ -12,17 +12,7 @@ use crate::nn::ops::ddpm::{self, Noise};
 use crate::nn::ops::loss;
 use crate::nn::unet::{Inputs, TemporalUnet};
 use crate::util::st::StFile;
-use anyhow::{Context, Result, bail};
-
-fn meta_num<T: std::str::FromStr>(f: &StFile, key: &str) -> Result<T>
-where
-    T::Err: std::error::Error + Send + Sync + 'static,
-{
-    f.meta(key)?
-        .trim()
-        .parse()
-        .with_context(|| format!("{}: metadata `{key}`", f.path.display()))
-}
+use anyhow::{Result, bail};
 
 fn upload(ctx: &GpuContext, f: &StFile, key: &str, shape: &[usize]) -> Result<Tensor> {
     ctx.upload_f32(key, shape, &f.f32_shaped(key, shape)?)
