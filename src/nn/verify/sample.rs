@@ -114,6 +114,9 @@ fn train_rows(ctx: &GpuContext, f: &StFile, net: &mut TemporalUnet) -> Result<Ve
     let k: usize = meta_num(f, "K")?;
     let (h, d) = (net.cfg.horizon, net.cfg.obs_dim);
     let b = f.shape("train.x0")?.first().copied().unwrap_or(0);
+    if b == 0 {
+        bail!("{}: `train.x0` holds no windows", f.path.display());
+    }
     let x0 = upload(ctx, f, "train.x0", &[b, h, d])?;
     let noise = upload(ctx, f, "train.noise", &[b, h, d])?;
     let returns = upload(ctx, f, "train.returns", &[b, 1])?;
