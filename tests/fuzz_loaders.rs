@@ -18,6 +18,7 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+/// The fuzz targets below; the budget is split evenly.
 const TARGETS: u32 = 6;
 
 fn env_u64(key: &str, default: u64) -> u64 {
@@ -80,30 +81,88 @@ fn mutate(rng: &mut Stream, base: &[u8], corpus: &[Vec<u8>]) -> Vec<u8> {
     v
 }
 
-/// Runs `load` on mutated copies of `corpus` entries until the budget is spent; a panic
-/// fails with the seed, the iteration and a saved copy of the input.
-fn fuzz(target: &str, corpus: &[Vec<u8>], load: impl Fn(&Path, &[u8])) {
+/// Replaces one random node of a JSON document with an edge-case value: reaches the checks
+/// behind the parser (types, counts, ranges) that byte edits mostly cannot.
+fn mutate_json(rng: &mut Stream, base: &[u8]) -> Vec<u8> {
+    let Ok(mut j) = serde_json::from_slice::<serde_json::Value>(base) else {
+        return base.to_vec();
+    };
+    fn pointers(v: &serde_json::Value, at: String, out: &mut Vec<String>) {
+        match v {
+            serde_json::Value::Object(m) => m
+                .iter()
+                .for_each(|(k, c)| pointers(c, format!("{at}/{k}"), out)),
+            serde_json::Value::Array(a) => a
+                .iter()
+                .enumerate()
+                .for_each(|(i, c)| pointers(c, format!("{at}/{i}"), out)),
+            _ => {}
+        }
+        out.push(at);
+    }
+    let mut all = Vec::new();
+    pointers(&j, String::new(), &mut all);
+    for _ in 0..1 + rng.below(3) {
+        let at = &all[rng.below(all.len())];
+        let edge = serde_json::json!([
+            null,
+            -1,
+            0,
+            1,
+            99,
+            1e308,
+            -1e308,
+            u64::MAX,
+            "x",
+            "nan",
+            [],
+            {},
+            [0, 0],
+            true
+        ]);
+        let new = edge[rng.below(14)].clone();
+        if let Some(slot) = j.pointer_mut(at) {
+            *slot = new;
+        }
+    }
+    serde_json::to_vec(&j).unwrap()
+}
+
+/// Runs `load` on mutated copies of `corpus` entries until the budget is spent (`json`: half
+/// of the mutations edit the document's structure); a panic fails with the seed, the iteration
+/// and a saved copy of the input. `load` says whether the input loaded.
+fn fuzz(target: &str, corpus: &[Vec<u8>], json: bool, load: impl Fn(&Path, &[u8]) -> bool) {
     let seed = env_u64("ADAPLAN_FUZZ_SEED", 0);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join(format!("{target}.input"));
     let t0 = Instant::now();
-    let mut i = 0u64;
+    let (mut i, mut loaded) = (0u64, 0u64);
+    let tag = target
+        .bytes()
+        .fold(0u64, |h, b| h.wrapping_mul(131).wrapping_add(b as u64));
     while t0.elapsed() < budget() || i < 50 {
-        let mut rng = Stream::new(seed, &[target.len() as u64, target.as_bytes()[0] as u64, i]);
+        let mut rng = Stream::new(seed, &[tag, i]);
         let base = &corpus[rng.below(corpus.len())];
-        let input = mutate(&mut rng, base, corpus);
+        let input = if json && rng.below(2) == 0 {
+            mutate_json(&mut rng, base)
+        } else {
+            mutate(&mut rng, base, corpus)
+        };
         std::fs::write(&path, &input).unwrap();
-        if catch_unwind(AssertUnwindSafe(|| load(&path, &input))).is_err() {
-            let keep = saved_path(target, seed, i);
-            std::fs::write(&keep, &input).unwrap();
-            panic!(
-                "{target}: panic on input {i} of seed {seed} (ADAPLAN_FUZZ_SEED={seed}); input saved to {}",
-                keep.display()
-            );
+        match catch_unwind(AssertUnwindSafe(|| load(&path, &input))) {
+            Ok(ok) => loaded += ok as u64,
+            Err(_) => {
+                let keep = saved_path(target, seed, i);
+                std::fs::write(&keep, &input).unwrap();
+                panic!(
+                    "{target}: panic on input {i} of seed {seed} (ADAPLAN_FUZZ_SEED={seed}); input saved to {}",
+                    keep.display()
+                );
+            }
         }
         i += 1;
     }
-    eprintln!("{target}: {i} inputs, no panic");
+    eprintln!("{target}: {i} inputs, {loaded} loaded, no panic");
 }
 
 fn saved_path(target: &str, seed: u64, i: u64) -> PathBuf {
@@ -163,21 +222,27 @@ impl Corpus {
 #[test]
 fn safetensors_reader_never_panics() {
     let c = corpus();
-    fuzz("safetensors", &c.all(), |p, _| {
-        if let Ok(f) = StFile::open(p) {
-            for n in f.names() {
-                let _ = (f.f32(&n), f.f64(&n), f.i64(&n), f.shape(&n));
-            }
-            let _ = f.meta_json("source");
+    fuzz("safetensors", &c.all(), false, |p, _| {
+        let Ok(f) = StFile::open(p) else { return false };
+        for n in f.names() {
+            let _ = (f.f32(&n), f.f64(&n), f.i64(&n), f.shape(&n));
         }
+        let _ = f.meta_json("source");
+        true
     });
 }
 
 #[test]
 fn dataset_loader_never_panics() {
     let c = corpus();
-    fuzz("dataset", &[c.dataset.clone()], |p, _| {
-        if let Ok(d) = Dataset::load(p) {
+    fuzz(
+        "dataset",
+        std::slice::from_ref(&c.dataset),
+        false,
+        |p, _| {
+            let Ok(d) = Dataset::load(p) else {
+                return false;
+            };
             // What loading promises: every episode range and observation row is in bounds.
             for e in 0..d.n_episodes() {
                 for t in d.episode(e) {
@@ -185,29 +250,39 @@ fn dataset_loader_never_panics() {
                 }
             }
             let _ = d.summary();
-        }
-    });
+            true
+        },
+    );
 }
 
 #[test]
 fn normaliser_loader_never_panics() {
     let c = corpus();
-    fuzz("normaliser", &[c.normalizer.clone()], |p, _| {
-        if let Ok(n) = Normalizer::load(p) {
+    fuzz(
+        "normaliser",
+        std::slice::from_ref(&c.normalizer),
+        false,
+        |p, _| {
+            let Ok(n) = Normalizer::load(p) else {
+                return false;
+            };
             let mut x = vec![0.3f32; 2 * n.dim()];
             n.normalize(&mut x);
             n.unnormalize(&mut x);
-        }
-    });
+            true
+        },
+    );
 }
 
 #[test]
 fn policy_loader_never_panics() {
     let c = corpus();
-    fuzz("policy", &[c.policy.clone()], |p, _| {
-        if let Ok(pol) = Policy::load(p) {
-            let _ = pol.probs(&vec![0.1; pol.obs_dim()], 1);
-        }
+    fuzz("policy", std::slice::from_ref(&c.policy), false, |p, _| {
+        let Ok(pol) = Policy::load(p) else {
+            return false;
+        };
+        let _ = pol.probs(&vec![0.1; pol.obs_dim()], 1);
+        true
     });
 }
 
@@ -225,8 +300,16 @@ fn tiny_trace() -> Vec<u8> {
 
 #[test]
 fn trace_loader_never_panics() {
-    fuzz("trace", &[tiny_trace()], |p, _| {
-        let _ = Trace::load(p);
+    // A trace that loads is also replayed: `adaplan sim replay` runs user files through the
+    // simulator, so out-of-range lanes or counts must be errors there too.
+    fuzz("trace", &[tiny_trace()], true, |p, _| {
+        match Trace::load(p) {
+            Ok(t) => {
+                let _ = adaplan::sim::trace::replay(&t, false);
+                true
+            }
+            Err(_) => false,
+        }
     });
 }
 
@@ -311,8 +394,8 @@ fn config_parser_never_panics() {
         .map(|_| random_config(&mut gen_rng, &keys).into_bytes())
         .collect();
     let corpus: Vec<Vec<u8>> = seeds.into_iter().chain(random).collect();
-    fuzz("config", &corpus, |p, input| {
-        let _ = Config::load(Some(p), &[]);
+    fuzz("config", &corpus, false, |p, input| {
+        let ok = Config::load(Some(p), &[]).is_ok();
         // The same text as --set overrides, line by line, under the defaults.
         let sets: Vec<String> = String::from_utf8_lossy(input)
             .lines()
@@ -321,5 +404,34 @@ fn config_parser_never_panics() {
             .take(4)
             .collect();
         let _ = Config::load(None, &sets);
+        ok
     });
+}
+
+/// The harness itself can fail: a loader that panics on short inputs is caught, and the
+/// message names the seed and a saved copy of the input.
+#[test]
+fn a_panic_is_reported_with_seed_and_saved_input() {
+    let base = vec![b'a'; 64];
+    let caught = catch_unwind(|| {
+        fuzz(
+            "selftest",
+            std::slice::from_ref(&base),
+            false,
+            |_, input| {
+                assert!(input.len() >= 64, "short input");
+                true
+            },
+        )
+    });
+    let e = caught.unwrap_err();
+    let msg = e.downcast_ref::<String>().unwrap();
+    assert!(
+        msg.contains("selftest: panic on input") && msg.contains("ADAPLAN_FUZZ_SEED="),
+        "{msg}"
+    );
+    let saved = msg.rsplit("saved to ").next().unwrap();
+    let input = std::fs::read(saved).unwrap();
+    assert!(input.len() < 64);
+    std::fs::remove_file(saved).unwrap();
 }
