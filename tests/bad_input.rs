@@ -29,6 +29,8 @@ fn config_err(sets: &[&str]) -> String {
 
 /// Asserts `msg` holds every one of `parts` and is one line.
 fn says(msg: &str, parts: &[&str]) {
+    // Shown with --nocapture: the README's table quotes these.
+    eprintln!("message: {msg}");
     for p in parts {
         assert!(msg.contains(p), "expected {p:?} in: {msg}");
     }
@@ -414,4 +416,28 @@ fn dataset_of_another_observation_size_is_named() {
         .unwrap();
     let (back, norm) = adaplan::data::load_for(&small_cfg(&[]), dir.path()).unwrap();
     assert_eq!((back.obs_dim, norm.dim()), (25, 25));
+}
+
+/// A submission that outlives `poll_timeout` is an error naming the batch that was running
+/// (here a 1 ns timeout against a few hundred MB of additions on the software adapter).
+#[test]
+fn gpu_poll_timeout_names_what_was_running() {
+    use adaplan::nn::ops::elementwise;
+    let ctx = GpuContext::new(&GpuOptions {
+        poll_timeout: std::time::Duration::from_nanos(1),
+    })
+    .unwrap();
+    let n = 1 << 22;
+    let a = ctx.zeros("a", &[n], DType::F32).unwrap();
+    let b = ctx.zeros("b", &[n], DType::F32).unwrap();
+    let out = ctx.zeros("out", &[n], DType::F32).unwrap();
+    let mut b_ = ctx.batch("slow adds");
+    for _ in 0..16 {
+        elementwise::add(&ctx, &mut b_, &a, &b, &out).unwrap();
+    }
+    let msg = format!("{:#}", b_.run().unwrap_err());
+    says(
+        &msg,
+        &["GPU did not finish running batch `slow adds`", "within 1ns"],
+    );
 }
