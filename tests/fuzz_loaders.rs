@@ -130,8 +130,13 @@ fn mutate_json(rng: &mut Stream, base: &[u8]) -> Vec<u8> {
 
 /// Runs `load` on mutated copies of `corpus` entries until the budget is spent (`json`: half
 /// of the mutations edit the document's structure); a panic fails with the seed, the iteration
-/// and a saved copy of the input. `load` says whether the input loaded.
-fn fuzz(target: &str, corpus: &[Vec<u8>], json: bool, load: impl Fn(&Path, &[u8]) -> bool) {
+/// and a saved copy of the input. `load`'s result says whether the input loaded.
+fn fuzz(
+    target: &str,
+    corpus: &[Vec<u8>],
+    json: bool,
+    load: impl Fn(&Path, &[u8]) -> anyhow::Result<()>,
+) {
     let seed = env_u64("ADAPLAN_FUZZ_SEED", 0);
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join(format!("{target}.input"));
@@ -150,7 +155,7 @@ fn fuzz(target: &str, corpus: &[Vec<u8>], json: bool, load: impl Fn(&Path, &[u8]
         };
         std::fs::write(&path, &input).unwrap();
         match catch_unwind(AssertUnwindSafe(|| load(&path, &input))) {
-            Ok(ok) => loaded += ok as u64,
+            Ok(r) => loaded += r.is_ok() as u64,
             Err(_) => {
                 let keep = saved_path(target, seed, i);
                 std::fs::write(&keep, &input).unwrap();
@@ -223,66 +228,49 @@ impl Corpus {
 fn safetensors_reader_never_panics() {
     let c = corpus();
     fuzz("safetensors", &c.all(), false, |p, _| {
-        let Ok(f) = StFile::open(p) else { return false };
+        let f = StFile::open(p)?;
         for n in f.names() {
             let _ = (f.f32(&n), f.f64(&n), f.i64(&n), f.shape(&n));
         }
-        let _ = f.meta_json("source");
-        true
+        f.meta_json("source").map(|_| ())
     });
 }
 
 #[test]
 fn dataset_loader_never_panics() {
     let c = corpus();
-    fuzz(
-        "dataset",
-        std::slice::from_ref(&c.dataset),
-        false,
-        |p, _| {
-            let Ok(d) = Dataset::load(p) else {
-                return false;
-            };
-            // What loading promises: every episode range and observation row is in bounds.
-            for e in 0..d.n_episodes() {
-                for t in d.episode(e) {
-                    let _ = d.obs(t);
-                }
-            }
-            let _ = d.summary();
-            true
-        },
-    );
+    fuzz("dataset", &[c.dataset], false, |p, _| {
+        let d = Dataset::load(p)?;
+        // What loading promises: every episode range and observation row is in bounds.
+        (0..d.n_episodes())
+            .flat_map(|e| d.episode(e))
+            .for_each(|t| {
+                d.obs(t);
+            });
+        d.summary();
+        Ok(())
+    });
 }
 
 #[test]
 fn normaliser_loader_never_panics() {
     let c = corpus();
-    fuzz(
-        "normaliser",
-        std::slice::from_ref(&c.normalizer),
-        false,
-        |p, _| {
-            let Ok(n) = Normalizer::load(p) else {
-                return false;
-            };
-            let mut x = vec![0.3f32; 2 * n.dim()];
-            n.normalize(&mut x);
-            n.unnormalize(&mut x);
-            true
-        },
-    );
+    fuzz("normaliser", &[c.normalizer], false, |p, _| {
+        let n = Normalizer::load(p)?;
+        let mut x = vec![0.3f32; 2 * n.dim()];
+        n.normalize(&mut x);
+        n.unnormalize(&mut x);
+        Ok(())
+    });
 }
 
 #[test]
 fn policy_loader_never_panics() {
     let c = corpus();
-    fuzz("policy", std::slice::from_ref(&c.policy), false, |p, _| {
-        let Ok(pol) = Policy::load(p) else {
-            return false;
-        };
-        let _ = pol.probs(&vec![0.1; pol.obs_dim()], 1);
-        true
+    fuzz("policy", &[c.policy], false, |p, _| {
+        let pol = Policy::load(p)?;
+        pol.probs(&vec![0.1; pol.obs_dim()], 1);
+        Ok(())
     });
 }
 
@@ -303,13 +291,9 @@ fn trace_loader_never_panics() {
     // A trace that loads is also replayed: `adaplan sim replay` runs user files through the
     // simulator, so out-of-range lanes or counts must be errors there too.
     fuzz("trace", &[tiny_trace()], true, |p, _| {
-        match Trace::load(p) {
-            Ok(t) => {
-                let _ = adaplan::sim::trace::replay(&t, false);
-                true
-            }
-            Err(_) => false,
-        }
+        let t = Trace::load(p)?;
+        let _ = adaplan::sim::trace::replay(&t, false);
+        Ok(())
     });
 }
 
@@ -395,7 +379,7 @@ fn config_parser_never_panics() {
         .collect();
     let corpus: Vec<Vec<u8>> = seeds.into_iter().chain(random).collect();
     fuzz("config", &corpus, false, |p, input| {
-        let ok = Config::load(Some(p), &[]).is_ok();
+        let from_file = Config::load(Some(p), &[]).map(|_| ());
         // The same text as --set overrides, line by line, under the defaults.
         let sets: Vec<String> = String::from_utf8_lossy(input)
             .lines()
@@ -404,7 +388,7 @@ fn config_parser_never_panics() {
             .take(4)
             .collect();
         let _ = Config::load(None, &sets);
-        ok
+        from_file
     });
 }
 
@@ -420,7 +404,7 @@ fn a_panic_is_reported_with_seed_and_saved_input() {
             false,
             |_, input| {
                 assert!(input.len() >= 64, "short input");
-                true
+                Ok(())
             },
         )
     });
