@@ -378,16 +378,21 @@ fn dataset_of_another_observation_size_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let paths = adaplan::data::DataPaths::new(dir.path());
     std::fs::create_dir_all(&paths.dir).unwrap();
-    let ds = tiny_dataset(4);
-    ds.save(&paths.dataset()).unwrap();
-    Normalizer::fit(NormKind::Minmax, &ds.observations, 4, 8)
-        .unwrap()
-        .save(&paths.normalizer())
-        .unwrap();
-    let msg = format!(
-        "{:#}",
-        adaplan::data::load_for(&small_cfg(&[]), dir.path()).unwrap_err()
-    );
+    // Writes the dataset and/or a normaliser fitted on a dataset of `norm_dim`.
+    let write = |ds_dim: Option<usize>, norm_dim: Option<usize>| {
+        if let Some(d) = ds_dim {
+            tiny_dataset(d).save(&paths.dataset()).unwrap();
+        }
+        if let Some(d) = norm_dim {
+            Normalizer::fit(NormKind::Minmax, &tiny_dataset(d).observations, d, 8)
+                .unwrap()
+                .save(&paths.normalizer())
+                .unwrap();
+        }
+    };
+    let load = || adaplan::data::load_for(&small_cfg(&[]), dir.path());
+    write(Some(4), Some(4));
+    let msg = format!("{:#}", load().unwrap_err());
     says(
         &msg,
         &[
@@ -397,12 +402,8 @@ fn dataset_of_another_observation_size_is_named() {
         ],
     );
     // The right size, but the normaliser left from the old data: named too.
-    let ds = tiny_dataset(25);
-    ds.save(&paths.dataset()).unwrap();
-    let msg = format!(
-        "{:#}",
-        adaplan::data::load_for(&small_cfg(&[]), dir.path()).unwrap_err()
-    );
+    write(Some(25), None);
+    let msg = format!("{:#}", load().unwrap_err());
     says(
         &msg,
         &[
@@ -410,11 +411,8 @@ fn dataset_of_another_observation_size_is_named() {
             "normaliser of 4 dims for a dataset of 25",
         ],
     );
-    Normalizer::fit(NormKind::Minmax, &ds.observations, 25, 8)
-        .unwrap()
-        .save(&paths.normalizer())
-        .unwrap();
-    let (back, norm) = adaplan::data::load_for(&small_cfg(&[]), dir.path()).unwrap();
+    write(None, Some(25));
+    let (back, norm) = load().unwrap();
     assert_eq!((back.obs_dim, norm.dim()), (25, 25));
 }
 
