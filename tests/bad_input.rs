@@ -5,7 +5,7 @@
 use adaplan::config::Config;
 use adaplan::data::dataset::{Dataset, EpisodeData};
 use adaplan::data::normalizer::{NormKind, Normalizer};
-use adaplan::diffusion::train::DiffusionPaths;
+use adaplan::diffusion::train::{DiffusionPaths, Trainer};
 use adaplan::eval::suite::{Stack, ensemble_path};
 use adaplan::expert::policy::Policy;
 use adaplan::gpu::{DType, GpuContext, GpuOptions};
@@ -51,12 +51,17 @@ fn small_cfg(extra: &[&str]) -> Config {
 
 /// A dataset of one 3-step episode with `obs_dim` values per state.
 fn tiny_dataset(obs_dim: usize) -> Dataset {
+    dataset_of(obs_dim, 3)
+}
+
+/// One episode of `len` steps with `obs_dim` values per state.
+fn dataset_of(obs_dim: usize, len: usize) -> Dataset {
     let mut ds = Dataset::new(obs_dim, 5, "{}".into());
     ds.push(EpisodeData {
         seed: 1,
-        observations: (0..3 * obs_dim).map(|i| i as f32 * 0.1).collect(),
-        actions: vec![0, 1, 2],
-        rewards: vec![0.5; 3],
+        observations: (0..len * obs_dim).map(|i| (i % 7) as f32 * 0.1).collect(),
+        actions: (0..len as i64).map(|a| a % 5).collect(),
+        rewards: vec![0.5; len],
         terminated: false,
         truncated: true,
     });
@@ -232,6 +237,35 @@ fn unet_checkpoint_of_another_config_names_tensor_and_shapes() {
             "horizon: 8",
             "horizon: 16",
             "does not match the config",
+        ],
+    );
+}
+
+#[test]
+fn resume_from_a_state_of_another_config_names_tensor_and_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dataset_of(3, 12);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 8).unwrap();
+    let paths = DiffusionPaths::new(dir.path());
+    std::fs::create_dir_all(&paths.dir).unwrap();
+    let cfg = small_cfg(&["diffusion.batch_size=2"]);
+    Trainer::new(ctx(), &cfg.diffusion, 0, &ds, None)
+        .unwrap()
+        .checkpoint(&paths, &norm)
+        .unwrap();
+    let other = small_cfg(&["diffusion.batch_size=2", "diffusion.dim_mults=[1, 4]"]);
+    let msg = format!(
+        "{:#}",
+        Trainer::new(ctx(), &other.diffusion, 0, &ds, Some(&paths.state()))
+            .err()
+            .unwrap()
+    );
+    says(
+        &msg,
+        &[
+            "train_state.safetensors",
+            "tensor `param.down.1.res0.block0.conv.weight` has shape [16, 8, 5], the config's [diffusion] wants [32, 8, 5]",
+            "resume only with the config it was trained with",
         ],
     );
 }

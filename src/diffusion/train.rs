@@ -171,11 +171,14 @@ impl<'a> Trainer<'a> {
     ) -> Result<(TemporalUnet, ParamSet, u64)> {
         let f = StFile::open(path)?;
         let p = path.display();
+        let specs = ucfg.param_shapes();
+        // Shapes first: they say which tensor a changed config breaks.
+        crate::nn::checkpoint::check_shapes(&f, PARAM_PREFIX, &specs, "the config's [diffusion]")
+            .map_err(|e| anyhow::anyhow!("{e}; resume only with the config it was trained with"))?;
         let saved = crate::nn::unet::UnetConfig::from_json(f.meta("config")?, &p.to_string())?;
         if &saved != ucfg {
             bail!("{p}: checkpoint U-Net {saved:?} does not match the config's {ucfg:?}");
         }
-        let specs = ucfg.param_shapes();
         let load = |prefix: &str| crate::nn::checkpoint::load_values(&f, prefix, &specs);
         let mut net = TemporalUnet::new(ctx, ucfg.clone(), &load(PARAM_PREFIX)?)?;
         let ema = ParamSet::from_host(ctx, &specs, &load("ema.")?, "ema.")?;

@@ -33,20 +33,14 @@ pub fn ensemble_path(run_dir: &Path) -> PathBuf {
 fn check_model_matches(f: &crate::util::st::StFile, want: &UnetConfig) -> Result<()> {
     let p = f.path.display();
     let fix = "retrain or fix the config";
-    for (name, shape) in want.param_shapes() {
-        let key = format!("{}{name}", crate::nn::unet::PARAM_PREFIX);
-        if !f.contains(&key) {
-            bail!(
-                "{p}: tensor `{key}` is missing, the config's [diffusion] model has it with shape {shape:?}; {fix}"
-            );
-        }
-        let got = f.shape(&key)?;
-        if got != shape {
-            bail!(
-                "{p}: tensor `{key}` has shape {got:?}, the config's [diffusion] wants {shape:?}; {fix}"
-            );
-        }
-    }
+    let specs = want.param_shapes();
+    crate::nn::checkpoint::check_shapes(
+        f,
+        crate::nn::unet::PARAM_PREFIX,
+        &specs,
+        "the config's [diffusion]",
+    )
+    .map_err(|e| anyhow::anyhow!("{e}; {fix}"))?;
     let saved = UnetConfig::from_json(f.meta("config")?, &p.to_string())?;
     if &saved != want {
         bail!("{p}: model {saved:?} does not match the config's [diffusion] {want:?}; {fix}");

@@ -71,6 +71,27 @@ impl ParamSet {
     }
 }
 
+/// Checks that `f` holds `<prefix><name>` for every spec with that shape, before anything is
+/// read or uploaded; the error names the tensor, both shapes and `whose` shapes the specs are.
+pub fn check_shapes(f: &StFile, prefix: &str, specs: &Specs, whose: &str) -> Result<()> {
+    let p = f.path.display();
+    for (name, shape) in specs {
+        let key = format!("{prefix}{name}");
+        if !f.contains(&key) {
+            return Err(anyhow!(
+                "{p}: tensor `{key}` is missing, {whose} has it with shape {shape:?}"
+            ));
+        }
+        let got = f.shape(&key)?;
+        if &got != shape {
+            return Err(anyhow!(
+                "{p}: tensor `{key}` has shape {got:?}, {whose} wants {shape:?}"
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// `<prefix><name>` for every spec from `f`, each checked against its shape.
 pub fn load_values(f: &StFile, prefix: &str, specs: &Specs) -> Result<Vec<Vec<f32>>> {
     specs
