@@ -5,7 +5,7 @@
 use adaplan::config::Config;
 use adaplan::data::dataset::{Dataset, EpisodeData};
 use adaplan::data::normalizer::{NormKind, Normalizer};
-use adaplan::diffusion::train::DiffusionPaths;
+use adaplan::diffusion::train::{DiffusionPaths, Trainer};
 use adaplan::eval::suite::{Stack, ensemble_path};
 use adaplan::expert::policy::Policy;
 use adaplan::gpu::{DType, GpuContext, GpuOptions};
@@ -29,6 +29,8 @@ fn config_err(sets: &[&str]) -> String {
 
 /// Asserts `msg` holds every one of `parts` and is one line.
 fn says(msg: &str, parts: &[&str]) {
+    // Shown with --nocapture: the README's table quotes these.
+    eprintln!("message: {msg}");
     for p in parts {
         assert!(msg.contains(p), "expected {p:?} in: {msg}");
     }
@@ -49,12 +51,17 @@ fn small_cfg(extra: &[&str]) -> Config {
 
 /// A dataset of one 3-step episode with `obs_dim` values per state.
 fn tiny_dataset(obs_dim: usize) -> Dataset {
+    dataset_of(obs_dim, 3)
+}
+
+/// One episode of `len` steps with `obs_dim` values per state.
+fn dataset_of(obs_dim: usize, len: usize) -> Dataset {
     let mut ds = Dataset::new(obs_dim, 5, "{}".into());
     ds.push(EpisodeData {
         seed: 1,
-        observations: (0..3 * obs_dim).map(|i| i as f32 * 0.1).collect(),
-        actions: vec![0, 1, 2],
-        rewards: vec![0.5; 3],
+        observations: (0..len * obs_dim).map(|i| (i % 7) as f32 * 0.1).collect(),
+        actions: (0..len as i64).map(|a| a % 5).collect(),
+        rewards: vec![0.5; len],
         terminated: false,
         truncated: true,
     });
@@ -234,6 +241,35 @@ fn unet_checkpoint_of_another_config_names_tensor_and_shapes() {
     );
 }
 
+#[test]
+fn resume_from_a_state_of_another_config_names_tensor_and_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dataset_of(3, 12);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 8).unwrap();
+    let paths = DiffusionPaths::new(dir.path());
+    std::fs::create_dir_all(&paths.dir).unwrap();
+    let cfg = small_cfg(&["diffusion.batch_size=2"]);
+    Trainer::new(ctx(), &cfg.diffusion, 0, &ds, None)
+        .unwrap()
+        .checkpoint(&paths, &norm)
+        .unwrap();
+    let other = small_cfg(&["diffusion.batch_size=2", "diffusion.dim_mults=[1, 4]"]);
+    let msg = format!(
+        "{:#}",
+        Trainer::new(ctx(), &other.diffusion, 0, &ds, Some(&paths.state()))
+            .err()
+            .unwrap()
+    );
+    says(
+        &msg,
+        &[
+            "train_state.safetensors",
+            "tensor `param.down.1.res0.block0.conv.weight` has shape [16, 8, 5], the config's [diffusion] wants [32, 8, 5]",
+            "resume only with the config it was trained with",
+        ],
+    );
+}
+
 /// Rewrites an st file keeping every tensor except `drop`, and reshaping `reshape`'s to 2-D
 /// [1, n].
 fn rewrite(path: &Path, drop: Option<&str>, reshape: Option<&str>) {
@@ -376,16 +412,21 @@ fn dataset_of_another_observation_size_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let paths = adaplan::data::DataPaths::new(dir.path());
     std::fs::create_dir_all(&paths.dir).unwrap();
-    let ds = tiny_dataset(4);
-    ds.save(&paths.dataset()).unwrap();
-    Normalizer::fit(NormKind::Minmax, &ds.observations, 4, 8)
-        .unwrap()
-        .save(&paths.normalizer())
-        .unwrap();
-    let msg = format!(
-        "{:#}",
-        adaplan::data::load_for(&small_cfg(&[]), dir.path()).unwrap_err()
-    );
+    // Writes the dataset and/or a normaliser fitted on a dataset of `norm_dim`.
+    let write = |ds_dim: Option<usize>, norm_dim: Option<usize>| {
+        if let Some(d) = ds_dim {
+            tiny_dataset(d).save(&paths.dataset()).unwrap();
+        }
+        if let Some(d) = norm_dim {
+            Normalizer::fit(NormKind::Minmax, &tiny_dataset(d).observations, d, 8)
+                .unwrap()
+                .save(&paths.normalizer())
+                .unwrap();
+        }
+    };
+    let load = || adaplan::data::load_for(&small_cfg(&[]), dir.path());
+    write(Some(4), Some(4));
+    let msg = format!("{:#}", load().unwrap_err());
     says(
         &msg,
         &[
@@ -395,12 +436,8 @@ fn dataset_of_another_observation_size_is_named() {
         ],
     );
     // The right size, but the normaliser left from the old data: named too.
-    let ds = tiny_dataset(25);
-    ds.save(&paths.dataset()).unwrap();
-    let msg = format!(
-        "{:#}",
-        adaplan::data::load_for(&small_cfg(&[]), dir.path()).unwrap_err()
-    );
+    write(Some(25), None);
+    let msg = format!("{:#}", load().unwrap_err());
     says(
         &msg,
         &[
@@ -408,10 +445,31 @@ fn dataset_of_another_observation_size_is_named() {
             "normaliser of 4 dims for a dataset of 25",
         ],
     );
-    Normalizer::fit(NormKind::Minmax, &ds.observations, 25, 8)
-        .unwrap()
-        .save(&paths.normalizer())
-        .unwrap();
-    let (back, norm) = adaplan::data::load_for(&small_cfg(&[]), dir.path()).unwrap();
+    write(None, Some(25));
+    let (back, norm) = load().unwrap();
     assert_eq!((back.obs_dim, norm.dim()), (25, 25));
+}
+
+/// A submission that outlives `poll_timeout` is an error naming the batch that was running
+/// (here a 1 ns timeout against a few hundred MB of additions on the software adapter).
+#[test]
+fn gpu_poll_timeout_names_what_was_running() {
+    use adaplan::nn::ops::elementwise;
+    let ctx = GpuContext::new(&GpuOptions {
+        poll_timeout: std::time::Duration::from_nanos(1),
+    })
+    .unwrap();
+    let n = 1 << 22;
+    let a = ctx.zeros("a", &[n], DType::F32).unwrap();
+    let b = ctx.zeros("b", &[n], DType::F32).unwrap();
+    let out = ctx.zeros("out", &[n], DType::F32).unwrap();
+    let mut b_ = ctx.batch("slow adds");
+    for _ in 0..16 {
+        elementwise::add(&ctx, &mut b_, &a, &b, &out).unwrap();
+    }
+    let msg = format!("{:#}", b_.run().unwrap_err());
+    says(
+        &msg,
+        &["GPU did not finish running batch `slow adds`", "within 1ns"],
+    );
 }
