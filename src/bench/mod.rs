@@ -6,6 +6,7 @@
 pub mod ab;
 pub mod ensemble;
 pub mod flops;
+pub mod kernels;
 pub mod plan;
 pub mod py;
 pub mod report;

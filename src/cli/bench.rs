@@ -11,6 +11,53 @@ use std::path::PathBuf;
 pub enum BenchCommand {
     /// Every case, adaplan and (where Python is available) the reference side, alternating.
     All(AllArgs),
+    /// Per-kernel GPU time of one U-Net training step and one sampling call.
+    Kernels(KernelArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct KernelArgs {
+    /// U-Net base width (128 is the paper's).
+    #[arg(long, default_value_t = 32)]
+    pub dim: usize,
+    /// Width multipliers, comma-separated.
+    #[arg(long, default_value = "1,2,4", value_delimiter = ',')]
+    pub mults: Vec<usize>,
+    #[arg(long, default_value_t = 16)]
+    pub horizon: usize,
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Diffusion steps of the sampling call.
+    #[arg(long, default_value_t = 10)]
+    pub k: usize,
+    /// Write the report here as well as printing it.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+fn kernels(a: &KernelArgs) -> Result<()> {
+    let unet = crate::nn::unet::UnetConfig {
+        obs_dim: 25,
+        dim: a.dim,
+        dim_mults: a.mults.clone(),
+        horizon: a.horizon,
+        returns_condition: true,
+        kernel_size: crate::nn::unet::KERNEL,
+        n_groups: crate::nn::unet::GROUPS,
+    };
+    unet.validate()?;
+    let ctx = GpuContext::new(&Default::default())?;
+    let kb = crate::bench::kernels::KernelBench {
+        unet,
+        batch: a.batch,
+        k: a.k,
+    };
+    let md = crate::bench::kernels::run(&ctx, &kb)?;
+    print!("{md}");
+    if let Some(p) = &a.out {
+        crate::util::fsx::write_atomic(p, md.as_bytes())?;
+    }
+    Ok(())
 }
 
 #[derive(Args, Debug)]
@@ -48,7 +95,10 @@ pub struct AllArgs {
 }
 
 pub fn run(c: &BenchCommand) -> Result<()> {
-    let BenchCommand::All(a) = c;
+    let a = match c {
+        BenchCommand::All(a) => a,
+        BenchCommand::Kernels(k) => return kernels(k),
+    };
     let cfg = a.cfg.load()?;
     let ctx = GpuContext::new(&cfg.gpu.options())?;
     // bench/worker.py next to the working directory's checkout, where the command is run from
