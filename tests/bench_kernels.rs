@@ -44,7 +44,7 @@ fn kernel_bench_reports_every_family() {
     }
     assert!(md.contains("One sampling call: 2 plans, K 3"), "{md}");
     assert!(
-        md.contains("(3 NFE)"),
+        md.contains(", 3 NFE)"),
         "one NFE per step, CFG's halves in one forward: {md}"
     );
 }
