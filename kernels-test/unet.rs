@@ -140,44 +140,60 @@ fn check_command_passes_unet_c_and_names_unsupported_kinds() {
     );
 }
 
-/// Timing at the paper's size (obs 25, dim 128, mults 1-4-8, H 32, batch 2): run by hand with
-/// `cargo test --release --test kernels unet_dd_timing -- --ignored --nocapture`.
+fn config(json: &str) -> adaplan::nn::unet::UnetConfig {
+    adaplan::nn::unet::UnetConfig::from_json(json, "test config").unwrap()
+}
+
+/// LCG parameters times `scale`; GroupNorm weights 1 + scale * noise.
+fn random_params(cfg: &adaplan::nn::unet::UnetConfig, seed: u64, scale: f32) -> Vec<Vec<f32>> {
+    cfg.param_shapes()
+        .iter()
+        .enumerate()
+        .map(|(i, (name, s))| {
+            let v = crate::common::data(s.iter().product(), seed + i as u64);
+            let one = if name.ends_with("norm.weight") {
+                1.0
+            } else {
+                0.0
+            };
+            v.iter().map(|x| one + scale * x).collect()
+        })
+        .collect()
+}
+
+/// Timing at the paper's size (obs 25, dim 128, mults 1-4-8, H 32): run by hand with
+/// `UNET_TIMING_BATCH=2 cargo test --test kernels unet_dd_timing -- --ignored --nocapture`.
 #[test]
 #[ignore = "minutes on lavapipe; a timing probe, not a check"]
 fn unet_dd_timing() {
-    use adaplan::nn::unet::{Inputs, TemporalUnet, UnetConfig};
+    use adaplan::nn::unet::{Inputs, TemporalUnet};
     let c = ctx();
-    let cfg = UnetConfig::from_json(
+    let cfg = config(
         r#"{"obs_dim": 25, "dim": 128, "dim_mults": [1, 4, 8], "horizon": 32, "returns_condition": true}"#,
-        "dd",
-    )
-    .unwrap();
-    let values: Vec<Vec<f32>> = cfg
-        .param_shapes()
-        .iter()
-        .enumerate()
-        .map(|(i, (_, s))| {
-            let v = crate::common::data(s.iter().product(), i as u64);
-            v.iter().map(|x| x * 0.05).collect()
-        })
-        .collect();
+    );
+    let values = random_params(&cfg, 0, 0.05);
     let mut net = TemporalUnet::new(c, cfg, &values).unwrap();
-    let b = 2;
+    // UNET_TIMING_BATCH picks the batch (default 2)
+    let b: usize = std::env::var("UNET_TIMING_BATCH")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2);
     let x = c
         .upload_f32("x", &[b, 32, 25], &crate::common::data(b * 800, 1))
         .unwrap();
     let g = c
         .upload_f32("g", &[b, 32, 25], &crate::common::data(b * 800, 2))
         .unwrap();
-    let t = c.upload_u32("t", &[b], &[3, 50]).unwrap();
-    let r = c.upload_f32("r", &[b, 1], &[0.9, 0.5]).unwrap();
+    let steps: Vec<u32> = (0..b as u32).map(|i| (i * 37) % 100).collect();
+    let t = c.upload_u32("t", &[b], &steps).unwrap();
+    let r = c.upload_f32("r", &[b, 1], &vec![0.9; b]).unwrap();
     let inp = Inputs {
         x: &x,
         t: &t,
         returns: Some(&r),
         mask: None,
     };
-    for pass in 0..2 {
+    for pass in 0..3 {
         let t0 = std::time::Instant::now();
         let mut bt = c.batch("fwd");
         let y = net.record_forward(c, &mut bt, &inp).unwrap();
@@ -283,4 +299,115 @@ fn accumulated_backward_adds_exactly_into_the_gradients() {
         assert_eq!(&doubled, b, "{name}: accumulated");
         assert_eq!(a, c1, "{name}: overwritten again");
     }
+}
+
+#[test]
+fn bad_unet_inputs_are_named_errors() {
+    use adaplan::gpu::DType;
+    use adaplan::nn::unet::{Inputs, TemporalUnet};
+    let c = ctx();
+    let f = crate::common::fixture("unet_C");
+    let mut net = TemporalUnet::from_st(c, &f).unwrap();
+    let mut b = c.batch("bad");
+    let g = c.zeros("gy", &[3, 8, 7], DType::F32).unwrap();
+    let e = net
+        .record_backward(c, &mut b, &g)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("forward"), "{e}");
+    let mut fwd_err = |x: &adaplan::gpu::Tensor, t: &adaplan::gpu::Tensor, returns| {
+        let inp = Inputs {
+            x,
+            t,
+            returns,
+            mask: None,
+        };
+        net.record_forward(c, &mut b, &inp)
+            .err()
+            .unwrap()
+            .to_string()
+    };
+    let bad_x = c.zeros("plans", &[3, 9, 7], DType::F32).unwrap();
+    let x = c.zeros("plans", &[3, 8, 7], DType::F32).unwrap();
+    let t = c.upload_u32("steps", &[3], &[0, 1, 2]).unwrap();
+    let tf = c.zeros("steps_f32", &[3], DType::F32).unwrap();
+    let r = c.zeros("returns", &[3, 1], DType::F32).unwrap();
+    let e = fwd_err(&bad_x, &t, Some(&r));
+    assert!(e.contains("plans") && e.contains("[3, 8, 7]"), "{e}");
+    let e = fwd_err(&x, &t, None);
+    assert!(e.contains("returns"), "{e}");
+    let e = fwd_err(&x, &tf, Some(&r));
+    assert!(e.contains("steps_f32") && e.contains("U32"), "{e}");
+}
+
+/// One level (no down/up sampling), odd horizon, batch 2 with one masked row: gradients of a
+/// few parameters from every part of the net against central differences of the GPU forward.
+#[test]
+fn one_level_unet_gradients_match_finite_differences() {
+    use adaplan::nn::unet::{Inputs, TemporalUnet};
+    let c = ctx();
+    let cfg = config(
+        r#"{"obs_dim": 3, "dim": 8, "dim_mults": [1], "horizon": 5, "returns_condition": true}"#,
+    );
+    let specs = cfg.param_shapes();
+    let mut values = random_params(&cfg, 100, 0.4);
+    let x = c
+        .upload_f32("x", &[2, 5, 3], &crate::common::data(30, 1))
+        .unwrap();
+    let gd = crate::common::data(30, 2);
+    let g = c.upload_f32("g", &[2, 5, 3], &gd).unwrap();
+    let t = c.upload_u32("t", &[2], &[4, 17]).unwrap();
+    let r = c.upload_f32("r", &[2, 1], &[0.7, -0.3]).unwrap();
+    let m = c.upload_f32("m", &[2], &[1.0, 0.0]).unwrap();
+    let inp = Inputs {
+        x: &x,
+        t: &t,
+        returns: Some(&r),
+        mask: Some(&m),
+    };
+    let mut net = TemporalUnet::new(c, cfg.clone(), &values).unwrap();
+    let mut b = c.batch("fwd+bwd");
+    net.record_forward(c, &mut b, &inp).unwrap();
+    let gin = net.record_backward(c, &mut b, &g).unwrap();
+    b.run().unwrap();
+    let grads = net.grads.read_all(c).unwrap();
+    let loss = |values: &[Vec<f32>]| -> f64 {
+        let mut n = TemporalUnet::new(c, cfg.clone(), values).unwrap();
+        let mut b = c.batch("fd");
+        let y = n.record_forward(c, &mut b, &inp).unwrap();
+        b.run().unwrap();
+        let y = c.read_f32(&y).unwrap();
+        y.iter().zip(&gd).map(|(a, b)| *a as f64 * *b as f64).sum()
+    };
+    let h = 1e-2f32;
+    for name in [
+        "time_mlp.lin0.weight",
+        "returns_mlp.lin0.weight",
+        "down.0.res0.block0.conv.weight",
+        "down.0.res0.block0.norm.weight",
+        "down.0.res0.emb.bias",
+        "down.0.res0.residual.weight",
+        "mid.res1.block1.conv.bias",
+        "final.block.norm.bias",
+        "final.out.weight",
+    ] {
+        let pi = specs.iter().position(|(n, _)| n == name).unwrap();
+        let k = values[pi].len() / 2;
+        let orig = values[pi][k];
+        values[pi][k] = orig + h;
+        let up = loss(&values);
+        values[pi][k] = orig - h;
+        let down = loss(&values);
+        values[pi][k] = orig;
+        let fd = (up - down) / (2.0 * h as f64);
+        let got = grads[pi][k] as f64;
+        assert!(
+            (got - fd).abs() <= 2e-2 * fd.abs().max(0.05),
+            "{name}[{k}]: backward {got}, finite difference {fd}"
+        );
+    }
+    // the masked row gets no gradient through the returns MLP
+    let gr = c.read_f32(gin.returns.as_ref().unwrap()).unwrap();
+    assert!(gr[0] != 0.0 && gr[1] == 0.0, "{gr:?}");
 }

@@ -18,8 +18,22 @@ pub struct Config {
     pub seed: u64,
     /// The compute device.
     pub gpu: GpuConfig,
+    /// The highway environment: `preset` ("highway-v0", "highway-fast-v0", "paper") plus any
+    /// highway-env key over it (see README, "Simulator").
+    #[serde(deserialize_with = "crate::sim::config::deserialize_section")]
+    pub env: crate::sim::EnvConfig,
     /// The PPO expert.
     pub expert: crate::expert::ppo::ExpertConfig,
+    /// The offline dataset.
+    pub data: crate::data::DataConfig,
+    /// The inverse-dynamics ensemble.
+    pub ensemble: crate::ensemble::train::EnsembleConfig,
+    /// The diffusion planner's model, training and sampling.
+    pub diffusion: crate::diffusion::DiffusionConfig,
+    /// The planners.
+    pub plan: crate::eval::config::PlanConfig,
+    /// Evaluation and sweeps.
+    pub eval: crate::eval::config::EvalConfig,
 }
 
 impl Default for Config {
@@ -28,7 +42,13 @@ impl Default for Config {
             name: "default".into(),
             seed: 0,
             gpu: GpuConfig::default(),
+            env: Default::default(),
             expert: Default::default(),
+            data: Default::default(),
+            ensemble: Default::default(),
+            diffusion: Default::default(),
+            plan: Default::default(),
+            eval: Default::default(),
         }
     }
 }
@@ -120,7 +140,12 @@ impl Config {
                 // toml appends "\nin `section`"; the path already says where.
                 let msg = e.into_inner().to_string();
                 let msg = msg.lines().next().unwrap_or_default().to_string();
-                anyhow!("config {source}: key `{key}`: {msg}")
+                // Sections that resolve themselves (`[env]`) already name the full key.
+                if msg.starts_with("key `") {
+                    anyhow!("config {source}: {msg}")
+                } else {
+                    anyhow!("config {source}: key `{key}`: {msg}")
+                }
             })?;
         cfg.validate()
             .map_err(|e| anyhow!("config {source}: {e}"))?;
@@ -134,6 +159,11 @@ impl Config {
             bail!("key `gpu.poll_timeout_s`: must be a positive number of seconds, got {t}");
         }
         self.expert.validate()?;
+        self.data.validate()?;
+        self.ensemble.validate()?;
+        self.diffusion.validate()?;
+        self.plan.kinds()?;
+        self.eval.validate()?;
         if self.name.is_empty() || self.name.contains(['/', '\\']) {
             bail!(
                 "key `name`: must be a non-empty file name, got {:?}",
@@ -203,6 +233,30 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("gpu.poll_timeout_s"), "{e}");
+    }
+
+    #[test]
+    fn env_section_takes_a_preset_and_overrides() {
+        let c = Config::load(
+            None,
+            &["env.preset=paper".into(), "env.lanes_count=3".into()],
+        )
+        .unwrap();
+        assert_eq!((c.env.vehicles_count, c.env.lanes_count), (200, 3));
+        let back = Config::from_table(toml::from_str(&c.to_toml()).unwrap(), "round trip").unwrap();
+        assert_eq!(back, c);
+        let e = Config::load(None, &["env.vehicle_count=3".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("key `env.vehicle_count`") && !e.contains('\n'),
+            "{e}"
+        );
+        let e = Config::load(None, &["env.observation.order=shuffled".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("env.observation.order"), "{e}");
+        assert_eq!(Config::default().env.preset, "highway-v0");
     }
 
     #[test]

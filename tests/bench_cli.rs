@@ -1,11 +1,6 @@
-//! `adaplan bench all` end to end on the adapter in use (adaplan's side, tiny shapes), the U-Net
-//! noise-model adapter the sampling case uses, and, where bench/.venv exists, the PyTorch side's
-//! U-Net against the fixtures.
+//! `adaplan bench all` end to end on the adapter in use (adaplan's side, tiny shapes) and, where
+//! bench/.venv exists, the PyTorch side's U-Net against the fixtures.
 
-use adaplan::bench::unet::UnetDenoiser;
-use adaplan::diffusion::sample::Denoiser;
-use adaplan::gpu::{GpuContext, GpuOptions};
-use adaplan::nn::unet::{Inputs, TemporalUnet};
 use std::path::Path;
 use std::process::Command;
 
@@ -23,7 +18,12 @@ fn bench_all(args: &[&str], dir: &Path) -> std::process::Output {
 #[test]
 fn bench_all_small_writes_every_case() {
     let dir = tempfile::tempdir().unwrap();
-    let out = bench_all(&["--small", "--no-python", "--reps", "1"], dir.path());
+    // every family but the end-to-end one (it trains the whole pipeline: tests/pipeline_ci.rs)
+    let args = ["--small", "--no-python", "--reps", "1", "--only", "sim"];
+    let out = bench_all(
+        &[&args[..], &["--only", "ensemble", "--only", "unet"]].concat(),
+        dir.path(),
+    );
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let md = std::fs::read_to_string(dir.path().join("bench.md")).unwrap();
@@ -85,49 +85,6 @@ fn fixture(name: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("kernels-test/fixtures")
         .join(name)
-}
-
-#[test]
-fn the_sampler_adapter_is_the_unet_forward() {
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
-    let path = fixture("unet_C.safetensors");
-    let mut net = TemporalUnet::load(&ctx, &path).unwrap();
-    let (b, h, d) = (3, net.cfg.horizon, net.cfg.obs_dim);
-    let xs: Vec<f32> = (0..b * h * d)
-        .map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0)
-        .collect();
-    let x = ctx.upload_f32("x", &[b, h, d], &xs).unwrap();
-    let r = ctx.upload_f32("r", &[b, 1], &[0.9, 0.1, 0.5]).unwrap();
-    let m = ctx.upload_f32("m", &[b], &[1.0, 0.0, 1.0]).unwrap();
-    let t = ctx.upload_u32("t", &[b], &[7; 3]).unwrap();
-    let mut batch = ctx.batch("direct");
-    let inp = Inputs {
-        x: &x,
-        t: &t,
-        returns: Some(&r),
-        mask: Some(&m),
-    };
-    let y = net.record_forward(&ctx, &mut batch, &inp).unwrap();
-    batch.run().unwrap();
-    let want = ctx.read_f32(&y).unwrap();
-    let den = UnetDenoiser(std::cell::RefCell::new(net));
-    assert_eq!(den.shape(), (h, d));
-    assert!(den.conditional());
-    let eps = ctx
-        .zeros("eps", &[b, h, d], adaplan::gpu::DType::F32)
-        .unwrap();
-    ctx.write_f32(&eps, &vec![f32::NAN; b * h * d]).unwrap();
-    let mut batch = ctx.batch("adapter");
-    den.encode_eps(&ctx, &mut batch, &x, 7, Some((&r, &m)), &eps)
-        .unwrap();
-    batch.run().unwrap();
-    assert_eq!(ctx.read_f32(&eps).unwrap(), want);
-    // another step index gives another output (t reaches the network)
-    let mut batch = ctx.batch("adapter t=3");
-    den.encode_eps(&ctx, &mut batch, &x, 3, Some((&r, &m)), &eps)
-        .unwrap();
-    batch.run().unwrap();
-    assert_ne!(ctx.read_f32(&eps).unwrap(), want);
 }
 
 #[test]

@@ -5,6 +5,7 @@
 
 pub mod ab;
 pub mod ensemble;
+pub mod eval;
 pub mod flops;
 pub mod plan;
 pub mod py;

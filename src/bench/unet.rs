@@ -7,17 +7,17 @@ use super::flops;
 use super::plan::Plan;
 use super::py::{self, PyWorker};
 use super::report::Row;
-use crate::diffusion::sample::{Denoiser, SamplerKind, SamplerSpec, sample};
+use crate::diffusion::denoiser::UnetDenoiser;
+use crate::diffusion::sample::{SamplerKind, SamplerSpec, sample};
 use crate::diffusion::schedule::Schedule;
-use crate::gpu::{Batch, DType, GpuContext, Tensor};
+use crate::gpu::{DType, GpuContext, Tensor};
+use crate::nn::ops::loss;
 use crate::nn::ops::optim::{self, Adam, Moments};
-use crate::nn::ops::{elementwise, loss};
 use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
 use crate::util::st::{self, StFile};
 use anyhow::{Result, bail};
 use rand::RngExt;
 use serde_json::json;
-use std::cell::RefCell;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -76,42 +76,6 @@ pub fn compare(name: &str, ours: &[f32], path: &Path) -> Result<String> {
     Ok(format!(
         "{name}: max abs diff {diff:.1e} (rel {rel:.1e}), {verdict}"
     ))
-}
-
-/// The U-Net as the sampler's noise model. `Denoiser` takes `&self`; the network's workspace
-/// needs `&mut`, hence the RefCell (the sampler records passes one after another).
-pub struct UnetDenoiser(pub RefCell<TemporalUnet>);
-
-impl Denoiser for UnetDenoiser {
-    fn shape(&self) -> (usize, usize) {
-        let c = &self.0.borrow().cfg;
-        (c.horizon, c.obs_dim)
-    }
-
-    fn conditional(&self) -> bool {
-        self.0.borrow().cfg.returns_condition
-    }
-
-    fn encode_eps(
-        &self,
-        ctx: &GpuContext,
-        batch: &mut Batch,
-        x: &Tensor,
-        t: u32,
-        cond: Option<(&Tensor, &Tensor)>,
-        eps: &Tensor,
-    ) -> Result<()> {
-        let n = x.shape[0];
-        let steps = ctx.upload_u32("unet.t", &[n], &vec![t; n])?;
-        let inp = Inputs {
-            x,
-            t: &steps,
-            returns: cond.map(|c| c.0),
-            mask: cond.map(|c| c.1),
-        };
-        let y = self.0.borrow_mut().record_forward(ctx, batch, &inp)?;
-        elementwise::scale(ctx, batch, &y, 1.0, eps)
-    }
 }
 
 /// Host inputs of one batch, also written for the Python side.
@@ -345,7 +309,7 @@ pub fn rows(
     rows.push(case.row(&mut a, py_t.worker)?);
     drop(train_net);
     // sampling: the whole call, uploads and the plan's readback included
-    let den = UnetDenoiser(RefCell::new(net));
+    let mut den = UnetDenoiser::new(net);
     let schedule = Schedule::cosine(plan.k);
     for &b in &plan.sample_batches {
         let spec = SamplerSpec {
@@ -370,7 +334,8 @@ pub fn rows(
             check: py_s.failed.take(),
         };
         let mut a = || {
-            let (s, _) = ab::seconds(|| sample(ctx, &den, &schedule, &spec, &s0, &requests, ret))?;
+            let (s, _) =
+                ab::seconds(|| sample(ctx, &mut den, &schedule, &spec, &s0, &requests, ret))?;
             Ok(s)
         };
         rows.push(case.row(&mut a, py_s.worker)?);

@@ -2,7 +2,13 @@
 
 mod bench;
 mod check;
+mod data;
+mod diffusion;
+mod ensemble;
+mod evaluate;
+mod expert;
 mod info;
+mod pipeline;
 mod sim;
 mod sim_bench;
 
@@ -38,6 +44,56 @@ impl ConfigArgs {
     }
 }
 
+/// A config plus the run folder every stage reads from and writes to.
+#[derive(Args, Debug, Clone, Default)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub cfg: ConfigArgs,
+    /// Run folder for models and data (default: runs/<name>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+impl RunArgs {
+    pub fn run_dir(&self, cfg: &crate::config::Config) -> PathBuf {
+        self.out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("runs").join(&cfg.name))
+    }
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix:>10} [{bar:30}] {pos}/{len} {elapsed_precise} {msg}",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(what.to_string());
+    bar
+}
+
+#[derive(Subcommand, Debug)]
+pub enum TrainCommand {
+    /// PPO expert on the configured environment.
+    Expert(RunArgs),
+    /// The inverse-dynamics action ensemble on the dataset.
+    Ensemble(RunArgs),
+    /// The diffusion planner (DDPM over dataset windows).
+    Diffusion(diffusion::TrainDiffusionArgs),
+}
+
+#[derive(Subcommand, Debug)]
+pub enum EvalCommand {
+    /// The expert against random and always-IDLE policies.
+    Expert(expert::EvalExpertArgs),
+    /// The planners side by side (the paper's Table 1 and Figure 2).
+    Planners(evaluate::EvalArgs),
+}
+
 #[derive(Subcommand, Debug)]
 pub enum Command {
     /// Print the GPU adapter in use, its limits and the features requested.
@@ -50,6 +106,21 @@ pub enum Command {
     /// Benchmarks beside highway-env and PyTorch (results/bench.md, bench.json).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Train a stage's model.
+    #[command(subcommand)]
+    Train(TrainCommand),
+    /// Evaluate a policy or the planners.
+    #[command(subcommand)]
+    Eval(EvalCommand),
+    /// Make or inspect the offline dataset.
+    #[command(subcommand)]
+    Data(data::DataCommand),
+    /// Draw a batch of plans with the trained diffusion model.
+    Sample(diffusion::SampleArgs),
+    /// Epsilon and fixed-interval grids (Figure 3, Pareto and NFE-vs-wall-clock plots).
+    Sweep(evaluate::EvalArgs),
+    /// The whole pipeline, skipping stages whose outputs match the config.
+    Run(evaluate::EvalArgs),
     /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
     Check(check::CheckArgs),
 }
@@ -64,5 +135,14 @@ pub fn run(cli: Cli) -> Result<()> {
         }
         Command::Sim(c) => sim::run(&c),
         Command::Bench(c) => bench::run(&c),
+        Command::Train(TrainCommand::Expert(a)) => expert::train(&a),
+        Command::Train(TrainCommand::Ensemble(a)) => ensemble::run(&a),
+        Command::Eval(EvalCommand::Expert(a)) => expert::eval(&a),
+        Command::Eval(EvalCommand::Planners(a)) => evaluate::eval(&a),
+        Command::Train(TrainCommand::Diffusion(a)) => diffusion::train(&a),
+        Command::Sample(a) => diffusion::sample(&a),
+        Command::Sweep(a) => evaluate::sweep(&a),
+        Command::Run(a) => pipeline::run(&a),
+        Command::Data(c) => data::run(&c),
     }
 }
