@@ -96,7 +96,7 @@ else
 fi
 
 step info "$out/info.txt" "$ADAPLAN" info --selftest
-note "adapter: $(grep -m1 -i 'adapter' "$out/info.txt" || head -1 "$out/info.txt")"
+note "adapter: $(grep -m1 '^adapter:' "$out/info.txt" | sed 's/^adapter: *//' || head -1 "$out/info.txt")"
 software=0
 grep -q 'Cpu' "$out/info.txt" && software=1
 if [ $software = 1 ] && [ ${#small[@]} = 0 ]; then

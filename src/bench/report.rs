@@ -137,8 +137,8 @@ impl Report {
                 let g = |k: &str| v.get(k).map_or("?".into(), |x| x.to_string());
                 let _ = writeln!(
                     m,
-                    "Reference side: Python {}, highway-env {}, PyTorch {} (eager, on {}, {} \
-                     CPU threads), numpy {}.\n",
+                    "Reference side: Python {}, highway-env {}, PyTorch {} (eager, on {}, CPU threads: {}), \
+                     numpy {}.\n",
                     g("python").trim_matches('"'),
                     g("highway_env").trim_matches('"'),
                     g("torch").trim_matches('"'),
