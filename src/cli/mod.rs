@@ -103,9 +103,6 @@ pub enum Command {
     /// The highway simulator: golden-trace replay, speed.
     #[command(subcommand)]
     Sim(sim::SimCommand),
-    /// Benchmarks beside highway-env and PyTorch (results/bench.md, bench.json).
-    #[command(subcommand)]
-    Bench(bench::BenchCommand),
     /// Train a stage's model.
     #[command(subcommand)]
     Train(TrainCommand),
@@ -121,6 +118,9 @@ pub enum Command {
     Sweep(evaluate::EvalArgs),
     /// The whole pipeline, skipping stages whose outputs match the config.
     Run(evaluate::EvalArgs),
+    /// Benchmarks beside highway-env and PyTorch (results/bench.md, bench.json).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
     Check(check::CheckArgs),
 }
@@ -134,7 +134,6 @@ pub fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Sim(c) => sim::run(&c),
-        Command::Bench(c) => bench::run(&c),
         Command::Train(TrainCommand::Expert(a)) => expert::train(&a),
         Command::Train(TrainCommand::Ensemble(a)) => ensemble::run(&a),
         Command::Eval(EvalCommand::Expert(a)) => expert::eval(&a),
@@ -144,5 +143,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sweep(a) => evaluate::sweep(&a),
         Command::Run(a) => pipeline::run(&a),
         Command::Data(c) => data::run(&c),
+        Command::Bench(c) => bench::run(&c),
     }
 }

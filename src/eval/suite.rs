@@ -12,7 +12,7 @@ use crate::diffusion::train::DiffusionPaths;
 use crate::expert::env::highway_envs;
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::MlpEnsemble;
-use crate::nn::unet::TemporalUnet;
+use crate::nn::unet::{TemporalUnet, UnetConfig};
 use crate::plan::planner::PlannerKind;
 use crate::plan::sources::{DiffusionSource, EnsembleSource};
 use anyhow::{Result, bail};
@@ -27,6 +27,27 @@ pub fn ensemble_path(run_dir: &Path) -> PathBuf {
     run_dir.join("ensemble").join("ensemble.safetensors")
 }
 
+/// Checks a saved U-Net against the model the config describes: the first parameter whose
+/// shape differs is named with both shapes, so a config edit after training is caught before
+/// anything is uploaded.
+fn check_model_matches(f: &crate::util::st::StFile, want: &UnetConfig) -> Result<()> {
+    let p = f.path.display();
+    let fix = "retrain or fix the config";
+    let specs = want.param_shapes();
+    crate::nn::checkpoint::check_shapes(
+        f,
+        crate::nn::unet::PARAM_PREFIX,
+        &specs,
+        "the config's [diffusion]",
+    )
+    .map_err(|e| anyhow::anyhow!("{e}; {fix}"))?;
+    let saved = UnetConfig::from_json(f.meta("config")?, &p.to_string())?;
+    if &saved != want {
+        bail!("{p}: model {saved:?} does not match the config's [diffusion] {want:?}; {fix}");
+    }
+    Ok(())
+}
+
 /// The trained diffusion model, ensemble and normaliser of a run, ready to plan.
 pub struct Stack<'a> {
     pub plans: DiffusionSource<'a>,
@@ -38,23 +59,24 @@ impl<'a> Stack<'a> {
     pub fn load(ctx: &'a GpuContext, cfg: &Config, run_dir: &Path) -> Result<Stack<'a>> {
         let dp = DiffusionPaths::new(run_dir);
         let f = crate::util::st::StFile::open(&dp.model())?;
+        let obs_dim = crate::data::env_obs_dim(cfg)?;
+        check_model_matches(&f, &cfg.diffusion.unet(obs_dim))?;
         let net = TemporalUnet::from_st(ctx, &f)?;
-        let want = cfg.diffusion.unet(net.cfg.obs_dim);
-        if net.cfg != want {
+        let norm = Normalizer::load(&dp.normalizer())?;
+        if norm.dim() != obs_dim {
             bail!(
-                "{}: model {:?} does not match the config's [diffusion] {:?}; retrain or fix the config",
-                dp.model().display(),
-                net.cfg,
-                want
+                "{}: normaliser of {} dims, but the config's [env] observes {obs_dim}",
+                dp.normalizer().display(),
+                norm.dim()
             );
         }
-        let norm = Normalizer::load(&dp.normalizer())?;
-        let ens = MlpEnsemble::load(ctx, &ensemble_path(run_dir))?;
-        if ens.shape.obs != net.cfg.obs_dim {
+        let ens_path = ensemble_path(run_dir);
+        let ens = MlpEnsemble::load(ctx, &ens_path)?;
+        if ens.shape.obs != obs_dim {
             bail!(
-                "ensemble takes states of {} dims, the diffusion model {}",
-                ens.shape.obs,
-                net.cfg.obs_dim
+                "{}: ensemble takes states of {} dims, but the config's [env] observes {obs_dim}",
+                ens_path.display(),
+                ens.shape.obs
             );
         }
         let d = &cfg.diffusion;
@@ -134,9 +156,10 @@ impl<'a> Stack<'a> {
             cond,
         );
         ctx.set_profiling(false);
-        r?;
+        let (_, stats) = r?;
+        let gpu_ns: f64 = ctx.kernel_stats().iter().map(|(_, k)| k.total_ns).sum();
         Ok(format!(
-            "Per-kernel GPU time of one sampling call ({batch} plans, {} on {}):\n\n{}",
+            "Per-kernel GPU time of one sampling call ({batch} plans, {} on {}): {:.2} ms of kernel time per NFE ({} NFE)\n\n{}",
             match self.plans.spec.kind {
                 crate::diffusion::sample::SamplerKind::Ddpm =>
                     format!("DDPM K={}", self.plans.schedule.k),
@@ -144,6 +167,8 @@ impl<'a> Stack<'a> {
                     format!("DDIM {} steps", self.plans.spec.ddim_steps),
             },
             ctx.info.name,
+            gpu_ns / 1e6 / stats.nfe.max(1) as f64,
+            stats.nfe,
             ctx.kernel_table()
         ))
     }
