@@ -1,6 +1,5 @@
-//! `adaplan bench all` end to end on the adapter in use (adaplan's side, tiny shapes), the U-Net
-//! noise-model adapter the sampling case uses, and, where bench/.venv exists, the PyTorch side's
-//! U-Net against the fixtures.
+//! `adaplan bench all` end to end on the adapter in use (adaplan's side, tiny shapes) and, where
+//! bench/.venv exists, the PyTorch side's U-Net against the fixtures.
 
 use adaplan::diffusion::denoiser::UnetDenoiser;
 use adaplan::diffusion::sample::Denoiser;
@@ -23,7 +22,12 @@ fn bench_all(args: &[&str], dir: &Path) -> std::process::Output {
 #[test]
 fn bench_all_small_writes_every_case() {
     let dir = tempfile::tempdir().unwrap();
-    let out = bench_all(&["--small", "--no-python", "--reps", "1"], dir.path());
+    // every family but the end-to-end one (it trains the whole pipeline: tests/pipeline_ci.rs)
+    let args = ["--small", "--no-python", "--reps", "1", "--only", "sim"];
+    let out = bench_all(
+        &[&args[..], &["--only", "ensemble", "--only", "unet"]].concat(),
+        dir.path(),
+    );
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     let md = std::fs::read_to_string(dir.path().join("bench.md")).unwrap();

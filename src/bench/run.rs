@@ -3,14 +3,14 @@
 use super::plan::{Plan, Size};
 use super::py::PyWorker;
 use super::report::{self, Report, Row};
-use super::{ensemble, sim, unet};
+use super::{ensemble, eval, sim, unet};
 use crate::gpu::GpuContext;
 use crate::gpu::context::describe;
 use anyhow::{Context, Result, bail};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// The case families, in the order they run (the most informative first).
-pub const FAMILIES: [&str; 3] = ["sim", "ensemble", "unet"];
+pub const FAMILIES: [&str; 4] = ["sim", "ensemble", "unet", "eval"];
 
 pub struct Options {
     /// Tiny shapes (a smoke run of every case).
@@ -32,10 +32,30 @@ pub struct Options {
     pub work: PathBuf,
 }
 
-/// Why a family is left out of every run so far.
-const OMITTED_EVAL: &str = "end to end (`adaplan eval` wall-clock per planner per 1000 env \
-    steps): there is no `adaplan eval` command yet (src/eval has the episode runner, but no \
-    command line and no trained checkpoints to plan with), so nothing end to end can be timed";
+/// The config the end-to-end family trains and evaluates (toy sizes, minutes on 2 cores).
+const E2E_CONFIG: &str = "configs/ci.toml";
+
+/// What the report says is missing.
+fn omitted(wanted: &dyn Fn(&str) -> bool) -> Vec<String> {
+    let mut v = vec![
+        "end to end beside a reference: the repository has no Python version of the whole \
+         planning loop (simulator, gate, sampler, planners) to time against, so the \
+         end-to-end rows are adaplan's alone"
+            .to_string(),
+    ];
+    if !wanted("eval") {
+        v.push(format!(
+            "end to end (`adaplan eval` per planner per 1000 env steps): not run here \
+             (`--only`); it trains every stage on {E2E_CONFIG} first"
+        ));
+    } else {
+        v.push(format!(
+            "end to end at the paper's sizes: the rows use {E2E_CONFIG}'s toy models (trained \
+             for seconds), so they time the loop's machinery, not a paper-sized U-Net"
+        ));
+    }
+    v
+}
 
 pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
     for f in &o.only {
@@ -83,7 +103,8 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
         let new = match *fam {
             "sim" => sim::rows(&plan, py.as_mut(), o.seed)?,
             "ensemble" => ensemble::rows(ctx, &plan, py.as_mut(), &o.work, o.seed)?,
-            _ => unet::rows(ctx, &plan, py.as_mut(), &o.work, o.seed)?,
+            "unet" => unet::rows(ctx, &plan, py.as_mut(), &o.work, o.seed)?,
+            _ => eval::rows(&o.work, Path::new(E2E_CONFIG))?,
         };
         for r in &new {
             eprintln!(
@@ -118,6 +139,6 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
         reference,
         load_average: [load_before, report::load_average()],
         rows,
-        omitted: vec![OMITTED_EVAL.to_string()],
+        omitted: omitted(&wanted),
     })
 }
