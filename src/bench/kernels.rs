@@ -73,19 +73,9 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         }
     );
     train_step(ctx, &mut net, kb.batch)?; // warm-up: shader compilation
-    ctx.reset_kernel_stats();
-    ctx.set_profiling(true);
     let t0 = Instant::now();
-    let r = train_step(ctx, &mut net, kb.batch);
+    let ((), gpu_s) = ctx.profiled(|| train_step(ctx, &mut net, kb.batch))?;
     let wall = t0.elapsed().as_secs_f64();
-    ctx.set_profiling(false);
-    r?;
-    let gpu_s: f64 = ctx
-        .kernel_stats()
-        .iter()
-        .map(|(_, s)| s.total_ns)
-        .sum::<f64>()
-        / 1e9;
     let fl = flops::unet_train(cfg, kb.batch);
     out += &format!(
         "\n## One training step (forward + backward + Adam), batch {}\n\nkernel time {:.3} s, {:.2} GFLOP/s over the conv and linear FLOPs ({:.2} GFLOP); wall {:.3} s with per-dispatch timing on\n\n{}",
@@ -110,17 +100,8 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
     let ret = vec![0.9f32; kb.batch];
     let cond = cfg.returns_condition.then_some(&ret[..]);
     sample(ctx, &mut den, &schedule, &spec, &s0, &req, cond)?; // warm-up
-    ctx.reset_kernel_stats();
-    ctx.set_profiling(true);
-    let r = sample(ctx, &mut den, &schedule, &spec, &s0, &req, cond);
-    ctx.set_profiling(false);
-    let (_, stats) = r?;
-    let gpu_s: f64 = ctx
-        .kernel_stats()
-        .iter()
-        .map(|(_, s)| s.total_ns)
-        .sum::<f64>()
-        / 1e9;
+    let ((_, stats), gpu_s) =
+        ctx.profiled(|| sample(ctx, &mut den, &schedule, &spec, &s0, &req, cond))?;
     let fl = flops::unet_sample(cfg, kb.batch, kb.k);
     out += &format!(
         "\n## One sampling call: {} plans, K {} DDPM{}\n\nkernel time {:.3} s ({:.2} ms per NFE, {} NFE), {:.2} GFLOP/s\n\n{}",

@@ -134,8 +134,6 @@ impl<'a> Stack<'a> {
     pub fn kernel_profile(&mut self, batch: usize) -> Result<String> {
         let ctx = self.plans.ctx;
         let d = self.plans.model.net.cfg.obs_dim;
-        ctx.reset_kernel_stats();
-        ctx.set_profiling(true);
         let s0 = vec![0f32; batch * d];
         let req: Vec<u32> = (0..batch as u32).collect();
         let returns = vec![self.plans.target_return; batch];
@@ -146,18 +144,9 @@ impl<'a> Stack<'a> {
             .cfg
             .returns_condition
             .then_some(&returns[..]);
-        let r = sample(
-            ctx,
-            &mut self.plans.model,
-            &self.plans.schedule,
-            &self.plans.spec,
-            &s0,
-            &req,
-            cond,
-        );
-        ctx.set_profiling(false);
-        let (_, stats) = r?;
-        let gpu_ns: f64 = ctx.kernel_stats().iter().map(|(_, k)| k.total_ns).sum();
+        let p = &mut self.plans;
+        let ((_, stats), gpu_s) =
+            ctx.profiled(|| sample(ctx, &mut p.model, &p.schedule, &p.spec, &s0, &req, cond))?;
         Ok(format!(
             "Per-kernel GPU time of one sampling call ({batch} plans, {} on {}): {:.2} ms of kernel time per NFE ({} NFE)\n\n{}",
             match self.plans.spec.kind {
@@ -167,7 +156,7 @@ impl<'a> Stack<'a> {
                     format!("DDIM {} steps", self.plans.spec.ddim_steps),
             },
             ctx.info.name,
-            gpu_ns / 1e6 / stats.nfe.max(1) as f64,
+            1e3 * gpu_s / stats.nfe.max(1) as f64,
             stats.nfe,
             ctx.kernel_table()
         ))

@@ -40,17 +40,6 @@ impl Adam {
             *p -= step_size * *m / denom;
         }
     }
-
-    /// State for checkpoints: (step, m, v).
-    pub fn state(&self) -> (u64, &[f32], &[f32]) {
-        (self.step, &self.m, &self.v)
-    }
-
-    pub fn set_state(&mut self, step: u64, m: Vec<f32>, v: Vec<f32>) {
-        self.step = step;
-        self.m = m;
-        self.v = v;
-    }
 }
 
 #[cfg(test)]

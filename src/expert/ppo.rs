@@ -8,7 +8,7 @@
 use super::env::Env;
 use super::mlp::Mlp;
 use super::optim::Adam;
-use super::policy::{ActMode, Policy, softmax_rows};
+use super::policy::{Policy, softmax_rows};
 use super::runner::{Episode, Runner};
 use crate::util::rng::Stream;
 use anyhow::{Result, bail};
@@ -391,16 +391,6 @@ impl<E: Env> Ppo<E> {
         }
         sums.map(|v| v / batches.max(1) as f64)
     }
-
-    pub fn adam_state(&self) -> (u64, &[f32], &[f32]) {
-        self.adam.state()
-    }
-}
-
-/// The greedy action of `policy` for every row of `obs` (no randomness).
-pub fn greedy_actions(policy: &Policy, obs: &[f32], n: usize) -> Vec<usize> {
-    let mut dummy: Vec<Stream> = (0..n).map(|_| Stream::new(0, &[])).collect();
-    policy.act(obs, ActMode::Greedy, &mut dummy)
 }
 
 #[cfg(test)]

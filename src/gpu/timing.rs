@@ -107,6 +107,17 @@ impl GpuContext {
         self.profiler.lock().unwrap().enabled = on;
     }
 
+    /// Runs `f` with every kernel timed from fresh statistics; returns its result and the total
+    /// kernel time in seconds (the per-kernel table stays in `kernel_table`).
+    pub fn profiled<T>(&self, f: impl FnOnce() -> anyhow::Result<T>) -> anyhow::Result<(T, f64)> {
+        self.reset_kernel_stats();
+        self.set_profiling(true);
+        let r = f();
+        self.set_profiling(false);
+        let total: f64 = self.kernel_stats().iter().map(|(_, s)| s.total_ns).sum();
+        Ok((r?, total / 1e9))
+    }
+
     /// Per-kernel totals since the last reset, sorted by kernel name.
     pub fn kernel_stats(&self) -> Vec<(String, KernelStat)> {
         let p = self.profiler.lock().unwrap();

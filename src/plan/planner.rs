@@ -120,8 +120,6 @@ pub struct Planner {
     pub dim: usize,
     envs: Vec<EnvPlan>,
     pub acct: Accounting,
-    /// The uncertainty that drove each gated decision, for diagnostics.
-    pub last_uncertainty: Vec<f32>,
     /// Spans of gate and sampling calls, when a trace is wanted.
     pub tracer: Option<crate::report::trace::Tracer>,
 }
@@ -141,7 +139,6 @@ impl Planner {
             dim,
             envs: vec![EnvPlan::default(); n_envs],
             acct: Accounting::default(),
-            last_uncertainty: vec![f32::NAN; n_envs],
             tracer: None,
         })
     }
@@ -203,11 +200,7 @@ impl Planner {
                     PlannerKind::Adaptive {
                         epsilon,
                         uncertainty,
-                    } => {
-                        let u = uncertainty.of(p);
-                        self.last_uncertainty[i] = u;
-                        u < epsilon
-                    }
+                    } => uncertainty.of(p) < epsilon,
                     _ => true,
                 };
                 if keep || !self.kind.needs_gate() {
