@@ -1,16 +1,29 @@
 //! shaders/group_norm.wgsl: PyTorch fixtures (incl. one element per group, constant groups and a
-//! large offset), a CPU loop on awkward shapes, and finite differences of gamma's gradient.
+//! large offset), a CPU loop on awkward shapes, and finite differences of gamma's gradient;
+//! each for both variants (workgroup tree and serial loop).
 
 use crate::common::{assert_close, ctx, data, fixture};
 use crate::cpu_ref;
 use crate::fixture_check::{assert_f64, cases, check, load, poisoned, read, run};
 use adaplan::gpu::Tensor;
-use adaplan::nn::ops::group_norm;
+use adaplan::nn::ops::group_norm::{self, Affine, Variant};
 
 const G: usize = 8;
+const VARIANTS: [Variant; 2] = [Variant::Workgroup, Variant::Serial];
+
+/// GPU y, gx, ggamma, gbeta in one batch with the variant picked by shape.
+fn gpu(x: &Tensor, gamma: &Tensor, beta: &Tensor, gy: &Tensor) -> [Tensor; 4] {
+    gpu_with(None, x, gamma, beta, gy)
+}
 
 /// GPU y, gx, ggamma, gbeta in one batch; outputs start as NaN.
-fn gpu(x: &Tensor, gamma: &Tensor, beta: &Tensor, gy: &Tensor) -> [Tensor; 4] {
+fn gpu_with(
+    v: Option<Variant>,
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    gy: &Tensor,
+) -> [Tensor; 4] {
     let c = ctx();
     let y = poisoned("y", &x.shape);
     let stats = poisoned("stats", &group_norm::stats_shape(x.shape[0], G));
@@ -18,8 +31,13 @@ fn gpu(x: &Tensor, gamma: &Tensor, beta: &Tensor, gy: &Tensor) -> [Tensor; 4] {
     let gg = poisoned("ggamma", &gamma.shape);
     let gb = poisoned("gbeta", &gamma.shape);
     run("group_norm", |b| {
-        group_norm::forward(c, b, x, gamma, beta, G, &y, &stats).unwrap();
-        group_norm::backward(c, b, x, gamma, &stats, G, gy, &gx, &gg, &gb, false).unwrap();
+        group_norm::forward_with(c, b, v, x, gamma, beta, G, &y, &stats).unwrap();
+        let affine = Affine {
+            ggamma: &gg,
+            gbeta: &gb,
+            accumulate: false,
+        };
+        group_norm::backward_with(c, b, v, x, gamma, &stats, G, gy, &gx, affine).unwrap();
     });
     [y, gx, gg, gb]
 }
@@ -29,9 +47,10 @@ fn group_norm_matches_torch_fixture() {
     let f = fixture("ops_groupnorm");
     let all = cases(&f);
     assert!(all.iter().any(|c| c == "C8_L1") && all.iter().any(|c| c.ends_with("offset")));
-    for case in all {
+    for (case, v) in all.iter().flat_map(|c| VARIANTS.map(|v| (c, v))) {
         let key = |s: &str| format!("{case}.{s}");
-        let [y, gx, gg, gb] = gpu(
+        let [y, gx, gg, gb] = gpu_with(
+            Some(v),
             &load(&f, &key("x")),
             &load(&f, &key("gamma")),
             &load(&f, &key("beta")),
@@ -49,17 +68,23 @@ fn group_norm_matches_torch_fixture() {
 
 #[test]
 fn group_norm_matches_cpu_on_awkward_shapes() {
-    for (b, c, l, offset) in [
+    for ((b, c, l, offset), v) in [
         (3, 8, 1, 0.0),
         (2, 16, 7, 3.0),
         (1, 24, 67, 0.0),
         (5, 40, 3, -2.0),
-    ] {
+        // 520 groups: more than one workgroup of the serial variant
+        (65, 64, 2, 1.0),
+    ]
+    .into_iter()
+    .flat_map(|s| VARIANTS.map(|v| (s, v)))
+    {
         let n = b * c * l;
         let xd: Vec<f32> = data(n, 21).iter().map(|v| v + offset).collect();
         let (gd, bd, gyd) = (data(c, 22), data(c, 23), data(n, 24));
         let up = |name: &str, s: &[usize], d: &[f32]| ctx().upload_f32(name, s, d).unwrap();
-        let got = gpu(
+        let got = gpu_with(
+            Some(v),
             &up("x", &[b, c, l], &xd),
             &up("gamma", &[c], &gd),
             &up("beta", &[c], &bd),
@@ -72,13 +97,25 @@ fn group_norm_matches_cpu_on_awkward_shapes() {
         {
             // L = 1 with 1 channel per group is the degenerate case: zero variance.
             let atol = if l == 1 { 1e-3 } else { 5e-5 };
-            assert_close(&format!("b{b} c{c} l{l} {name}"), &read(g), w, atol, 1e-4);
+            assert_close(
+                &format!("{v:?} b{b} c{c} l{l} {name}"),
+                &read(g),
+                w,
+                atol,
+                1e-4,
+            );
         }
     }
 }
 
 #[test]
 fn group_norm_input_grad_matches_finite_differences() {
+    for v in VARIANTS {
+        input_grad_matches_finite_differences(v);
+    }
+}
+
+fn input_grad_matches_finite_differences(v: Variant) {
     let (b, c, l) = (2, 16, 5);
     let n = b * c * l;
     let cx = ctx();
@@ -89,13 +126,13 @@ fn group_norm_input_grad_matches_finite_differences() {
     let beta = cx.upload_f32("beta", &[c], &data(c, 34)).unwrap();
     let gy = cx.upload_f32("gy", &[b, c, l], &gyd).unwrap();
     let x = cx.upload_f32("x", &[b, c, l], &xd).unwrap();
-    let gx = read(&gpu(&x, &gamma, &beta, &gy)[1]);
+    let gx = read(&gpu_with(Some(v), &x, &gamma, &beta, &gy)[1]);
     let loss = |xd: &[f32]| -> f64 {
         let y = poisoned("y", &[b, c, l]);
         let stats = poisoned("stats", &[b, G, 2]);
         let x = cx.upload_f32("x", &[b, c, l], xd).unwrap();
         run("fd", |bt| {
-            group_norm::forward(cx, bt, &x, &gamma, &beta, G, &y, &stats).unwrap()
+            group_norm::forward_with(cx, bt, Some(v), &x, &gamma, &beta, G, &y, &stats).unwrap()
         });
         read(&y)
             .iter()
@@ -116,7 +153,28 @@ fn group_norm_input_grad_matches_finite_differences() {
         fd.push((up - down) / (2.0 * h as f64));
     }
     let got: Vec<f32> = idx.iter().map(|&i| gx[i]).collect();
-    assert_f64("gx vs finite differences", &got, &fd, 2e-2, 2e-3);
+    assert_f64(
+        &format!("{v:?} gx vs finite differences"),
+        &got,
+        &fd,
+        2e-2,
+        2e-3,
+    );
+}
+
+#[test]
+fn variant_follows_group_size() {
+    // the quick U-Net (n = 32) and the paper's (n = 512..1024)
+    assert_eq!(Variant::for_shape(16, 16, G), Variant::Serial);
+    assert_eq!(Variant::for_shape(128, 32, G), Variant::Workgroup);
+    assert_eq!(
+        Variant::for_shape(8 * group_norm::SERIAL_MAX_N, 1, G),
+        Variant::Serial
+    );
+    assert_eq!(
+        Variant::for_shape(8 * group_norm::SERIAL_MAX_N + 8, 1, G),
+        Variant::Workgroup
+    );
 }
 
 #[test]

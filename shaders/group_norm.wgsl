@@ -1,13 +1,18 @@
 // GroupNorm over [B, C, L] with G groups of C/G consecutive channels (a group is one contiguous
 // run of C/G * L values), biased variance, affine gamma/beta [C].
 //
-// forward: one workgroup per (b, g). Two passes, mean then the mean of (x - mean)^2, because
-// E[x^2] - E[x]^2 loses digits when |mean| >> std. Stats (mean, rstd) go to `stats` [B, G, 2]
-// for the backward pass.
-// backward_x: one workgroup per (b, g): gx = rstd * (d - mean(d) - xhat * mean(d * xhat)),
-// d = gy * gamma.
+// forward: two passes, mean then the mean of (x - mean)^2, because E[x^2] - E[x]^2 loses
+// digits when |mean| >> std. Stats (mean, rstd) go to `stats` [B, G, 2] for the backward pass.
+// backward_x: gx = rstd * (d - mean(d) - xhat * mean(d * xhat)), d = gy * gamma.
 // backward_affine: one thread per channel: ggamma = sum gy * xhat, gbeta = sum gy.
-// Reductions use a fixed-shape tree in workgroup memory: deterministic for a given WG.
+//
+// Two variants of forward / backward_x, chosen by the host from the group size n = C/G * L:
+// - `forward`, `backward_x`: one workgroup per (b, g), a fixed-shape tree in workgroup memory.
+//   For large groups (the paper's U-Net: n = 512..1024).
+// - `forward_serial`, `backward_x_serial`: one invocation per (b, g), a plain loop. For small
+//   groups (n = 32 in the quick U-Net), where the tree's barriers cost more than the sums:
+//   on lavapipe each barrier switches every invocation of the workgroup.
+// Both sum in a fixed order: deterministic for a given shape.
 
 struct Params {
     b: u32,
@@ -58,6 +63,65 @@ fn group_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;
 }
 
+// The strided pieces shared by both variants: invocation `start` of `step` takes elements
+// start, start + step, ... of the group's n values starting at `base`.
+// Sum of x - shift; shift = the group's first value, so a large common offset does not
+// cost digits in the sum (mean = shift + sum / n).
+fn sum_x(base: u32, n: u32, shift: f32, start: u32, step: u32) -> f32 {
+    var s = 0.0;
+    for (var i = start; i < n; i += step) {
+        s += x[base + i] - shift;
+    }
+    return s;
+}
+
+fn sum_sq_dev(base: u32, n: u32, mean: f32, start: u32, step: u32) -> f32 {
+    var q = 0.0;
+    for (var i = start; i < n; i += step) {
+        let d = x[base + i] - mean;
+        q += d * d;
+    }
+    return q;
+}
+
+fn write_y(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: u32) {
+    let c0 = (grp % p.g) * (p.c / p.g);
+    for (var i = start; i < n; i += step) {
+        let ch = c0 + i / p.l;
+        y[base + i] = (x[base + i] - mean) * rstd * gamma[ch] + beta[ch];
+    }
+}
+
+// (sum d, sum d * xhat) over this invocation's elements.
+fn sum_back(grp: u32, base: u32, n: u32, start: u32, step: u32) -> vec2<f32> {
+    let mean = stats_in[2u * grp];
+    let rstd = stats_in[2u * grp + 1u];
+    let c0 = (grp % p.g) * (p.c / p.g);
+    var s = vec2(0.0, 0.0);
+    for (var i = start; i < n; i += step) {
+        let d = gy[base + i] * gamma[c0 + i / p.l];
+        s += vec2(d, d * (x[base + i] - mean) * rstd);
+    }
+    return s;
+}
+
+// m = (mean d, mean d * xhat) of the whole group.
+fn write_gx(grp: u32, base: u32, n: u32, m: vec2<f32>, start: u32, step: u32) {
+    let mean = stats_in[2u * grp];
+    let rstd = stats_in[2u * grp + 1u];
+    let c0 = (grp % p.g) * (p.c / p.g);
+    for (var i = start; i < n; i += step) {
+        let d = gy[base + i] * gamma[c0 + i / p.l];
+        let xhat = (x[base + i] - mean) * rstd;
+        gx[base + i] = rstd * (d - m.x - xhat * m.y);
+    }
+}
+
+fn save_stats(grp: u32, mean: f32, var_: f32) {
+    stats[2u * grp] = mean;
+    stats[2u * grp + 1u] = 1.0 / sqrt(var_ + p.eps);
+}
+
 @compute @workgroup_size(WG)
 fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
            @builtin(local_invocation_index) lid: u32) {
@@ -66,29 +130,14 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     if grp >= p.b * p.g {
         return;
     }
-    let cpg = p.c / p.g;
-    let n = cpg * p.l;
+    let n = (p.c / p.g) * p.l;
     let base = grp * n;
-    var s = 0.0;
-    for (var i = lid; i < n; i += WG) {
-        s += x[base + i];
-    }
-    let mean = workgroup_sum(lid, vec2(s, 0.0)).x / f32(n);
-    var q = 0.0;
-    for (var i = lid; i < n; i += WG) {
-        let d = x[base + i] - mean;
-        q += d * d;
-    }
-    let var_ = workgroup_sum(lid, vec2(q, 0.0)).x / f32(n);
-    let rstd = 1.0 / sqrt(var_ + p.eps);
-    let c0 = (grp % p.g) * cpg;
-    for (var i = lid; i < n; i += WG) {
-        let ch = c0 + i / p.l;
-        y[base + i] = (x[base + i] - mean) * rstd * gamma[ch] + beta[ch];
-    }
+    let shift = x[base];
+    let mean = shift + workgroup_sum(lid, vec2(sum_x(base, n, shift, lid, WG), 0.0)).x / f32(n);
+    let var_ = workgroup_sum(lid, vec2(sum_sq_dev(base, n, mean, lid, WG), 0.0)).x / f32(n);
+    write_y(grp, base, n, mean, 1.0 / sqrt(var_ + p.eps), lid, WG);
     if lid == 0u {
-        stats[2u * grp] = mean;
-        stats[2u * grp + 1u] = rstd;
+        save_stats(grp, mean, var_);
     }
 }
 
@@ -99,23 +148,43 @@ fn backward_x(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     if grp >= p.b * p.g {
         return;
     }
-    let cpg = p.c / p.g;
-    let n = cpg * p.l;
+    let n = (p.c / p.g) * p.l;
     let base = grp * n;
-    let mean = stats_in[2u * grp];
-    let rstd = stats_in[2u * grp + 1u];
-    let c0 = (grp % p.g) * cpg;
-    var s = vec2(0.0, 0.0);
-    for (var i = lid; i < n; i += WG) {
-        let d = gy[base + i] * gamma[c0 + i / p.l];
-        s += vec2(d, d * (x[base + i] - mean) * rstd);
+    let m = workgroup_sum(lid, sum_back(grp, base, n, lid, WG)) / f32(n);
+    write_gx(grp, base, n, m, lid, WG);
+}
+
+// Invocation index over a grid folded into 2-D by the host (grid_1d).
+fn thread_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * WG;
+}
+
+@compute @workgroup_size(WG)
+fn forward_serial(@builtin(global_invocation_id) gid: vec3<u32>,
+                  @builtin(num_workgroups) nwg: vec3<u32>) {
+    let grp = thread_index(gid, nwg);
+    if grp >= p.b * p.g {
+        return;
     }
-    let m = workgroup_sum(lid, s) / f32(n);
-    for (var i = lid; i < n; i += WG) {
-        let d = gy[base + i] * gamma[c0 + i / p.l];
-        let xhat = (x[base + i] - mean) * rstd;
-        gx[base + i] = rstd * (d - m.x - xhat * m.y);
+    let n = (p.c / p.g) * p.l;
+    let base = grp * n;
+    let shift = x[base];
+    let mean = shift + sum_x(base, n, shift, 0u, 1u) / f32(n);
+    let var_ = sum_sq_dev(base, n, mean, 0u, 1u) / f32(n);
+    write_y(grp, base, n, mean, 1.0 / sqrt(var_ + p.eps), 0u, 1u);
+    save_stats(grp, mean, var_);
+}
+
+@compute @workgroup_size(WG)
+fn backward_x_serial(@builtin(global_invocation_id) gid: vec3<u32>,
+                     @builtin(num_workgroups) nwg: vec3<u32>) {
+    let grp = thread_index(gid, nwg);
+    if grp >= p.b * p.g {
+        return;
     }
+    let n = (p.c / p.g) * p.l;
+    let base = grp * n;
+    write_gx(grp, base, n, sum_back(grp, base, n, 0u, 1u) / f32(n), 0u, 1u);
 }
 
 @compute @workgroup_size(WG)

@@ -8,6 +8,51 @@ const SHADER: &str = "group_norm";
 const WG: u32 = 64;
 /// PyTorch's default, used by every GroupNorm in the U-Net.
 pub const EPS: f32 = 1e-5;
+/// Groups of at most this many values take the serial variant (see the shader's header).
+/// Measured on lavapipe at n = 32: the serial forward is ~10x faster than the tree.
+pub const SERIAL_MAX_N: usize = 256;
+
+/// How the per-group sums are split (the shader's two variants).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Variant {
+    /// One workgroup per (b, g), tree reduction in workgroup memory.
+    Workgroup,
+    /// One invocation per (b, g), plain loop.
+    Serial,
+}
+
+impl Variant {
+    /// The variant for x [B, C, L] in `groups` groups: by the group size C/G * L.
+    pub fn for_shape(c: usize, l: usize, groups: usize) -> Variant {
+        if (c / groups.max(1)) * l <= SERIAL_MAX_N {
+            Variant::Serial
+        } else {
+            Variant::Workgroup
+        }
+    }
+
+    fn forward_entry(self) -> &'static str {
+        match self {
+            Variant::Workgroup => "forward",
+            Variant::Serial => "forward_serial",
+        }
+    }
+
+    fn backward_x_entry(self) -> &'static str {
+        match self {
+            Variant::Workgroup => "backward_x",
+            Variant::Serial => "backward_x_serial",
+        }
+    }
+
+    fn grid(self, ctx: &GpuContext, p: &Params) -> [u32; 3] {
+        match self {
+            // one workgroup per (b, g): folded into 2-D like grid_1d, with a group size of 1
+            Variant::Workgroup => ctx.grid_1d((p.b * p.g) as usize, 1),
+            Variant::Serial => ctx.grid_1d((p.b * p.g) as usize, WG),
+        }
+    }
+}
 
 /// Mirrors `Params` in the shader (checked by a layout test).
 #[repr(C)]
@@ -63,9 +108,8 @@ fn params(x: &Tensor, gamma: &Tensor, groups: usize, others: &[&Tensor]) -> Resu
     })
 }
 
-fn group_grid(ctx: &GpuContext, p: &Params) -> [u32; 3] {
-    // one workgroup per (b, g): fold into 2-D like grid_1d, with a group size of 1
-    ctx.grid_1d((p.b * p.g) as usize, 1)
+fn auto(p: &Params) -> Variant {
+    Variant::for_shape(p.c as usize, p.l as usize, p.g as usize)
 }
 
 /// y = groupnorm(x) * gamma + beta; writes `stats` [B, G, 2] for `backward`.
@@ -80,9 +124,27 @@ pub fn forward(
     y: &Tensor,
     stats: &Tensor,
 ) -> Result<()> {
+    forward_with(ctx, batch, None, x, gamma, beta, groups, y, stats)
+}
+
+/// `forward` with the variant forced (`None`: by shape, as `forward` does). For tests and
+/// benchmarks of each variant.
+#[allow(clippy::too_many_arguments)]
+pub fn forward_with(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    variant: Option<Variant>,
+    x: &Tensor,
+    gamma: &Tensor,
+    beta: &Tensor,
+    groups: usize,
+    y: &Tensor,
+    stats: &Tensor,
+) -> Result<()> {
     let p = params(x, gamma, groups, &[beta, y, stats])?;
     stats.expect_shape(&stats_shape(p.b as usize, groups))?;
-    let k = ctx.kernel(SHADER, "forward", &[("WG", WG as f64)])?;
+    let v = variant.unwrap_or_else(|| auto(&p));
+    let k = ctx.kernel(SHADER, v.forward_entry(), &[("WG", WG as f64)])?;
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),
@@ -93,7 +155,7 @@ pub fn forward(
             (4, y.into()),
             (5, stats.into()),
         ],
-        group_grid(ctx, &p),
+        v.grid(ctx, &p),
     )
 }
 
@@ -113,10 +175,46 @@ pub fn backward(
     gbeta: &Tensor,
     accumulate_affine: bool,
 ) -> Result<()> {
+    let affine = Affine {
+        ggamma,
+        gbeta,
+        accumulate: accumulate_affine,
+    };
+    backward_with(ctx, batch, None, x, gamma, stats, groups, gy, gx, affine)
+}
+
+/// Where `backward` writes the affine gradients.
+pub struct Affine<'a> {
+    pub ggamma: &'a Tensor,
+    pub gbeta: &'a Tensor,
+    /// Add into ggamma / gbeta instead of overwriting them.
+    pub accumulate: bool,
+}
+
+/// `backward` with the variant of backward_x forced (`None`: by shape).
+#[allow(clippy::too_many_arguments)]
+pub fn backward_with(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    variant: Option<Variant>,
+    x: &Tensor,
+    gamma: &Tensor,
+    stats: &Tensor,
+    groups: usize,
+    gy: &Tensor,
+    gx: &Tensor,
+    affine: Affine,
+) -> Result<()> {
+    let Affine {
+        ggamma,
+        gbeta,
+        accumulate: accumulate_affine,
+    } = affine;
     let mut p = params(x, gamma, groups, &[gy, gx, ggamma, gbeta, stats])?;
     stats.expect_shape(&stats_shape(p.b as usize, groups))?;
     let pb = bytemuck::bytes_of(&p);
-    let k = ctx.kernel(SHADER, "backward_x", &[("WG", WG as f64)])?;
+    let v = variant.unwrap_or_else(|| auto(&p));
+    let k = ctx.kernel(SHADER, v.backward_x_entry(), &[("WG", WG as f64)])?;
     batch.dispatch(
         &k,
         Some(pb),
@@ -127,7 +225,7 @@ pub fn backward(
             (7, gx.into()),
             (8, stats.into()),
         ],
-        group_grid(ctx, &p),
+        v.grid(ctx, &p),
     )?;
     let k = ctx.kernel(SHADER, "backward_affine", &[("WG", WG as f64)])?;
     p.flags = if accumulate_affine { 2 } else { 0 };
