@@ -11,12 +11,7 @@ use adaplan::nn::ops::group_norm::{self, Affine, Variant};
 const G: usize = 8;
 const VARIANTS: [Variant; 2] = [Variant::Workgroup, Variant::Serial];
 
-/// GPU y, gx, ggamma, gbeta in one batch with the variant picked by shape.
-fn gpu(x: &Tensor, gamma: &Tensor, beta: &Tensor, gy: &Tensor) -> [Tensor; 4] {
-    gpu_with(None, x, gamma, beta, gy)
-}
-
-/// GPU y, gx, ggamma, gbeta in one batch; outputs start as NaN.
+/// GPU y, gx, ggamma, gbeta in one batch with variant `v` (None: by shape); outputs start as NaN.
 fn gpu_with(
     v: Option<Variant>,
     x: &Tensor,
