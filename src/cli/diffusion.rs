@@ -79,6 +79,10 @@ pub struct SampleArgs {
     /// Print each plan's states (unnormalised) as well as the summary.
     #[arg(long)]
     pub show: bool,
+    /// Also score plans from this many random dataset states against the recorded futures
+    /// (state error, and how often the ensemble then picks the expert's action).
+    #[arg(long, default_value_t = 0)]
+    pub fidelity: usize,
 }
 
 /// Draws a batch of plans from dataset start states and reports NFE and time.
@@ -109,6 +113,10 @@ pub fn sample(a: &SampleArgs) -> Result<()> {
         st.passes,
         1e3 * dt / st.nfe.max(1) as f64
     );
+    if a.fidelity > 0 {
+        let f = crate::eval::fidelity::fidelity(&mut stack, &ds, a.fidelity, cfg.seed)?;
+        print!("\n{}", f.markdown());
+    }
     if a.show {
         stack.norm.unnormalize(&mut plans);
         let h = stack.plans.horizon();

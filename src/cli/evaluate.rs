@@ -2,6 +2,9 @@
 
 use super::RunArgs;
 use crate::config::Config;
+use crate::data::DataPaths;
+use crate::data::dataset::Dataset;
+use crate::eval::fidelity::fidelity;
 use crate::eval::suite::Stack;
 use crate::gpu::GpuContext;
 use crate::plan::gate::Uncertainty;
@@ -77,13 +80,18 @@ pub fn eval_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) -
         None
     };
     std::fs::create_dir_all(results)?;
+    let mut head = header(cfg, &ctx, episodes, "Table 1");
+    if cfg.eval.fidelity_states > 0 {
+        let ds = Dataset::load(&DataPaths::new(run_dir).dataset())?;
+        let f = fidelity(&mut stack, &ds, cfg.eval.fidelity_states, cfg.seed)?;
+        crate::util::fsx::write_atomic(
+            &results.join("fidelity.json"),
+            serde_json::to_string_pretty(&f)?.as_bytes(),
+        )?;
+        head = format!("{head}\n\n{}", f.markdown());
+    }
     cfg.write_resolved(results)?;
-    write_eval(
-        results,
-        &header(cfg, &ctx, episodes, "Table 1"),
-        &out,
-        kernels.as_deref(),
-    )?;
+    write_eval(results, &head, &out, kernels.as_deref())?;
     print!("{}", std::fs::read_to_string(results.join("table.md"))?);
     Ok(())
 }

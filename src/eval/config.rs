@@ -94,6 +94,8 @@ pub struct EvalConfig {
     pub trace_spans: usize,
     /// Time every kernel of one extra sampling call for the per-kernel table. Default true.
     pub kernel_profile: bool,
+    /// Dataset states planned from for the planner-fidelity table (0: none). Default 256.
+    pub fidelity_states: usize,
 }
 
 impl Default for EvalConfig {
@@ -106,6 +108,7 @@ impl Default for EvalConfig {
             sweep_episodes: 0,
             trace_spans: 5000,
             kernel_profile: true,
+            fidelity_states: 256,
         }
     }
 }

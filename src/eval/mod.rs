@@ -2,5 +2,6 @@
 
 pub mod config;
 pub mod episodes;
+pub mod fidelity;
 pub mod metrics;
 pub mod suite;
