@@ -4,7 +4,7 @@
 
 use crate::common::{assert_close, ctx, data};
 use adaplan::diffusion::noise;
-use adaplan::diffusion::sample::{Denoiser, SamplerKind, SamplerSpec, sample, steps};
+use adaplan::diffusion::sample::{Denoiser, Prediction, SamplerKind, SamplerSpec, sample, steps};
 use adaplan::diffusion::schedule::Schedule;
 use adaplan::gpu::{Batch, Bind, GpuContext, Tensor};
 use adaplan::nn::ops::elementwise::Params;
@@ -71,8 +71,13 @@ fn cpu_chain(sched: &Schedule, spec: &SamplerSpec, s0: &[f32], req: &[u32]) -> V
     for (t, c, noisy) in steps(sched, spec) {
         for (i, v) in x.iter_mut().enumerate() {
             let (b, e) = (i / row, i % row);
-            let eps = UNCOND * *v + w * (COND * *v - UNCOND * *v);
-            let x0 = (c.sqrt_recip_ac * *v - c.sqrt_recipm1_ac * eps).clamp(-1.0, 1.0);
+            // the guided model output: eps, or for an x0 model x0 itself
+            let out = UNCOND * *v + w * (COND * *v - UNCOND * *v);
+            let x0 = match spec.prediction {
+                Prediction::Eps => c.sqrt_recip_ac * *v - c.sqrt_recipm1_ac * out,
+                Prediction::X0 => out,
+            }
+            .clamp(-1.0, 1.0);
             let mut out = c.c1 * x0 + c.c2 * *v;
             if noisy {
                 out += spec.noise_scale * c.std * noise::normal(seed, req[b], t as u32, e as u32);
@@ -84,14 +89,18 @@ fn cpu_chain(sched: &Schedule, spec: &SamplerSpec, s0: &[f32], req: &[u32]) -> V
 }
 
 #[test]
-fn ddpm_and_ddim_chains_match_cpu_replay() {
+fn ddpm_and_ddim_chains_match_cpu_replay_for_eps_and_x0_models() {
     let c = ctx();
     let sched = Schedule::cosine(20);
     let req = [3u32, 11, 12];
     let s0 = data(req.len() * D, 8);
-    for kind in [SamplerKind::Ddpm, SamplerKind::Ddim] {
+    let cases = [SamplerKind::Ddpm, SamplerKind::Ddim]
+        .into_iter()
+        .flat_map(|k| [(k, Prediction::Eps), (k, Prediction::X0)]);
+    for (kind, prediction) in cases {
         let spec = SamplerSpec {
             kind,
+            prediction,
             ddim_steps: 5,
             guidance: Some(1.2),
             noise_scale: 0.5,
@@ -108,7 +117,7 @@ fn ddpm_and_ddim_chains_match_cpu_replay() {
         )
         .unwrap();
         let want = cpu_chain(&sched, &spec, &s0, &req);
-        assert_close(&format!("{kind:?}"), &got, &want, 2e-5, 1e-4);
+        assert_close(&format!("{kind:?} {prediction:?}"), &got, &want, 2e-5, 1e-4);
         let n = if kind == SamplerKind::Ddpm { 20 } else { 5 };
         assert_eq!((stats.nfe, stats.passes), (n, 2 * n));
     }
@@ -119,6 +128,7 @@ fn a_plan_does_not_depend_on_its_batch_mates() {
     let c = ctx();
     let sched = Schedule::cosine(10);
     let spec = SamplerSpec {
+        prediction: adaplan::diffusion::sample::Prediction::Eps,
         kind: SamplerKind::Ddpm,
         ddim_steps: 0,
         guidance: Some(1.2),

@@ -88,6 +88,7 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
     );
     let mut den = UnetDenoiser::new(net);
     let spec = SamplerSpec {
+        prediction: crate::diffusion::sample::Prediction::Eps,
         kind: SamplerKind::Ddpm,
         ddim_steps: kb.k,
         guidance: cfg.returns_condition.then_some(1.2),

@@ -313,6 +313,7 @@ pub fn rows(
     let schedule = Schedule::cosine(plan.k);
     for &b in &plan.sample_batches {
         let spec = SamplerSpec {
+            prediction: crate::diffusion::sample::Prediction::Eps,
             kind: SamplerKind::Ddpm,
             ddim_steps: plan.k,
             guidance: cfg.returns_condition.then_some(plan.guidance),

@@ -1,7 +1,7 @@
 //! `[diffusion]`: the planner's U-Net, its DDPM, training and sampling. Defaults are the
 //! Decision Diffuser / IROS values for highway (shared/spec/decision-diffuser.md).
 
-use super::sample::{SamplerKind, SamplerSpec};
+use super::sample::{Prediction, SamplerKind, SamplerSpec};
 use crate::nn::unet::UnetConfig;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
@@ -17,6 +17,9 @@ pub struct DiffusionConfig {
     pub horizon: usize,
     /// Diffusion steps K. Default 100.
     pub k: usize,
+    /// What the U-Net outputs: "eps" (the noise, DD's choice) or "x0" (the clean plan, which
+    /// few-step chains such as K = 10 need; README "Diffusion planner"). Default "eps".
+    pub predict: Prediction,
     /// Condition on the window's return with classifier-free guidance. Default true.
     pub returns_condition: bool,
     /// CFG: probability of dropping the return embedding in training. Default 0.25.
@@ -63,6 +66,7 @@ impl Default for DiffusionConfig {
             dim_mults: vec![1, 4, 8],
             horizon: 32,
             k: 100,
+            predict: Prediction::Eps,
             returns_condition: true,
             cond_drop: 0.25,
             guidance: 1.2,
@@ -101,6 +105,7 @@ impl DiffusionConfig {
     pub fn sampler(&self, seed: u64) -> SamplerSpec {
         SamplerSpec {
             kind: self.sampler,
+            prediction: self.predict,
             ddim_steps: self.ddim_steps,
             guidance: self.returns_condition.then_some(self.guidance),
             noise_scale: self.noise_scale,

@@ -36,10 +36,40 @@ pub enum SamplerKind {
     Ddim,
 }
 
+/// What the network is trained to output.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Prediction {
+    /// The noise eps (the Decision Diffuser's choice); x0 = (x_t - sqrt(1 - a_t) eps) / sqrt(a_t).
+    #[default]
+    Eps,
+    /// The clean trajectory x0 directly (Diffuser's locomotion choice). Few-step chains need
+    /// it: x0 recovered from eps at high noise divides eps's error by sqrt(a_t) ~ 0.
+    X0,
+}
+
+impl StepCoefs {
+    /// The coefficients for a model predicting `p`. The update kernel forms
+    /// x0 = sqrt_recip_ac * x_t - sqrt_recipm1_ac * out; for an x0 model that must be `out`
+    /// itself, so (0, -1) turn the same kernel into x0 = out.
+    pub fn for_prediction(self, p: Prediction) -> StepCoefs {
+        match p {
+            Prediction::Eps => self,
+            Prediction::X0 => StepCoefs {
+                sqrt_recip_ac: 0.0,
+                sqrt_recipm1_ac: -1.0,
+                ..self
+            },
+        }
+    }
+}
+
 /// How plans are drawn.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SamplerSpec {
     pub kind: SamplerKind,
+    /// What the model outputs (eps or x0).
+    pub prediction: Prediction,
     /// DDIM steps (ignored for DDPM).
     pub ddim_steps: usize,
     /// Classifier-free guidance weight w; None runs the unconditional model only.
@@ -179,7 +209,7 @@ pub fn sample(
             &eps,
             &s0_t,
             &req,
-            coefs,
+            coefs.for_prediction(spec.prediction),
             cfg,
             noise,
             spec.noise_scale,
@@ -220,10 +250,31 @@ mod tests {
     }
 
     #[test]
+    fn an_x0_model_given_the_true_x0_steps_like_an_eps_model_given_the_true_eps() {
+        let s = Schedule::cosine(10);
+        let (x0, e) = (0.3f64, -1.1f64);
+        for t in [9, 5, 0] {
+            let ac = s.alphas_cumprod[t];
+            let xt = (ac.sqrt() * x0 + (1.0 - ac).sqrt() * e) as f32;
+            // the kernel's update, clamp aside
+            let update = |c: StepCoefs, out: f32| {
+                let x0_hat = c.sqrt_recip_ac * xt - c.sqrt_recipm1_ac * out;
+                c.c1 * x0_hat + c.c2 * xt
+            };
+            let c = s.step(t);
+            let by_eps = update(c.for_prediction(Prediction::Eps), e as f32);
+            let by_x0 = update(c.for_prediction(Prediction::X0), x0 as f32);
+            assert!((by_eps - by_x0).abs() < 1e-4, "t {t}: {by_eps} vs {by_x0}");
+            assert_eq!(c.for_prediction(Prediction::Eps), c);
+        }
+    }
+
+    #[test]
     fn ddim_visits_evenly_spaced_steps_down_to_zero() {
         let s = Schedule::cosine(100);
         let spec = SamplerSpec {
             kind: SamplerKind::Ddim,
+            prediction: Prediction::Eps,
             ddim_steps: 5,
             guidance: None,
             noise_scale: 0.5,

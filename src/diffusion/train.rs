@@ -8,6 +8,7 @@
 use super::config::DiffusionConfig;
 use super::init::init_values;
 use super::noise::fold_seed;
+use super::sample::Prediction;
 use super::schedule::Schedule;
 use super::windows::Windows;
 use crate::data::dataset::Dataset;
@@ -265,9 +266,13 @@ impl<'a> Trainer<'a> {
                 mask,
             };
             let y = self.net.record_forward(ctx, &mut batch, &inp)?;
-            loss::mse_forward(ctx, &mut batch, &y, &io.noise, &io.weights, &io.loss[micro])?;
+            let target = match self.cfg.predict {
+                Prediction::Eps => &io.noise,
+                Prediction::X0 => &io.x0,
+            };
+            loss::mse_forward(ctx, &mut batch, &y, target, &io.weights, &io.loss[micro])?;
             let share = 1.0 / accum as f32;
-            loss::mse_grad(ctx, &mut batch, &y, &io.noise, &io.weights, share, &io.gy)?;
+            loss::mse_grad(ctx, &mut batch, &y, target, &io.weights, share, &io.gy)?;
             // Micro-batches after the first add into the gradients; each carries 1/accum.
             self.net.accumulate_grads = micro > 0;
             self.net.record_backward(ctx, &mut batch, &io.gy)?;

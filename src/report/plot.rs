@@ -1,4 +1,6 @@
-//! SVG plots written with plotters: line charts (curves, sweeps), bar charts and scatter plots.
+//! Plots written with plotters as SVG (line charts for curves and sweeps, bar charts, scatter
+//! plots), each rasterised to a PNG beside it with resvg (text in the system's fonts; where
+//! the machine has none the PNG has the marks without the labels, the SVG has everything).
 
 use anyhow::{Result, anyhow};
 use plotters::prelude::*;
@@ -98,7 +100,7 @@ pub fn lines(
             .map_err(err(path))?;
         root.present().map_err(err(path))?;
     }
-    crate::util::fsx::write_atomic(path, svg.as_bytes())
+    save(path, &svg)
 }
 
 /// Vertical bars with error whiskers: (label, value, +- half-width).
@@ -155,7 +157,45 @@ pub fn bars(path: &Path, title: &str, y_label: &str, bars: &[(String, f64, f64)]
         }
         root.present().map_err(err(path))?;
     }
-    crate::util::fsx::write_atomic(path, svg.as_bytes())
+    save(path, &svg)
+}
+
+/// The system fonts, loaded once per process.
+fn fonts() -> std::sync::Arc<resvg::usvg::fontdb::Database> {
+    static DB: std::sync::OnceLock<std::sync::Arc<resvg::usvg::fontdb::Database>> =
+        std::sync::OnceLock::new();
+    DB.get_or_init(|| {
+        let mut db = resvg::usvg::fontdb::Database::new();
+        db.load_system_fonts();
+        std::sync::Arc::new(db)
+    })
+    .clone()
+}
+
+/// Rasterises an SVG document to PNG bytes at its own size.
+pub fn png(svg: &str) -> Result<Vec<u8>> {
+    let opt = resvg::usvg::Options {
+        fontdb: fonts(),
+        ..Default::default()
+    };
+    let tree = resvg::usvg::Tree::from_str(svg, &opt).map_err(|e| anyhow!("svg: {e}"))?;
+    let size = tree.size().to_int_size();
+    let mut pixmap = resvg::tiny_skia::Pixmap::new(size.width(), size.height())
+        .ok_or_else(|| anyhow!("svg of size {size:?} has no pixels"))?;
+    pixmap.fill(resvg::tiny_skia::Color::WHITE);
+    resvg::render(
+        &tree,
+        resvg::tiny_skia::Transform::default(),
+        &mut pixmap.as_mut(),
+    );
+    pixmap.encode_png().map_err(|e| anyhow!("png: {e}"))
+}
+
+/// Writes `path` (.svg) and the same plot as .png beside it.
+fn save(path: &Path, svg: &str) -> Result<()> {
+    crate::util::fsx::write_atomic(path, svg.as_bytes())?;
+    let bytes = png(svg).map_err(|e| anyhow!("plot {}: {e}", path.display()))?;
+    crate::util::fsx::write_atomic(&path.with_extension("png"), &bytes)
 }
 
 #[cfg(test)]
@@ -184,5 +224,24 @@ mod tests {
         )
         .unwrap();
         assert!(std::fs::read_to_string(&b).unwrap().contains("<rect"));
+        // each SVG has its PNG: the signature, the plot's size, and more than one colour
+        for p in [&p, &b] {
+            let bytes = std::fs::read(p.with_extension("png")).unwrap();
+            assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+            let (w, h) = (
+                u32::from_be_bytes(bytes[16..20].try_into().unwrap()),
+                u32::from_be_bytes(bytes[20..24].try_into().unwrap()),
+            );
+            assert_eq!((w, h), (720, 450));
+        }
+        let px =
+            resvg::tiny_skia::Pixmap::decode_png(&std::fs::read(b.with_extension("png")).unwrap())
+                .unwrap();
+        let white = px
+            .pixels()
+            .iter()
+            .filter(|c| c.red() == 255 && c.green() == 255)
+            .count();
+        assert!(white > 0 && white < px.pixels().len(), "a blank PNG");
     }
 }
