@@ -270,6 +270,33 @@ fn resume_from_a_state_of_another_config_names_tensor_and_shapes() {
     );
 }
 
+#[test]
+fn sampling_a_model_as_the_other_prediction_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dataset_of(25, 12);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 25, 8).unwrap();
+    let paths = DiffusionPaths::new(dir.path());
+    std::fs::create_dir_all(&paths.dir).unwrap();
+    let x0 = small_cfg(&["diffusion.predict=\"x0\""]);
+    Trainer::new(ctx(), &x0.diffusion, 0, &ds, None)
+        .unwrap()
+        .checkpoint(&paths, &norm)
+        .unwrap();
+    let msg = format!(
+        "{:#}",
+        Stack::load(ctx(), &small_cfg(&[]), dir.path())
+            .err()
+            .unwrap()
+    );
+    says(
+        &msg,
+        &[
+            "model.safetensors",
+            "trained with diffusion.predict = X0, the config says Eps",
+        ],
+    );
+}
+
 /// Rewrites an st file keeping every tensor except `drop`, and reshaping `reshape`'s to 2-D
 /// [1, n].
 fn rewrite(path: &Path, drop: Option<&str>, reshape: Option<&str>) {

@@ -6,7 +6,7 @@ use super::metrics::Metrics;
 use crate::config::Config;
 use crate::data::normalizer::Normalizer;
 use crate::diffusion::denoiser::UnetDenoiser;
-use crate::diffusion::sample::{SampleStats, sample};
+use crate::diffusion::sample::{Prediction, SampleStats, sample};
 use crate::diffusion::schedule::Schedule;
 use crate::diffusion::train::DiffusionPaths;
 use crate::expert::env::highway_envs;
@@ -48,6 +48,29 @@ fn check_model_matches(f: &crate::util::st::StFile, want: &UnetConfig) -> Result
     Ok(())
 }
 
+/// What the saved model was trained to output (models from before the key existed: eps).
+/// Sampling an eps model as an x0 model (or back) gives plans of noise, so a mismatch with
+/// the config is an error.
+fn check_prediction_matches(f: &crate::util::st::StFile, want: Prediction) -> Result<()> {
+    let saved = match f.meta("diffusion").is_ok() {
+        true => f.meta_json("diffusion")?,
+        false => serde_json::Value::Null,
+    };
+    let saved = match saved.get("predict") {
+        None => Prediction::Eps,
+        Some(v) => serde_json::from_value(v.clone()).map_err(|e| {
+            anyhow::anyhow!("{}: metadata `diffusion.predict`: {e}", f.path.display())
+        })?,
+    };
+    if saved != want {
+        bail!(
+            "{}: the model was trained with diffusion.predict = {saved:?}, the config says {want:?}; retrain or fix the config",
+            f.path.display()
+        );
+    }
+    Ok(())
+}
+
 /// The trained diffusion model, ensemble and normaliser of a run, ready to plan.
 pub struct Stack<'a> {
     pub plans: DiffusionSource<'a>,
@@ -61,6 +84,7 @@ impl<'a> Stack<'a> {
         let f = crate::util::st::StFile::open(&dp.model())?;
         let obs_dim = crate::data::env_obs_dim(cfg)?;
         check_model_matches(&f, &cfg.diffusion.unet(obs_dim))?;
+        check_prediction_matches(&f, cfg.diffusion.predict)?;
         let net = TemporalUnet::from_st(ctx, &f)?;
         let norm = Normalizer::load(&dp.normalizer())?;
         if norm.dim() != obs_dim {
