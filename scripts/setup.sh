@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
 # Installs what adaplan needs on a fresh Debian/Ubuntu machine, only where it is missing:
-# the Vulkan loader and Mesa's software Vulkan driver (lavapipe), used when there is no GPU.
+# the Vulkan loader and Mesa's software Vulkan driver (lavapipe), used when there is no GPU,
+# and a font for the labels of the PNG plots (without one the PNGs carry no text).
 set -euo pipefail
 need=()
 [ -e /usr/share/vulkan/icd.d/lvp_icd.x86_64.json ] || ls /usr/share/vulkan/icd.d/lvp_icd.*.json >/dev/null 2>&1 || need+=(mesa-vulkan-drivers)
 ldconfig -p 2>/dev/null | grep -q 'libvulkan.so.1' || need+=(libvulkan1)
+ls /usr/share/fonts/truetype/dejavu/DejaVuSans.ttf >/dev/null 2>&1 || need+=(fonts-dejavu-core)
 if [ ${#need[@]} -gt 0 ]; then
   echo "setup: installing ${need[*]}" >&2
   SUDO=""; [ "$(id -u)" = 0 ] || SUDO=sudo

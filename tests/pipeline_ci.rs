@@ -43,9 +43,13 @@ fn ci_config_runs_end_to_end_deterministically() {
         "metrics.json",
         "sweep.md",
         "fig2_mean_length.svg",
+        "fig2_mean_length.png",
         "fig3_length.svg",
+        "fig3_length.png",
         "pareto_collision_nfe.svg",
         "nfe_wallclock.svg",
+        "nfe_wallclock.png",
+        "fidelity.json",
         "trace.json",
         "kernels.md",
         "config.resolved.toml",
@@ -53,6 +57,10 @@ fn ci_config_runs_end_to_end_deterministically() {
         assert!(ra.join(f).exists(), "results/{f} missing");
     }
     let table = std::fs::read_to_string(ra.join("table.md")).unwrap();
+    assert!(
+        table.contains("### Planner fidelity (256 dataset states)"),
+        "{table}"
+    );
     for p in [
         "continuous",
         "no-replan",

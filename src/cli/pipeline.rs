@@ -22,11 +22,16 @@ fn mark(dir: &Path, key: &Value) -> Result<()> {
     )
 }
 
-/// Runs `f` unless `dir/stage.json` already records `key`.
-fn stage(name: &str, dir: &Path, key: &Value, f: impl FnOnce() -> Result<()>) -> Result<()> {
+/// Runs `f` unless `dir/stage.json` already records `key`; its seconds when it ran.
+fn stage(
+    name: &str,
+    dir: &Path,
+    key: &Value,
+    f: impl FnOnce() -> Result<()>,
+) -> Result<Option<f64>> {
     if done(dir, key) {
         eprintln!("== {name}: up to date ({}), skipped", dir.display());
-        return Ok(());
+        return Ok(None);
     }
     eprintln!("== {name}");
     // A partial result made under another config (e.g. a half-trained model) is dropped, not
@@ -45,8 +50,9 @@ fn stage(name: &str, dir: &Path, key: &Value, f: impl FnOnce() -> Result<()>) ->
     f()?;
     std::fs::create_dir_all(dir)?;
     mark(dir, key)?;
-    eprintln!("== {name}: done in {:.1} s", t0.elapsed().as_secs_f64());
-    Ok(())
+    let secs = t0.elapsed().as_secs_f64();
+    eprintln!("== {name}: done in {secs:.1} s");
+    Ok(Some(secs))
 }
 
 pub fn run(a: &EvalArgs) -> Result<()> {
@@ -60,50 +66,69 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let k_ens = json!({"data": k_data, "ensemble": cfg.ensemble});
     let k_eval =
         json!({"diffusion": k_diff, "ensemble": k_ens, "plan": cfg.plan, "eval": cfg.eval});
-    stage("expert (PPO)", &dir.join("expert"), &k_expert, || {
+    let mut secs = serde_json::Map::new();
+    let mut log = |name: &str, s: Option<f64>| {
+        secs.insert(name.to_string(), json!(s));
+    };
+    let s = stage("expert (PPO)", &dir.join("expert"), &k_expert, || {
         super::expert::train(&a.run)
     })?;
-    stage("dataset", &dir.join("data"), &k_data, || {
+    log("expert", s);
+    let s = stage("dataset", &dir.join("data"), &k_data, || {
         super::data::gen_stage(&cfg, &dir, None)
     })?;
-    stage(
+    log("dataset", s);
+    let s = stage(
         "diffusion training",
         &dir.join("diffusion"),
         &k_diff,
         || super::diffusion::train_stage(&cfg, &dir, true),
     )?;
-    stage("ensemble training", &dir.join("ensemble"), &k_ens, || {
+    log("diffusion", s);
+    let s = stage("ensemble training", &dir.join("ensemble"), &k_ens, || {
         super::ensemble::train_stage(&cfg, &dir)
     })?;
+    log("ensemble", s);
     let episodes = a.episodes.unwrap_or(cfg.eval.episodes);
     let sweep_n = if cfg.eval.sweep_episodes > 0 {
         cfg.eval.sweep_episodes
     } else {
         episodes
     };
-    stage(
+    let s = stage(
         "evaluation",
         &results.join("eval"),
         &json!({"key": k_eval, "episodes": episodes}),
         || eval_stage(&cfg, &dir, &results, episodes),
     )?;
-    stage(
+    log("evaluation", s);
+    let s = stage(
         "sweep",
         &results.join("sweep"),
         &json!({"key": k_eval, "episodes": sweep_n}),
         || sweep_stage(&cfg, &dir, &results, sweep_n),
     )?;
-    let summary = json!({
-        "name": cfg.name,
-        "git": crate::report::write::git_revision(),
-        "wall_s": t0.elapsed().as_secs_f64(),
-        "run_dir": dir,
-    });
-    crate::util::fsx::write_atomic(
-        &results.join("run.json"),
-        serde_json::to_string_pretty(&summary)?.as_bytes(),
-    )?;
+    log("sweep", s);
+    // A rerun that skipped every stage keeps the record of the run that did the work.
+    let ran = secs.values().any(|v| !v.is_null());
+    if ran || !results.join("run.json").exists() {
+        let summary = json!({
+            "name": cfg.name,
+            "git": crate::report::write::git_revision(),
+            "wall_s": t0.elapsed().as_secs_f64(),
+            "stage_s": secs,
+            "run_dir": dir,
+        });
+        crate::util::fsx::write_atomic(
+            &results.join("run.json"),
+            serde_json::to_string_pretty(&summary)?.as_bytes(),
+        )?;
+    }
     cfg.write_resolved(&results)?;
-    eprintln!("== report: {}/table.md, sweep.md, *.svg", results.display());
+    let n = crate::report::plot::rasterize_dir(&results)?;
+    eprintln!(
+        "== report: {}/table.md, sweep.md, {n} plots as *.svg and *.png",
+        results.display()
+    );
     Ok(())
 }

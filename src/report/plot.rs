@@ -167,6 +167,20 @@ fn fonts() -> std::sync::Arc<resvg::usvg::fontdb::Database> {
     DB.get_or_init(|| {
         let mut db = resvg::usvg::fontdb::Database::new();
         db.load_system_fonts();
+        // plotters writes font-family="sans-serif", which fontdb maps to Arial; point it at a
+        // face this machine has (DejaVu Sans where setup.sh installed it).
+        let names: Vec<String> = db
+            .faces()
+            .filter_map(|f| Some(f.families.first()?.0.clone()))
+            .collect();
+        let pick = names
+            .iter()
+            .find(|n| *n == "DejaVu Sans")
+            .or_else(|| names.iter().find(|n| n.contains("Sans")))
+            .or(names.first());
+        if let Some(name) = pick.cloned() {
+            db.set_sans_serif_family(name);
+        }
         std::sync::Arc::new(db)
     })
     .clone()
@@ -189,6 +203,24 @@ pub fn png(svg: &str) -> Result<Vec<u8>> {
         &mut pixmap.as_mut(),
     );
     pixmap.encode_png().map_err(|e| anyhow!("png: {e}"))
+}
+
+/// Writes a PNG beside every SVG in `dir` (the report step of `adaplan run`, so a report's
+/// PNGs follow its SVGs even when the stages that drew them were skipped). Returns how many.
+pub fn rasterize_dir(dir: &Path) -> Result<usize> {
+    let mut n = 0;
+    let mut paths: Vec<_> = std::fs::read_dir(dir)?
+        .filter_map(|e| Some(e.ok()?.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "svg"))
+        .collect();
+    paths.sort();
+    for p in paths {
+        let svg = std::fs::read_to_string(&p)?;
+        let bytes = png(&svg).map_err(|e| anyhow!("plot {}: {e}", p.display()))?;
+        crate::util::fsx::write_atomic(&p.with_extension("png"), &bytes)?;
+        n += 1;
+    }
+    Ok(n)
 }
 
 /// Writes `path` (.svg) and the same plot as .png beside it.
@@ -243,5 +275,18 @@ mod tests {
             .filter(|c| c.red() == 255 && c.green() == 255)
             .count();
         assert!(white > 0 && white < px.pixels().len(), "a blank PNG");
+        assert_eq!(rasterize_dir(dir.path()).unwrap(), 2);
+    }
+
+    #[test]
+    fn labels_are_drawn_where_the_machine_has_a_font() {
+        if fonts().is_empty() {
+            eprintln!("no system font: PNG labels cannot be checked here");
+            return;
+        }
+        let svg = r#"<svg xmlns="http://www.w3.org/2000/svg" width="200" height="40"><text x="5" y="30" font-family="sans-serif" font-size="24">epsilon</text></svg>"#;
+        let px = resvg::tiny_skia::Pixmap::decode_png(&png(svg).unwrap()).unwrap();
+        let inked = px.pixels().iter().filter(|c| c.red() < 128).count();
+        assert!(inked > 50, "the text left {inked} dark pixels");
     }
 }
