@@ -79,6 +79,23 @@ fn base(x: &Tensor, noise: Noise, x_shape_check: bool) -> Result<Params> {
 
 /// Bindings shared by `init` and `step`; `z` falls back to a read-only tensor that is never
 /// read when the noise is not given (the layout needs every statically used binding).
+/// Dispatches `entry` with one invocation per element of the [B, H, D] buffer (`p.n`).
+fn run(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    entry: &'static str,
+    p: &Params,
+    binds: &[(u32, Bind)],
+) -> Result<()> {
+    let k = ctx.kernel(SHADER, entry, &[])?;
+    batch.dispatch(
+        &k,
+        Some(bytemuck::bytes_of(p)),
+        binds,
+        ctx.grid_1d(p.n as usize, WG),
+    )
+}
+
 fn common_binds(
     noise: Noise,
     fallback_z: &Tensor,
@@ -121,14 +138,8 @@ pub fn init(
     check_rows(x, s0, request)?;
     let mut p = base(x, noise, true)?;
     p.noise_scale = scale;
-    let k = ctx.kernel(SHADER, "init", &[])?;
     let binds = common_binds(noise, s0, request, s0, x);
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &binds,
-        ctx.grid_1d(p.n as usize, WG),
-    )
+    run(ctx, batch, "init", &p, &binds)
 }
 
 /// One reverse step in place on x. `eps` is [B, H, D], or [2B, H, D] (conditional rows then
@@ -158,15 +169,9 @@ pub fn step(
     p.c1 = coefs.c1;
     p.c2 = coefs.c2;
     p.noise_scale = noise_scale * coefs.std;
-    let k = ctx.kernel(SHADER, "step", &[])?;
     let mut binds = common_binds(noise, eps, request, s0, x);
     binds.push((1, eps.into()));
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &binds,
-        ctx.grid_1d(p.n as usize, WG),
-    )
+    run(ctx, batch, "step", &p, &binds)
 }
 
 /// x2 = [x; x] along the batch axis.
@@ -174,14 +179,8 @@ pub fn fan_out(ctx: &GpuContext, batch: &mut Batch, x: &Tensor, x2: &Tensor) -> 
     let (b, h, d) = dims(x)?;
     x2.expect_shape(&[2 * b, h, d])?;
     let p = base(x, Noise::None, false)?;
-    let k = ctx.kernel(SHADER, "fan_out", &[])?;
     let binds = [(5, x.into()), (6, x2.into())];
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &binds,
-        ctx.grid_1d(p.n as usize, WG),
-    )
+    run(ctx, batch, "fan_out", &p, &binds)
 }
 
 /// Training input: `noise_out` := counter noise, `x_noisy` := coef[b,0] x0 + coef[b,1] noise,
@@ -225,7 +224,6 @@ pub fn q_sample_with(
         Noise::Given(z) => z,
         _ => x0,
     };
-    let k = ctx.kernel(SHADER, "q_sample", &[])?;
     let binds = [
         (2, request.into()),
         (4, z.into()),
@@ -234,10 +232,5 @@ pub fn q_sample_with(
         (8, coef.into()),
         (9, noise_out.into()),
     ];
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &binds,
-        ctx.grid_1d(p.n as usize, WG),
-    )
+    run(ctx, batch, "q_sample", &p, &binds)
 }
