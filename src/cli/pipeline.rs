@@ -5,7 +5,7 @@
 use super::evaluate::{EvalArgs, eval_stage, sweep_stage};
 use crate::config::Config;
 use anyhow::Result;
-use serde_json::{Value, json};
+use serde_json::{Map, Value, json};
 use std::path::Path;
 
 fn done(dir: &Path, key: &Value) -> bool {
@@ -22,16 +22,19 @@ fn mark(dir: &Path, key: &Value) -> Result<()> {
     )
 }
 
-/// Runs `f` unless `dir/stage.json` already records `key`; its seconds when it ran.
+/// Runs `f` unless `dir/stage.json` already records `key`, and records in `times` under
+/// `short` its seconds (null when skipped).
 fn stage(
-    name: &str,
+    times: &mut Map<String, Value>,
+    (short, name): (&str, &str),
     dir: &Path,
     key: &Value,
     f: impl FnOnce() -> Result<()>,
-) -> Result<Option<f64>> {
+) -> Result<()> {
     if done(dir, key) {
         eprintln!("== {name}: up to date ({}), skipped", dir.display());
-        return Ok(None);
+        times.insert(short.to_string(), Value::Null);
+        return Ok(());
     }
     eprintln!("== {name}");
     // A partial result made under another config (e.g. a half-trained model) is dropped, not
@@ -52,7 +55,8 @@ fn stage(
     mark(dir, key)?;
     let secs = t0.elapsed().as_secs_f64();
     eprintln!("== {name}: done in {secs:.1} s");
-    Ok(Some(secs))
+    times.insert(short.to_string(), json!(secs));
+    Ok(())
 }
 
 pub fn run(a: &EvalArgs) -> Result<()> {
@@ -66,49 +70,55 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     let k_ens = json!({"data": k_data, "ensemble": cfg.ensemble});
     let k_eval =
         json!({"diffusion": k_diff, "ensemble": k_ens, "plan": cfg.plan, "eval": cfg.eval});
-    let mut secs = serde_json::Map::new();
-    let mut log = |name: &str, s: Option<f64>| {
-        secs.insert(name.to_string(), json!(s));
-    };
-    let s = stage("expert (PPO)", &dir.join("expert"), &k_expert, || {
-        super::expert::train(&a.run)
-    })?;
-    log("expert", s);
-    let s = stage("dataset", &dir.join("data"), &k_data, || {
-        super::data::gen_stage(&cfg, &dir, None)
-    })?;
-    log("dataset", s);
-    let s = stage(
-        "diffusion training",
+    let mut secs = Map::new();
+    stage(
+        &mut secs,
+        ("expert", "expert (PPO)"),
+        &dir.join("expert"),
+        &k_expert,
+        || super::expert::train(&a.run),
+    )?;
+    stage(
+        &mut secs,
+        ("dataset", "dataset"),
+        &dir.join("data"),
+        &k_data,
+        || super::data::gen_stage(&cfg, &dir, None),
+    )?;
+    stage(
+        &mut secs,
+        ("diffusion", "diffusion training"),
         &dir.join("diffusion"),
         &k_diff,
         || super::diffusion::train_stage(&cfg, &dir, true),
     )?;
-    log("diffusion", s);
-    let s = stage("ensemble training", &dir.join("ensemble"), &k_ens, || {
-        super::ensemble::train_stage(&cfg, &dir)
-    })?;
-    log("ensemble", s);
+    stage(
+        &mut secs,
+        ("ensemble", "ensemble training"),
+        &dir.join("ensemble"),
+        &k_ens,
+        || super::ensemble::train_stage(&cfg, &dir),
+    )?;
     let episodes = a.episodes.unwrap_or(cfg.eval.episodes);
     let sweep_n = if cfg.eval.sweep_episodes > 0 {
         cfg.eval.sweep_episodes
     } else {
         episodes
     };
-    let s = stage(
-        "evaluation",
+    stage(
+        &mut secs,
+        ("evaluation", "evaluation"),
         &results.join("eval"),
         &json!({"key": k_eval, "episodes": episodes}),
         || eval_stage(&cfg, &dir, &results, episodes),
     )?;
-    log("evaluation", s);
-    let s = stage(
-        "sweep",
+    stage(
+        &mut secs,
+        ("sweep", "sweep"),
         &results.join("sweep"),
         &json!({"key": k_eval, "episodes": sweep_n}),
         || sweep_stage(&cfg, &dir, &results, sweep_n),
     )?;
-    log("sweep", s);
     // A rerun that skipped every stage keeps the record of the run that did the work.
     let ran = secs.values().any(|v| !v.is_null());
     if ran || !results.join("run.json").exists() {

@@ -14,9 +14,10 @@ pub trait Denoiser {
     fn shape(&self) -> (usize, usize);
     /// Whether it takes a return condition (and so supports classifier-free guidance).
     fn conditional(&self) -> bool;
-    /// Records eps = model(x, t) for x [N, H, D] at diffusion index t (the same for all rows);
+    /// Records out = model(x, t) for x [N, H, D] at diffusion index t (the same for all rows):
+    /// eps, or x0 for a model trained with `Prediction::X0` (the spec says which);
     /// `cond` = (returns [N, 1], keep-mask [N]) when conditional. Returns the tensor that will
-    /// hold eps [N, H, D] (valid until the next call).
+    /// hold the output [N, H, D] (valid until the next call).
     fn encode_eps(
         &mut self,
         ctx: &GpuContext,
