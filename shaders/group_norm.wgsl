@@ -63,6 +63,16 @@ fn group_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;
 }
 
+// Values per group, C/G * L; group grp covers x[grp * n .. grp * n + n].
+fn group_len() -> u32 {
+    return (p.c / p.g) * p.l;
+}
+
+// The group's first channel.
+fn first_channel(grp: u32) -> u32 {
+    return (grp % p.g) * (p.c / p.g);
+}
+
 // The strided pieces shared by both variants: invocation `start` of `step` takes elements
 // start, start + step, ... of the group's n values starting at `base`.
 // Sum of x - shift; shift = the group's first value, so a large common offset does not
@@ -85,7 +95,7 @@ fn sum_sq_dev(base: u32, n: u32, mean: f32, start: u32, step: u32) -> f32 {
 }
 
 fn write_y(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: u32) {
-    let c0 = (grp % p.g) * (p.c / p.g);
+    let c0 = first_channel(grp);
     for (var i = start; i < n; i += step) {
         let ch = c0 + i / p.l;
         y[base + i] = (x[base + i] - mean) * rstd * gamma[ch] + beta[ch];
@@ -96,7 +106,7 @@ fn write_y(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: 
 fn sum_back(grp: u32, base: u32, n: u32, start: u32, step: u32) -> vec2<f32> {
     let mean = stats_in[2u * grp];
     let rstd = stats_in[2u * grp + 1u];
-    let c0 = (grp % p.g) * (p.c / p.g);
+    let c0 = first_channel(grp);
     var s = vec2(0.0, 0.0);
     for (var i = start; i < n; i += step) {
         let d = gy[base + i] * gamma[c0 + i / p.l];
@@ -109,7 +119,7 @@ fn sum_back(grp: u32, base: u32, n: u32, start: u32, step: u32) -> vec2<f32> {
 fn write_gx(grp: u32, base: u32, n: u32, m: vec2<f32>, start: u32, step: u32) {
     let mean = stats_in[2u * grp];
     let rstd = stats_in[2u * grp + 1u];
-    let c0 = (grp % p.g) * (p.c / p.g);
+    let c0 = first_channel(grp);
     for (var i = start; i < n; i += step) {
         let d = gy[base + i] * gamma[c0 + i / p.l];
         let xhat = (x[base + i] - mean) * rstd;
@@ -130,7 +140,7 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     if grp >= p.b * p.g {
         return;
     }
-    let n = (p.c / p.g) * p.l;
+    let n = group_len();
     let base = grp * n;
     let shift = x[base];
     let mean = shift + workgroup_sum(lid, vec2(sum_x(base, n, shift, lid, WG), 0.0)).x / f32(n);
@@ -148,7 +158,7 @@ fn backward_x(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nw
     if grp >= p.b * p.g {
         return;
     }
-    let n = (p.c / p.g) * p.l;
+    let n = group_len();
     let base = grp * n;
     let m = workgroup_sum(lid, sum_back(grp, base, n, lid, WG)) / f32(n);
     write_gx(grp, base, n, m, lid, WG);
@@ -166,7 +176,7 @@ fn forward_serial(@builtin(global_invocation_id) gid: vec3<u32>,
     if grp >= p.b * p.g {
         return;
     }
-    let n = (p.c / p.g) * p.l;
+    let n = group_len();
     let base = grp * n;
     let shift = x[base];
     let mean = shift + sum_x(base, n, shift, 0u, 1u) / f32(n);
@@ -182,7 +192,7 @@ fn backward_x_serial(@builtin(global_invocation_id) gid: vec3<u32>,
     if grp >= p.b * p.g {
         return;
     }
-    let n = (p.c / p.g) * p.l;
+    let n = group_len();
     let base = grp * n;
     write_gx(grp, base, n, sum_back(grp, base, n, 0u, 1u) / f32(n), 0u, 1u);
 }
