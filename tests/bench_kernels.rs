@@ -48,3 +48,45 @@ fn kernel_bench_reports_every_family() {
         "one NFE per step, CFG's halves in one forward: {md}"
     );
 }
+
+/// A K = 100 CFG sampling call is ~14,000 dispatches in one batch, past the 4096 timestamps one
+/// query set holds: profiling it must time every dispatch, in chunks.
+#[test]
+fn k100_sampling_call_is_profiled_past_one_query_set() {
+    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
+    let unet = UnetConfig {
+        obs_dim: 5,
+        dim: 8,
+        dim_mults: vec![1, 2],
+        horizon: 8,
+        returns_condition: true,
+        kernel_size: 5,
+        n_groups: 8,
+    };
+    let md = run(
+        &ctx,
+        &KernelBench {
+            unet,
+            batch: 2,
+            k: 100,
+        },
+    )
+    .unwrap();
+    assert!(md.contains(", 100 NFE)"), "{md}");
+    // ddpm::step runs once per reverse step: all 100 of them were timed.
+    let sampling = md.split("## One sampling call").nth(1).unwrap();
+    let row = sampling
+        .lines()
+        .find(|l| l.starts_with("| ddpm::step "))
+        .unwrap_or_else(|| panic!("ddpm::step missing:\n{sampling}"));
+    assert_eq!(row.split('|').nth(2).unwrap().trim(), "100", "{row}");
+    let dispatches: u64 = sampling
+        .lines()
+        .filter(|l| l.starts_with("| ") && !l.starts_with("| kernel"))
+        .map(|l| l.split('|').nth(2).unwrap().trim().parse::<u64>().unwrap())
+        .sum();
+    assert!(
+        dispatches > 2 * adaplan::gpu::TIMED_DISPATCHES_PER_SET as u64,
+        "{dispatches} dispatches"
+    );
+}

@@ -9,7 +9,7 @@ use crate::eval::suite::Stack;
 use crate::gpu::GpuContext;
 use crate::plan::gate::Uncertainty;
 use crate::plan::planner::PlannerKind;
-use crate::report::write::{git_revision, write_eval, write_sweep};
+use crate::report::write::{git_revision, write_eval, write_kernels, write_sweep};
 use anyhow::Result;
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -74,11 +74,6 @@ pub fn eval_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) -
         bar.set_message(label.to_string());
     })?;
     bar.finish_and_clear();
-    let kernels = if cfg.eval.kernel_profile {
-        Some(stack.kernel_profile(cfg.eval.n_envs.min(16))?)
-    } else {
-        None
-    };
     std::fs::create_dir_all(results)?;
     let mut head = header(cfg, &ctx, episodes, "Table 1");
     if cfg.eval.fidelity_states > 0 {
@@ -91,7 +86,15 @@ pub fn eval_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) -
         head = format!("{head}\n\n{}", f.markdown());
     }
     cfg.write_resolved(results)?;
-    write_eval(results, &head, &out, kernels.as_deref())?;
+    write_eval(results, &head, &out)?;
+    // Profiling runs after everything else is written: its failure costs only its own table.
+    if cfg.eval.kernel_profile {
+        let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
+        if let Err(e) = &profile {
+            eprintln!("warning: kernel profile failed (the evaluation is written): {e:#}");
+        }
+        write_kernels(results, &profile)?;
+    }
     print!("{}", std::fs::read_to_string(results.join("table.md"))?);
     Ok(())
 }

@@ -7,6 +7,6 @@ pub mod tensor;
 pub mod timing;
 
 pub use context::{GpuContext, GpuOptions};
-pub use pipeline::{Batch, Bind, Kernel};
+pub use pipeline::{Batch, Bind, Kernel, TIMED_DISPATCHES_PER_SET};
 pub use tensor::{DType, Tensor};
 pub use timing::KernelStat;

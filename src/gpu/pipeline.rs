@@ -214,6 +214,13 @@ struct Cmd {
     groups: [u32; 3],
 }
 
+/// Distinct kernel names an error message lists before "...".
+const KERNELS_NAMED: usize = 5;
+
+/// Dispatches timed per query set: wgpu caps a set at `QUERY_SET_MAX_QUERIES` (4096), two
+/// timestamps per dispatch.
+pub const TIMED_DISPATCHES_PER_SET: usize = (wgpu::QUERY_SET_MAX_QUERIES / 2) as usize;
+
 /// Dispatches recorded in order and sent as one submission; nothing is read back until the
 /// caller asks for a tensor.
 pub struct Batch<'a> {
@@ -325,6 +332,8 @@ impl Batch<'_> {
             .collect()
     }
 
+    /// Records dispatches `range`; with `queries`, dispatch i writes timestamps 2 (i - start)
+    /// and 2 (i - start) + 1 of that set.
     fn encode(
         &self,
         enc: &mut wgpu::CommandEncoder,
@@ -332,12 +341,14 @@ impl Batch<'_> {
         groups: &[wgpu::BindGroup],
         queries: Option<&wgpu::QuerySet>,
     ) {
+        let first = range.start;
         for i in range {
             let c = &self.cmds[i];
-            let timestamp_writes = queries.map(|q| wgpu::ComputePassTimestampWrites {
-                query_set: q,
-                beginning_of_pass_write_index: Some(2 * i as u32),
-                end_of_pass_write_index: Some(2 * i as u32 + 1),
+            let q = 2 * (i - first) as u32;
+            let timestamp_writes = queries.map(|set| wgpu::ComputePassTimestampWrites {
+                query_set: set,
+                beginning_of_pass_write_index: Some(q),
+                end_of_pass_write_index: Some(q + 1),
             });
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(&c.kernel.name),
@@ -349,6 +360,53 @@ impl Batch<'_> {
         }
     }
 
+    /// The kernels of dispatches `range` for an error message: the count and the first few
+    /// distinct names (a K = 100 sampling call holds ~14,000 dispatches).
+    fn kernels_in(&self, range: std::ops::Range<usize>) -> String {
+        let mut names: Vec<&str> = Vec::new();
+        for c in &self.cmds[range.clone()] {
+            if !names.contains(&c.kernel.name.as_str()) {
+                names.push(&c.kernel.name);
+            }
+        }
+        let shown = names.len().min(KERNELS_NAMED);
+        let more = if names.len() > shown { ", ..." } else { "" };
+        format!(
+            "{} dispatches of {} kernels: {}{more}",
+            range.len(),
+            names.len(),
+            names[..shown].join(", ")
+        )
+    }
+
+    fn encoder(&self) -> wgpu::CommandEncoder {
+        self.ctx
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some(&self.label),
+            })
+    }
+
+    /// Encodes and submits dispatches `range`, checking for validation errors.
+    fn send(
+        &self,
+        range: std::ops::Range<usize>,
+        groups: &[wgpu::BindGroup],
+        timed: Option<&super::timing::TimedSet>,
+        what: &str,
+    ) -> Result<(wgpu::SubmissionIndex, Option<wgpu::Buffer>)> {
+        let ctx = self.ctx;
+        let mut enc = self.encoder();
+        self.encode(&mut enc, range.clone(), groups, timed.map(|t| &t.set));
+        let resolve = timed.map(|t| t.resolve(&ctx.device, &mut enc, range.len()));
+        let cmdbuf = scoped(ctx, &format!("{what} ({})", self.kernels_in(range)), || {
+            enc.finish()
+        })?;
+        let idx = ctx.queue.submit([cmdbuf]);
+        ctx.take_uncaptured(what)?;
+        Ok((idx, resolve))
+    }
+
     /// Sends every recorded dispatch; returns once they are queued (not finished), unless
     /// profiling is on, in which case it waits and records per-kernel times.
     pub fn submit(self) -> Result<wgpu::SubmissionIndex> {
@@ -357,54 +415,44 @@ impl Batch<'_> {
         let groups = self.bind_groups()?;
         let profiling = ctx.profiler.lock().unwrap().enabled;
         let n = self.cmds.len();
-        let mk_enc = || {
-            ctx.device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some(&self.label),
-                })
+        if !profiling {
+            return Ok(self.send(0..n, &groups, None, &what)?.0);
+        }
+        // Wall-clock fallback: one submission per dispatch, each waited for. With timestamps:
+        // one submission per chunk of dispatches that fits a query set.
+        let chunk = if ctx.has_timestamps() {
+            TIMED_DISPATCHES_PER_SET
+        } else {
+            1
         };
-        if profiling && !ctx.has_timestamps() {
-            // Wall-clock fallback: one submission per dispatch, each waited for.
-            let mut last = None;
-            for i in 0..n {
-                let mut enc = mk_enc();
-                self.encode(&mut enc, i..i + 1, &groups, None);
-                let t0 = std::time::Instant::now();
-                let idx = ctx.queue.submit([enc.finish()]);
-                ctx.wait(Some(idx.clone()), &what)?;
-                let ns = t0.elapsed().as_nanos() as f64;
+        let mut last = None;
+        for first in (0..n).step_by(chunk) {
+            let range = first..(first + chunk).min(n);
+            let timed = ctx.has_timestamps().then(|| {
                 ctx.profiler
                     .lock()
                     .unwrap()
-                    .add(&self.cmds[i].kernel.name, ns);
-                last = Some(idx);
-            }
-            return last.ok_or_else(|| anyhow!("{what}: empty batch"));
-        }
-        let mut enc = mk_enc();
-        let timed = profiling.then(|| ctx.profiler.lock().unwrap().query_set(&ctx.device, n));
-        self.encode(&mut enc, 0..n, &groups, timed.as_ref().map(|t| &t.set));
-        let resolve = timed.as_ref().map(|t| t.resolve(&ctx.device, &mut enc, n));
-        let mut names: Vec<&str> = self.cmds.iter().map(|c| c.kernel.name.as_str()).collect();
-        names.dedup();
-        let cmdbuf = scoped(
-            ctx,
-            &format!("{what} (kernels {})", names.join(", ")),
-            || enc.finish(),
-        )?;
-        let idx = ctx.queue.submit([cmdbuf]);
-        ctx.take_uncaptured(&what)?;
-        if let Some(staging) = resolve {
+                    .query_set(&ctx.device, range.len())
+            });
+            let t0 = std::time::Instant::now();
+            let (idx, staging) = self.send(range.clone(), &groups, timed.as_ref(), &what)?;
             ctx.wait(Some(idx.clone()), &what)?;
-            let ticks = super::timing::read_ticks(ctx, &staging, &what)?;
-            let period = ctx.queue.get_timestamp_period() as f64;
-            let mut prof = ctx.profiler.lock().unwrap();
-            for (i, c) in self.cmds.iter().enumerate() {
-                let dt = ticks[2 * i + 1].saturating_sub(ticks[2 * i]) as f64 * period;
-                prof.add(&c.kernel.name, dt);
+            let wall_ns = t0.elapsed().as_nanos() as f64;
+            let mut times = vec![wall_ns];
+            if let Some(staging) = staging {
+                let ticks = super::timing::read_ticks(ctx, &staging, &what)?;
+                let period = ctx.queue.get_timestamp_period() as f64;
+                times = (0..range.len())
+                    .map(|j| ticks[2 * j + 1].saturating_sub(ticks[2 * j]) as f64 * period)
+                    .collect();
             }
+            let mut prof = ctx.profiler.lock().unwrap();
+            for (i, ns) in range.zip(times) {
+                prof.add(&self.cmds[i].kernel.name, ns);
+            }
+            last = Some(idx);
         }
-        Ok(idx)
+        last.ok_or_else(|| anyhow!("{what}: empty batch"))
     }
 
     /// Submits and waits until the GPU has finished.

@@ -19,24 +19,34 @@ pub fn git_revision() -> String {
         .unwrap_or_else(|| "unknown".into())
 }
 
-/// table.md, metrics.json, the Figure 2 bar chart, the trace and the kernel table.
-pub fn write_eval(
-    dir: &Path,
-    header: &str,
-    results: &[(EvalRun, Metrics)],
-    kernels: Option<&str>,
-) -> Result<()> {
+/// Adds the per-kernel section to table.md (written by `write_eval`) and, when it was
+/// measured, writes it to kernels.md; `Err` is a profiling failure, kept as a warning.
+pub fn write_kernels(dir: &Path, profile: &Result<String>) -> Result<()> {
+    let section = match profile {
+        Ok(k) => {
+            write_atomic(&dir.join("kernels.md"), k.as_bytes())?;
+            k.clone()
+        }
+        Err(e) => {
+            format!("Per-kernel GPU time\n\nWarning: not measured; profiling failed: {e:#}\n")
+        }
+    };
+    let table = std::fs::read_to_string(dir.join("table.md"))?;
+    write_atomic(
+        &dir.join("table.md"),
+        format!("{table}\n### {section}").as_bytes(),
+    )
+}
+
+/// table.md, metrics.json, the Figure 2 bar chart and the trace.
+pub fn write_eval(dir: &Path, header: &str, results: &[(EvalRun, Metrics)]) -> Result<()> {
     let metrics: Vec<&Metrics> = results.iter().map(|(_, m)| m).collect();
     let owned: Vec<Metrics> = metrics.iter().map(|m| (*m).clone()).collect();
-    let mut md = format!(
+    let md = format!(
         "{header}\n\n{}\n### Where the time went\n\n{}",
         table1(&owned),
         time_split(&owned)
     );
-    if let Some(k) = kernels {
-        md += &format!("\n### {k}");
-        write_atomic(&dir.join("kernels.md"), k.as_bytes())?;
-    }
     write_atomic(&dir.join("table.md"), md.as_bytes())?;
     write_atomic(
         &dir.join("metrics.json"),
