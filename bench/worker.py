@@ -17,6 +17,7 @@ Any failure answers {"error": "..."}. Cases (fields beyond "case"):
   unet_sample   weights, batch, k, guidance, seed   the full K-step CFG sampling call
   ensemble      weights, inputs, output        5 action MLPs + gate statistics; writes p_mean
 """
+import contextlib
 import json
 import os
 import platform
@@ -88,6 +89,19 @@ def _unet_inputs(path, dev):
     return d["x"], d["t"].round().long(), d.get("returns"), d.get("mask"), d["target"]
 
 
+@contextlib.contextmanager
+def _full_f32():
+    """TF32 off while a reference output is computed: on CUDA, cuDNN convolutions run in TF32 by
+    default (~1e-3 relative), past the 1e-4 the output checks allow. Timed repetitions keep
+    PyTorch's defaults, as a user of it gets them."""
+    saved = (torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32)
+    torch.backends.cudnn.allow_tf32 = torch.backends.cuda.matmul.allow_tf32 = False
+    try:
+        yield
+    finally:
+        torch.backends.cudnn.allow_tf32, torch.backends.cuda.matmul.allow_tf32 = saved
+
+
 def _device(req):
     return torch.device(req.get("device", "cpu"))
 
@@ -107,7 +121,7 @@ class UnetForward:
         self.dev = _device(req)
         self.model = torch_unet.load(req["weights"]).eval().to(self.dev)
         self.inp = _unet_inputs(req["inputs"], self.dev)[:4]
-        with torch.no_grad():
+        with torch.no_grad(), _full_f32():
             y = self.model(*self.inp)
         save_file({"y": y.cpu().contiguous()}, req["output"])
         self.answer = {"output": req["output"]}
@@ -123,7 +137,8 @@ class UnetTrain:
         self.model = torch_unet.load(req["weights"]).train().to(self.dev)
         self.opt = torch.optim.Adam(self.model.parameters(), lr=2e-4)
         self.inp = _unet_inputs(req["inputs"], self.dev)
-        loss = torch_unet.train_step(self.model, self.opt, *self.inp)
+        with _full_f32():
+            loss = torch_unet.train_step(self.model, self.opt, *self.inp)
         self.answer = {"first_loss": float(loss)}
 
     def rep(self):
@@ -156,7 +171,7 @@ class Ensemble:
         self.w = [p[f"lin{j}.weight"].transpose(1, 2).contiguous() for j in range(3)]
         self.b = [p[f"lin{j}.bias"][:, None, :] for j in range(3)]
         self.x = load_file(req["inputs"])["x"].to(self.dev)
-        with torch.no_grad():
+        with torch.no_grad(), _full_f32():
             p_mean = self.forward()[0]
         save_file({"p_mean": p_mean.cpu().contiguous()}, req["output"])
         self.answer = {"output": req["output"]}
@@ -192,7 +207,8 @@ def hello():
         hw = "not installed"
     return {"python": platform.python_version(), "torch": torch.__version__,
             "highway_env": hw, "numpy": np.__version__,
-            "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
+            "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available(),
+            "checks": "TF32 off (timing: PyTorch defaults)"}
 
 
 def main():

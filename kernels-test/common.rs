@@ -46,12 +46,32 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
     }
 }
 
-/// A PyTorch reference fixture from kernels-test/fixtures/ (copied from shared/fixtures/torch).
-pub fn fixture(name: &str) -> adaplan::util::st::StFile {
-    let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+/// The checkout the tests read fixtures and shaders from: `ADAPLAN_ROOT` where set (a prebuilt
+/// test binary run on another machine, `scripts/gpu-check.sh --prebuilt`), else the one it was
+/// built in.
+pub fn root() -> std::path::PathBuf {
+    std::env::var_os("ADAPLAN_ROOT")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into())
+}
+
+/// The `adaplan` binary: `ADAPLAN_BIN` where set (the prebuilt one beside this test binary),
+/// else the one cargo built with the tests.
+pub fn adaplan_bin() -> std::path::PathBuf {
+    std::env::var_os("ADAPLAN_BIN")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| env!("CARGO_BIN_EXE_adaplan").into())
+}
+
+/// kernels-test/fixtures/NAME.safetensors (PyTorch references copied from shared/fixtures/torch).
+pub fn fixture_path(name: &str) -> std::path::PathBuf {
+    root()
         .join("kernels-test/fixtures")
-        .join(format!("{name}.safetensors"));
-    adaplan::util::st::StFile::open(&p).unwrap()
+        .join(format!("{name}.safetensors"))
+}
+
+pub fn fixture(name: &str) -> adaplan::util::st::StFile {
+    adaplan::util::st::StFile::open(&fixture_path(name)).unwrap()
 }
 
 /// Fails unless max |got - want| <= rel * max(max |want|, floor), the fixtures' acceptance

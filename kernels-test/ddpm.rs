@@ -207,3 +207,31 @@ fn q_sample_with_given_noise_copies_and_mixes_it() {
     .to_string();
     assert!(e.contains("short_noise"), "{e}");
 }
+
+/// The kernel's Box-Muller (its own log and cos: see `ln_unit` in shaders/ddpm.wgsl) against the
+/// f64 truth over 2^18 counters, among them hundreds with u1 within 2^-10 of 1, where
+/// sqrt(-2 ln u1) magnifies any absolute error of the log.
+#[test]
+fn counter_noise_matches_the_f64_truth_near_u1_equal_one() {
+    let c = ctx();
+    let (h, d) = (1024, 256);
+    let n = h * d;
+    let x0 = c.zeros("x0", &[1, h, d], DType::F32).unwrap();
+    let coef = c.upload_f32("coef", &[1, 2], &[0.0, 1.0]).unwrap();
+    let req = c.upload_u32("req", &[1], &[11]).unwrap();
+    let nz = c.zeros("noise", &[1, h, d], DType::F32).unwrap();
+    let xn = c.zeros("x_noisy", &[1, h, d], DType::F32).unwrap();
+    let mut batch = c.batch("noise");
+    ddpm::q_sample(c, &mut batch, &x0, &coef, &req, 8, 2, &nz, &xn).unwrap();
+    batch.run().unwrap();
+    let got = c.read_f32(&nz).unwrap();
+    let want: Vec<f32> = (0..n as u32).map(|e| noise::normal(8, 11, 2, e)).collect();
+    let near_one = (0..n as u32)
+        .filter(|&e| (noise::words(8, 11, 2, e).0 >> 8) >= (1 << 24) - (1 << 14))
+        .count();
+    assert!(near_one > 150, "{near_one} counters with u1 near 1");
+    // Error budget (any conforming GPU): ln_unit a few ulp relative, sqrt and the product a few
+    // ulp more (covered by rtol); cos_turns ~2 ulp of 1, times |sqrt(-2 ln u1)| <= 5.8: < 2e-6.
+    // Measured on lavapipe: worst 4.8e-7, one ulp at |z| ~ 4.
+    assert_close("noise", &got, &want, 2e-6, 1e-5);
+}

@@ -12,21 +12,58 @@ fn sinusoidal_matches_torch_fixture() {
     assert_eq!(t.last(), Some(&999));
     let c = ctx();
     let steps = c.upload_u32("t", &[t.len()], &t).unwrap();
+    let rows = embed::TIME_STEPS_MAX;
     for dim in [8usize, 16, 32, 128, 256] {
         let out = poisoned("emb", &[t.len(), dim]);
-        let freqs = embed::sinusoidal_freqs(dim).unwrap();
-        let freqs = c.upload_f32("freqs", &[dim / 2], &freqs).unwrap();
+        let table = embed::sinusoidal_table(dim, rows).unwrap();
+        let table = c.upload_f32("table", &[rows, dim], &table).unwrap();
         run("sin", |b| {
-            embed::sinusoidal(c, b, &steps, &freqs, &out).unwrap()
+            embed::sinusoidal(c, b, &steps, &table, &out).unwrap()
         });
         let got = read(&out);
-        // the f32 reference: same f32 argument, so only sin/cos rounding differs
+        // The kernel only copies: bit-equal to the host's rows on any conforming GPU.
+        let host = embed::sinusoidal_table(dim, rows).unwrap();
+        for (b, &step) in t.iter().enumerate() {
+            let s = step as usize * dim;
+            assert_eq!(
+                &got[b * dim..(b + 1) * dim],
+                &host[s..s + dim],
+                "dim{dim} t={step}"
+            );
+        }
+        // Against torch's own f32 result: dims 8-128 agree within half an ulp (6e-8); at dim 256
+        // torch's f32 arithmetic differs by up to 3.3e-6 (measured), hence 4e-6.
         let want32 = f.f32(&format!("dim{dim}.y")).unwrap().data;
         assert_close(&format!("dim{dim} vs torch f32"), &got, &want32, 4e-6, 0.0);
         // the truth: the f32 argument rounding at t = 999 is ~3e-5 (README)
         let want64 = f.f64(&format!("dim{dim}.f64.y")).unwrap().data;
         assert_f64(&format!("dim{dim} vs f64"), &got, &want64, 0.0, 1e-4);
     }
+}
+
+#[test]
+fn a_step_past_the_time_table_is_nan_not_a_wrong_row() {
+    let c = ctx();
+    let (dim, rows) = (8, 4);
+    let table = c
+        .upload_f32(
+            "table",
+            &[rows, dim],
+            &embed::sinusoidal_table(dim, rows).unwrap(),
+        )
+        .unwrap();
+    let steps = c.upload_u32("t", &[3], &[3, 4, 0]).unwrap();
+    let out = poisoned("emb", &[3, dim]);
+    run("rows", |b| {
+        embed::sinusoidal(c, b, &steps, &table, &out).unwrap()
+    });
+    let got = read(&out);
+    let host = embed::sinusoidal_table(dim, rows).unwrap();
+    assert_eq!(&got[..dim], &host[3 * dim..4 * dim]);
+    assert!(got[dim..2 * dim].iter().all(|v| v.is_nan()), "{got:?}");
+    assert_eq!(&got[2 * dim..], &host[..dim]);
+    // row 0 is [sin 0, cos 0]
+    assert_eq!(&host[..dim], &[0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
 }
 
 #[test]

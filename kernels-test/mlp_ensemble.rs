@@ -3,10 +3,9 @@
 
 use crate::common::{assert_rel, ctx, data, fixture, fixture_labels};
 use adaplan::nn::mlp_ensemble::{MlpEnsemble, Shape, pair_rows};
-use std::path::Path;
 
 fn fixture_path() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels-test/fixtures/invdyn.safetensors")
+    crate::common::fixture_path("invdyn")
 }
 
 #[test]

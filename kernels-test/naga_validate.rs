@@ -1,7 +1,5 @@
 //! Every file in shaders/ parses and validates with naga, and is registered in the runtime.
 
-use std::path::Path;
-
 fn validate(name: &str, src: &str) -> Result<naga::Module, String> {
     let module = naga::front::wgsl::parse_str(src)
         .map_err(|e| e.emit_to_string_with_path(src, &format!("shaders/{name}.wgsl")))?;
@@ -16,7 +14,7 @@ fn validate(name: &str, src: &str) -> Result<naga::Module, String> {
 
 #[test]
 fn every_shader_validates() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    let dir = crate::common::root().join("shaders");
     let mut seen = 0;
     for entry in std::fs::read_dir(&dir).unwrap() {
         let path = entry.unwrap().path();

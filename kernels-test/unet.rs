@@ -1,14 +1,8 @@
 //! The TemporalUnet against the PyTorch fixtures: forward output, every activation, input and
 //! every parameter gradient (config C, fast), and forward + backward of A and B.
 
-use crate::common::ctx;
+use crate::common::{adaplan_bin, ctx, fixture_path};
 use adaplan::nn::verify::{Report, unet::verify_fixture};
-
-fn fixture_path(name: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("kernels-test/fixtures")
-        .join(format!("{name}.safetensors"))
-}
 
 fn assert_report(name: &str, r: &Report) {
     let bad: Vec<String> = r
@@ -109,8 +103,8 @@ fn checkpoint_round_trip_repeats_the_forward_bit_for_bit() {
 
 #[test]
 fn check_command_passes_unet_c_and_names_unsupported_kinds() {
-    let bin = env!("CARGO_BIN_EXE_adaplan");
-    let out = std::process::Command::new(bin)
+    let bin = adaplan_bin();
+    let out = std::process::Command::new(&bin)
         .args(["check", "-q"])
         .arg(fixture_path("unet_C"))
         .arg(fixture_path("ops_groupnorm"))
@@ -137,7 +131,7 @@ fn check_command_passes_unet_c_and_names_unsupported_kinds() {
         meta,
     )
     .unwrap();
-    let out = std::process::Command::new(bin)
+    let out = std::process::Command::new(&bin)
         .arg("check")
         .arg(fixture_path("ddpm_step"))
         .arg(&odd)

@@ -5,11 +5,7 @@ use crate::common::ctx;
 use adaplan::nn::verify::{Report, Row, Verdict, verify_file};
 use std::path::{Path, PathBuf};
 
-fn fixture_path(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("kernels-test/fixtures")
-        .join(format!("{name}.safetensors"))
-}
+use crate::common::fixture_path;
 
 fn report(path: &Path) -> Report {
     match verify_file(ctx(), path).unwrap() {

@@ -52,7 +52,46 @@ fn normal(seed: u32, req: u32, step: u32, e: u32) -> f32 {
     let b = hash32(base ^ 0xb5297a4du);
     let u1 = f32((a >> 8u) + 1u) * (1.0 / 16777216.0);
     let u2 = f32(b >> 8u) * (1.0 / 16777216.0);
-    return sqrt(-2.0 * log(u1)) * cos(6.283185307179586 * u2);
+    return sqrt(-2.0 * ln_unit(u1)) * cos_turns(u2);
+}
+
+// Box-Muller's log and cos from mul, add and one division, not the driver's log / cos: the
+// Vulkan spec bounds log() only to 2^-21 absolute near 1 (where sqrt(-2 ln u1) would amplify
+// it ~1000x) and cos() to 2^-11 absolute. These are within a few f32 ulp on any conforming GPU.
+const LN2_HI: f32 = 0.693145751953125; // 15 significant bits: e * LN2_HI is exact
+const LN2_LO: f32 = 1.4286068203094172e-06;
+const TWO_PI: f32 = 6.283185307179586;
+
+// ln(u) for u > 0: u = m 2^e with m in [sqrt(1/2), sqrt(2)), ln m = 2 atanh(s) with
+// s = (m - 1) / (m + 1), |s| <= 0.172, summed to s^11 (the next term is < 1e-10 relative).
+fn ln_unit(u: f32) -> f32 {
+    let fr = frexp(u);
+    var m = fr.fract;
+    var e = f32(fr.exp);
+    if m < 0.70710678 {
+        m = 2.0 * m;
+        e = e - 1.0;
+    }
+    let s = (m - 1.0) / (m + 1.0);
+    let s2 = s * s;
+    let odd = 1.0 + s2 * (1.0 / 3.0 + s2 * (0.2 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0 + s2 * (1.0 / 11.0)))));
+    return e * LN2_HI + (e * LN2_LO + 2.0 * s * odd);
+}
+
+// cos(2 pi u) for u in [0, 1) a multiple of 2^-24: the quadrant q = round(4u) and r = u - q/4
+// in [-1/8, 1/8] are exact, then Taylor series on |x| = |2 pi r| <= pi/4 to x^10.
+fn cos_turns(u: f32) -> f32 {
+    let q = round(4.0 * u);
+    let x = TWO_PI * (u - 0.25 * q);
+    let x2 = x * x;
+    let c = 1.0 - x2 * (1.0 / 2.0 - x2 * (1.0 / 24.0 - x2 * (1.0 / 720.0 - x2 * (1.0 / 40320.0 - x2 * (1.0 / 3628800.0)))));
+    let sn = x * (1.0 - x2 * (1.0 / 6.0 - x2 * (1.0 / 120.0 - x2 * (1.0 / 5040.0 - x2 * (1.0 / 362880.0)))));
+    switch u32(q) % 4u {
+        case 1u: { return -sn; }
+        case 2u: { return -c; }
+        case 3u: { return sn; }
+        default: { return c; }
+    }
 }
 
 fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {

@@ -1,5 +1,7 @@
 // Embedding and layout helpers of the U-Net:
-//   sinusoidal:   out[b, i] = sin(t_b f_i), out[b, half + i] = cos(t_b f_i), f = freqs [half]
+//   time_rows:    out[b, :] = table[t_b, :], the sinusoidal embedding [sin(t f), cos(t f)] of
+//                 every step, built exactly on the host (GPU sin/cos are only accurate to
+//                 2^-11 absolute by the Vulkan spec); NaN for a step past the table
 //   add_over_len: acc[b, c, l] += e[b, c]          (time embedding broadcast over length)
 //   sum_over_len: out[b, c] = sum_l g[b, c, l]     (its backward, fixed order)
 //   copy_channels: dst[b, dst_off + c, l] (+)= src[b, src_off + c, l] (* rowscale[b]), c < n
@@ -8,8 +10,9 @@
 
 struct Params {
     b: u32,
-    // sinusoidal: dim; others: channels of src / the [B, C] embedding
+    // time_rows: dim; others: channels of src / the [B, C] embedding
     c: u32,
+    // time_rows: rows of the table; others: length
     l: u32,
     n: u32,
     dst_c: u32,
@@ -29,39 +32,28 @@ override WG: u32 = 256u;
 @group(0) @binding(1) var<storage, read> src: array<f32>;
 @group(0) @binding(2) var<storage, read_write> dst: array<f32>;
 @group(0) @binding(3) var<storage, read> steps: array<u32>;
-@group(0) @binding(4) var<storage, read> freqs: array<f32>;
+@group(0) @binding(4) var<storage, read> table: array<f32>;
 @group(0) @binding(5) var<storage, read> rowscale: array<f32>;
 
 fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * WG;
 }
 
-// 2 pi = HI + MID + LO with 8 and 12 significant bits in HI and MID, so k * HI and k * MID are
-// exact for k < 2^11 (Cody-Waite): a - 2 pi k keeps its digits for t up to ~12000.
-const TWO_PI_HI: f32 = 6.28125;
-const TWO_PI_MID: f32 = 0.0019354820251464844;
-const TWO_PI_LO: f32 = -1.7484555314695172e-07;
-
-// The f32 argument a reduced to [-pi, pi] before sin/cos: GPU sin/cos are only accurate there.
-fn reduce(a: f32) -> f32 {
-    let k = round(a * 0.15915494309189535);
-    return ((a - k * TWO_PI_HI) - k * TWO_PI_MID) - k * TWO_PI_LO;
-}
-
-// One thread per (b, i < dim / 2): writes the sin and the cos entry.
+// One thread per (b, j < dim): a copy, so the result is the host's value on any GPU.
 @compute @workgroup_size(WG)
-fn sinusoidal(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+fn time_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let idx = index(gid, nwg);
-    let half = p.c / 2u;
-    if idx >= p.b * half {
+    if idx >= p.b * p.c {
         return;
     }
-    let b = idx / half;
-    let i = idx % half;
-    // the f32 product t * f, as the reference rounds it
-    let a = reduce(f32(steps[b]) * freqs[i]);
-    dst[b * p.c + i] = sin(a);
-    dst[b * p.c + half + i] = cos(a);
+    let b = idx / p.c;
+    let j = idx % p.c;
+    let t = steps[b];
+    if t >= p.l {
+        dst[idx] = bitcast<f32>(0x7fc00000u);
+        return;
+    }
+    dst[idx] = table[t * p.c + j];
 }
 
 // dst = acc [B, C, L], src = e [B, C]

@@ -2,14 +2,14 @@
 
 use super::plan::{Plan, Size};
 use super::py::PyWorker;
-use super::report::{self, Report, Row};
+use super::report::{self, Report};
 use super::{ensemble, eval, sim, unet};
 use crate::gpu::GpuContext;
 use crate::gpu::context::describe;
 use anyhow::{Context, Result, bail};
 use std::path::{Path, PathBuf};
 
-/// The case families, in the order they run (the most informative first).
+/// The case families, in the order they run without `--only` (with it: the order given).
 pub const FAMILIES: [&str; 4] = ["sim", "ensemble", "unet", "eval"];
 
 pub struct Options {
@@ -30,6 +30,9 @@ pub struct Options {
     pub command: String,
     /// Where checkpoints and inputs shared with the Python side go (removed afterwards).
     pub work: PathBuf,
+    /// Where the report is rewritten after every family, so a run killed part-way keeps the
+    /// rows it measured.
+    pub out: Option<PathBuf>,
 }
 
 /// The config the end-to-end family trains and evaluates (toy sizes, minutes on 2 cores).
@@ -96,16 +99,41 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
         },
     };
     std::fs::create_dir_all(&o.work).with_context(|| format!("creating {}", o.work.display()))?;
-    let load_before = report::load_average();
-    let mut rows: Vec<Row> = Vec::new();
-    for fam in FAMILIES.iter().filter(|f| wanted(f)) {
+    let families: Vec<&str> = if o.only.is_empty() {
+        FAMILIES.to_vec()
+    } else {
+        o.only.iter().map(String::as_str).collect()
+    };
+    let mut report = Report {
+        command: o.command.clone(),
+        date_utc: String::new(),
+        adapter: describe(&ctx.info),
+        software_adapter: ctx.is_software(),
+        cpu: report::cpu_name(),
+        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        size,
+        sizes_note: plan.note.clone(),
+        reps: plan.reps,
+        warmup: plan.warmup,
+        reference,
+        load_average: [report::load_average(), 0.0],
+        rows: Vec::new(),
+        omitted: omitted(&wanted),
+    };
+    for fam in families {
         eprintln!("bench: {fam} ...");
-        let new = match *fam {
-            "sim" => sim::rows(&plan, py.as_mut(), o.seed)?,
-            "ensemble" => ensemble::rows(ctx, &plan, py.as_mut(), &o.work, o.seed)?,
-            "unet" => unet::rows(ctx, &plan, py.as_mut(), &o.work, o.seed)?,
-            _ => eval::rows(&o.work, Path::new(E2E_CONFIG))?,
+        let new = match fam {
+            "sim" => sim::rows(&plan, py.as_mut(), o.seed),
+            "ensemble" => ensemble::rows(ctx, &plan, py.as_mut(), &o.work, o.seed),
+            "unet" => unet::rows(ctx, &plan, py.as_mut(), &o.work, o.seed),
+            _ => eval::rows(&o.work, Path::new(E2E_CONFIG)),
         };
+        // A family that fails is reported and the next one runs.
+        let new = new.unwrap_or_else(|e| {
+            eprintln!("bench: {fam} failed: {e:#}");
+            report.omitted.push(format!("{fam}: failed: {e:#}"));
+            Vec::new()
+        });
         for r in &new {
             eprintln!(
                 "bench:   {}: {}: adaplan {:.4} s{}",
@@ -118,27 +146,23 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
                 ))
             );
         }
-        rows.extend(new);
+        report.rows.extend(new);
+        stamp(&mut report);
+        if let Some(dir) = &o.out {
+            report.write(dir)?;
+        }
     }
     drop(py);
     let _ = std::fs::remove_dir_all(&o.work);
+    stamp(&mut report);
+    Ok(report)
+}
+
+/// The report's date and closing load average, as of now.
+fn stamp(r: &mut Report) {
     let secs = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_secs());
-    Ok(Report {
-        command: o.command.clone(),
-        date_utc: report::utc(secs),
-        adapter: describe(&ctx.info),
-        software_adapter: ctx.is_software(),
-        cpu: report::cpu_name(),
-        cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        size,
-        sizes_note: plan.note.clone(),
-        reps: plan.reps,
-        warmup: plan.warmup,
-        reference,
-        load_average: [load_before, report::load_average()],
-        rows,
-        omitted: omitted(&wanted),
-    })
+    r.date_utc = report::utc(secs);
+    r.load_average[1] = report::load_average();
 }

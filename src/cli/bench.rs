@@ -81,7 +81,7 @@ pub struct AllArgs {
     /// work, 1 avoids its threads waiting on each other at every operation.
     #[arg(long)]
     pub torch_threads: Option<usize>,
-    /// Only these case families (repeatable): sim, ensemble, unet.
+    /// Only these case families (repeatable), in the order given: sim, ensemble, unet, eval.
     #[arg(long)]
     pub only: Vec<String>,
     /// Timed repetitions per side (default: 5 on a GPU, 3 on a software adapter, 2 with --small).
@@ -114,6 +114,7 @@ pub fn run(c: &BenchCommand) -> Result<()> {
         seed: a.seed,
         command: std::env::args().collect::<Vec<_>>().join(" "),
         work: std::env::temp_dir().join(format!("adaplan-bench-{}", std::process::id())),
+        out: Some(a.out.clone()),
     };
     let report = run::run_all(&ctx, &opts)?;
     report.write(&a.out)?;

@@ -11,12 +11,37 @@ pub struct InfoArgs {
     /// Also run one small kernel and check its result.
     #[arg(long)]
     pub selftest: bool,
+    /// Fail (exit 1) unless the chosen adapter is a GPU on Vulkan, Metal or DX12: no software
+    /// adapter, no GL. `scripts/gpu-check.sh` uses it to refuse a machine without a GPU.
+    #[arg(long)]
+    pub require_gpu: bool,
+}
+
+/// Every adapter of every backend, best first, one line each.
+fn adapter_list() -> String {
+    let all = crate::gpu::context::all_adapters();
+    let mut s = format!(
+        "adapters found ({}, every backend, best first):\n",
+        all.len()
+    );
+    for a in &all {
+        s += &format!("  - {}\n", crate::gpu::context::describe(a));
+    }
+    s
 }
 
 pub fn run(a: &InfoArgs) -> Result<()> {
     let cfg = a.cfg.load()?;
-    let ctx = GpuContext::new(&cfg.gpu.options())?;
+    let ctx = GpuContext::new(&cfg.gpu.options());
+    print!("{}", adapter_list());
+    let ctx = ctx?;
     print!("{}", ctx.report());
+    if a.require_gpu && !ctx.is_hardware() {
+        anyhow::bail!(
+            "--require-gpu: the chosen adapter {} is not a GPU on Vulkan/Metal/DX12 (see the list above)",
+            crate::gpu::context::describe(&ctx.info)
+        );
+    }
     if a.selftest {
         let n = 1000;
         let x: Vec<f32> = (0..n).map(|i| i as f32).collect();

@@ -156,6 +156,13 @@ impl DiffusionConfig {
                 bail!("key `diffusion.{k}`: must be at least 1");
             }
         }
+        let k_max = crate::nn::ops::embed::TIME_STEPS_MAX;
+        if self.k > k_max {
+            bail!(
+                "key `diffusion.k`: at most {k_max} diffusion steps (the U-Net's time-embedding table), got {}",
+                self.k
+            );
+        }
         if !(0.0..1.0).contains(&self.cond_drop) {
             bail!(
                 "key `diffusion.cond_drop`: must be in [0, 1), got {}",

@@ -18,12 +18,13 @@ pub fn words(seed: u32, request: u32, step: u32, element: u32) -> (u32, u32) {
     (hash32(base ^ 0x68e3_1da4), hash32(base ^ 0xb529_7a4d))
 }
 
-/// A standard normal by Box-Muller from 24-bit uniforms (u1 in (0, 1], so the log is finite).
+/// A standard normal by Box-Muller from 24-bit uniforms (u1 in (0, 1], so the log is finite),
+/// evaluated in f64 and rounded once: the truth the kernel's own log / cos approximate.
 pub fn normal(seed: u32, request: u32, step: u32, element: u32) -> f32 {
     let (a, b) = words(seed, request, step, element);
-    let u1 = ((a >> 8) + 1) as f32 * (1.0 / 16_777_216.0);
-    let u2 = (b >> 8) as f32 * (1.0 / 16_777_216.0);
-    (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    let u1 = ((a >> 8) + 1) as f64 / 16_777_216.0;
+    let u2 = (b >> 8) as f64 / 16_777_216.0;
+    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
 }
 
 /// Folds a 64-bit seed into the 32 bits the kernel takes.

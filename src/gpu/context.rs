@@ -2,9 +2,11 @@
 //!
 //! The instance is built from the environment so `WGPU_BACKEND` (vulkan, gl, ...) and
 //! `WGPU_ADAPTER_NAME` (case-insensitive substring) are honoured. Without them we rank every
-//! adapter and take the best: hardware before software, Vulkan before GL. Software adapters
-//! (lavapipe, llvmpipe) are therefore only used when nothing else exists; the fallback is never
-//! forced on a machine with a GPU.
+//! adapter and take the best: Vulkan / Metal / DX12 before GL, then hardware before software.
+//! The backend comes first because GL reports an NVIDIA GPU as `Other` and runs our compute
+//! through its own limits; a machine whose Vulkan driver is broken should fall to lavapipe and
+//! say so (`software: yes`), not to GL under a GPU's name. GL is used only when no other
+//! backend has an adapter. `adaplan info` lists every adapter found.
 
 use super::pipeline::PipelineCache;
 use super::timing::Profiler;
@@ -44,21 +46,41 @@ pub struct GpuContext {
 /// Features the framework uses whenever the adapter offers them.
 const WANTED_FEATURES: wgpu::Features = wgpu::Features::TIMESTAMP_QUERY;
 
-/// Lower is better: hardware first, then virtual, then CPU; Vulkan/Metal/DX12 before GL.
+/// Lower is better: Vulkan/Metal/DX12 before GL, then hardware, virtual, other, CPU.
 fn rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
-    let kind = match info.device_type {
+    rank_of(info.backend, info.device_type)
+}
+
+fn rank_of(backend: wgpu::Backend, device_type: wgpu::DeviceType) -> (u8, u8) {
+    let kind = match device_type {
         wgpu::DeviceType::DiscreteGpu => 0,
         wgpu::DeviceType::IntegratedGpu => 1,
         wgpu::DeviceType::VirtualGpu => 2,
         wgpu::DeviceType::Other => 3,
         wgpu::DeviceType::Cpu => 4,
     };
-    let backend = match info.backend {
+    let backend = match backend {
         wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
         wgpu::Backend::Gl => 1,
         _ => 2,
     };
-    (kind, backend)
+    (backend, kind)
+}
+
+/// Every adapter wgpu finds on any backend, in the order `GpuContext::new` would rank them
+/// (for diagnostics: `adaplan info`, `scripts/gpu-check.sh`).
+pub fn all_adapters() -> Vec<wgpu::AdapterInfo> {
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+        backends: wgpu::Backends::all(),
+        ..wgpu::InstanceDescriptor::new_without_display_handle_from_env()
+    });
+    let mut infos: Vec<wgpu::AdapterInfo> =
+        pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+            .iter()
+            .map(|a| a.get_info())
+            .collect();
+    infos.sort_by_key(rank);
+    infos
 }
 
 /// What to tell a user whose machine offers no adapter at all.
@@ -142,6 +164,11 @@ impl GpuContext {
 
     pub fn is_software(&self) -> bool {
         self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    /// A GPU driven through Vulkan, Metal or DX12: neither a software adapter nor GL.
+    pub fn is_hardware(&self) -> bool {
+        !self.is_software() && rank(&self.info).0 == 0
     }
 
     pub fn has_timestamps(&self) -> bool {
@@ -245,5 +272,31 @@ impl GpuContext {
             }
         );
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gl_never_outranks_vulkan_not_even_lavapipe() {
+        use wgpu::{Backend as B, DeviceType as D};
+        let mut v = vec![
+            (B::Gl, D::Other),
+            (B::Vulkan, D::Cpu),
+            (B::Gl, D::Cpu),
+            (B::Vulkan, D::DiscreteGpu),
+        ];
+        v.sort_by_key(|&(b, d)| rank_of(b, d));
+        assert_eq!(
+            v,
+            [
+                (B::Vulkan, D::DiscreteGpu),
+                (B::Vulkan, D::Cpu),
+                (B::Gl, D::Other),
+                (B::Gl, D::Cpu)
+            ]
+        );
     }
 }

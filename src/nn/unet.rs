@@ -59,7 +59,8 @@ pub struct TemporalUnet {
     pub grads: ParamSet,
     /// false (the default): each backward overwrites `grads`; true: it adds into them.
     pub accumulate_grads: bool,
-    freqs: Tensor,
+    /// The sinusoidal embedding of steps 0..TIME_STEPS_MAX, [steps, dim].
+    time_table: Tensor,
     ws: Workspace,
     saved: Option<Saved>,
     /// Adam state, made on the first update.
@@ -78,14 +79,15 @@ impl TemporalUnet {
         let specs = cfg.param_shapes();
         let params = ParamSet::from_host(ctx, &specs, values, "")?;
         let grads = ParamSet::zeros(ctx, &specs, "grad.")?;
-        let f = embed::sinusoidal_freqs(cfg.dim)?;
-        let freqs = ctx.upload_f32("sinusoidal.freqs", &[f.len()], &f)?;
+        let rows = embed::TIME_STEPS_MAX;
+        let table = embed::sinusoidal_table(cfg.dim, rows)?;
+        let time_table = ctx.upload_f32("sinusoidal.table", &[rows, cfg.dim], &table)?;
         Ok(TemporalUnet {
             cfg,
             params,
             grads,
             accumulate_grads: false,
-            freqs,
+            time_table,
             ws: Workspace::default(),
             saved: None,
             moments: Vec::new(),

@@ -1,4 +1,5 @@
-//! Host side of `shaders/embed.wgsl`: the sinusoidal time embedding, broadcasting a [B, C]
+//! Host side of `shaders/embed.wgsl`: the sinusoidal time embedding (a host-built table the
+//! kernel gathers rows of), broadcasting a [B, C]
 //! embedding over time and its backward, channel concat / split, and [B, R, S] transposes.
 
 use crate::gpu::{Batch, Bind, DType, GpuContext, Tensor};
@@ -53,8 +54,7 @@ fn go(
 }
 
 /// The dim/2 frequencies f_i = exp(-i ln(10000) / (dim/2 - 1)) in f32 as PyTorch builds them:
-/// an f32 arange times the f32-rounded scale, then exp (rounded once from f64 here, where a
-/// GPU's exp may be a few ulp off, which t = 999 would magnify).
+/// an f32 arange times the f32-rounded scale, then exp (rounded once from f64).
 pub fn sinusoidal_freqs(dim: usize) -> Result<Vec<f32>> {
     if dim < 4 || !dim.is_multiple_of(2) {
         bail!("sinusoidal embedding: dim {dim} must be even and at least 4");
@@ -65,13 +65,33 @@ pub fn sinusoidal_freqs(dim: usize) -> Result<Vec<f32>> {
         .collect())
 }
 
-/// out [B, dim] = [sin(t f), cos(t f)] for integer steps `t` (U32 [B]) and `freqs` [dim/2]
-/// from `sinusoidal_freqs`.
+/// Steps every U-Net's time table covers: the diffusion config refuses a larger K.
+pub const TIME_STEPS_MAX: usize = 1024;
+
+/// The sinusoidal embedding of steps 0..steps, [steps, dim], row t = [sin(a), cos(a)] with
+/// a_i = f32(t) * f_i rounded to f32 as PyTorch forms it, and sin / cos taken in f64 and
+/// rounded once: within half an f32 ulp of the truth of that argument.
+pub fn sinusoidal_table(dim: usize, steps: usize) -> Result<Vec<f32>> {
+    let freqs = sinusoidal_freqs(dim)?;
+    let half = dim / 2;
+    let mut out = vec![0f32; steps * dim];
+    for (t, row) in out.chunks_exact_mut(dim).enumerate() {
+        for (i, f) in freqs.iter().enumerate() {
+            let a = (t as f32 * f) as f64;
+            row[i] = a.sin() as f32;
+            row[half + i] = a.cos() as f32;
+        }
+    }
+    Ok(out)
+}
+
+/// out [B, dim] = table[t] for integer steps `t` (U32 [B]) and `table` [rows, dim] from
+/// `sinusoidal_table`; a step >= rows gives NaN, so it cannot pass unnoticed.
 pub fn sinusoidal(
     ctx: &GpuContext,
     batch: &mut Batch,
     t: &Tensor,
-    freqs: &Tensor,
+    table: &Tensor,
     out: &Tensor,
 ) -> Result<()> {
     if t.dtype != DType::U32 || t.shape.len() != 1 {
@@ -84,19 +104,21 @@ pub fn sinusoidal(
     }
     let (b, dim) = (t.shape[0], *out.shape.last().unwrap_or(&0));
     out.expect_shape(&[b, dim])?;
-    freqs.expect_shape(&[dim / 2])?;
+    let rows = table.shape.first().copied().unwrap_or(0);
+    table.expect_shape(&[rows, dim])?;
     let p = Params {
         b: b as u32,
         c: dim as u32,
+        l: rows as u32,
         ..Default::default()
     };
     go(
         ctx,
         batch,
-        "sinusoidal",
+        "time_rows",
         p,
-        &[(2, out.into()), (3, t.into()), (4, freqs.into())],
-        b * dim / 2,
+        &[(2, out.into()), (3, t.into()), (4, table.into())],
+        b * dim,
     )
 }
 

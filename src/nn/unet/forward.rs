@@ -137,8 +137,8 @@ impl TemporalUnet {
         let (dim, e_dim, n) = (cfg.dim, cfg.embed_dim(), cfg.levels());
         // time embedding, then the return embedding times the mask, concatenated into e
         let s = self.buf(ctx, "temb_sin", &[b, dim])?;
-        let freqs = self.freqs.clone();
-        embed::sinusoidal(ctx, batch, inp.t, &freqs, &s)?;
+        let table = self.time_table.clone();
+        embed::sinusoidal(ctx, batch, inp.t, &table, &s)?;
         let h0 = self.linear_fwd(ctx, batch, "time_mlp.lin0", &s, "time_mlp.h0")?;
         let m0 = self.mish_fwd(ctx, batch, &h0, "time_mlp.m0")?;
         let temb = self.linear_fwd(ctx, batch, "time_mlp.lin1", &m0, "temb")?;

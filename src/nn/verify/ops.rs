@@ -212,11 +212,12 @@ fn sinusoidal_rows(ctx: &GpuContext, f: &StFile) -> Result<Vec<Row>> {
     for case in case_names(f) {
         let want = f.f64(&format!("{case}.f64.y"))?;
         let dim = *want.shape.last().unwrap_or(&0);
-        let freqs = embed::sinusoidal_freqs(dim)?;
-        let freqs = ctx.upload_f32("freqs", &[freqs.len()], &freqs)?;
+        let n = embed::TIME_STEPS_MAX;
+        let table = embed::sinusoidal_table(dim, n)?;
+        let table = ctx.upload_f32("table", &[n, dim], &table)?;
         let out = ctx.upload_f32(&case, &want.shape, &vec![f32::NAN; want.data.len()])?;
         let mut bt = ctx.batch(&case);
-        embed::sinusoidal(ctx, &mut bt, &steps, &freqs, &out)?;
+        embed::sinusoidal(ctx, &mut bt, &steps, &table, &out)?;
         bt.run()?;
         rows.push(row(
             &format!("{case}.y"),
