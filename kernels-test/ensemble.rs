@@ -71,6 +71,7 @@ fn matches_invdyn_fixture() {
         .enumerate()
     {
         let want = f.f64(&format!("f64.output.{name}")).unwrap().data;
+        // log is 2^-21 absolute near 1, 3 ulp below 0.5: ~10x inside 1e-5 (docs/gpu-precision.md)
         assert_rel(name, &got[i], &want, 1e-5, 0.0);
     }
     assert_eq!(action, fixture_labels(&f, "f64.output.action"));

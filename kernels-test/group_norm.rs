@@ -51,6 +51,7 @@ fn group_norm_matches_torch_fixture() {
             &load(&f, &key("beta")),
             &load(&f, &key("gy")),
         );
+        // rstd = 1 / sqrt: ~7 ulp on any conforming GPU, under 2e-6 (docs/gpu-precision.md).
         // Degenerate groups (zero or tiny variance) amplify rounding by rstd ~ 316: absolute.
         let degenerate = case == "C8_L1" || case.ends_with("const");
         let atol = if degenerate { 3e-4 } else { 0.0 };

@@ -23,6 +23,8 @@ fn mish_matches_torch_fixture() {
     for case in ["edge", "random"] {
         let key = |s: &str| format!("{case}.{s}");
         let [y, gx] = gpu(&load(&f, &key("x")), &load(&f, &key("gy")));
+        // Any conforming GPU: exp is within 3 + 2|x| ulp and t = tanh(softplus) is at most
+        // ~0.5x as sensitive to it (docs/gpu-precision.md).
         check(&f, &key("f64.y"), &y, 1e-6, 1e-7);
         check(&f, &key("f64.grad.x"), &gx, 1e-6, 1e-7);
     }

@@ -61,6 +61,8 @@ fn matches_torch_fixture_cases() {
     softmax_ce::softmax(c, &mut b, &tl, &pr).unwrap();
     softmax_ce::softmax_backward(c, &mut b, &pr, &gy, &dl).unwrap();
     b.run().unwrap();
+    // Any conforming GPU: the top probability sees <= 6 ulp of exp and 2^-21 of log
+    // (docs/gpu-precision.md).
     assert_rel("softmax", &read(&pr), &want("softmax.f64.y"), 1e-6, 0.0);
     assert_rel(
         "softmax grad",

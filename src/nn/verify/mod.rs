@@ -16,7 +16,8 @@ use std::path::Path;
 
 /// README's acceptance bars for a float32 port: forward values within 1e-4 of the tensor's max
 /// |f64|, gradients within 1e-3 of max(tensor max, 1e-3 x the model's largest gradient). That is
-/// 100x PyTorch's own float32 error, room for WGSL's exp/tanh and another summation order.
+/// 100x PyTorch's own float32 error, room for WGSL's exp/tanh and another summation order; the
+/// Vulkan spec's loosest exp / log / sqrt stay well inside it (docs/gpu-precision.md).
 pub const FORWARD_TOL: f64 = 1e-4;
 pub const GRAD_TOL: f64 = 1e-3;
 pub const GRAD_FLOOR: f64 = 1e-3;
