@@ -1,6 +1,7 @@
 //! The whole pipeline on configs/ci.toml (toy sizes, software adapter): every stage's outputs
-//! exist, a second run skips every stage, and two runs with the same seed write byte-identical
-//! models, datasets and per-episode results.
+//! exist, a second run skips every stage, a changed model is evaluated again, results holding
+//! another run's markers never make a run skip, and two runs with the same seed write
+//! byte-identical models, datasets and per-episode results.
 
 use adaplan::cli::{Cli, run};
 use clap::Parser;
@@ -72,6 +73,12 @@ fn ci_config_runs_end_to_end_deterministically() {
             table.contains(&format!("| {p} |")),
             "{p} missing from table.md"
         );
+        // Figure 2 names every bar (plotters writes a text element's content on its own line)
+        let fig2 = std::fs::read_to_string(ra.join("fig2_mean_length.svg")).unwrap();
+        assert!(
+            fig2.contains(&format!("\n{p}\n</text>")),
+            "{p} not named in Figure 2"
+        );
     }
     // Up to date: the second run skips everything and changes nothing.
     let before = std::fs::metadata(a.join("data/dataset.safetensors"))
@@ -88,13 +95,69 @@ fn ci_config_runs_end_to_end_deterministically() {
             .modified()
             .unwrap()
     );
-    // Same seed, fresh folders: the same bytes.
+    let episodes_a = std::fs::read(ra.join("episodes.json")).unwrap();
+    // One changed byte in the model: the evaluation and the sweep rerun, training does not.
+    let model = a.join("diffusion/model.safetensors");
+    let mut bytes = std::fs::read(&model).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&model, &bytes).unwrap();
+    let eval_marker = a.join("stages/evaluation.json");
+    let before_eval = mtime(&eval_marker);
+    pipeline(&a, &ra);
+    assert_ne!(
+        before_eval,
+        mtime(&eval_marker),
+        "a changed model was not evaluated"
+    );
+    assert_eq!(before, mtime(&a.join("data/dataset.safetensors")));
+    // ... and a rerun right after skips everything again.
+    let t0 = std::time::Instant::now();
+    pipeline(&a, &ra);
+    assert!(t0.elapsed().as_secs_f64() < 5.0, "third run redid work");
+    assert_eq!(
+        mtime(&eval_marker),
+        mtime(&a.join("stages/evaluation.json"))
+    );
+    // Same seed, fresh run folder, results folder holding the earlier run's markers (as a
+    // fresh clone holds committed results): everything runs, and writes the same bytes.
+    copy_dir(&ra, &rb);
     pipeline(&b, &rb);
+    assert!(
+        b.join("stages/evaluation.json").exists(),
+        "evaluation skipped"
+    );
+    assert!(b.join("stages/sweep.json").exists(), "sweep skipped");
     for f in ARTIFACTS {
         let same = std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap();
-        assert!(same, "{f} differs between runs");
+        assert!(
+            same || f.starts_with("diffusion/model"),
+            "{f} differs between runs"
+        );
     }
-    let same = std::fs::read(ra.join("episodes.json")).unwrap()
-        == std::fs::read(rb.join("episodes.json")).unwrap();
+    let same = episodes_a == std::fs::read(rb.join("episodes.json")).unwrap();
     assert!(same, "per-episode results differ between runs");
+    // The record beside the results names the models by digest.
+    let record = std::fs::read_to_string(rb.join("eval/stage.json")).unwrap();
+    assert!(
+        record.contains("\"diffusion\"") && record.contains("\"models\""),
+        "{record}"
+    );
+}
+
+fn mtime(p: &Path) -> std::time::SystemTime {
+    std::fs::metadata(p).unwrap().modified().unwrap()
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let dst = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_dir(&p, &dst);
+        } else {
+            std::fs::copy(&p, &dst).unwrap();
+        }
+    }
 }

@@ -62,18 +62,9 @@ impl RunArgs {
     }
 }
 
-/// A progress bar on stderr (hidden when stderr is not a terminal).
-pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
-    let bar = indicatif::ProgressBar::new(len);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{prefix:>10} [{bar:30}] {pos}/{len} {elapsed_precise} {msg}",
-        )
-        .expect("a valid template")
-        .progress_chars("=> "),
-    );
-    bar.set_prefix(what.to_string());
-    bar
+/// Progress on stderr: a bar in a terminal, a line every 30 s in a log.
+pub fn progress(len: u64, what: &str) -> crate::util::progress::Progress {
+    crate::util::progress::Progress::new(len, what)
 }
 
 #[derive(Subcommand, Debug)]

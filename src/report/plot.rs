@@ -103,54 +103,67 @@ pub fn lines(
     save(path, &svg)
 }
 
-/// Vertical bars with error whiskers: (label, value, +- half-width).
-pub fn bars(path: &Path, title: &str, y_label: &str, bars: &[(String, f64, f64)]) -> Result<()> {
+/// One bar: its name (drawn under it), value, and the whisker's ends (e.g. a percentile CI,
+/// which need not be symmetric).
+pub struct Bar {
+    pub name: String,
+    pub value: f64,
+    pub lo: f64,
+    pub hi: f64,
+}
+
+/// Vertical bars with error whiskers, each named on the x axis.
+pub fn bars(path: &Path, title: &str, y_label: &str, bars: &[Bar]) -> Result<()> {
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (720, 450)).into_drawing_area();
         root.fill(&WHITE).map_err(err(path))?;
         let top = bars
             .iter()
-            .map(|b| b.1 + b.2)
+            .map(|b| b.hi.max(b.value))
+            .filter(|v| v.is_finite())
             .fold(0.0f64, f64::max)
             .max(1e-9)
             * 1.1;
-        let n = bars.len();
+        let n = bars.len() as i32;
         let mut chart = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 20))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(60)
-            .build_cartesian_2d(0f64..n as f64, 0f64..top)
+            .build_cartesian_2d((0..n).into_segmented(), 0f64..top)
             .map_err(err(path))?;
-        let labels: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
         chart
             .configure_mesh()
             .disable_x_mesh()
-            .x_labels(n + 1)
-            .x_label_formatter(&|x| {
-                let i = (*x - 0.5).round();
-                if (x - 0.5 - i).abs() < 1e-6 && i >= 0.0 {
-                    labels.get(i as usize).cloned().unwrap_or_default()
-                } else {
-                    String::new()
-                }
+            .x_labels(bars.len().max(1))
+            .x_label_formatter(&|x| match x {
+                SegmentValue::CenterOf(i) => usize::try_from(*i)
+                    .ok()
+                    .and_then(|i| bars.get(i))
+                    .map_or(String::new(), |b| b.name.clone()),
+                _ => String::new(),
             })
             .y_desc(y_label)
             .draw()
             .map_err(err(path))?;
-        for (i, (_, v, e)) in bars.iter().enumerate() {
+        for (i, b) in bars.iter().enumerate() {
             let c = COLORS[i % COLORS.len()];
-            let x = i as f64;
+            let i = i as i32;
             chart
-                .draw_series([Rectangle::new(
-                    [(x + 0.15, 0.0), (x + 0.85, *v)],
-                    c.filled(),
-                )])
+                .draw_series(
+                    Histogram::vertical(&chart)
+                        .margin(20)
+                        .style(c.filled())
+                        .data([(i, b.value)]),
+                )
                 .map_err(err(path))?;
             chart
                 .draw_series([PathElement::new(
-                    vec![(x + 0.5, v - e), (x + 0.5, v + e)],
+                    vec![
+                        (SegmentValue::CenterOf(i), b.lo),
+                        (SegmentValue::CenterOf(i), b.hi),
+                    ],
                     BLACK.stroke_width(2),
                 )])
                 .map_err(err(path))?;
@@ -234,6 +247,17 @@ fn save(path: &Path, svg: &str) -> Result<()> {
 mod tests {
     use super::*;
 
+    /// The contents of every `<text>` element of an SVG, trimmed.
+    fn texts(svg: &str) -> Vec<String> {
+        svg.split("<text")
+            .skip(1)
+            .filter_map(|t| {
+                let body = &t[t.find('>')? + 1..];
+                Some(body[..body.find("</text>")?].trim().to_string())
+            })
+            .collect()
+    }
+
     #[test]
     fn writes_svg_files_with_the_labels() {
         let dir = tempfile::tempdir().unwrap();
@@ -248,14 +272,27 @@ mod tests {
             text.starts_with("<svg") && text.contains("title here") && text.contains("adaptive")
         );
         let b = dir.path().join("b.svg");
-        bars(
-            &b,
-            "bars",
-            "length",
-            &[("a".into(), 3.0, 0.5), ("b".into(), 2.0, 0.1)],
-        )
-        .unwrap();
-        assert!(std::fs::read_to_string(&b).unwrap().contains("<rect"));
+        let bar = |name: &str, value, lo, hi| Bar {
+            name: name.into(),
+            value,
+            lo,
+            hi,
+        };
+        let names = ["continuous", "no-replan", "adaptive(eps=0.1)", "fixed(k=3)"];
+        let data: Vec<Bar> = names
+            .iter()
+            .enumerate()
+            .map(|(i, n)| bar(n, 3.0 + i as f64, 2.0 + i as f64, 3.5 + i as f64))
+            .collect();
+        bars(&b, "bars", "length", &data).unwrap();
+        let text = std::fs::read_to_string(&b).unwrap();
+        assert!(text.contains("<rect"));
+        // every bar's name is drawn as a text element, once
+        let drawn = texts(&text);
+        for n in names {
+            let k = drawn.iter().filter(|t| t.as_str() == n).count();
+            assert_eq!(k, 1, "{n} drawn {k} times: {drawn:?}");
+        }
         // each SVG has its PNG: the signature, the plot's size, and more than one colour
         for p in [&p, &b] {
             let bytes = std::fs::read(p.with_extension("png")).unwrap();

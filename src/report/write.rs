@@ -1,6 +1,6 @@
 //! Writing an evaluation's or a sweep's outputs into a results folder.
 
-use super::plot::{Series, bars, lines};
+use super::plot::{Bar, Series, bars, lines};
 use super::table::{table1, time_split};
 use crate::eval::episodes::EvalRun;
 use crate::eval::metrics::Metrics;
@@ -8,15 +8,32 @@ use crate::util::fsx::write_atomic;
 use anyhow::Result;
 use std::path::Path;
 
-/// The git revision of the working tree, when there is one.
+/// The git revision of the working tree, when there is one, with "+changes" when the tree
+/// differs from it outside results/ (so a result's header says whether its code was committed;
+/// the run's own outputs do not count).
 pub fn git_revision() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "--short", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_else(|| "unknown".into())
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    match git(&["rev-parse", "--short", "HEAD"]) {
+        None => "unknown".into(),
+        Some(rev) => match git(&[
+            "status",
+            "--porcelain",
+            "--untracked-files=no",
+            "--",
+            ".",
+            ":(exclude)results",
+        ]) {
+            Some(s) if !s.is_empty() => format!("{rev}+changes"),
+            _ => rev,
+        },
+    }
 }
 
 /// Adds the per-kernel section to table.md (written by `write_eval`) and, when it was
@@ -52,14 +69,13 @@ pub fn write_eval(dir: &Path, header: &str, results: &[(EvalRun, Metrics)]) -> R
         &dir.join("metrics.json"),
         serde_json::to_string_pretty(&owned)?.as_bytes(),
     )?;
-    let b: Vec<(String, f64, f64)> = owned
+    let b: Vec<Bar> = owned
         .iter()
-        .map(|m| {
-            (
-                m.planner.clone(),
-                m.length.mean,
-                (m.length.ci95.1 - m.length.ci95.0) / 2.0,
-            )
+        .map(|m| Bar {
+            name: m.planner.clone(),
+            value: m.length.mean,
+            lo: m.length.ci95.0,
+            hi: m.length.ci95.1,
         })
         .collect();
     bars(
