@@ -5,8 +5,8 @@ use adaplan::bench::kernels::{KernelBench, run};
 use adaplan::gpu::{GpuContext, GpuOptions};
 use adaplan::nn::unet::UnetConfig;
 
-#[test]
-fn kernel_bench_reports_every_family() {
+/// `bench kernels` on a toy CFG U-Net (dim 8, mults 1,2, H 8, batch 2) with K steps.
+fn toy_bench(k: usize) -> String {
     let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
     let unet = UnetConfig {
         obs_dim: 5,
@@ -17,15 +17,12 @@ fn kernel_bench_reports_every_family() {
         kernel_size: 5,
         n_groups: 8,
     };
-    let md = run(
-        &ctx,
-        &KernelBench {
-            unet,
-            batch: 2,
-            k: 3,
-        },
-    )
-    .unwrap();
+    run(&ctx, &KernelBench { unet, batch: 2, k }).unwrap()
+}
+
+#[test]
+fn kernel_bench_reports_every_family() {
+    let md = toy_bench(3);
     for k in [
         "conv1d::forward",
         "conv1d::weight_grad",
@@ -53,25 +50,7 @@ fn kernel_bench_reports_every_family() {
 /// query set holds: profiling it must time every dispatch, in chunks.
 #[test]
 fn k100_sampling_call_is_profiled_past_one_query_set() {
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
-    let unet = UnetConfig {
-        obs_dim: 5,
-        dim: 8,
-        dim_mults: vec![1, 2],
-        horizon: 8,
-        returns_condition: true,
-        kernel_size: 5,
-        n_groups: 8,
-    };
-    let md = run(
-        &ctx,
-        &KernelBench {
-            unet,
-            batch: 2,
-            k: 100,
-        },
-    )
-    .unwrap();
+    let md = toy_bench(100);
     assert!(md.contains(", 100 NFE)"), "{md}");
     // ddpm::step runs once per reverse step: all 100 of them were timed.
     let sampling = md.split("## One sampling call").nth(1).unwrap();
