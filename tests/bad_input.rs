@@ -61,6 +61,7 @@ fn dataset_of(obs_dim: usize, len: usize) -> Dataset {
         seed: 1,
         observations: (0..len * obs_dim).map(|i| (i % 7) as f32 * 0.1).collect(),
         actions: (0..len as i64).map(|a| a % 5).collect(),
+        effective: Vec::new(),
         rewards: vec![0.5; len],
         terminated: false,
         truncated: true,

@@ -46,6 +46,8 @@ fn ensemble_learns_inverse_dynamics_and_gates() {
         learning_rate: 3e-3,
         holdout: 0.2,
         log_every: 100,
+        // the synthetic episodes record no effective actions
+        labels: "chosen".into(),
     };
     let (ens, report) = train(&ctx, &cfg, 7, &ds, &norm, |_, _| {}).unwrap();
     assert!(report.mean.accuracy > 0.9, "{report:?}");

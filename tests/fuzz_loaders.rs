@@ -190,6 +190,7 @@ fn corpus() -> Corpus {
             seed: e,
             observations: (0..2 * len).map(|i| i as f32 * 0.5 - 1.0).collect(),
             actions: (0..len as i64).collect(),
+            effective: Vec::new(),
             rewards: vec![0.25; len],
             terminated: e == 0,
             truncated: e == 1,

@@ -54,12 +54,14 @@ pub fn gen_stage(
     let d = &cfg.data;
     let bar = super::progress(d.steps as u64, "dataset");
     let t0 = std::time::Instant::now();
-    let source =
-        serde_json::json!({"policy": d.policy, "epsilon": d.epsilon, "env": cfg.env, "seed": cfg.seed}).to_string();
+    let source = serde_json::json!({"policy": d.policy, "propose": d.propose, "shield": d.shield(),
+        "epsilon": d.epsilon, "env": cfg.env, "seed": cfg.seed})
+    .to_string();
     let seed = crate::util::rng::derive(cfg.seed, &[0xDA7A]);
-    let ds = generate(
+    let (ds, stats) = generate(
         &policy,
         d.mode(),
+        d.shield(),
         highway_envs(&cfg.env, d.n_envs)?,
         seed,
         d.steps,
@@ -72,11 +74,20 @@ pub fn gen_stage(
     let norm = Normalizer::fit(d.normalizer, &ds.observations, ds.obs_dim, d.knots)?;
     norm.save(&paths.normalizer())?;
     cfg.write_resolved(&paths.dir)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let shielded = d.shield().map_or(String::new(), |_| {
+        format!(
+            "; shield: {:.2} % of {} proposals vetoed, {} steps without a crash-free action",
+            100.0 * stats.veto_rate(),
+            stats.decisions,
+            stats.unsafe_steps
+        )
+    });
     println!(
-        "wrote {} transitions in {} episodes in {:.1} s to {}\n{}",
+        "wrote {} transitions in {} episodes in {secs:.1} s ({:.0} steps/s{shielded}) to {}\n{}",
         ds.len(),
         ds.n_episodes(),
-        t0.elapsed().as_secs_f64(),
+        stats.decisions as f64 / secs.max(1e-9),
         paths.dataset().display(),
         ds.summary()
     );

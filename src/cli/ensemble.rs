@@ -43,5 +43,11 @@ pub fn train_stage(cfg: &crate::config::Config, dir: &std::path::Path) -> Result
         "| ensemble mean | {:.4} | {:.4} |",
         report.mean.accuracy, report.mean.ece
     );
+    println!(
+        "\ngate pass rate on the held-out recorded pairs (share with entropy < epsilon):\n| epsilon | total | epistemic |\n|---:|---:|---:|"
+    );
+    for g in &report.gate_pass_rate {
+        println!("| {} | {:.3} | {:.3} |", g.epsilon, g.total, g.epistemic);
+    }
     Ok(())
 }

@@ -59,20 +59,34 @@ pub fn eval(a: &EvalExpertArgs) -> Result<()> {
     let n = a.episodes.unwrap_or(cfg.expert.eval_episodes as u64);
     // The evaluation seed stream is distinct from training's episode seeds.
     let seed = crate::util::rng::derive(cfg.seed, &[0xE7A1]);
-    let actors = [
+    // The data policy first ([data]: the shield over the expert's proposals, or the expert as
+    // it acts), then the expert greedy and sampled and the baselines, on the same episodes.
+    let d = &cfg.data;
+    let data_actor = match d.shield() {
+        Some(sh) => Actor::Shielded(&policy, d.mode(), sh),
+        None => Actor::Policy(&policy, d.mode()),
+    };
+    let mut actors = vec![data_actor];
+    for a in [
         Actor::Policy(&policy, ActMode::Greedy),
         Actor::Policy(&policy, ActMode::Sample),
-        Actor::Random,
-        Actor::Constant(1),
-    ];
+    ] {
+        if a.label() != actors[0].label() {
+            actors.push(a);
+        }
+    }
+    actors.extend([Actor::Random, Actor::Constant(1), Actor::Constant(4)]);
     let mut rows = Vec::new();
-    for actor in &actors {
+    for (i, actor) in actors.iter().enumerate() {
         let bar = super::progress(n, &actor.label());
-        let eps = play(highway_envs(&cfg.env, a.envs)?, seed, n, actor, |k| {
+        let played = play(highway_envs(&cfg.env, a.envs)?, seed, n, actor, |k| {
             bar.set_position(k as u64)
-        });
+        })?;
         bar.finish_and_clear();
-        rows.push(score(actor.label(), &eps));
+        let mut row = score(actor.label(), &played.episodes);
+        row.data_policy = i == 0;
+        row.veto_rate = played.veto_rate;
+        rows.push(row);
     }
     let md = format!(
         "# Expert evaluation ({} episodes per policy, env preset `{}`)\n\n{}",
@@ -81,6 +95,8 @@ pub fn eval(a: &EvalExpertArgs) -> Result<()> {
         table(&rows)
     );
     print!("{md}");
+    // the last line: the rows as one line of JSON, for scripts
+    println!("{}", serde_json::to_string(&rows)?);
     crate::util::fsx::write_atomic(&paths.dir.join("eval.md"), md.as_bytes())?;
     crate::util::fsx::write_atomic(
         &paths.dir.join("eval.json"),

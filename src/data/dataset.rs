@@ -6,6 +6,8 @@
 //! (1 where the episode ended by a crash), `timeouts` I64 [T] (1 where it hit the time limit),
 //! `episode_starts` I64 [E] (index of each episode's first transition; episodes are contiguous
 //! and in order), `episode_lengths` I64 [E], `episode_seeds` I64 [E] (the reset seed's 64 bits).
+//! Optional: `effective_actions` I64 [T], the executed action as (s_t, s_t+1) shows it (IDLE
+//! where the action changed nothing; `HighwayEnv::effective_action`), in datasets made since.
 //! Metadata: `format` = "adaplan-dataset-v1", `obs_dim`, `n_actions`, and `source` (JSON: how it
 //! was made).
 
@@ -22,6 +24,8 @@ pub struct Dataset {
     pub n_actions: usize,
     pub observations: Vec<f32>,
     pub actions: Vec<i64>,
+    /// The effective action of every transition, where every episode recorded it.
+    pub effective_actions: Option<Vec<i64>>,
     pub rewards: Vec<f32>,
     pub terminals: Vec<bool>,
     pub timeouts: Vec<bool>,
@@ -37,6 +41,8 @@ pub struct EpisodeData {
     pub seed: u64,
     pub observations: Vec<f32>,
     pub actions: Vec<i64>,
+    /// The effective actions (empty where the environment does not tell them).
+    pub effective: Vec<i64>,
     pub rewards: Vec<f32>,
     pub terminated: bool,
     pub truncated: bool,
@@ -48,6 +54,7 @@ impl Dataset {
             obs_dim,
             n_actions,
             source,
+            effective_actions: Some(Vec::new()),
             ..Default::default()
         }
     }
@@ -84,6 +91,14 @@ impl Dataset {
         self.episode_seeds.push(ep.seed);
         self.observations.extend_from_slice(&ep.observations);
         self.actions.extend_from_slice(&ep.actions);
+        // effective actions are known only while every episode records them
+        if ep.effective.len() == n {
+            if let Some(e) = &mut self.effective_actions {
+                e.extend_from_slice(&ep.effective);
+            }
+        } else {
+            self.effective_actions = None;
+        }
         self.rewards.extend_from_slice(&ep.rewards);
         for i in 0..n {
             let last = i + 1 == n;
@@ -106,20 +121,20 @@ impl Dataset {
             ("n_actions".to_string(), self.n_actions.to_string()),
             ("source".to_string(), self.source.clone()),
         ]);
-        write(
-            path,
-            &[
-                Out::F32("observations", vec![t, self.obs_dim], &self.observations),
-                Out::I64("actions", vec![t], &self.actions),
-                Out::F32("rewards", vec![t], &self.rewards),
-                Out::I64("terminals", vec![t], &terms),
-                Out::I64("timeouts", vec![t], &outs),
-                Out::I64("episode_starts", vec![e], &starts),
-                Out::I64("episode_lengths", vec![e], &lengths),
-                Out::I64("episode_seeds", vec![e], &seeds),
-            ],
-            meta,
-        )
+        let mut tensors = vec![
+            Out::F32("observations", vec![t, self.obs_dim], &self.observations),
+            Out::I64("actions", vec![t], &self.actions),
+            Out::F32("rewards", vec![t], &self.rewards),
+            Out::I64("terminals", vec![t], &terms),
+            Out::I64("timeouts", vec![t], &outs),
+            Out::I64("episode_starts", vec![e], &starts),
+            Out::I64("episode_lengths", vec![e], &lengths),
+            Out::I64("episode_seeds", vec![e], &seeds),
+        ];
+        if let Some(eff) = &self.effective_actions {
+            tensors.push(Out::I64("effective_actions", vec![t], eff));
+        }
+        write(path, &tensors, meta)
     }
 
     /// Loads and checks a dataset: every tensor present with consistent shapes, episodes
@@ -172,6 +187,19 @@ impl Dataset {
         {
             bail!("{p}: tensor `actions` holds {bad}, outside 0..{n_actions}");
         }
+        let effective_actions = match f.i64("effective_actions") {
+            Err(_) => None,
+            Ok(v) if v.shape != [t] => bail!(
+                "{p}: tensor `effective_actions` has shape {:?}, expected [{t}]",
+                v.shape
+            ),
+            Ok(v) => {
+                if let Some(bad) = v.data.iter().find(|&&a| a < 0 || a as usize >= n_actions) {
+                    bail!("{p}: tensor `effective_actions` holds {bad}, outside 0..{n_actions}");
+                }
+                Some(v.data)
+            }
+        };
         if observations.iter().any(|v| !v.is_finite()) {
             bail!("{p}: tensor `observations` holds a non-finite value");
         }
@@ -180,6 +208,7 @@ impl Dataset {
             n_actions,
             observations,
             actions: actions.data,
+            effective_actions,
             rewards,
             terminals,
             timeouts,
@@ -263,6 +292,7 @@ mod tests {
             seed: u64::MAX,
             observations: vec![0.0, 1.0, 2.0, 3.0],
             actions: vec![1, 4],
+            effective: vec![1, 1],
             rewards: vec![0.5, 0.25],
             terminated: true,
             truncated: false,
@@ -271,6 +301,7 @@ mod tests {
             seed: 3,
             observations: vec![4.0, 5.0],
             actions: vec![0],
+            effective: vec![1],
             rewards: vec![1.0],
             terminated: false,
             truncated: true,
@@ -286,6 +317,7 @@ mod tests {
         d.save(&p).unwrap();
         let back = Dataset::load(&p).unwrap();
         assert_eq!(back, d);
+        assert_eq!(back.effective_actions, Some(vec![1, 1, 1]));
         assert_eq!(back.episode(1), 2..3);
         assert_eq!(back.terminals, vec![false, true, false]);
         assert_eq!(back.timeouts, vec![false, false, true]);

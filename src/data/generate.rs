@@ -2,26 +2,47 @@
 //!
 //! Episode `e` is played from `episode_seed(seed, e)` with action noise from its own stream, so
 //! the dataset is the first E episodes in index order whatever the number of environments.
+//! With a shield, each proposed action is checked by lookahead first (`expert::shield`); the
+//! dataset records what was executed, and its effective action (IDLE where it changed nothing).
 
 use super::dataset::{Dataset, EpisodeData};
 use crate::expert::env::Env;
 use crate::expert::policy::{ActMode, Policy, choose};
 use crate::expert::runner::Runner;
+use crate::expert::shield::{ShieldConfig, verdicts};
 use crate::util::rng::Stream;
 use anyhow::Result;
 use std::collections::BTreeMap;
 
+/// How the data policy acted, over every step it took (including episodes past the dataset).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GenStats {
+    pub decisions: u64,
+    /// Proposals the shield replaced.
+    pub vetoes: u64,
+    /// Steps where no action's lookahead was crash-free.
+    pub unsafe_steps: u64,
+}
+
+impl GenStats {
+    pub fn veto_rate(&self) -> f64 {
+        self.vetoes as f64 / self.decisions.max(1) as f64
+    }
+}
+
 /// Plays episodes until the first E complete episodes hold at least `target_steps` transitions.
 /// `on_progress(steps_done)` is called after every batch step.
-pub fn generate<E: Env>(
+#[allow(clippy::too_many_arguments)]
+pub fn generate<E: Env + Sync>(
     policy: &Policy,
     mode: ActMode,
+    shield: Option<&ShieldConfig>,
     envs: Vec<E>,
     seed: u64,
     target_steps: usize,
     source: String,
     mut on_progress: impl FnMut(usize),
-) -> Result<Dataset> {
+) -> Result<(Dataset, GenStats)> {
     let n = envs.len();
     let (d, k) = (envs[0].obs_dim(), envs[0].n_actions());
     let mut runner = Runner::new(envs, seed, None);
@@ -30,6 +51,7 @@ pub fn generate<E: Env>(
     let mut open: Vec<EpisodeData> = (0..n).map(|i| fresh(runner.current_seed(i))).collect();
     let mut done: BTreeMap<u64, EpisodeData> = BTreeMap::new();
     let mut collected = 0usize;
+    let mut stats = GenStats::default();
     loop {
         // The prefix 0..E of finished episodes, once it is long enough, is the dataset.
         let mut prefix = 0usize;
@@ -46,19 +68,35 @@ pub fn generate<E: Env>(
             for (_, ep) in done.into_iter().take(count as usize) {
                 ds.push(ep);
             }
-            return Ok(ds);
+            return Ok((ds, stats));
         }
         let obs = runner.obs.clone();
         let probs = policy.probs(&obs, n);
-        let mut actions = Vec::with_capacity(n);
+        let mut proposed = Vec::with_capacity(n);
         for i in 0..n {
             let ep = runner.current_episode(i);
             if streams[i].0 != ep {
                 streams[i] = (ep, noise(ep));
             }
             let row = &probs[i * k..(i + 1) * k];
-            actions.push(choose(row, mode, &mut streams[i].1));
+            proposed.push(choose(row, mode, &mut streams[i].1));
         }
+        let actions: Vec<usize> = match shield {
+            None => proposed,
+            Some(cfg) => {
+                let mut out = Vec::with_capacity(n);
+                for v in verdicts(&runner.envs, &proposed, &probs, cfg)? {
+                    stats.vetoes += v.vetoed as u64;
+                    stats.unsafe_steps += !v.safe as u64;
+                    out.push(v.action);
+                }
+                out
+            }
+        };
+        stats.decisions += n as u64;
+        let effective: Vec<usize> = (0..n)
+            .map(|i| runner.envs[i].effective_action(actions[i]))
+            .collect();
         let index: Vec<u64> = (0..n).map(|i| runner.current_episode(i)).collect();
         let (steps, _) = runner.step(&actions);
         for (i, s) in steps.into_iter().enumerate() {
@@ -66,6 +104,7 @@ pub fn generate<E: Env>(
             let ep = &mut open[i];
             ep.observations.extend_from_slice(&obs[i * d..(i + 1) * d]);
             ep.actions.push(actions[i] as i64);
+            ep.effective.push(effective[i] as i64);
             ep.rewards.push(s.reward as f32);
             collected += 1;
             if s.terminated || s.truncated {
@@ -95,7 +134,18 @@ mod tests {
         let mut rng = Stream::new(2, &[]);
         let policy = Policy::new(3, 3, &[8], &mut rng);
         let envs = (0..n_envs).map(|_| MatchEnv::new(3, 5)).collect();
-        generate(&policy, ActMode::Sample, envs, 11, 23, "{}".into(), |_| {}).unwrap()
+        generate(
+            &policy,
+            ActMode::Sample,
+            None,
+            envs,
+            11,
+            23,
+            "{}".into(),
+            |_| {},
+        )
+        .unwrap()
+        .0
     }
 
     #[test]

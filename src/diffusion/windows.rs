@@ -86,6 +86,7 @@ mod tests {
             seed: 0,
             observations: vec![1.0, 2.0, 3.0, 4.0],
             actions: vec![1; 4],
+            effective: Vec::new(),
             rewards: vec![1.0; 4],
             terminated: true,
             truncated: false,

@@ -28,6 +28,10 @@ pub struct EnsembleConfig {
     pub holdout: f64,
     /// Print a line (and log a CSV row) every this many steps. Default 100.
     pub log_every: usize,
+    /// Which action labels a pair: "effective" (IDLE where the executed action changed nothing,
+    /// so inverse dynamics is well posed; needs a dataset that records them) or "chosen" (the
+    /// policy's action as executed). Default "effective".
+    pub labels: String,
 }
 
 impl Default for EnsembleConfig {
@@ -40,6 +44,7 @@ impl Default for EnsembleConfig {
             learning_rate: 1e-3,
             holdout: 0.1,
             log_every: 100,
+            labels: "effective".into(),
         }
     }
 }
@@ -61,6 +66,12 @@ impl EnsembleConfig {
             bail!(
                 "key `ensemble.learning_rate`: must be a positive number, got {}",
                 self.learning_rate
+            );
+        }
+        if !["effective", "chosen"].contains(&self.labels.as_str()) {
+            bail!(
+                "key `ensemble.labels`: expected \"effective\" or \"chosen\", got {:?}",
+                self.labels
             );
         }
         if !(0.0..0.9).contains(&self.holdout) {
@@ -90,8 +101,13 @@ impl Pairs {
     }
 
     /// Every (s_t, s_t+1, a_t) inside the episodes (an episode's last action has no next state
-    /// in the data and is left out).
-    pub fn from_dataset(ds: &Dataset, norm: &Normalizer, episodes: &[usize]) -> Pairs {
+    /// in the data and is left out), labelled by `labels` (`ds.actions` or its effective ones).
+    pub fn from_dataset(
+        ds: &Dataset,
+        labels_of: &[i64],
+        norm: &Normalizer,
+        episodes: &[usize],
+    ) -> Pairs {
         let d = ds.obs_dim;
         let mut x = Vec::new();
         let mut labels = Vec::new();
@@ -102,7 +118,7 @@ impl Pairs {
                 norm.normalize(&mut pair[..d]);
                 norm.normalize(&mut pair[d..]);
                 x.extend_from_slice(&pair);
-                labels.push(ds.actions[t] as u32);
+                labels.push(labels_of[t] as u32);
             }
         }
         Pairs { x, labels, dim: d }
@@ -149,6 +165,34 @@ pub struct EnsembleReport {
     pub heldout_pairs: usize,
     /// (step, mean member loss) every `log_every` steps.
     pub loss_curve: Vec<(usize, f64)>,
+    /// On the held-out recorded pairs: the share the gate would let pass (entropy below epsilon).
+    pub gate_pass_rate: Vec<GatePass>,
+}
+
+/// The gate's pass rate at one threshold: the share of pairs whose total entropy (the gate of
+/// the paper) and whose epistemic part (mutual information) are below `epsilon`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct GatePass {
+    pub epsilon: f64,
+    pub total: f64,
+    pub epistemic: f64,
+}
+
+/// The thresholds the report measures.
+pub const GATE_EPSILONS: [f64; 4] = [0.05, 0.1, 0.3, 1.0];
+
+pub fn gate_pass_rate(total: &[f32], epistemic: &[f32], epsilons: &[f64]) -> Vec<GatePass> {
+    let share = |v: &[f32], e: f64| {
+        v.iter().filter(|&&u| (u as f64) < e).count() as f64 / v.len().max(1) as f64
+    };
+    epsilons
+        .iter()
+        .map(|&e| GatePass {
+            epsilon: e,
+            total: share(total, e),
+            epistemic: share(epistemic, e),
+        })
+        .collect()
 }
 
 /// Splits episodes into (train, held-out) by a seeded shuffle.
@@ -162,16 +206,20 @@ pub fn split_episodes(n: usize, holdout: f64, seed: u64) -> (Vec<usize>, Vec<usi
     (train, held)
 }
 
+/// Every member's and the mean's calibration on `pairs`, and the gate's pass rate there.
+pub struct Assessment {
+    pub members: Vec<Calibration>,
+    pub mean: Calibration,
+    pub gate_pass_rate: Vec<GatePass>,
+}
+
 /// Evaluates every member and the mean on `pairs`, in chunks.
-pub fn assess(
-    ctx: &GpuContext,
-    ens: &mut MlpEnsemble,
-    pairs: &Pairs,
-) -> Result<(Vec<Calibration>, Calibration)> {
+pub fn assess(ctx: &GpuContext, ens: &mut MlpEnsemble, pairs: &Pairs) -> Result<Assessment> {
     let (m, k) = (ens.shape.members, ens.shape.classes);
     let chunk = 4096;
     let mut member_probs: Vec<Vec<f32>> = vec![Vec::new(); m];
     let mut mean = Vec::new();
+    let (mut total, mut epistemic) = (Vec::new(), Vec::new());
     for (ci, lab) in pairs
         .x
         .chunks(chunk * 2 * pairs.dim)
@@ -184,12 +232,32 @@ pub fn assess(
             mp.extend_from_slice(&ev.probs[mi * n * k..(mi + 1) * n * k]);
         }
         mean.extend_from_slice(&ev.p_mean);
+        total.extend_from_slice(&ev.entropy);
+        epistemic.extend_from_slice(&ev.epistemic);
     }
     let members = member_probs
         .iter()
         .map(|p| calibration(p, &pairs.labels, k))
         .collect();
-    Ok((members, calibration(&mean, &pairs.labels, k)))
+    Ok(Assessment {
+        members,
+        mean: calibration(&mean, &pairs.labels, k),
+        gate_pass_rate: gate_pass_rate(&total, &epistemic, &GATE_EPSILONS),
+    })
+}
+
+/// The action labels `cfg.labels` names; a dataset without effective actions is an error that
+/// says what to do.
+pub fn labels<'a>(ds: &'a Dataset, cfg: &EnsembleConfig) -> Result<&'a [i64]> {
+    if cfg.labels == "chosen" {
+        return Ok(&ds.actions);
+    }
+    ds.effective_actions.as_deref().ok_or_else(|| {
+        anyhow::anyhow!(
+            "ensemble.labels = \"effective\": the dataset records no effective actions (made by an \
+             older adaplan); regenerate it with `adaplan data gen` or set ensemble.labels = \"chosen\""
+        )
+    })
 }
 
 /// Trains a fresh ensemble; `on_step(step, loss)` is called every `log_every` steps.
@@ -203,8 +271,9 @@ pub fn train(
 ) -> Result<(MlpEnsemble, EnsembleReport)> {
     cfg.validate()?;
     let (train_eps, held_eps) = split_episodes(ds.n_episodes(), cfg.holdout, seed);
-    let train_pairs = Pairs::from_dataset(ds, norm, &train_eps);
-    let held = Pairs::from_dataset(ds, norm, &held_eps);
+    let labels_of = labels(ds, cfg)?;
+    let train_pairs = Pairs::from_dataset(ds, labels_of, norm, &train_eps);
+    let held = Pairs::from_dataset(ds, labels_of, norm, &held_eps);
     if train_pairs.is_empty() {
         bail!("ensemble: the dataset has no consecutive state pairs to train on");
     }
@@ -246,12 +315,13 @@ pub fn train(
         }
     }
     let eval_on = if held.is_empty() { &train_pairs } else { &held };
-    let (members, mean) = assess(ctx, &mut ens, eval_on)?;
+    let a = assess(ctx, &mut ens, eval_on)?;
     Ok((
         ens,
         EnsembleReport {
-            members,
-            mean,
+            members: a.members,
+            mean: a.mean,
+            gate_pass_rate: a.gate_pass_rate,
             train_pairs: train_pairs.len(),
             heldout_pairs: held.len(),
             loss_curve: curve,
@@ -275,6 +345,35 @@ mod tests {
         // Always confident, always wrong: ECE 1.
         let c = calibration(&[1.0, 0.0], &[1], 2);
         assert!((c.ece - 1.0).abs() < 1e-7);
+    }
+
+    #[test]
+    fn gate_pass_rate_counts_pairs_strictly_below_each_threshold() {
+        let total = [0.01f32, 0.07, 0.2, 0.5, 1.2];
+        let epistemic = [0.0f32, 0.0, 0.04, 0.1, 0.31];
+        let r = gate_pass_rate(&total, &epistemic, &[0.05, 0.1, 1.0]);
+        assert_eq!(
+            r,
+            vec![
+                GatePass {
+                    epsilon: 0.05,
+                    total: 0.2,
+                    epistemic: 0.6
+                },
+                GatePass {
+                    epsilon: 0.1,
+                    total: 0.4,
+                    epistemic: 0.6
+                },
+                GatePass {
+                    epsilon: 1.0,
+                    total: 0.8,
+                    epistemic: 1.0
+                },
+            ]
+        );
+        let json = serde_json::to_string(&r[1]).unwrap();
+        assert_eq!(json, r#"{"epsilon":0.1,"total":0.4,"epistemic":0.6}"#);
     }
 
     #[test]

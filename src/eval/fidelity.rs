@@ -174,6 +174,7 @@ mod tests {
                 seed: e as u64,
                 observations: obs,
                 actions: act,
+                effective: Vec::new(),
                 rewards: vec![0.0; len],
                 terminated: false,
                 truncated: true,

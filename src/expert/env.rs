@@ -19,6 +19,20 @@ pub trait Env: Send {
     /// Starts an episode from `seed` and returns its first observation.
     fn reset(&mut self, seed: u64) -> Vec<f32>;
     fn step(&mut self, action: usize) -> EnvStep;
+    /// The action as (s_t, s_t+1) shows it: IDLE where `action` would change nothing (see
+    /// `HighwayEnv::effective_action`); the action itself where the environment cannot tell.
+    fn effective_action(&self, action: usize) -> usize {
+        action
+    }
+    /// The shield's choice among `ranked` (proposal first), where the environment can look
+    /// ahead; None where it cannot.
+    fn shielded(
+        &self,
+        _ranked: &[usize],
+        _cfg: &super::shield::ShieldConfig,
+    ) -> Option<super::shield::Verdict> {
+        None
+    }
 }
 
 impl Env for crate::sim::HighwayEnv {
@@ -43,6 +57,16 @@ impl Env for crate::sim::HighwayEnv {
             crashed: s.info.crashed,
             high_speed_reward: s.info.rewards.high_speed_reward,
         }
+    }
+    fn effective_action(&self, action: usize) -> usize {
+        crate::sim::HighwayEnv::effective_action(self, action)
+    }
+    fn shielded(
+        &self,
+        ranked: &[usize],
+        cfg: &super::shield::ShieldConfig,
+    ) -> Option<super::shield::Verdict> {
+        Some(super::shield::shield(self, ranked, cfg))
     }
 }
 

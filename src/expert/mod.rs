@@ -10,4 +10,5 @@ pub mod optim;
 pub mod policy;
 pub mod ppo;
 pub mod runner;
+pub mod shield;
 pub mod train;

@@ -290,4 +290,120 @@ impl HighwayEnv {
     pub fn rng(&self) -> &Pcg64 {
         &self.rng
     }
+
+    /// The index of a meta-action in this action space, if it has one.
+    pub fn action_index(&self, meta: Meta) -> Option<usize> {
+        self.actions.iter().position(|&m| m == meta)
+    }
+
+    /// What `action` would do now: itself, or IDLE's index where it would leave the ego's
+    /// target speed and lane as they are (FASTER at the top target speed, SLOWER at the lowest, a
+    /// lane change towards the road's edge), since (s_t, s_t+1) cannot tell those from IDLE.
+    pub fn effective_action(&self, action: usize) -> usize {
+        let (Some(&meta), Some(idle)) = (self.actions.get(action), self.action_index(Meta::Idle))
+        else {
+            return action;
+        };
+        let before = &self.vehicles[0];
+        let mut after = before.clone();
+        ego_act(&mut after, Some(meta), &self.targets, self.cfg.lanes_count);
+        let same =
+            after.target_speed == before.target_speed && after.target_lane == before.target_lane;
+        if same { idle } else { action }
+    }
+
+    /// A copy holding only the ego and the vehicles within `radius` metres of it along the road
+    /// (highway-env's `simplify()` idea): the scene a short lookahead needs, at a fraction of
+    /// the full road's cost.
+    pub fn local_scene(&self, radius: f64) -> HighwayEnv {
+        let x = self.vehicles[0].x;
+        let mut env = self.clone();
+        env.vehicles = self
+            .vehicles
+            .iter()
+            .enumerate()
+            .filter(|(i, v)| *i == 0 || (v.x - x).abs() <= radius)
+            .map(|(_, v)| v.clone())
+            .collect();
+        env
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The ego alone at `speed` (target `target`) in `lane` of the default 4-lane road.
+    fn ego_at(lane: usize, speed: f64, target: f64) -> HighwayEnv {
+        let cfg = EnvConfig::default();
+        let mut ego = Vehicle::new(
+            4,
+            100.0,
+            4.0 * lane as f64,
+            0.0,
+            speed,
+            Driver::Mdp { speed_index: 0 },
+        );
+        ego.target_speed = target;
+        HighwayEnv::from_state(&cfg, vec![ego]).unwrap()
+    }
+
+    #[test]
+    fn actions_without_effect_are_idle_at_the_speed_and_lane_limits() {
+        let idx = |env: &HighwayEnv, m| env.action_index(m).unwrap();
+        let env = ego_at(1, 25.0, 25.0);
+        let idle = idx(&env, Meta::Idle);
+        for m in [Meta::LaneLeft, Meta::LaneRight, Meta::Faster, Meta::Slower] {
+            assert_eq!(
+                env.effective_action(idx(&env, m)),
+                idx(&env, m),
+                "{m:?} mid-road"
+            );
+        }
+        assert_eq!(env.effective_action(idle), idle);
+        // top target speed: FASTER does nothing; lowest: SLOWER does nothing
+        let top = ego_at(1, 30.0, 30.0);
+        assert_eq!(top.effective_action(idx(&top, Meta::Faster)), idle);
+        assert_ne!(top.effective_action(idx(&top, Meta::Slower)), idle);
+        let low = ego_at(1, 20.0, 20.0);
+        assert_eq!(low.effective_action(idx(&low, Meta::Slower)), idle);
+        // FASTER while still speeding up towards the next target: already its target
+        let catching_up = ego_at(1, 21.0, 25.0);
+        assert_eq!(
+            catching_up.effective_action(idx(&catching_up, Meta::Faster)),
+            idle
+        );
+        // the road's edges: lane 0 has no left, lane 3 no right
+        let left_edge = ego_at(0, 25.0, 25.0);
+        assert_eq!(
+            left_edge.effective_action(idx(&left_edge, Meta::LaneLeft)),
+            idle
+        );
+        assert_ne!(
+            left_edge.effective_action(idx(&left_edge, Meta::LaneRight)),
+            idle
+        );
+        let right_edge = ego_at(3, 25.0, 25.0);
+        assert_eq!(
+            right_edge.effective_action(idx(&right_edge, Meta::LaneRight)),
+            idle
+        );
+    }
+
+    #[test]
+    fn the_local_scene_keeps_the_ego_and_its_neighbours_only() {
+        let mut env = HighwayEnv::new(&EnvConfig::default()).unwrap();
+        env.reset(3);
+        let x = env.vehicles()[0].x;
+        let local = env.local_scene(100.0);
+        assert!(local.vehicles()[0].is_ego());
+        assert!(local.vehicles().len() < env.vehicles().len());
+        assert!(local.vehicles().iter().all(|v| (v.x - x).abs() <= 100.0));
+        let near = env
+            .vehicles()
+            .iter()
+            .filter(|v| (v.x - x).abs() <= 100.0)
+            .count();
+        assert_eq!(local.vehicles().len(), near);
+    }
 }
