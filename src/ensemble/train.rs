@@ -113,12 +113,13 @@ impl Pairs {
         let mut labels = Vec::new();
         for &e in episodes {
             let r = ds.episode(e);
-            for t in r.start..r.end.saturating_sub(1) {
+            let last = r.end.saturating_sub(1).max(r.start);
+            for (t, &a) in (r.start..last).zip(&labels_of[r.start..last]) {
                 let mut pair = [ds.obs(t), ds.obs(t + 1)].concat();
                 norm.normalize(&mut pair[..d]);
                 norm.normalize(&mut pair[d..]);
                 x.extend_from_slice(&pair);
-                labels.push(labels_of[t] as u32);
+                labels.push(a as u32);
             }
         }
         Pairs { x, labels, dim: d }
