@@ -236,3 +236,53 @@ fn training_repeats_exactly_and_padding_is_ignored() {
     assert_eq!(first, run(&other, 5), "only masked labels differ");
     assert_ne!(first, run(&labels, 6), "another seed");
 }
+
+/// Per-member minibatches (`x` [M, N, 2 obs], labels [M N]) give each member the gradients it
+/// gets from its own rows fed to the (fixture-checked) shared-input path.
+#[test]
+fn per_member_batches_match_the_shared_input_path_member_by_member() {
+    let c = ctx();
+    let shape = Shape {
+        members: 3,
+        obs: 4,
+        hidden: 8,
+        classes: 5,
+    };
+    let (m, n, d2) = (3, 7, 8);
+    let xs = data(m * n * d2, 91);
+    let labels: Vec<u32> = (0..m * n).map(|i| ((i * 7 + 3) % 5) as u32).collect();
+    let mask = c.upload_f32("mask", &[n], &vec![1.0; n]).unwrap();
+    let grads_of = |ens: &MlpEnsemble| -> Vec<Vec<f32>> {
+        ens.grads.iter().map(|g| c.read_f32(g).unwrap()).collect()
+    };
+    let mut ens = MlpEnsemble::new(c, shape, 5).unwrap();
+    let x = c.upload_f32("x", &[m, n, d2], &xs).unwrap();
+    let tl = c.upload_u32("labels", &[m * n], &labels).unwrap();
+    let mut b = c.batch("per-member");
+    ens.record_forward(c, &mut b, &x).unwrap();
+    ens.record_backward(c, &mut b, &x, &tl, &mask).unwrap();
+    b.run().unwrap();
+    let per_member = grads_of(&ens);
+    let loss = ens.read_loss(c).unwrap();
+    for mi in 0..m {
+        let xm = c
+            .upload_f32("xm", &[n, d2], &xs[mi * n * d2..(mi + 1) * n * d2])
+            .unwrap();
+        let lm = c
+            .upload_u32("lm", &[n], &labels[mi * n..(mi + 1) * n])
+            .unwrap();
+        let mut b = c.batch("shared");
+        ens.record_forward(c, &mut b, &xm).unwrap();
+        ens.record_backward(c, &mut b, &xm, &lm, &mask).unwrap();
+        b.run().unwrap();
+        let shared = grads_of(&ens);
+        // every parameter tensor is [M, ...]: member mi's slice
+        for (t, (g, w)) in per_member.iter().zip(&shared).enumerate() {
+            let k = g.len() / m;
+            let (got, want) = (&g[mi * k..(mi + 1) * k], &w[mi * k..(mi + 1) * k]);
+            crate::common::assert_close(&format!("member {mi} grad {t}"), got, want, 1e-6, 1e-5);
+        }
+        let lw = ens.read_loss(c).unwrap();
+        crate::common::assert_close("loss", &loss[mi..mi + 1], &lw[mi..mi + 1], 1e-6, 1e-5);
+    }
+}

@@ -1,14 +1,15 @@
 // Softmax and cross-entropy with integer labels over rows of `classes` logits, stable for
 // extreme logits (log-sum-exp around the row maximum), and the weighted means that give the
-// mean / masked-mean losses. Rows are `batch` blocks of `period` rows: labels and weights are
-// indexed by the row within its block, so M ensemble members share one label and mask vector.
+// mean / masked-mean losses. Rows are `batch` blocks of `period` rows: weights are indexed by
+// the row within its block, labels by the row modulo `label_period` (= period: M ensemble
+// members share one label vector; = rows: each member has its own minibatch's labels).
 // Reductions run in a fixed order (per-thread strided sums, then a fixed tree), no atomics.
 
 struct Params {
     rows: u32,
     classes: u32,
     period: u32,
-    _pad0: u32,
+    label_period: u32,
 }
 
 const WG: u32 = 64u;
@@ -87,7 +88,7 @@ fn ce_rows(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
         return;
     }
     let base = r * p.classes;
-    let label = labels[r % p.period];
+    let label = labels[r % p.label_period];
     var picked = bitcast<f32>(NAN_BITS);
     if label < p.classes {
         picked = x[base + label];
@@ -149,7 +150,7 @@ fn ce_backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     let i = r % p.period;
     var coef = gin[r / p.period] * norm[0] * weights[i];
     let base = r * p.classes;
-    let label = labels[i];
+    let label = labels[r % p.label_period];
     let lse = row_lse(base);
     if label >= p.classes {
         coef = bitcast<f32>(NAN_BITS);

@@ -261,6 +261,21 @@ pub fn labels<'a>(ds: &'a Dataset, cfg: &EnsembleConfig) -> Result<&'a [i64]> {
     })
 }
 
+/// One minibatch stream per member, keyed by (seed, member).
+pub fn member_streams(seed: u64, members: usize) -> Vec<Stream> {
+    (0..members as u64)
+        .map(|mi| Stream::new(seed, &[0xE5E, mi]))
+        .collect()
+}
+
+/// The next minibatch of `b` pair indices in 0..n for every member, member after member.
+pub fn draw(streams: &mut [Stream], b: usize, n: usize) -> Vec<usize> {
+    streams
+        .iter_mut()
+        .flat_map(|s| (0..b).map(|_| s.below(n)).collect::<Vec<_>>())
+        .collect()
+}
+
 /// Trains a fresh ensemble; `on_step(step, loss)` is called every `log_every` steps.
 pub fn train(
     ctx: &GpuContext,
@@ -288,16 +303,21 @@ pub fn train(
     ens.adam.lr = cfg.learning_rate;
     let b = cfg.batch_size;
     let d2 = 2 * ds.obs_dim;
-    let x = ctx.zeros("batch.pairs", &[b, d2], DType::F32)?;
-    let labels = ctx.zeros("batch.labels", &[b], DType::U32)?;
+    let m = cfg.members;
+    // Each member its own minibatches, from its own stream: the members differ in their data
+    // order as well as their initialisation.
+    let x = ctx.zeros("batch.pairs", &[m, b, d2], DType::F32)?;
+    let labels = ctx.zeros("batch.labels", &[m * b], DType::U32)?;
     let mask = ctx.upload_f32("batch.mask", &[b], &vec![1.0; b])?;
-    let mut rng = Stream::new(seed, &[0xE5E]);
+    let mut rngs = member_streams(seed, m);
     let mut curve = Vec::new();
-    let mut xb = vec![0f32; b * d2];
-    let mut lb = vec![0u32; b];
+    let mut xb = vec![0f32; m * b * d2];
+    let mut lb = vec![0u32; m * b];
     for step in 1..=cfg.steps {
-        for r in 0..b {
-            let j = rng.below(train_pairs.len());
+        for (r, j) in draw(&mut rngs, b, train_pairs.len())
+            .into_iter()
+            .enumerate()
+        {
             xb[r * d2..(r + 1) * d2].copy_from_slice(&train_pairs.x[j * d2..(j + 1) * d2]);
             lb[r] = train_pairs.labels[j];
         }
@@ -375,6 +395,22 @@ mod tests {
         );
         let json = serde_json::to_string(&r[1]).unwrap();
         assert_eq!(json, r#"{"epsilon":0.1,"total":0.4,"epistemic":0.6}"#);
+    }
+
+    #[test]
+    fn each_member_draws_its_own_minibatches_repeatably() {
+        let draws = |seed| draw(&mut member_streams(seed, 3), 64, 10_000);
+        let a = draws(7);
+        assert_eq!(a.len(), 3 * 64);
+        assert_eq!(a, draws(7), "the same seed, the same batches");
+        assert_ne!(a, draws(8));
+        let (m0, m1, m2) = (&a[..64], &a[64..128], &a[128..]);
+        assert!(
+            m0 != m1 && m1 != m2 && m0 != m2,
+            "members share a minibatch"
+        );
+        let same = m0.iter().zip(m1).filter(|(x, y)| x == y).count();
+        assert!(same < 4, "{same} of 64 indices shared");
     }
 
     #[test]

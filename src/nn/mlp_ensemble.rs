@@ -275,14 +275,18 @@ impl MlpEnsemble {
         Ok(self.work.as_ref().expect("just set"))
     }
 
+    /// N of `x`: `[N, 2 obs]` (one input for every member) or `[M, N, 2 obs]` (each member its
+    /// own rows, as in training on per-member minibatches).
     fn checked_rows(&self, x: &Tensor) -> Result<usize> {
+        let w = 2 * self.shape.obs;
         match x.shape[..] {
-            [n, w] if w == 2 * self.shape.obs => Ok(n),
+            [n, c] if c == w => Ok(n),
+            [m, n, c] if c == w && m == self.shape.members => Ok(n),
             _ => bail!(
-                "tensor `{}` has shape {:?}, expected [N, {}] (concat of s and s_next)",
+                "tensor `{}` has shape {:?}, expected [N, {w}] or [{}, N, {w}] (concat of s and s_next)",
                 x.name,
                 x.shape,
-                2 * self.shape.obs
+                self.shape.members
             ),
         }
     }
@@ -308,7 +312,8 @@ impl MlpEnsemble {
         ensemble::stats(ctx, batch, &w.probs, &w.stats)
     }
 
-    /// Records the per-member masked CE loss (`labels` U32 `[N]`, `mask` `[N]`) and the
+    /// Records the per-member masked CE loss (`labels` U32 `[N]`, or `[M N]` with `x`
+    /// `[M, N, 2 obs]`; `mask` `[N]`) and the
     /// gradients of sum_m loss[m] into `grads`; [`record_forward`](Self::record_forward) on
     /// the same `x` must come first.
     pub fn record_backward(

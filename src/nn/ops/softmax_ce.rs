@@ -21,13 +21,14 @@ pub struct Params {
     pub rows: u32,
     pub classes: u32,
     pub period: u32,
-    pub _pad0: u32,
+    pub label_period: u32,
 }
 
 /// What the loss compares the logits with.
 #[derive(Clone, Copy)]
 pub struct Targets<'a> {
-    /// `U32 [N]` class indices.
+    /// `U32 [N]` class indices shared by every block of N rows, or `U32 [rows]`, one per row
+    /// (each ensemble member its own minibatch).
     pub labels: &'a Tensor,
     /// `[N]` per-row weights (a padding mask, or ones).
     pub weights: &'a Tensor,
@@ -60,12 +61,20 @@ fn dispatch(
 }
 
 fn params(rows: usize, classes: usize, period: usize) -> Result<Params> {
+    let period = u32::try_from(period.max(1))?;
     Ok(Params {
         rows: u32::try_from(rows)?,
         classes: u32::try_from(classes)?,
-        period: u32::try_from(period.max(1))?,
-        _pad0: 0,
+        period,
+        label_period: period,
     })
+}
+
+/// `params` for a labelled entry: the labels repeat every N rows, or cover every row.
+fn labelled(rows: usize, classes: usize, n: usize, labels: &Tensor) -> Result<Params> {
+    let mut p = params(rows, classes, n)?;
+    p.label_period = u32::try_from(labels.numel().max(1))?;
+    Ok(p)
 }
 
 /// probs = softmax(logits) over the last axis.
@@ -99,25 +108,28 @@ pub fn softmax_backward(
     )
 }
 
-/// Checks `labels` against `[.., N, C]` logits; returns (rows, classes, N).
+/// Checks `labels` (`[N]`, or `[rows]` for per-block labels) against `[.., N, C]` logits;
+/// returns (rows, classes, N).
 fn check_labels(logits: &Tensor, labels: &Tensor) -> Result<(usize, usize, usize)> {
     let (rows, c) = rows_classes(logits)?;
-    if labels.dtype != DType::U32 || labels.shape.len() != 1 {
+    let r = logits.shape.len();
+    if r < 2 {
         bail!(
-            "labels `{}` {:?} {:?}: expected U32 [N]",
-            labels.name,
-            labels.shape,
-            labels.dtype
+            "logits `{}` have shape {:?}, expected [.., N, classes]",
+            logits.name,
+            logits.shape
         );
     }
-    let n = labels.shape[0];
-    let r = logits.shape.len();
-    if r < 2 || logits.shape[r - 2] != n {
+    let n = logits.shape[r - 2];
+    let ok_len = labels.shape.len() == 1 && (labels.shape[0] == n || labels.shape[0] == rows);
+    if labels.dtype != DType::U32 || !ok_len {
         bail!(
-            "logits `{}` have shape {:?}, expected [.., {n}, classes] to match labels `{}`",
+            "labels `{}` {:?} {:?}: expected U32 [{n}] (shared by every block) or [{rows}] (one per row) for logits `{}` {:?}",
+            labels.name,
+            labels.shape,
+            labels.dtype,
             logits.name,
-            logits.shape,
-            labels.name
+            logits.shape
         );
     }
     Ok((rows, c, n))
@@ -135,7 +147,14 @@ pub fn ce_rows(
     ce.expect_shape(&logits.shape[..logits.shape.len() - 1])?;
     let binds = [(1, logits.into()), (2, labels.into()), (6, ce.into())];
     let g = ctx.grid_1d(rows, WG);
-    dispatch(ctx, batch, "ce_rows", params(rows, c, n)?, &binds, g)
+    dispatch(
+        ctx,
+        batch,
+        "ce_rows",
+        labelled(rows, c, n, labels)?,
+        &binds,
+        g,
+    )
 }
 
 /// norm[0] = 1 / sum(weights) (0 if that sum is 0); `norm` is `[1]`.
@@ -241,5 +260,6 @@ pub fn ce_backward(
         (6, dlogits.into()),
     ];
     let g = ctx.grid_1d(rows, WG);
-    dispatch(ctx, batch, "ce_backward", params(rows, c, n)?, &binds, g)
+    let p = labelled(rows, c, n, targets.labels)?;
+    dispatch(ctx, batch, "ce_backward", p, &binds, g)
 }
