@@ -96,6 +96,7 @@ fn ci_config_runs_end_to_end_deterministically() {
             .unwrap()
     );
     let episodes_a = std::fs::read(ra.join("episodes.json")).unwrap();
+    sharded_matches_unsharded(&a, &ra, &dir.path().join("sharded"));
     // One changed byte in the model: the evaluation and the sweep rerun, training does not.
     let model = a.join("diffusion/model.safetensors");
     let mut bytes = std::fs::read(&model).unwrap();
@@ -143,6 +144,86 @@ fn ci_config_runs_end_to_end_deterministically() {
         record.contains("\"diffusion\"") && record.contains("\"models\""),
         "{record}"
     );
+}
+
+fn cli(args: &[&str]) -> anyhow::Result<()> {
+    let mut v = vec!["adaplan"];
+    v.extend_from_slice(args);
+    run(Cli::try_parse_from(v)?)
+}
+
+/// Metrics rows without what depends on the clock or on which episodes shared a sampling call.
+fn counts_only(rows: &serde_json::Value) -> serde_json::Value {
+    let mut v = rows.clone();
+    for row in v.as_array_mut().unwrap() {
+        row.as_object_mut().unwrap().retain(|k, _| {
+            !(k.ends_with("_s") || k.starts_with("wall_") || k.contains("batched_nfe"))
+        });
+    }
+    v
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// Two shards of the evaluation and of the sweep, merged, give the unsharded run's episodes
+/// byte for byte and its metrics; a missing shard is named, rerunning it completes the merge.
+fn sharded_matches_unsharded(run_dir: &Path, unsharded: &Path, out: &Path) {
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/ci.toml");
+    let (rd, parts, merged) = (
+        run_dir.to_str().unwrap(),
+        out.join("parts"),
+        out.join("merged"),
+    );
+    let shard = |what: &[&str], i: &str| {
+        let mut a = what.to_vec();
+        a.extend([
+            "-c",
+            cfg,
+            "--out",
+            rd,
+            "--results",
+            parts.to_str().unwrap(),
+            "--shard",
+            i,
+        ]);
+        cli(&a).unwrap();
+    };
+    shard(&["eval", "planners"], "1/2");
+    for i in ["0/2", "1/2"] {
+        shard(&["sweep"], i);
+    }
+    let m = merged.to_str().unwrap();
+    let e = cli(&["merge", parts.to_str().unwrap(), "--results", m])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("eval shards 0/2 missing"), "{e}");
+    shard(&["eval", "planners"], "0/2");
+    cli(&["merge", parts.to_str().unwrap(), "--results", m]).unwrap();
+    let bytes = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
+    assert!(bytes(&merged, "episodes.json") == bytes(unsharded, "episodes.json"));
+    assert_eq!(
+        counts_only(&json(&merged.join("metrics.json"))),
+        counts_only(&json(&unsharded.join("metrics.json")))
+    );
+    let (ms, us) = (
+        json(&merged.join("sweep.json")),
+        json(&unsharded.join("sweep.json")),
+    );
+    assert_eq!(ms["epsilons"], us["epsilons"]);
+    for k in ["adaptive", "fixed"] {
+        assert_eq!(counts_only(&ms[k]), counts_only(&us[k]), "sweep {k}");
+    }
+    for f in [
+        "table.md",
+        "sweep.md",
+        "fig2_mean_length.svg",
+        "fig3_length.svg",
+        "fidelity.json",
+    ] {
+        assert!(merged.join(f).exists(), "merged {f} missing");
+    }
 }
 
 fn mtime(p: &Path) -> std::time::SystemTime {

@@ -37,7 +37,7 @@ fn episodes(
 ) -> Vec<EpisodeRecord> {
     let mut c = cfg.clone();
     c.eval.n_envs = n_envs;
-    let out = stack.evaluate(&c, &[kind], 5, false, |_, _| {}).unwrap();
+    let out = stack.evaluate(&c, &[kind], 0..5, false, |_, _| {}).unwrap();
     out.into_iter().next().unwrap().0.episodes
 }
 

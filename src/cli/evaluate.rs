@@ -5,6 +5,7 @@ use crate::config::Config;
 use crate::data::DataPaths;
 use crate::data::dataset::Dataset;
 use crate::eval::fidelity::fidelity;
+use crate::eval::shard::{PARTIAL_FORMAT, Partial, Shard};
 use crate::eval::suite::Stack;
 use crate::gpu::GpuContext;
 use crate::plan::gate::Uncertainty;
@@ -24,6 +25,10 @@ pub struct EvalArgs {
     /// Episodes per planner (default: eval.episodes).
     #[arg(long)]
     pub episodes: Option<u64>,
+    /// Play only shard I of N of the episodes (0 <= I < N) and write a partial result to
+    /// <results>/shards/; `adaplan merge` combines the N partials (docs/cluster.md).
+    #[arg(long)]
+    pub shard: Option<Shard>,
 }
 
 impl EvalArgs {
@@ -57,15 +62,61 @@ fn header(cfg: &Config, ctx: &GpuContext, episodes: u64, what: &str) -> String {
     )
 }
 
+/// What the evaluation and the sweep must agree on across shards: the config and the models,
+/// by content.
+fn shard_key(cfg: &Config, run_dir: &Path) -> Result<serde_json::Value> {
+    let digest =
+        |d: &str| crate::util::digest::dir(&run_dir.join(d), &["stage.json", "stage.started.json"]);
+    Ok(serde_json::json!({
+        "config": cfg.to_toml(),
+        "diffusion": digest("diffusion")?,
+        "ensemble": digest("ensemble")?,
+    }))
+}
+
+/// A shard's partial result, with what the merge writes once per run taken from shard 0.
+fn partial(
+    stage: &str,
+    (cfg, run_dir): (&Config, &Path),
+    shard: Shard,
+    episodes: u64,
+    header: String,
+    runs: Vec<crate::eval::episodes::EvalRun>,
+) -> Result<Partial> {
+    Ok(Partial {
+        format: PARTIAL_FORMAT,
+        stage: stage.into(),
+        shard,
+        episodes,
+        key: shard_key(cfg, run_dir)?,
+        git: git_revision(),
+        seed: cfg.seed,
+        header,
+        files: vec![("config.resolved.toml".into(), cfg.to_toml())],
+        kernels: None,
+        epsilons: cfg.eval.sweep_epsilons.clone(),
+        runs,
+    })
+}
+
 /// Runs every configured planner and writes the Table 1 report; shared with `adaplan run`.
-pub fn eval_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) -> Result<()> {
+/// With a shard, plays its block of the episodes and writes a partial result instead.
+pub fn eval_stage(
+    cfg: &Config,
+    run_dir: &Path,
+    results: &Path,
+    episodes: u64,
+    shard: Option<Shard>,
+) -> Result<()> {
     let ctx = GpuContext::new(&cfg.gpu.options())?;
     let mut stack = Stack::load(&ctx, cfg, run_dir)?;
     let kinds = cfg.plan.kinds()?;
-    let bar = super::progress(episodes * kinds.len() as u64, "eval");
+    let part = shard.unwrap_or(Shard::ALL);
+    let range = part.episodes(episodes);
+    let bar = super::progress(range.clone().count() as u64 * kinds.len() as u64, "eval");
     let mut done_before = 0u64;
     let mut last = String::new();
-    let out = stack.evaluate(cfg, &kinds, episodes, true, |label, k| {
+    let out = stack.evaluate(cfg, &kinds, range, true, |label, k| {
         if label != last {
             done_before = bar.position();
             last = label.to_string();
@@ -75,15 +126,46 @@ pub fn eval_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) -
     })?;
     bar.finish_and_clear();
     std::fs::create_dir_all(results)?;
+    // What is made once per run (fidelity, the kernel profile) is made by shard 0 only.
+    let once = part.index == 0;
     let mut head = header(cfg, &ctx, episodes, "Table 1");
-    if cfg.eval.fidelity_states > 0 {
+    let mut files = Vec::new();
+    if cfg.eval.fidelity_states > 0 && once {
         let ds = Dataset::load(&DataPaths::new(run_dir).dataset())?;
         let f = fidelity(&mut stack, &ds, cfg.eval.fidelity_states, cfg.seed)?;
-        crate::util::fsx::write_atomic(
-            &results.join("fidelity.json"),
-            serde_json::to_string_pretty(&f)?.as_bytes(),
-        )?;
+        files.push((
+            "fidelity.json".to_string(),
+            serde_json::to_string_pretty(&f)?,
+        ));
         head = format!("{head}\n\n{}", f.markdown());
+    }
+    if let Some(shard) = shard {
+        let mut p = partial("eval", (cfg, run_dir), shard, episodes, head, Vec::new())?;
+        if let Some(t) = out
+            .iter()
+            .find_map(|(r, _)| r.trace.clone())
+            .filter(|_| once)
+        {
+            files.push(("trace.json".into(), t));
+        }
+        p.files.extend(files);
+        p.runs = out.into_iter().map(|(r, _)| r).collect();
+        if cfg.eval.kernel_profile && once {
+            let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
+            p.kernels = Some(profile.map_err(|e| format!("{e:#}")));
+        }
+        let path = shard.path(results, "eval");
+        p.write(&path)?;
+        println!(
+            "eval shard {}/{}: wrote {}",
+            shard.index,
+            shard.count,
+            path.display()
+        );
+        return Ok(());
+    }
+    for (name, text) in &files {
+        crate::util::fsx::write_atomic(&results.join(name), text.as_bytes())?;
     }
     cfg.write_resolved(results)?;
     write_eval(results, &head, &out)?;
@@ -102,16 +184,13 @@ pub fn eval_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) -
 pub fn eval(a: &EvalArgs) -> Result<()> {
     let cfg = a.run.cfg.load()?;
     let n = a.episodes.unwrap_or(cfg.eval.episodes);
-    eval_stage(&cfg, &a.run.run_dir(&cfg), &a.results_dir(&cfg), n)
+    eval_stage(&cfg, &a.run.run_dir(&cfg), &a.results_dir(&cfg), n, a.shard)
 }
 
-/// The epsilon grid (adaptive, total entropy) and the interval grid (fixed); shared with
-/// `adaptive run`.
-pub fn sweep_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) -> Result<()> {
-    let ctx = GpuContext::new(&cfg.gpu.options())?;
-    let mut stack = Stack::load(&ctx, cfg, run_dir)?;
+/// The sweep's planners: the epsilon grid (adaptive, total entropy), then the interval grid.
+fn sweep_kinds(cfg: &Config) -> (Vec<PlannerKind>, Vec<PlannerKind>) {
     let e = &cfg.eval;
-    let adaptive: Vec<PlannerKind> = e
+    let adaptive = e
         .sweep_epsilons
         .iter()
         .map(|&epsilon| PlannerKind::Adaptive {
@@ -119,12 +198,52 @@ pub fn sweep_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) 
             uncertainty: Uncertainty::Total,
         })
         .collect();
-    let fixed: Vec<PlannerKind> = e
+    let fixed = e
         .sweep_intervals
         .iter()
         .map(|&k| PlannerKind::FixedInterval { k })
         .collect();
-    let total = episodes * (adaptive.len() + fixed.len()) as u64;
+    (adaptive, fixed)
+}
+
+/// Writes sweep.md, sweep.json and the figures from the grid's runs (adaptive first).
+fn write_sweep_report(
+    results: &Path,
+    head: &str,
+    epsilons: &[f32],
+    runs: Vec<(
+        crate::eval::episodes::EvalRun,
+        crate::eval::metrics::Metrics,
+    )>,
+) -> Result<()> {
+    std::fs::create_dir_all(results)?;
+    let n_adaptive = epsilons.len();
+    let mut m: Vec<_> = runs.into_iter().map(|(_, m)| m).collect();
+    let fm = m.split_off(n_adaptive.min(m.len()));
+    write_sweep(results, epsilons, &m, &fm)?;
+    let body = std::fs::read_to_string(results.join("sweep.md"))?;
+    crate::util::fsx::write_atomic(
+        &results.join("sweep.md"),
+        format!("{head}\n\n{body}").as_bytes(),
+    )?;
+    print!("{head}\n\n{body}");
+    Ok(())
+}
+
+/// The epsilon grid (adaptive, total entropy) and the interval grid (fixed); shared with
+/// `adaptive run`. With a shard, plays its block of the episodes and writes a partial result.
+pub fn sweep_stage(
+    cfg: &Config,
+    run_dir: &Path,
+    results: &Path,
+    episodes: u64,
+    shard: Option<Shard>,
+) -> Result<()> {
+    let ctx = GpuContext::new(&cfg.gpu.options())?;
+    let mut stack = Stack::load(&ctx, cfg, run_dir)?;
+    let (adaptive, fixed) = sweep_kinds(cfg);
+    let range = shard.unwrap_or(Shard::ALL).episodes(episodes);
+    let total = range.clone().count() as u64 * (adaptive.len() + fixed.len()) as u64;
     let bar = super::progress(total, "sweep");
     let mut base = 0u64;
     let mut last = String::new();
@@ -136,21 +255,87 @@ pub fn sweep_stage(cfg: &Config, run_dir: &Path, results: &Path, episodes: u64) 
         bar.set_position(base + k as u64);
         bar.set_message(label.to_string());
     };
-    let a = stack.evaluate(cfg, &adaptive, episodes, false, &mut tick)?;
-    let f = stack.evaluate(cfg, &fixed, episodes, false, &mut tick)?;
+    let mut runs = stack.evaluate(cfg, &adaptive, range.clone(), false, &mut tick)?;
+    runs.extend(stack.evaluate(cfg, &fixed, range, false, &mut tick)?);
     bar.finish_and_clear();
-    std::fs::create_dir_all(results)?;
-    let am: Vec<_> = a.into_iter().map(|(_, m)| m).collect();
-    let fm: Vec<_> = f.into_iter().map(|(_, m)| m).collect();
-    write_sweep(results, &e.sweep_epsilons, &am, &fm)?;
     let head = header(cfg, &ctx, episodes, "Sweep");
-    let body = std::fs::read_to_string(results.join("sweep.md"))?;
-    crate::util::fsx::write_atomic(
-        &results.join("sweep.md"),
-        format!("{head}\n\n{body}").as_bytes(),
-    )?;
-    print!("{head}\n\n{body}");
+    if let Some(shard) = shard {
+        let runs = runs.into_iter().map(|(r, _)| r).collect();
+        let p = partial("sweep", (cfg, run_dir), shard, episodes, head, runs)?;
+        let path = shard.path(results, "sweep");
+        p.write(&path)?;
+        println!(
+            "sweep shard {}/{}: wrote {}",
+            shard.index,
+            shard.count,
+            path.display()
+        );
+        return Ok(());
+    }
+    write_sweep_report(results, &head, &cfg.eval.sweep_epsilons, runs)
+}
+
+/// `adaplan merge`: the shards' partials into the report one unsharded run writes.
+pub fn merge(a: &MergeArgs) -> Result<()> {
+    let files = crate::eval::shard::find(&a.dirs)?;
+    let mut parts = Vec::new();
+    for f in &files {
+        parts.push((f.clone(), Partial::read(f)?));
+    }
+    let mut merged = 0;
+    for stage in ["eval", "sweep"] {
+        if !parts.iter().any(|(_, p)| p.stage == stage) {
+            continue;
+        }
+        let shards = crate::eval::shard::check(stage, parts.clone())?;
+        let read: Vec<String> = files
+            .iter()
+            .zip(&parts)
+            .filter(|(_, (_, p))| p.stage == stage)
+            .map(|(f, _)| f.display().to_string())
+            .collect();
+        eprintln!(
+            "merge: {stage}: {} shards: {}",
+            shards.len(),
+            read.join(", ")
+        );
+        let s0 = &shards[0];
+        let runs: Vec<_> = crate::eval::shard::join_runs(&shards)?
+            .into_iter()
+            .map(|r| {
+                let m = crate::eval::metrics::Metrics::from_run(&r, s0.seed);
+                (r, m)
+            })
+            .collect();
+        std::fs::create_dir_all(&a.results)?;
+        for (name, text) in &s0.files {
+            crate::util::fsx::write_atomic(&a.results.join(name), text.as_bytes())?;
+        }
+        if stage == "eval" {
+            write_eval(&a.results, &s0.header, &runs)?;
+            if let Some(k) = &s0.kernels {
+                write_kernels(&a.results, &k.clone().map_err(|e| anyhow::anyhow!(e)))?;
+            }
+            print!("{}", std::fs::read_to_string(a.results.join("table.md"))?);
+        } else {
+            write_sweep_report(&a.results, &s0.header, &s0.epsilons, runs)?;
+        }
+        merged += 1;
+    }
+    if merged == 0 {
+        anyhow::bail!("merge: no shard partials under {:?}", a.dirs);
+    }
     Ok(())
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct MergeArgs {
+    /// Results folders of the shards (each holding shards/), or shards/ folders themselves.
+    #[arg(required = true)]
+    pub dirs: Vec<PathBuf>,
+    /// Where the merged report goes.
+    #[arg(long)]
+    pub results: PathBuf,
 }
 
 pub fn sweep(a: &EvalArgs) -> Result<()> {
@@ -160,5 +345,5 @@ pub fn sweep(a: &EvalArgs) -> Result<()> {
     } else {
         cfg.eval.episodes
     });
-    sweep_stage(&cfg, &a.run.run_dir(&cfg), &a.results_dir(&cfg), n)
+    sweep_stage(&cfg, &a.run.run_dir(&cfg), &a.results_dir(&cfg), n, a.shard)
 }

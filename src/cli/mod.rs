@@ -107,6 +107,8 @@ pub enum Command {
     Sample(diffusion::SampleArgs),
     /// Epsilon and fixed-interval grids (Figure 3, Pareto and NFE-vs-wall-clock plots).
     Sweep(evaluate::EvalArgs),
+    /// Combine sharded `eval planners` / `sweep` partial results into one report.
+    Merge(evaluate::MergeArgs),
     /// The whole pipeline, skipping stages whose outputs match the config.
     Run(evaluate::EvalArgs),
     /// Benchmarks beside highway-env and PyTorch (results/bench.md, bench.json).
@@ -132,6 +134,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Train(TrainCommand::Diffusion(a)) => diffusion::train(&a),
         Command::Sample(a) => diffusion::sample(&a),
         Command::Sweep(a) => evaluate::sweep(&a),
+        Command::Merge(a) => evaluate::merge(&a),
         Command::Run(a) => pipeline::run(&a),
         Command::Data(c) => data::run(&c),
         Command::Bench(c) => bench::run(&c),

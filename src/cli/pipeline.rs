@@ -135,13 +135,13 @@ pub fn run(a: &EvalArgs) -> Result<()> {
         ("evaluation", "evaluation"),
         &results.join("eval"),
         json!({"eval": k_eval, "episodes": episodes}),
-        || eval_stage(&cfg, &dir, &results, episodes),
+        || eval_stage(&cfg, &dir, &results, episodes, None),
     )?;
     st.stage(
         ("sweep", "sweep"),
         &results.join("sweep"),
         json!({"eval": k_eval, "episodes": sweep_n}),
-        || sweep_stage(&cfg, &dir, &results, sweep_n),
+        || sweep_stage(&cfg, &dir, &results, sweep_n, None),
     )?;
     let secs = st.times;
     // A rerun that skipped every stage keeps the record of the run that did the work.

@@ -6,10 +6,10 @@ use crate::expert::env::Env;
 use crate::expert::runner::Runner;
 use crate::plan::planner::{Accounting, ActionSource, PlanSource, Planner, PlannerKind};
 use anyhow::Result;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// One finished evaluation episode.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EpisodeRecord {
     pub index: u64,
     pub seed: u64,
@@ -22,7 +22,7 @@ pub struct EpisodeRecord {
     pub plans: u64,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalRun {
     pub planner: String,
     pub kind: PlannerKind,
@@ -36,12 +36,13 @@ pub struct EvalRun {
     pub trace: Option<String>,
 }
 
-/// Plays episodes 0..n_episodes with `kind` and returns them in index order.
+/// Plays episodes `episodes` (e.g. 0..n, or a shard's block) with `kind` and returns them in
+/// index order.
 #[allow(clippy::too_many_arguments)]
 pub fn run_planner<E: Env>(
     envs: Vec<E>,
     seed: u64,
-    n_episodes: u64,
+    episodes: std::ops::Range<u64>,
     kind: PlannerKind,
     norm: &Normalizer,
     plans: &mut dyn PlanSource,
@@ -51,13 +52,13 @@ pub fn run_planner<E: Env>(
 ) -> Result<EvalRun> {
     let t_start = std::time::Instant::now();
     let n = envs.len();
-    let mut runner = Runner::new(envs, seed, Some(n_episodes));
+    let mut runner = Runner::starting_at(envs, seed, episodes.start, Some(episodes.end));
     let d = runner.obs_dim();
     let mut planner = Planner::new(kind, n, d)?;
     if trace_spans > 0 {
         planner.tracer = Some(crate::report::trace::Tracer::new(trace_spans));
     }
-    let mut records = Vec::with_capacity(n_episodes as usize);
+    let mut records = Vec::with_capacity(episodes.clone().count());
     while runner.any_active() {
         let mut obs = runner.obs.clone();
         norm.normalize(&mut obs);
@@ -139,7 +140,7 @@ mod tests {
             run_planner(
                 envs,
                 4,
-                7,
+                0..7,
                 kind,
                 &norm,
                 &mut Still(4),

@@ -4,4 +4,5 @@ pub mod config;
 pub mod episodes;
 pub mod fidelity;
 pub mod metrics;
+pub mod shard;
 pub mod suite;

@@ -119,12 +119,12 @@ impl<'a> Stack<'a> {
         })
     }
 
-    /// Plays `episodes` seeded episodes with each planner.
+    /// Plays the seeded episodes `episodes` (0..n, or a shard's block) with each planner.
     pub fn evaluate(
         &mut self,
         cfg: &Config,
         kinds: &[PlannerKind],
-        episodes: u64,
+        episodes: std::ops::Range<u64>,
         trace_first: bool,
         mut progress: impl FnMut(&str, usize),
     ) -> Result<Vec<(EvalRun, Metrics)>> {
@@ -140,7 +140,7 @@ impl<'a> Stack<'a> {
             let run = run_planner(
                 envs,
                 eval_seed(cfg),
-                episodes,
+                episodes.clone(),
                 kind,
                 &self.norm,
                 &mut self.plans,

@@ -42,16 +42,23 @@ pub fn episode_seed(seed: u64, index: u64) -> u64 {
 
 impl<E: Env> Runner<E> {
     /// Starts episode `i` in env `i`; with `limit`, only episodes below it are ever played.
-    pub fn new(mut envs: Vec<E>, seed: u64, limit: Option<u64>) -> Runner<E> {
+    pub fn new(envs: Vec<E>, seed: u64, limit: Option<u64>) -> Runner<E> {
+        Self::starting_at(envs, seed, 0, limit)
+    }
+
+    /// Starts episode `first + i` in env `i` (a shard's block of episodes).
+    pub fn starting_at(mut envs: Vec<E>, seed: u64, first: u64, limit: Option<u64>) -> Runner<E> {
         let n = envs.len();
         let obs_dim = envs[0].obs_dim();
-        let active: Vec<bool> = (0..n as u64).map(|i| limit.is_none_or(|l| i < l)).collect();
+        let active: Vec<bool> = (first..first + n as u64)
+            .map(|i| limit.is_none_or(|l| i < l))
+            .collect();
         let firsts: Vec<Vec<f32>> = envs
             .par_iter_mut()
             .enumerate()
             .map(|(i, e)| {
                 if active[i] {
-                    e.reset(episode_seed(seed, i as u64))
+                    e.reset(episode_seed(seed, first + i as u64))
                 } else {
                     vec![0.0; obs_dim]
                 }
@@ -61,7 +68,7 @@ impl<E: Env> Runner<E> {
             envs,
             obs: firsts.concat(),
             seed,
-            episode: (0..n as u64).collect(),
+            episode: (first..first + n as u64).collect(),
             ret: vec![0.0; n],
             len: vec![0; n],
             high_speed: vec![0.0; n],

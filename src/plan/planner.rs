@@ -88,7 +88,7 @@ struct EnvPlan {
 }
 
 /// Counters over all environments.
-#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, serde::Deserialize)]
 pub struct Accounting {
     pub env_steps: u64,
     pub plans: u64,
@@ -104,6 +104,20 @@ pub struct Accounting {
 }
 
 impl Accounting {
+    /// Adds another run's counts and times (shards of one evaluation).
+    pub fn add(&mut self, o: &Accounting) {
+        self.env_steps += o.env_steps;
+        self.plans += o.plans;
+        self.sample_calls += o.sample_calls;
+        self.nfe += o.nfe;
+        self.ensemble_evals += o.ensemble_evals;
+        self.replans_by_gate += o.replans_by_gate;
+        self.replans_by_exhaustion += o.replans_by_exhaustion;
+        self.sim_s += o.sim_s;
+        self.ensemble_s += o.ensemble_s;
+        self.sampling_s += o.sampling_s;
+    }
+
     /// The paper's Saved NFE (%): 100 (1 - plans / steps).
     pub fn saved_nfe_pct(&self) -> f64 {
         if self.env_steps == 0 {
