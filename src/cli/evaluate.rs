@@ -62,6 +62,34 @@ fn header(cfg: &Config, ctx: &GpuContext, episodes: u64, what: &str) -> String {
     )
 }
 
+/// One progress bar over the episodes of several planners run one after the other.
+struct PlannerTicks {
+    bar: crate::util::progress::Progress,
+    /// Episodes done by the planners before the current one.
+    base: u64,
+    last: String,
+}
+
+impl PlannerTicks {
+    fn new(total: usize, what: &str) -> PlannerTicks {
+        PlannerTicks {
+            bar: super::progress(total as u64, what),
+            base: 0,
+            last: String::new(),
+        }
+    }
+
+    /// Planner `label` has finished `k` episodes.
+    fn tick(&mut self, label: &str, k: usize) {
+        if label != self.last {
+            self.base = self.bar.position();
+            self.last = label.to_string();
+        }
+        self.bar.set_position(self.base + k as u64);
+        self.bar.set_message(label.to_string());
+    }
+}
+
 /// What the evaluation and the sweep must agree on across shards: the config and the models,
 /// by content.
 fn shard_key(cfg: &Config, run_dir: &Path) -> Result<serde_json::Value> {
@@ -99,6 +127,21 @@ fn partial(
     })
 }
 
+/// Writes a shard's partial under `results/shards/` and says where.
+fn save_partial(p: &Partial, results: &Path) -> Result<()> {
+    let path = p.shard.path(results, &p.stage);
+    p.write(&path)?;
+    let s = p.shard;
+    println!(
+        "{} shard {}/{}: wrote {}",
+        p.stage,
+        s.index,
+        s.count,
+        path.display()
+    );
+    Ok(())
+}
+
 /// Runs every configured planner and writes the Table 1 report; shared with `adaplan run`.
 /// With a shard, plays its block of the episodes and writes a partial result instead.
 pub fn eval_stage(
@@ -113,18 +156,9 @@ pub fn eval_stage(
     let kinds = cfg.plan.kinds()?;
     let part = shard.unwrap_or(Shard::ALL);
     let range = part.episodes(episodes);
-    let bar = super::progress(range.clone().count() as u64 * kinds.len() as u64, "eval");
-    let mut done_before = 0u64;
-    let mut last = String::new();
-    let out = stack.evaluate(cfg, &kinds, range, true, |label, k| {
-        if label != last {
-            done_before = bar.position();
-            last = label.to_string();
-        }
-        bar.set_position(done_before + k as u64);
-        bar.set_message(label.to_string());
-    })?;
-    bar.finish_and_clear();
+    let mut ticks = PlannerTicks::new(range.clone().count() * kinds.len(), "eval");
+    let out = stack.evaluate(cfg, &kinds, range, true, |l, k| ticks.tick(l, k))?;
+    ticks.bar.finish_and_clear();
     std::fs::create_dir_all(results)?;
     // What is made once per run (fidelity, the kernel profile) is made by shard 0 only.
     let once = part.index == 0;
@@ -154,15 +188,7 @@ pub fn eval_stage(
             let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
             p.kernels = Some(profile.map_err(|e| format!("{e:#}")));
         }
-        let path = shard.path(results, "eval");
-        p.write(&path)?;
-        println!(
-            "eval shard {}/{}: wrote {}",
-            shard.index,
-            shard.count,
-            path.display()
-        );
-        return Ok(());
+        return save_partial(&p, results);
     }
     for (name, text) in &files {
         crate::util::fsx::write_atomic(&results.join(name), text.as_bytes())?;
@@ -243,34 +269,18 @@ pub fn sweep_stage(
     let mut stack = Stack::load(&ctx, cfg, run_dir)?;
     let (adaptive, fixed) = sweep_kinds(cfg);
     let range = shard.unwrap_or(Shard::ALL).episodes(episodes);
-    let total = range.clone().count() as u64 * (adaptive.len() + fixed.len()) as u64;
-    let bar = super::progress(total, "sweep");
-    let mut base = 0u64;
-    let mut last = String::new();
-    let mut tick = |label: &str, k: usize| {
-        if label != last {
-            base = bar.position();
-            last = label.to_string();
-        }
-        bar.set_position(base + k as u64);
-        bar.set_message(label.to_string());
-    };
-    let mut runs = stack.evaluate(cfg, &adaptive, range.clone(), false, &mut tick)?;
-    runs.extend(stack.evaluate(cfg, &fixed, range, false, &mut tick)?);
-    bar.finish_and_clear();
+    let total = range.clone().count() * (adaptive.len() + fixed.len());
+    let mut ticks = PlannerTicks::new(total, "sweep");
+    let mut runs = stack.evaluate(cfg, &adaptive, range.clone(), false, |l, k| {
+        ticks.tick(l, k)
+    })?;
+    runs.extend(stack.evaluate(cfg, &fixed, range, false, |l, k| ticks.tick(l, k))?);
+    ticks.bar.finish_and_clear();
     let head = header(cfg, &ctx, episodes, "Sweep");
     if let Some(shard) = shard {
         let runs = runs.into_iter().map(|(r, _)| r).collect();
         let p = partial("sweep", (cfg, run_dir), shard, episodes, head, runs)?;
-        let path = shard.path(results, "sweep");
-        p.write(&path)?;
-        println!(
-            "sweep shard {}/{}: wrote {}",
-            shard.index,
-            shard.count,
-            path.display()
-        );
-        return Ok(());
+        return save_partial(&p, results);
     }
     write_sweep_report(results, &head, &cfg.eval.sweep_epsilons, runs)
 }

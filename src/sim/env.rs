@@ -361,33 +361,17 @@ mod tests {
             );
         }
         assert_eq!(env.effective_action(idle), idle);
+        let no_effect = |env: &HighwayEnv, m| env.effective_action(idx(env, m)) == idle;
         // top target speed: FASTER does nothing; lowest: SLOWER does nothing
         let top = ego_at(1, 30.0, 30.0);
-        assert_eq!(top.effective_action(idx(&top, Meta::Faster)), idle);
-        assert_ne!(top.effective_action(idx(&top, Meta::Slower)), idle);
-        let low = ego_at(1, 20.0, 20.0);
-        assert_eq!(low.effective_action(idx(&low, Meta::Slower)), idle);
+        assert!(no_effect(&top, Meta::Faster) && !no_effect(&top, Meta::Slower));
+        assert!(no_effect(&ego_at(1, 20.0, 20.0), Meta::Slower));
         // FASTER while still speeding up towards the next target: already its target
-        let catching_up = ego_at(1, 21.0, 25.0);
-        assert_eq!(
-            catching_up.effective_action(idx(&catching_up, Meta::Faster)),
-            idle
-        );
+        assert!(no_effect(&ego_at(1, 21.0, 25.0), Meta::Faster));
         // the road's edges: lane 0 has no left, lane 3 no right
         let left_edge = ego_at(0, 25.0, 25.0);
-        assert_eq!(
-            left_edge.effective_action(idx(&left_edge, Meta::LaneLeft)),
-            idle
-        );
-        assert_ne!(
-            left_edge.effective_action(idx(&left_edge, Meta::LaneRight)),
-            idle
-        );
-        let right_edge = ego_at(3, 25.0, 25.0);
-        assert_eq!(
-            right_edge.effective_action(idx(&right_edge, Meta::LaneRight)),
-            idle
-        );
+        assert!(no_effect(&left_edge, Meta::LaneLeft) && !no_effect(&left_edge, Meta::LaneRight));
+        assert!(no_effect(&ego_at(3, 25.0, 25.0), Meta::LaneRight));
     }
 
     #[test]
