@@ -19,7 +19,7 @@ pub struct Config {
     /// The compute device.
     pub gpu: GpuConfig,
     /// The highway environment: `preset` ("highway-v0", "highway-fast-v0", "paper") plus any
-    /// highway-env key over it (see README, "Simulator").
+    /// highway-env key over it (docs/simulator.md).
     #[serde(deserialize_with = "crate::sim::config::deserialize_section")]
     pub env: crate::sim::EnvConfig,
     /// The PPO expert.
@@ -54,7 +54,7 @@ impl Default for Config {
 }
 
 /// `[gpu]`: the adapter itself is chosen from the environment (`WGPU_BACKEND`,
-/// `WGPU_ADAPTER_NAME`), see the README.
+/// `WGPU_ADAPTER_NAME`), see docs/kernels.md.
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct GpuConfig {

@@ -1,5 +1,5 @@
 //! The offline dataset: whole episodes of (observation, action, reward, flags), stored as one
-//! safetensors file that numpy reads directly (see README, "Dataset").
+//! safetensors file that numpy reads directly (docs/stages.md, "Expert and dataset").
 //!
 //! Tensors (T transitions, E episodes):
 //! `observations` F32 [T, obs_dim], `actions` I64 [T], `rewards` F32 [T], `terminals` I64 [T]

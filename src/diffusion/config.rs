@@ -18,7 +18,7 @@ pub struct DiffusionConfig {
     /// Diffusion steps K. Default 100.
     pub k: usize,
     /// What the U-Net outputs: "eps" (the noise, DD's choice) or "x0" (the clean plan, which
-    /// few-step chains such as K = 10 need; README "Diffusion planner"). Default "eps".
+    /// few-step chains such as K = 10 need; docs/stages.md, "Diffusion planner"). Default "eps".
     pub predict: Prediction,
     /// Condition on the window's return with classifier-free guidance. Default true.
     pub returns_condition: bool,

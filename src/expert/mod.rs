@@ -1,7 +1,7 @@
 //! The expert that makes the offline dataset: PPO on the vectorised simulator.
 //!
 //! The nets are small (25 -> 256 -> 256 -> 5), so they run on the CPU: at minibatch 64 a GPU
-//! would spend more on dispatch and readback than on the math (see README, "Expert").
+//! would spend more on dispatch and readback than on the math (docs/stages.md, "Expert and dataset").
 
 pub mod env;
 pub mod evaluate;

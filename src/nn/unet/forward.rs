@@ -1,4 +1,4 @@
-//! TemporalUnet forward (README "Forward pass (exact order)"), recorded into one batch.
+//! TemporalUnet forward (docs/kernels.md, "the temporal U-Net"), recorded into one batch.
 
 use super::{GROUPS, Inputs, KERNEL, Res, Saved, TemporalUnet};
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
