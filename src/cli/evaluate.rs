@@ -93,8 +93,7 @@ impl PlannerTicks {
 /// What the evaluation and the sweep must agree on across shards: the config and the models,
 /// by content.
 fn shard_key(cfg: &Config, run_dir: &Path) -> Result<serde_json::Value> {
-    let digest =
-        |d: &str| crate::util::digest::dir(&run_dir.join(d), &["stage.json", "stage.started.json"]);
+    let digest = |d: &str| crate::util::digest::stage(&run_dir.join(d));
     Ok(serde_json::json!({
         "config": cfg.to_toml(),
         "diffusion": digest("diffusion")?,

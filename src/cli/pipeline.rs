@@ -15,8 +15,6 @@ use std::path::{Path, PathBuf};
 
 /// Bumped when what a stage writes changes shape, so old markers stop matching.
 const STAGE_FORMAT: u32 = 2;
-/// A stage folder's own markers, left out of its content digest.
-const MARKERS: [&str; 2] = ["stage.json", "stage.started.json"];
 
 fn read_json(path: &Path) -> Option<Value> {
     std::fs::read_to_string(path)
@@ -33,7 +31,7 @@ fn write_json(path: &Path, v: &Value) -> Result<()> {
 
 /// The content digest of a finished stage's folder, for the keys of the stages that read it.
 fn contents(dir: &Path) -> Result<Value> {
-    Ok(json!(digest::dir(dir, &MARKERS)?))
+    Ok(json!(digest::stage(dir)?))
 }
 
 /// One `adaplan run`: where its markers go and how long each stage took.

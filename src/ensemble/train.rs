@@ -272,7 +272,7 @@ pub fn member_streams(seed: u64, members: usize) -> Vec<Stream> {
 pub fn draw(streams: &mut [Stream], b: usize, n: usize) -> Vec<usize> {
     streams
         .iter_mut()
-        .flat_map(|s| (0..b).map(|_| s.below(n)).collect::<Vec<_>>())
+        .flat_map(|s| (0..b).map(move |_| s.below(n)))
         .collect()
 }
 

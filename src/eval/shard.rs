@@ -209,7 +209,6 @@ pub fn join_runs(parts: &[Partial]) -> Result<Vec<EvalRun>> {
     }
     for run in &mut out {
         run.episodes.sort_by_key(|e| e.index);
-        run.trace = None;
     }
     Ok(out)
 }

@@ -54,11 +54,13 @@ pub(crate) struct PipelineCache {
     kernels: Mutex<HashMap<KernelKey, Arc<Kernel>>>,
 }
 
-fn scoped<T>(ctx: &GpuContext, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+/// Runs `f` inside a validation error scope; `what` names the work, built only on an error
+/// (it runs for every dispatch, where formatting names would cost on the hot path).
+fn scoped<T>(ctx: &GpuContext, what: impl FnOnce() -> String, f: impl FnOnce() -> T) -> Result<T> {
     let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
     let out = f();
     if let Some(err) = pollster::block_on(scope.pop()) {
-        bail!("{what}: {err}");
+        bail!("{}: {err}", what());
     }
     Ok(out)
 }
@@ -71,13 +73,17 @@ impl GpuContext {
         }
         let source = shaders::source(shader)
             .ok_or_else(|| anyhow!("no shader named `{shader}` in shaders/"))?;
-        let m = scoped(self, &format!("compiling shaders/{shader}.wgsl"), || {
-            self.device
-                .create_shader_module(wgpu::ShaderModuleDescriptor {
-                    label: Some(shader),
-                    source: wgpu::ShaderSource::Wgsl(source.into()),
-                })
-        })?;
+        let m = scoped(
+            self,
+            || format!("compiling shaders/{shader}.wgsl"),
+            || {
+                self.device
+                    .create_shader_module(wgpu::ShaderModuleDescriptor {
+                        label: Some(shader),
+                        source: wgpu::ShaderSource::Wgsl(source.into()),
+                    })
+            },
+        )?;
         let m = Arc::new(m);
         modules.insert(shader, m.clone());
         Ok(m)
@@ -105,20 +111,24 @@ impl GpuContext {
             let c: Vec<String> = constants.iter().map(|(k, v)| format!("{k}={v}")).collect();
             format!("{shader}::{entry}[{}]", c.join(","))
         };
-        let pipeline = scoped(self, &format!("building kernel {name}"), || {
-            self.device
-                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(&name),
-                    layout: None,
-                    module: &module,
-                    entry_point: Some(entry),
-                    compilation_options: wgpu::PipelineCompilationOptions {
-                        constants,
-                        zero_initialize_workgroup_memory: true,
-                    },
-                    cache: None,
-                })
-        })?;
+        let pipeline = scoped(
+            self,
+            || format!("building kernel {name}"),
+            || {
+                self.device
+                    .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                        label: Some(&name),
+                        layout: None,
+                        module: &module,
+                        entry_point: Some(entry),
+                        compilation_options: wgpu::PipelineCompilationOptions {
+                            constants,
+                            zero_initialize_workgroup_memory: true,
+                        },
+                        cache: None,
+                    })
+            },
+        )?;
         let layout = pipeline.get_bind_group_layout(0);
         let writable = writable_bindings(shaders::source(shader).unwrap_or_default());
         let k = Arc::new(Kernel {
@@ -319,7 +329,7 @@ impl Batch<'_> {
                 }
                 scoped(
                     ctx,
-                    &format!("binding buffers for kernel {}", c.kernel.name),
+                    || format!("binding buffers for kernel {}", c.kernel.name),
                     || {
                         ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                             label: Some(&c.kernel.name),
@@ -399,9 +409,11 @@ impl Batch<'_> {
         let mut enc = self.encoder();
         self.encode(&mut enc, range.clone(), groups, timed.map(|t| &t.set));
         let resolve = timed.map(|t| t.resolve(&ctx.device, &mut enc, range.len()));
-        let cmdbuf = scoped(ctx, &format!("{what} ({})", self.kernels_in(range)), || {
-            enc.finish()
-        })?;
+        let cmdbuf = scoped(
+            ctx,
+            || format!("{what} ({})", self.kernels_in(range)),
+            || enc.finish(),
+        )?;
         let idx = ctx.queue.submit([cmdbuf]);
         ctx.take_uncaptured(what)?;
         Ok((idx, resolve))

@@ -37,13 +37,25 @@ pub fn dir(dir: &Path, skip: &[&str]) -> Result<String> {
             .unwrap_or(&p)
             .to_string_lossy()
             .into_owned();
-        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        let read = || format!("reading {}", p.display());
+        let mut file = std::fs::File::open(&p).with_context(read)?;
+        let len = file.metadata().with_context(read)?.len();
         h.update((rel.len() as u64).to_le_bytes());
         h.update(rel.as_bytes());
-        h.update((bytes.len() as u64).to_le_bytes());
-        h.update(&bytes);
+        h.update(len.to_le_bytes());
+        // streamed: a paper-size dataset is ~100 MB
+        std::io::copy(&mut file, &mut h).with_context(read)?;
     }
     Ok(format!("{:x}", h.finalize()))
+}
+
+/// A pipeline stage's own markers, which are not its content.
+pub const STAGE_MARKERS: [&str; 2] = ["stage.json", "stage.started.json"];
+
+/// The digest of a finished stage's folder (its markers left out): what the stages reading it
+/// record as their input.
+pub fn stage(dir: &Path) -> Result<String> {
+    self::dir(dir, &STAGE_MARKERS)
 }
 
 #[cfg(test)]
