@@ -2,7 +2,7 @@
 
 use super::RunArgs;
 use crate::data::dataset::Dataset;
-use crate::data::generate::generate;
+use crate::data::generate::{Acting, generate};
 use crate::data::normalizer::Normalizer;
 use crate::expert::env::highway_envs;
 use crate::expert::policy::Policy;
@@ -60,8 +60,10 @@ pub fn gen_stage(
     let seed = crate::util::rng::derive(cfg.seed, &[0xDA7A]);
     let (ds, stats) = generate(
         &policy,
-        d.mode(),
-        d.shield(),
+        Acting {
+            mode: d.mode(),
+            shield: d.shield(),
+        },
         highway_envs(&cfg.env, d.n_envs)?,
         seed,
         d.steps,

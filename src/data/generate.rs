@@ -30,13 +30,19 @@ impl GenStats {
     }
 }
 
+/// How the data policy acts: the expert's actions drawn as `mode` says, through `shield` where
+/// there is one.
+#[derive(Clone, Copy)]
+pub struct Acting<'a> {
+    pub mode: ActMode,
+    pub shield: Option<&'a ShieldConfig>,
+}
+
 /// Plays episodes until the first E complete episodes hold at least `target_steps` transitions.
 /// `on_progress(steps_done)` is called after every batch step.
-#[allow(clippy::too_many_arguments)]
 pub fn generate<E: Env + Sync>(
     policy: &Policy,
-    mode: ActMode,
-    shield: Option<&ShieldConfig>,
+    Acting { mode, shield }: Acting,
     envs: Vec<E>,
     seed: u64,
     target_steps: usize,
@@ -136,8 +142,10 @@ mod tests {
         let envs = (0..n_envs).map(|_| MatchEnv::new(3, 5)).collect();
         generate(
             &policy,
-            ActMode::Sample,
-            None,
+            Acting {
+                mode: ActMode::Sample,
+                shield: None,
+            },
             envs,
             11,
             23,
