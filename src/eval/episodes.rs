@@ -4,6 +4,7 @@
 use crate::data::normalizer::Normalizer;
 use crate::expert::env::Env;
 use crate::expert::runner::Runner;
+use crate::plan::decision::Decision;
 use crate::plan::planner::{Accounting, ActionSource, PlanSource, Planner, PlannerKind};
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
@@ -36,6 +37,16 @@ pub struct EvalRun {
     pub trace: Option<String>,
 }
 
+/// Sees every step of `run_planner_observed`, for drawing an episode; evaluation has none.
+pub trait StepObserver<E> {
+    /// After the planner decided and before the envs step: the envs as they are, and per env
+    /// the decision (None for idle envs).
+    fn decided(&mut self, envs: &[E], decisions: &[Option<Decision>]);
+    /// After the last step. An env whose last episode has ended was not reset, so it still
+    /// holds that episode's final state.
+    fn finished(&mut self, envs: &[E]);
+}
+
 /// Plays episodes `episodes` (e.g. 0..n, or a shard's block) with `kind` and returns them in
 /// index order.
 #[allow(clippy::too_many_arguments)]
@@ -48,7 +59,35 @@ pub fn run_planner<E: Env>(
     plans: &mut dyn PlanSource,
     actions: &mut dyn ActionSource,
     trace_spans: usize,
+    progress: impl FnMut(usize),
+) -> Result<EvalRun> {
+    run_planner_observed(
+        envs,
+        seed,
+        episodes,
+        kind,
+        norm,
+        plans,
+        actions,
+        trace_spans,
+        progress,
+        None,
+    )
+}
+
+/// `run_planner` with an observer of every step (None: exactly `run_planner`).
+#[allow(clippy::too_many_arguments)]
+pub fn run_planner_observed<E: Env>(
+    envs: Vec<E>,
+    seed: u64,
+    episodes: std::ops::Range<u64>,
+    kind: PlannerKind,
+    norm: &Normalizer,
+    plans: &mut dyn PlanSource,
+    actions: &mut dyn ActionSource,
+    trace_spans: usize,
     mut progress: impl FnMut(usize),
+    mut observer: Option<&mut dyn StepObserver<E>>,
 ) -> Result<EvalRun> {
     let t_start = std::time::Instant::now();
     let n = envs.len();
@@ -59,12 +98,17 @@ pub fn run_planner<E: Env>(
         planner.tracer = Some(crate::report::trace::Tracer::new(trace_spans));
     }
     let mut records = Vec::with_capacity(episodes.clone().count());
+    let mut decisions = Vec::new();
     while runner.any_active() {
         let mut obs = runner.obs.clone();
         norm.normalize(&mut obs);
         let active: Vec<bool> = (0..n).map(|i| runner.is_active(i)).collect();
         let episode: Vec<u64> = (0..n).map(|i| runner.current_episode(i)).collect();
-        let acts = planner.act(&obs, &active, &episode, plans, actions)?;
+        let rec = observer.is_some().then_some(&mut decisions);
+        let acts = planner.act_recorded(&obs, &active, &episode, plans, actions, rec)?;
+        if let Some(o) = observer.as_deref_mut() {
+            o.decided(&runner.envs, &decisions);
+        }
         let t0 = std::time::Instant::now();
         let (_, done) = runner.step(&acts);
         planner.timed("sim step", t0, |a, s| a.sim_s += s);
@@ -81,6 +125,9 @@ pub fn run_planner<E: Env>(
             planner.reset_env(e.env);
             progress(records.len());
         }
+    }
+    if let Some(o) = observer {
+        o.finished(&runner.envs);
     }
     records.sort_by_key(|r| r.index);
     Ok(EvalRun {

@@ -6,6 +6,7 @@
 //! executing or to replan from s_t. A plan lasts at most H - 1 steps. Every step, the
 //! environments that need a plan are served by one batched sampling call.
 
+use super::decision::{Decision, Replan};
 use super::gate::{Prediction, Uncertainty};
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
@@ -177,15 +178,34 @@ impl Planner {
         plans: &mut dyn PlanSource,
         actions: &mut dyn ActionSource,
     ) -> Result<Vec<usize>> {
+        self.act_recorded(obs, active, episode, plans, actions, None)
+    }
+
+    /// `act`, and with `decisions` also what was decided per env (None for inactive envs).
+    /// Recording changes no decision: the same actions, plans and counters.
+    pub fn act_recorded(
+        &mut self,
+        obs: &[f32],
+        active: &[bool],
+        episode: &[u64],
+        plans: &mut dyn PlanSource,
+        actions: &mut dyn ActionSource,
+        decisions: Option<&mut Vec<Option<Decision>>>,
+    ) -> Result<Vec<usize>> {
         let n = self.envs.len();
         let d = self.dim;
         let h = plans.horizon();
         let mut out = vec![0usize; n];
         let mut replan: Vec<usize> = Vec::new();
         let mut gated: Vec<usize> = Vec::new();
+        // Per env: why it replans, the gate's verdict, the prediction executed.
+        let mut why: Vec<Option<Replan>> = vec![None; n];
+        let mut checks: Vec<Option<Prediction>> = vec![None; n];
+        let mut executed: Vec<Option<Prediction>> = vec![None; n];
         for i in (0..n).filter(|&i| active[i]) {
             let e = &mut self.envs[i];
             if e.plan.is_empty() {
+                why[i] = Some(Replan::Start);
                 replan.push(i);
                 continue;
             }
@@ -194,9 +214,14 @@ impl Planner {
             let clock = matches!(self.kind, PlannerKind::FixedInterval { k } if e.index >= k);
             let always = self.kind == PlannerKind::Continuous;
             if exhausted || clock || always {
-                if exhausted && !always && !clock {
+                why[i] = Some(if always {
+                    Replan::EveryStep
+                } else if clock {
+                    Replan::Clock
+                } else {
                     self.acct.replans_by_exhaustion += 1;
-                }
+                    Replan::Exhausted
+                });
                 replan.push(i);
             } else {
                 gated.push(i);
@@ -217,10 +242,13 @@ impl Planner {
                     } => uncertainty.of(p) < epsilon,
                     _ => true,
                 };
+                checks[i] = Some(p.clone());
                 if keep || !self.kind.needs_gate() {
                     out[i] = p.action;
+                    executed[i] = Some(p.clone());
                 } else {
                     self.acct.replans_by_gate += 1;
+                    why[i] = Some(Replan::Gate);
                     replan.push(i);
                 }
             }
@@ -262,9 +290,25 @@ impl Planner {
             self.acct.ensemble_evals += replan.len() as u64;
             for (&i, p) in replan.iter().zip(&preds) {
                 out[i] = p.action;
+                executed[i] = Some(p.clone());
             }
         }
         self.acct.env_steps += active.iter().filter(|&&a| a).count() as u64;
+        if let Some(rec) = decisions {
+            rec.clear();
+            rec.extend((0..n).map(|i| {
+                let e = &self.envs[i];
+                Some(Decision {
+                    action: out[i],
+                    replan: why[i],
+                    check: checks[i].take(),
+                    executed: executed[i].take()?,
+                    plan: e.plan.clone(),
+                    index: e.index,
+                    plans_so_far: e.plans_this_episode,
+                })
+            }));
+        }
         Ok(out)
     }
 
