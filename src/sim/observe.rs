@@ -71,6 +71,18 @@ impl Observer {
         out.resize(self.cfg.vehicles_count * self.cfg.features.len(), 0.0);
     }
 
+    /// Feature `name` of an observation row back in world units (m, m/s, rad): the inverse of
+    /// the normalisation. A clipped value stays at its range's end (the ego's absolute x is
+    /// clipped beyond 5 MAX_SPEED = 200 m). None where the observation lacks the feature.
+    pub fn unmap(&self, row: &[f32], name: &str) -> Option<f64> {
+        let k = self.cfg.features.iter().position(|f| f == name)?;
+        let value = f64::from(*row.get(k)?);
+        Some(match (self.cfg.normalize, self.ranges[k]) {
+            (true, Some(r)) => lmap(value, [-1.0, 1.0], r),
+            _ => value,
+        })
+    }
+
     fn push_row(&self, v: &Vehicle, origin: Option<&Vehicle>, out: &mut Vec<f32>) {
         let [vx, vy] = v.velocity();
         let origin_vals = origin.map(|o| {
@@ -122,5 +134,12 @@ mod tests {
         assert_eq!(out[5..10], [1.0, -0.025, -0.25, 0.0, 0.0]);
         assert_eq!(out[10..15], [1.0, 0.25, 0.25, 0.0, 0.0]);
         assert!(out[15..].iter().all(|&v| v == 0.0), "padding rows are zero");
+        // Back to world units: the ego at (100, 4) doing 20 m/s; the first other 5 m behind.
+        assert_eq!(obs.unmap(&out[..5], "x"), Some(100.0));
+        assert_eq!(obs.unmap(&out[..5], "y"), Some(4.0));
+        assert_eq!(obs.unmap(&out[..5], "vx"), Some(20.0));
+        let behind = obs.unmap(&out[5..10], "x").unwrap();
+        assert!((behind + 5.0).abs() < 1e-5, "{behind}");
+        assert_eq!(obs.unmap(&out[..5], "heading"), None);
     }
 }

@@ -19,6 +19,85 @@ pub struct Frame {
     pub vehicles: Vec<Vehicle>,
 }
 
+/// Where a panel's road lies in the picture: world x `x0` at pixel 0, lane 0's left edge at
+/// pixel row `top`, `scale` pixels per metre.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct View {
+    pub x0: f64,
+    pub top: f64,
+    pub scale: f64,
+}
+
+impl View {
+    pub fn px(&self, x: f64) -> f64 {
+        (x - self.x0) * self.scale
+    }
+
+    pub fn py(&self, y: f64) -> f64 {
+        // Lane 0's left edge (y = -LANE_WIDTH / 2) at the panel's top.
+        self.top + (y + LANE_WIDTH / 2.0) * self.scale
+    }
+
+    /// World x at pixel column `px` (the inverse of `px`).
+    pub fn world_x(&self, px: f64) -> f64 {
+        self.x0 + px / self.scale
+    }
+
+    /// World y at pixel row `py` (the inverse of `py`).
+    pub fn world_y(&self, py: f64) -> f64 {
+        (py - self.top) / self.scale - LANE_WIDTH / 2.0
+    }
+}
+
+/// The road of `lanes` lanes, `width` pixels wide: asphalt, solid edges, dashed lane lines.
+pub fn draw_road(s: &mut String, v: &View, width: f64, lanes: usize) {
+    let road_h = LANE_WIDTH * lanes as f64 * v.scale;
+    let _ = writeln!(
+        s,
+        r#"<rect x="0" y="{}" width="{width}" height="{road_h}" fill="dimgray"/>"#,
+        v.top
+    );
+    for l in 0..=lanes {
+        let y = v.top + l as f64 * LANE_WIDTH * v.scale;
+        let dash = if l == 0 || l == lanes {
+            ""
+        } else {
+            r#" stroke-dasharray="15,15""#
+        };
+        let _ = writeln!(
+            s,
+            r#"<line x1="0" y1="{y}" x2="{width}" y2="{y}" stroke="white"{dash}/>"#
+        );
+    }
+}
+
+/// Every vehicle within `width` pixels as its rotated rectangle: the ego (index 0) blue,
+/// crashed vehicles red, the others gold.
+pub fn draw_vehicles(s: &mut String, v: &View, width: f64, vehicles: &[Vehicle]) {
+    let margin = 5.0 * v.scale;
+    for (i, veh) in vehicles.iter().enumerate() {
+        let px = v.px(veh.x);
+        if px < -margin || px > width + margin {
+            continue;
+        }
+        let fill = match (i, veh.crashed) {
+            (_, true) => "crimson",
+            (0, false) => "dodgerblue",
+            _ => "gold",
+        };
+        let pts: Vec<String> = veh.polygon()[..4]
+            .iter()
+            .map(|p| format!("{:.1},{:.1}", v.px(p[0]), v.py(p[1])))
+            .collect();
+        let class = if i == 0 { "ego" } else { "vehicle" };
+        let _ = writeln!(
+            s,
+            r#"<polygon class="{class}" points="{}" fill="{fill}" stroke="black"/>"#,
+            pts.join(" ")
+        );
+    }
+}
+
 /// The SVG document for `frames` on a road of `lanes` lanes.
 pub fn svg(frames: &[Frame], lanes: usize) -> String {
     let road_h = LANE_WIDTH * lanes as f64 * SCALE;
@@ -31,53 +110,18 @@ pub fn svg(frames: &[Frame], lanes: usize) -> String {
         h = panel_h * frames.len() as f64
     );
     for (k, f) in frames.iter().enumerate() {
-        let top = k as f64 * panel_h + MARGIN * SCALE;
-        let x0 = f.vehicles.first().map_or(0.0, |e| e.x) - BEHIND;
-        let _ = writeln!(
-            s,
-            r#"<g class="frame"><rect x="0" y="{top}" width="{width}" height="{road_h}" fill="dimgray"/>"#
-        );
-        for l in 0..=lanes {
-            let y = top + l as f64 * LANE_WIDTH * SCALE;
-            let dash = if l == 0 || l == lanes {
-                ""
-            } else {
-                r#" stroke-dasharray="15,15""#
-            };
-            let _ = writeln!(
-                s,
-                r#"<line x1="0" y1="{y}" x2="{width}" y2="{y}" stroke="white"{dash}/>"#
-            );
-        }
-        for (i, v) in f.vehicles.iter().enumerate() {
-            if v.x < x0 - 5.0 || v.x > x0 + BEHIND + AHEAD + 5.0 {
-                continue;
-            }
-            let fill = match (i, v.crashed) {
-                (_, true) => "crimson",
-                (0, false) => "dodgerblue",
-                _ => "gold",
-            };
-            let pts: Vec<String> = v.polygon()[..4]
-                .iter()
-                .map(|p| {
-                    let px = (p[0] - x0) * SCALE;
-                    // Lane 0's left edge (y = -2) at the panel's top.
-                    let py = top + (p[1] + LANE_WIDTH / 2.0) * SCALE;
-                    format!("{px:.1},{py:.1}")
-                })
-                .collect();
-            let class = if i == 0 { "ego" } else { "vehicle" };
-            let _ = writeln!(
-                s,
-                r#"<polygon class="{class}" points="{}" fill="{fill}" stroke="black"/>"#,
-                pts.join(" ")
-            );
-        }
+        let view = View {
+            x0: f.vehicles.first().map_or(0.0, |e| e.x) - BEHIND,
+            top: k as f64 * panel_h + MARGIN * SCALE,
+            scale: SCALE,
+        };
+        s.push_str(r#"<g class="frame">"#);
+        draw_road(&mut s, &view, width, lanes);
+        draw_vehicles(&mut s, &view, width, &f.vehicles);
         let _ = writeln!(
             s,
             r#"<text x="4" y="{}" fill="black">{}</text></g>"#,
-            top - 3.0,
+            view.top - 3.0,
             xml_escape(&f.caption)
         );
     }
@@ -85,10 +129,12 @@ pub fn svg(frames: &[Frame], lanes: usize) -> String {
     s
 }
 
-fn xml_escape(t: &str) -> String {
+/// Text safe inside an SVG element or attribute value.
+pub fn xml_escape(t: &str) -> String {
     t.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }
 
 #[cfg(test)]
