@@ -58,6 +58,43 @@ impl PlanConfig {
         Ok(k)
     }
 
+    /// A planner by its `plan.planners` name (`adaptive` uses `plan.epsilon`) or by its
+    /// table label: `adaptive(eps=0.3)`, `epistemic(eps=0.3)`, `fixed(k=4)`.
+    pub fn named(&self, name: &str) -> Result<PlannerKind> {
+        let arg = |prefix: &str| {
+            name.strip_prefix(prefix)
+                .and_then(|r| r.strip_suffix(')'))
+                .map(str::trim)
+        };
+        let bad = |what: &str| {
+            anyhow::anyhow!(
+                "planner {name:?}: {what}; expected continuous, no-replan, adaptive, epistemic, fixed-interval, or a label such as adaptive(eps=0.1) or fixed(k=4)"
+            )
+        };
+        let eps = |v: &str| v.parse::<f32>().map_err(|_| bad("epsilon is not a number"));
+        let k = if let Some(v) = arg("adaptive(eps=") {
+            PlannerKind::Adaptive {
+                epsilon: eps(v)?,
+                uncertainty: Uncertainty::Total,
+            }
+        } else if let Some(v) = arg("epistemic(eps=") {
+            PlannerKind::Adaptive {
+                epsilon: eps(v)?,
+                uncertainty: Uncertainty::Epistemic,
+            }
+        } else if let Some(v) = arg("fixed(k=") {
+            PlannerKind::FixedInterval {
+                k: v.parse().map_err(|_| bad("k is not a whole number"))?,
+            }
+        } else if name == "fixed" {
+            PlannerKind::FixedInterval { k: self.fixed_k }
+        } else {
+            return self.kind(name).map_err(|_| bad("unknown name"));
+        };
+        k.validate().map_err(|e| bad(&e.to_string()))?;
+        Ok(k)
+    }
+
     /// Checks every key, also those the listed planners do not use (a sweep may).
     pub fn validate(&self) -> Result<()> {
         if !(self.epsilon.is_finite() && self.epsilon >= 0.0) {
@@ -129,5 +166,50 @@ impl EvalConfig {
             bail!("key `eval.sweep_intervals`: intervals must be at least 1");
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn planners_are_found_by_name_and_by_label() {
+        let plan = PlanConfig {
+            epsilon: 0.25,
+            fixed_k: 5,
+            ..PlanConfig::default()
+        };
+        let adaptive = |epsilon, uncertainty| PlannerKind::Adaptive {
+            epsilon,
+            uncertainty,
+        };
+        // Every label the tables print names its planner back.
+        for k in [
+            PlannerKind::Continuous,
+            PlannerKind::NoReplan,
+            adaptive(0.1, Uncertainty::Total),
+            adaptive(1.5, Uncertainty::Epistemic),
+            PlannerKind::FixedInterval { k: 4 },
+        ] {
+            assert_eq!(plan.named(&k.label()).unwrap(), k, "{}", k.label());
+        }
+        // Short names take the config's settings.
+        assert_eq!(
+            plan.named("adaptive").unwrap(),
+            adaptive(0.25, Uncertainty::Total)
+        );
+        assert_eq!(
+            plan.named("fixed").unwrap(),
+            PlannerKind::FixedInterval { k: 5 }
+        );
+        assert_eq!(
+            plan.named("fixed-interval").unwrap(),
+            PlannerKind::FixedInterval { k: 5 }
+        );
+        for bad in ["adaptive(eps=x)", "fixed(k=0)", "fixed(k=-1)", "greedy", ""] {
+            let e = plan.named(bad).unwrap_err().to_string();
+            assert!(e.contains(&format!("{bad:?}")), "{e}");
+        }
     }
 }

@@ -6,3 +6,4 @@ pub mod fidelity;
 pub mod metrics;
 pub mod shard;
 pub mod suite;
+pub mod watch;

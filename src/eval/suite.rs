@@ -154,6 +154,24 @@ impl<'a> Stack<'a> {
         Ok(out)
     }
 
+    /// Plays evaluation episode `index` alone with `kind`, recording every step: the same
+    /// seed and plan noise as `evaluate` gives that episode.
+    pub fn watch(
+        &mut self,
+        cfg: &Config,
+        kind: PlannerKind,
+        index: u64,
+    ) -> Result<super::watch::Watched> {
+        let env = crate::sim::HighwayEnv::new(&cfg.env)?;
+        let models = super::watch::Models {
+            norm: &self.norm,
+            plans: &mut self.plans,
+            actions: &mut self.actions,
+        };
+        let view = super::watch::EnvView::new(&cfg.env)?;
+        super::watch::watch_episode(env, eval_seed(cfg), index, kind, models, &view)
+    }
+
     /// One sampling call of `batch` plans with every kernel timed: the per-kernel table.
     pub fn kernel_profile(&mut self, batch: usize) -> Result<String> {
         let ctx = self.plans.ctx;
