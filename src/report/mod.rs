@@ -1,6 +1,8 @@
-//! Reports: the Table 1 markdown, SVG plots and Perfetto traces.
+//! Reports: the Table 1 markdown, SVG plots, Perfetto traces and episode strips.
 
+pub mod episode_strip;
 pub mod plot;
+pub mod step_chart;
 pub mod table;
 pub mod trace;
 pub mod write;
