@@ -1,6 +1,7 @@
 //! The planners on tiny trained models (configs/ci.toml sizes, software adapter): the
-//! accounting of the baselines, the adaptive planner's extremes, and that planning many
-//! environments together gives the same trajectories as planning them one by one.
+//! accounting of the baselines, the adaptive planner's extremes, that planning many
+//! environments together gives the same trajectories as planning them one by one, and that
+//! `adaplan render planner` draws the episode the evaluation plays.
 
 use adaplan::cli::{Cli, run};
 use adaplan::config::Config;
@@ -13,6 +14,18 @@ use clap::Parser;
 use std::path::Path;
 
 const CFG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/ci.toml");
+
+/// The ci stages trained once per test binary, in cargo's scratch folder for integration tests.
+fn trained() -> &'static Path {
+    static DIR: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("planners-ci");
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        train_stages(&dir);
+        dir
+    })
+}
 
 fn train_stages(dir: &Path) {
     let d = dir.to_str().unwrap();
@@ -43,11 +56,9 @@ fn episodes(
 
 #[test]
 fn planners_account_match_their_extremes_and_batch_invariantly() {
-    let dir = tempfile::tempdir().unwrap();
-    train_stages(dir.path());
     let cfg = Config::load(Some(Path::new(CFG)), &[]).unwrap();
     let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
-    let mut stack = Stack::load(&ctx, &cfg, dir.path()).unwrap();
+    let mut stack = Stack::load(&ctx, &cfg, trained()).unwrap();
     let h = cfg.diffusion.horizon;
     let adaptive = |epsilon| PlannerKind::Adaptive {
         epsilon,
@@ -81,4 +92,49 @@ fn planners_account_match_their_extremes_and_batch_invariantly() {
         episodes(&mut stack, &cfg, mid, 1),
         episodes(&mut stack, &cfg, mid, 3)
     );
+}
+
+#[test]
+fn rendered_episode_is_the_evaluated_one() {
+    let cfg = Config::load(Some(Path::new(CFG)), &[]).unwrap();
+    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
+    let mut stack = Stack::load(&ctx, &cfg, trained()).unwrap();
+    for name in ["adaptive", "fixed(k=2)"] {
+        let kind = cfg.plan.named(name).unwrap();
+        // Evaluated three environments at a time; watched alone.
+        let evaluated = episodes(&mut stack, &cfg, kind, 3);
+        for i in [1, 4] {
+            let w = stack.watch(&cfg, kind, i).unwrap();
+            assert_eq!(w.record, evaluated[i as usize], "{name} episode {i}");
+            assert_eq!(w.steps.len(), w.record.len);
+            assert_eq!(w.plans.len() as u64, w.record.plans);
+        }
+    }
+    let out = tempfile::tempdir().unwrap();
+    let args = [
+        "adaplan",
+        "render",
+        "planner",
+        "-c",
+        CFG,
+        "--out",
+        trained().to_str().unwrap(),
+        "--planner",
+        "adaptive(eps=0.1)",
+        "--episode",
+        "4",
+        "--panels",
+        "3",
+        "--results",
+        out.path().to_str().unwrap(),
+    ];
+    run(Cli::parse_from(args)).unwrap();
+    let svg = std::fs::read_to_string(out.path().join("adaptive-eps-0.1-episode-4.svg")).unwrap();
+    let kind = cfg.plan.named("adaptive").unwrap();
+    let want = &episodes(&mut stack, &cfg, kind, 3)[4];
+    assert_eq!(svg.matches(r#"class="replan""#).count() as u64, want.plans);
+    assert_eq!(svg.matches(r#"class="action""#).count(), want.len);
+    assert_eq!(svg.matches(r#"class="panel""#).count(), 3);
+    let png = std::fs::read(out.path().join("adaptive-eps-0.1-episode-4.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
 }

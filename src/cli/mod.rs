@@ -9,6 +9,7 @@ mod evaluate;
 mod expert;
 mod info;
 mod pipeline;
+mod render;
 mod sim;
 mod sim_bench;
 
@@ -114,6 +115,9 @@ pub enum Command {
     /// Benchmarks beside highway-env and PyTorch (results/bench.md, bench.json).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Draw an episode of a trained planner (docs/render.md).
+    #[command(subcommand)]
+    Render(render::RenderCommand),
     /// Run reference fixtures (U-Net) on the adapter and compare with their float64 values.
     Check(check::CheckArgs),
 }
@@ -138,5 +142,6 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Run(a) => pipeline::run(&a),
         Command::Data(c) => data::run(&c),
         Command::Bench(c) => bench::run(&c),
+        Command::Render(c) => render::run(&c),
     }
 }
