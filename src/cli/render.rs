@@ -11,7 +11,7 @@ use std::path::PathBuf;
 #[derive(Subcommand, Debug)]
 pub enum RenderCommand {
     /// Draw evaluation episode I of a planner: road panels with its plans, the gate's
-    /// uncertainty, the actions and the replans per step (SVG + PNG).
+    /// uncertainty, the actions and the replans per step (SVG + PNG, optionally HTML).
     Planner(PlannerArgs),
 }
 
@@ -29,6 +29,9 @@ pub struct PlannerArgs {
     /// Road panels in the strip, evenly spaced over the episode (the last shows its end).
     #[arg(long, default_value_t = 6, value_parser = clap::value_parser!(u64).range(1..=26))]
     pub panels: u64,
+    /// Also write an HTML page with a road panel per step and a slider.
+    #[arg(long)]
+    pub html: bool,
     /// Folder for the drawings (default: results/<name>/render).
     #[arg(long)]
     pub results: Option<PathBuf>,
@@ -61,7 +64,7 @@ fn planner(a: &PlannerArgs) -> Result<()> {
         a.episode
     );
     let t1 = std::time::Instant::now();
-    let files = episode_strip::write(&watched, a.panels as usize, &dir, &stem)?;
+    let files = episode_strip::write(&watched, a.panels as usize, a.html, &dir, &stem)?;
     let r = &watched.record;
     println!(
         "{}: episode {}: {} steps, crashed {}, {} plans, return {:.3} (played in {played:.1} s, drawn in {:.1} s)",

@@ -32,7 +32,8 @@ pub fn panel_steps(len: usize, n: usize) -> Vec<usize> {
     v
 }
 
-fn panel_height(lanes: usize) -> f64 {
+/// Pixels per panel: caption, road, gap.
+pub fn panel_height(lanes: usize) -> f64 {
     CAPTION + LANE_WIDTH * lanes as f64 * SCALE + GAP
 }
 
@@ -116,8 +117,11 @@ pub fn panel(s: &mut String, w: &Watched, t: usize, top: f64, letter: char) {
         dot(s, &view, *p, "real-step", 1.6, "black", "none");
     }
     for p in &w.plans {
-        if let Some(&at) = real.get(p.step) {
-            let (x, y) = (view.px(at[0]), view.py(at[1]));
+        let Some(&at) = real.get(p.step) else {
+            continue;
+        };
+        let (x, y) = (view.px(at[0]), view.py(at[1]));
+        if (-10.0..WIDTH + 10.0).contains(&x) {
             let _ = writeln!(
                 s,
                 r#"<polygon class="replan-at" points="{:.1},{:.1} {:.1},{:.1} {:.1},{:.1} {:.1},{:.1}" fill="white" stroke="black"/>"#,
@@ -285,8 +289,15 @@ pub fn slug(label: &str) -> String {
     out.trim_matches('-').to_string()
 }
 
-/// Writes `<dir>/<stem>.svg` and the PNG beside it; returns the paths written.
-pub fn write(w: &Watched, panels: usize, dir: &Path, stem: &str) -> Result<Vec<PathBuf>> {
+/// Writes `<dir>/<stem>.svg`, the PNG beside it and, with `animate`, `<stem>.html` (a frame
+/// per step and a slider); returns the paths written.
+pub fn write(
+    w: &Watched,
+    panels: usize,
+    animate: bool,
+    dir: &Path,
+    stem: &str,
+) -> Result<Vec<PathBuf>> {
     if panels == 0 {
         bail!("--panels: must be at least 1");
     }
@@ -297,7 +308,13 @@ pub fn write(w: &Watched, panels: usize, dir: &Path, stem: &str) -> Result<Vec<P
         .map_err(|e| anyhow::anyhow!("rasterising {}: {e}", svg_path.display()))?;
     let png_path = svg_path.with_extension("png");
     crate::util::fsx::write_atomic(&png_path, &png)?;
-    Ok(vec![svg_path, png_path])
+    let mut out = vec![svg_path, png_path];
+    if animate {
+        let html_path = dir.join(format!("{stem}.html"));
+        crate::util::fsx::write_atomic(&html_path, super::episode_html::html(w).as_bytes())?;
+        out.push(html_path);
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -428,10 +445,11 @@ mod tests {
         assert_eq!(panel_steps(2, 6), [0, 1, 2]);
         let (w, _) = stand_in::watched(PlannerKind::Continuous, 0);
         let dir = tempfile::tempdir().unwrap();
-        let files = write(&w, 2, dir.path(), "continuous-episode-0").unwrap();
+        let files = write(&w, 2, true, dir.path(), "continuous-episode-0").unwrap();
+        assert_eq!(files[2], dir.path().join("continuous-episode-0.html"));
         assert_eq!(files[0], dir.path().join("continuous-episode-0.svg"));
         let png = std::fs::read(&files[1]).unwrap();
         assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
-        assert!(write(&w, 0, dir.path(), "x").is_err());
+        assert!(write(&w, 0, false, dir.path(), "x").is_err());
     }
 }

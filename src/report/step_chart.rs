@@ -110,7 +110,7 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
             s,
             r##"<line x1="{px}" y1="{plot_top}" x2="{px}" y2="{}" stroke="#555" stroke-dasharray="1,3"/><text x="{px}" y="{}" text-anchor="middle" font-size="10">{letter}</text>"##,
             plot_top + PLOT_H + 2.0 * (ROW_H + 4.0) + 6.0,
-            plot_top - 2.0
+            plot_top + 10.0
         );
     }
     // A line per uncertainty through consecutive checked steps, broken where none was made.
