@@ -435,11 +435,7 @@ mod tests {
         assert!(why.contains(&Replan::Gate), "{why:?}");
         // H = 5: a plan lasts at most 4 steps.
         let steps: Vec<usize> = w.plans.iter().map(|p| p.step).collect();
-        assert!(
-            steps
-                .windows(2)
-                .all(|s| s[1] > s[0] && s[1] - s[0] <= H - 1)
-        );
+        assert!(steps.windows(2).all(|s| s[1] > s[0] && s[1] - s[0] < H));
         for p in &w.plans {
             assert_eq!(p.path.len(), H);
             for (j, q) in p.path.iter().enumerate() {

@@ -114,7 +114,8 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
         );
     }
     // A line per uncertainty through consecutive checked steps, broken where none was made.
-    let series: [(&str, &str, fn(&Prediction) -> f32); 2] = [
+    type Of = fn(&Prediction) -> f32;
+    let series: [(&str, &str, Of); 2] = [
         ("u-total", TOTAL, |p| p.entropy),
         ("u-epistemic", EPISTEMIC, Prediction::epistemic),
     ];
