@@ -203,8 +203,8 @@ fn mark_crash(s: &mut String, v: &View, w: &Watched, t: usize, c: &Crash) {
             let _ = writeln!(
                 s,
                 r#"<text x="{:.1}" y="{:.1}" fill="red" font-weight="bold">#{j}</text>"#,
-                v.px(veh.x) + 14.0,
-                v.py(veh.y) - 10.0
+                v.px(veh.x) + 16.0,
+                v.py(veh.y) + 4.0
             );
         }
     }
