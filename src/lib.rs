@@ -2,8 +2,9 @@
 //! piece of network math in our own WGSL compute shaders.
 //!
 //! Data flows one way: `sim` -> `expert` -> `data` -> `diffusion` / `ensemble` -> `plan` ->
-//! `eval` -> `report`. Network math goes through `gpu` (device, tensors, pipelines, timing) and
-//! `nn` (ops and models built from them).
+//! `eval` -> `report`; `pipeline` runs those stages over a run's folders, and `cli` only parses
+//! arguments and calls it. Network math goes through `gpu` (device, tensors, pipelines,
+//! timing) and `nn` (ops and models built from them).
 
 pub mod bench;
 pub mod cli;
@@ -15,6 +16,7 @@ pub mod eval;
 pub mod expert;
 pub mod gpu;
 pub mod nn;
+pub mod pipeline;
 pub mod plan;
 pub mod report;
 pub mod sim;

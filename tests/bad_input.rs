@@ -6,7 +6,8 @@ use adaplan::config::Config;
 use adaplan::data::dataset::{Dataset, EpisodeData};
 use adaplan::data::normalizer::{NormKind, Normalizer};
 use adaplan::diffusion::train::{DiffusionPaths, Trainer};
-use adaplan::eval::suite::{Stack, ensemble_path};
+use adaplan::ensemble::EnsemblePaths;
+use adaplan::eval::suite::Stack;
 use adaplan::expert::policy::Policy;
 use adaplan::gpu::{DType, GpuContext, GpuOptions};
 use adaplan::nn::mlp_ensemble::{MlpEnsemble, Shape};
@@ -356,7 +357,7 @@ fn ensemble_of_another_observation_size_is_named_by_stack_load() {
     let norm = Normalizer::fit(NormKind::Minmax, &tiny_dataset(25).observations, 25, 8).unwrap();
     norm.save(&DiffusionPaths::new(dir.path()).normalizer())
         .unwrap();
-    let p = ensemble_path(dir.path());
+    let p = EnsemblePaths::new(dir.path()).model();
     std::fs::create_dir_all(p.parent().unwrap()).unwrap();
     let shape = Shape {
         members: 2,

@@ -3,23 +3,15 @@
 //! another run's markers never make a run skip, and two runs with the same seed write
 //! byte-identical models, datasets and per-episode results.
 
-use adaplan::cli::{Cli, run};
-use clap::Parser;
+mod common;
+
+use adaplan::eval::shard::Shard;
+use adaplan::pipeline::{self, RunDir};
 use std::path::Path;
 
 fn pipeline(out: &Path, results: &Path) {
-    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/ci.toml");
-    let args = [
-        "adaplan",
-        "run",
-        "-c",
-        cfg,
-        "--out",
-        out.to_str().unwrap(),
-        "--results",
-        results.to_str().unwrap(),
-    ];
-    run(Cli::parse_from(args)).unwrap();
+    let cfg = common::ci_config(&[]);
+    pipeline::run(&cfg, &RunDir::new(out, results), None).unwrap();
 }
 
 const ARTIFACTS: [&str; 5] = [
@@ -146,12 +138,6 @@ fn ci_config_runs_end_to_end_deterministically() {
     );
 }
 
-fn cli(args: &[&str]) -> anyhow::Result<()> {
-    let mut v = vec!["adaplan"];
-    v.extend_from_slice(args);
-    run(Cli::try_parse_from(v)?)
-}
-
 /// Metrics rows without what depends on the clock or on which episodes shared a sampling call.
 fn counts_only(rows: &serde_json::Value) -> serde_json::Value {
     let mut v = rows.clone();
@@ -170,37 +156,21 @@ fn json(path: &Path) -> serde_json::Value {
 /// Two shards of the evaluation and of the sweep, merged, give the unsharded run's episodes
 /// byte for byte and its metrics; a missing shard is named, rerunning it completes the merge.
 fn sharded_matches_unsharded(run_dir: &Path, unsharded: &Path, out: &Path) {
-    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/ci.toml");
-    let (rd, parts, merged) = (
-        run_dir.to_str().unwrap(),
-        out.join("parts"),
-        out.join("merged"),
-    );
-    let shard = |what: &[&str], i: &str| {
-        let mut a = what.to_vec();
-        a.extend([
-            "-c",
-            cfg,
-            "--out",
-            rd,
-            "--results",
-            parts.to_str().unwrap(),
-            "--shard",
-            i,
-        ]);
-        cli(&a).unwrap();
-    };
-    shard(&["eval", "planners"], "1/2");
+    let cfg = common::ci_config(&[]);
+    let (parts, merged) = (out.join("parts"), out.join("merged"));
+    let run = RunDir::new(run_dir, &parts);
+    let shard = |i: &str| Some(i.parse::<Shard>().unwrap());
+    let (n, sweep_n) = (cfg.eval.episodes, cfg.eval.sweep_n(cfg.eval.episodes));
+    let ctx = common::gpu();
+    pipeline::evaluate::evaluate(ctx, &cfg, &run, n, shard("1/2")).unwrap();
     for i in ["0/2", "1/2"] {
-        shard(&["sweep"], i);
+        pipeline::evaluate::sweep(ctx, &cfg, &run, sweep_n, shard(i)).unwrap();
     }
-    let m = merged.to_str().unwrap();
-    let e = cli(&["merge", parts.to_str().unwrap(), "--results", m])
-        .unwrap_err()
-        .to_string();
+    let merge = || pipeline::evaluate::merge(std::slice::from_ref(&parts), &merged);
+    let e = merge().unwrap_err().to_string();
     assert!(e.contains("eval shards 0/2 missing"), "{e}");
-    shard(&["eval", "planners"], "0/2");
-    cli(&["merge", parts.to_str().unwrap(), "--results", m]).unwrap();
+    pipeline::evaluate::evaluate(ctx, &cfg, &run, n, shard("0/2")).unwrap();
+    merge().unwrap();
     let bytes = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
     assert!(bytes(&merged, "episodes.json") == bytes(unsharded, "episodes.json"));
     assert_eq!(

@@ -2,32 +2,14 @@
 //! accounting of the baselines, the adaptive planner's extremes, and that planning many
 //! environments together gives the same trajectories as planning them one by one.
 
-use adaplan::cli::{Cli, run};
+mod common;
+
 use adaplan::config::Config;
 use adaplan::eval::episodes::EpisodeRecord;
 use adaplan::eval::suite::Stack;
-use adaplan::gpu::{GpuContext, GpuOptions};
+use adaplan::pipeline::RunDir;
 use adaplan::plan::gate::Uncertainty;
 use adaplan::plan::planner::PlannerKind;
-use clap::Parser;
-use std::path::Path;
-
-const CFG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/ci.toml");
-
-fn train_stages(dir: &Path) {
-    let d = dir.to_str().unwrap();
-    for stage in [
-        &["train", "expert"][..],
-        &["data", "gen"],
-        &["train", "diffusion"],
-        &["train", "ensemble"],
-    ] {
-        let mut args = vec!["adaplan"];
-        args.extend_from_slice(stage);
-        args.extend_from_slice(&["-c", CFG, "--out", d]);
-        run(Cli::parse_from(args)).unwrap();
-    }
-}
 
 fn episodes(
     stack: &mut Stack,
@@ -44,10 +26,9 @@ fn episodes(
 #[test]
 fn planners_account_match_their_extremes_and_batch_invariantly() {
     let dir = tempfile::tempdir().unwrap();
-    train_stages(dir.path());
-    let cfg = Config::load(Some(Path::new(CFG)), &[]).unwrap();
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
-    let mut stack = Stack::load(&ctx, &cfg, dir.path()).unwrap();
+    let cfg = common::ci_config(&[]);
+    common::train_stages(&cfg, &RunDir::new(dir.path(), dir.path().join("results")));
+    let mut stack = Stack::load(common::gpu(), &cfg, dir.path()).unwrap();
     let h = cfg.diffusion.horizon;
     let adaptive = |epsilon| PlannerKind::Adaptive {
         epsilon,

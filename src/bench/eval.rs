@@ -6,7 +6,6 @@
 use super::ab::Timing;
 use super::report::{Row, Side};
 use anyhow::{Context, Result, bail};
-use clap::Parser;
 use std::path::Path;
 
 /// Rows from an evaluation's `metrics.json` (an array with `planner`, `wall_ms_per_step`).
@@ -47,20 +46,11 @@ pub fn rows(work: &Path, config: &Path) -> Result<Vec<Row>> {
             config.display()
         );
     }
-    let (run, results) = (work.join("e2e-run"), work.join("e2e-results"));
+    let cfg = crate::config::Config::load(Some(config), &[])?;
+    let run = crate::pipeline::RunDir::new(work.join("e2e-run"), work.join("e2e-results"));
+    crate::pipeline::run(&cfg, &run, None).context("end to end: the pipeline on its config")?;
     let arg = |p: &Path| p.display().to_string();
-    let cli = crate::cli::Cli::try_parse_from([
-        "adaplan".to_string(),
-        "run".into(),
-        "-c".into(),
-        arg(config),
-        "--out".into(),
-        arg(&run),
-        "--results".into(),
-        arg(&results),
-    ])?;
-    crate::cli::run(cli).context("end to end: adaplan run")?;
-    let path = results.join("metrics.json");
+    let path = run.results.join("metrics.json");
     let json =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     rows_from_metrics(&json, &arg(&path), &arg(config))

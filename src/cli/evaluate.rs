@@ -1,19 +1,12 @@
-//! `adaplan eval` (the planners side by side) and `adaplan sweep` (epsilon and interval grids).
+//! `adaplan eval planners`, `adaplan sweep`, `adaplan merge` and `adaplan run`.
 
 use super::RunArgs;
-use crate::config::Config;
-use crate::data::DataPaths;
-use crate::data::dataset::Dataset;
-use crate::eval::fidelity::fidelity;
-use crate::eval::shard::{PARTIAL_FORMAT, Partial, Shard};
-use crate::eval::suite::Stack;
+use crate::eval::shard::Shard;
 use crate::gpu::GpuContext;
-use crate::plan::gate::Uncertainty;
-use crate::plan::planner::PlannerKind;
-use crate::report::write::{git_revision, write_eval, write_kernels, write_sweep};
+use crate::pipeline::RunDir;
 use anyhow::Result;
 use clap::Args;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(Args, Debug, Clone, Default)]
 pub struct EvalArgs {
@@ -32,308 +25,36 @@ pub struct EvalArgs {
 }
 
 impl EvalArgs {
-    pub fn results_dir(&self, cfg: &Config) -> PathBuf {
-        self.results
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("results").join(&cfg.name))
+    fn load(&self) -> Result<(crate::config::Config, RunDir)> {
+        let cfg = self.run.cfg.load()?;
+        let run = self.run.dirs(&cfg, self.results.as_deref());
+        Ok((cfg, run))
     }
-}
-
-fn header(cfg: &Config, ctx: &GpuContext, episodes: u64, what: &str) -> String {
-    format!(
-        "# {what}: `{}`\n\n{episodes} episodes per planner on `{}` ({} lanes, {} vehicles, {} s), {} environments planned together; \
-         U-Net dim {} mults {:?}, H {}, K {} ({:?}), ensemble M {} hidden {}; adapter {} ({:?}); git {}.",
-        cfg.name,
-        cfg.env.preset,
-        cfg.env.lanes_count,
-        cfg.env.vehicles_count,
-        cfg.env.duration,
-        cfg.eval.n_envs,
-        cfg.diffusion.dim,
-        cfg.diffusion.dim_mults,
-        cfg.diffusion.horizon,
-        cfg.diffusion.k,
-        cfg.diffusion.sampler,
-        cfg.ensemble.members,
-        cfg.ensemble.hidden,
-        ctx.info.name,
-        ctx.info.backend,
-        git_revision()
-    )
-}
-
-/// One progress bar over the episodes of several planners run one after the other.
-struct PlannerTicks {
-    bar: crate::util::progress::Progress,
-    /// Episodes done by the planners before the current one.
-    base: u64,
-    last: String,
-}
-
-impl PlannerTicks {
-    fn new(total: usize, what: &str) -> PlannerTicks {
-        PlannerTicks {
-            bar: super::progress(total as u64, what),
-            base: 0,
-            last: String::new(),
-        }
-    }
-
-    /// Planner `label` has finished `k` episodes.
-    fn tick(&mut self, label: &str, k: usize) {
-        if label != self.last {
-            self.base = self.bar.position();
-            self.last = label.to_string();
-        }
-        self.bar.set_position(self.base + k as u64);
-        self.bar.set_message(label.to_string());
-    }
-}
-
-/// What the evaluation and the sweep must agree on across shards: the config and the models,
-/// by content.
-fn shard_key(cfg: &Config, run_dir: &Path) -> Result<serde_json::Value> {
-    let digest = |d: &str| crate::util::digest::stage(&run_dir.join(d));
-    Ok(serde_json::json!({
-        "config": cfg.to_toml(),
-        "diffusion": digest("diffusion")?,
-        "ensemble": digest("ensemble")?,
-    }))
-}
-
-/// A shard's partial result, with what the merge writes once per run taken from shard 0.
-fn partial(
-    stage: &str,
-    (cfg, run_dir): (&Config, &Path),
-    shard: Shard,
-    episodes: u64,
-    header: String,
-    runs: Vec<crate::eval::episodes::EvalRun>,
-) -> Result<Partial> {
-    Ok(Partial {
-        format: PARTIAL_FORMAT,
-        stage: stage.into(),
-        shard,
-        episodes,
-        key: shard_key(cfg, run_dir)?,
-        git: git_revision(),
-        seed: cfg.seed,
-        header,
-        files: vec![("config.resolved.toml".into(), cfg.to_toml())],
-        kernels: None,
-        epsilons: cfg.eval.sweep_epsilons.clone(),
-        runs,
-    })
-}
-
-/// Writes a shard's partial under `results/shards/` and says where.
-fn save_partial(p: &Partial, results: &Path) -> Result<()> {
-    let path = p.shard.path(results, &p.stage);
-    p.write(&path)?;
-    let s = p.shard;
-    println!(
-        "{} shard {}/{}: wrote {}",
-        p.stage,
-        s.index,
-        s.count,
-        path.display()
-    );
-    Ok(())
-}
-
-/// Runs every configured planner and writes the Table 1 report; shared with `adaplan run`.
-/// With a shard, plays its block of the episodes and writes a partial result instead.
-pub fn eval_stage(
-    cfg: &Config,
-    run_dir: &Path,
-    results: &Path,
-    episodes: u64,
-    shard: Option<Shard>,
-) -> Result<()> {
-    let ctx = GpuContext::new(&cfg.gpu.options())?;
-    let mut stack = Stack::load(&ctx, cfg, run_dir)?;
-    let kinds = cfg.plan.kinds()?;
-    let part = shard.unwrap_or(Shard::ALL);
-    let range = part.episodes(episodes);
-    let mut ticks = PlannerTicks::new(range.clone().count() * kinds.len(), "eval");
-    let out = stack.evaluate(cfg, &kinds, range, true, |l, k| ticks.tick(l, k))?;
-    ticks.bar.finish_and_clear();
-    std::fs::create_dir_all(results)?;
-    // What is made once per run (fidelity, the kernel profile) is made by shard 0 only.
-    let once = part.index == 0;
-    let mut head = header(cfg, &ctx, episodes, "Table 1");
-    let mut files = Vec::new();
-    if cfg.eval.fidelity_states > 0 && once {
-        let ds = Dataset::load(&DataPaths::new(run_dir).dataset())?;
-        let f = fidelity(&mut stack, &ds, cfg.eval.fidelity_states, cfg.seed)?;
-        files.push((
-            "fidelity.json".to_string(),
-            serde_json::to_string_pretty(&f)?,
-        ));
-        head = format!("{head}\n\n{}", f.markdown());
-    }
-    if let Some(shard) = shard {
-        let mut p = partial("eval", (cfg, run_dir), shard, episodes, head, Vec::new())?;
-        if let Some(t) = out
-            .iter()
-            .find_map(|(r, _)| r.trace.clone())
-            .filter(|_| once)
-        {
-            files.push(("trace.json".into(), t));
-        }
-        p.files.extend(files);
-        p.runs = out.into_iter().map(|(r, _)| r).collect();
-        if cfg.eval.kernel_profile && once {
-            let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
-            p.kernels = Some(profile.map_err(|e| format!("{e:#}")));
-        }
-        return save_partial(&p, results);
-    }
-    for (name, text) in &files {
-        crate::util::fsx::write_atomic(&results.join(name), text.as_bytes())?;
-    }
-    cfg.write_resolved(results)?;
-    write_eval(results, &head, &out)?;
-    // Profiling runs after everything else is written: its failure costs only its own table.
-    if cfg.eval.kernel_profile {
-        let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
-        if let Err(e) = &profile {
-            eprintln!("warning: kernel profile failed (the evaluation is written): {e:#}");
-        }
-        write_kernels(results, &profile)?;
-    }
-    print!("{}", std::fs::read_to_string(results.join("table.md"))?);
-    Ok(())
 }
 
 pub fn eval(a: &EvalArgs) -> Result<()> {
-    let cfg = a.run.cfg.load()?;
+    let (cfg, run) = a.load()?;
     let n = a.episodes.unwrap_or(cfg.eval.episodes);
-    eval_stage(&cfg, &a.run.run_dir(&cfg), &a.results_dir(&cfg), n, a.shard)
-}
-
-/// The sweep's planners: the epsilon grid (adaptive, total entropy), then the interval grid.
-fn sweep_kinds(cfg: &Config) -> (Vec<PlannerKind>, Vec<PlannerKind>) {
-    let e = &cfg.eval;
-    let adaptive = e
-        .sweep_epsilons
-        .iter()
-        .map(|&epsilon| PlannerKind::Adaptive {
-            epsilon,
-            uncertainty: Uncertainty::Total,
-        })
-        .collect();
-    let fixed = e
-        .sweep_intervals
-        .iter()
-        .map(|&k| PlannerKind::FixedInterval { k })
-        .collect();
-    (adaptive, fixed)
-}
-
-/// Writes sweep.md, sweep.json and the figures from the grid's runs (adaptive first).
-fn write_sweep_report(
-    results: &Path,
-    head: &str,
-    epsilons: &[f32],
-    runs: Vec<(
-        crate::eval::episodes::EvalRun,
-        crate::eval::metrics::Metrics,
-    )>,
-) -> Result<()> {
-    std::fs::create_dir_all(results)?;
-    let n_adaptive = epsilons.len();
-    let mut m: Vec<_> = runs.into_iter().map(|(_, m)| m).collect();
-    let fm = m.split_off(n_adaptive.min(m.len()));
-    write_sweep(results, epsilons, &m, &fm)?;
-    let body = std::fs::read_to_string(results.join("sweep.md"))?;
-    crate::util::fsx::write_atomic(
-        &results.join("sweep.md"),
-        format!("{head}\n\n{body}").as_bytes(),
-    )?;
-    print!("{head}\n\n{body}");
-    Ok(())
-}
-
-/// The epsilon grid (adaptive, total entropy) and the interval grid (fixed); shared with
-/// `adaptive run`. With a shard, plays its block of the episodes and writes a partial result.
-pub fn sweep_stage(
-    cfg: &Config,
-    run_dir: &Path,
-    results: &Path,
-    episodes: u64,
-    shard: Option<Shard>,
-) -> Result<()> {
     let ctx = GpuContext::new(&cfg.gpu.options())?;
-    let mut stack = Stack::load(&ctx, cfg, run_dir)?;
-    let (adaptive, fixed) = sweep_kinds(cfg);
-    let range = shard.unwrap_or(Shard::ALL).episodes(episodes);
-    let total = range.clone().count() * (adaptive.len() + fixed.len());
-    let mut ticks = PlannerTicks::new(total, "sweep");
-    let mut runs = stack.evaluate(cfg, &adaptive, range.clone(), false, |l, k| {
-        ticks.tick(l, k)
-    })?;
-    runs.extend(stack.evaluate(cfg, &fixed, range, false, |l, k| ticks.tick(l, k))?);
-    ticks.bar.finish_and_clear();
-    let head = header(cfg, &ctx, episodes, "Sweep");
-    if let Some(shard) = shard {
-        let runs = runs.into_iter().map(|(r, _)| r).collect();
-        let p = partial("sweep", (cfg, run_dir), shard, episodes, head, runs)?;
-        return save_partial(&p, results);
-    }
-    write_sweep_report(results, &head, &cfg.eval.sweep_epsilons, runs)
+    crate::pipeline::evaluate::evaluate(&ctx, &cfg, &run, n, a.shard)
 }
 
-/// `adaplan merge`: the shards' partials into the report one unsharded run writes.
-pub fn merge(a: &MergeArgs) -> Result<()> {
-    let files = crate::eval::shard::find(&a.dirs)?;
-    let mut parts = Vec::new();
-    for f in &files {
-        parts.push((f.clone(), Partial::read(f)?));
-    }
-    let mut merged = 0;
-    for stage in ["eval", "sweep"] {
-        if !parts.iter().any(|(_, p)| p.stage == stage) {
-            continue;
-        }
-        let shards = crate::eval::shard::check(stage, parts.clone())?;
-        let read: Vec<String> = files
-            .iter()
-            .zip(&parts)
-            .filter(|(_, (_, p))| p.stage == stage)
-            .map(|(f, _)| f.display().to_string())
-            .collect();
-        eprintln!(
-            "merge: {stage}: {} shards: {}",
-            shards.len(),
-            read.join(", ")
-        );
-        let s0 = &shards[0];
-        let runs: Vec<_> = crate::eval::shard::join_runs(&shards)?
-            .into_iter()
-            .map(|r| {
-                let m = crate::eval::metrics::Metrics::from_run(&r, s0.seed);
-                (r, m)
-            })
-            .collect();
-        std::fs::create_dir_all(&a.results)?;
-        for (name, text) in &s0.files {
-            crate::util::fsx::write_atomic(&a.results.join(name), text.as_bytes())?;
-        }
-        if stage == "eval" {
-            write_eval(&a.results, &s0.header, &runs)?;
-            if let Some(k) = &s0.kernels {
-                write_kernels(&a.results, &k.clone().map_err(|e| anyhow::anyhow!(e)))?;
-            }
-            print!("{}", std::fs::read_to_string(a.results.join("table.md"))?);
-        } else {
-            write_sweep_report(&a.results, &s0.header, &s0.epsilons, runs)?;
-        }
-        merged += 1;
-    }
-    if merged == 0 {
-        anyhow::bail!("merge: no shard partials under {:?}", a.dirs);
-    }
+pub fn sweep(a: &EvalArgs) -> Result<()> {
+    let (cfg, run) = a.load()?;
+    let n = a.episodes.unwrap_or(cfg.eval.sweep_n(cfg.eval.episodes));
+    let ctx = GpuContext::new(&cfg.gpu.options())?;
+    crate::pipeline::evaluate::sweep(&ctx, &cfg, &run, n, a.shard)
+}
+
+/// The whole pipeline; the newcomer sees the result without opening a file.
+pub fn run(a: &EvalArgs) -> Result<()> {
+    let (cfg, run) = a.load()?;
+    let table = crate::pipeline::run(&cfg, &run, a.episodes)?;
+    println!(
+        "\nTable 1 of `{}` ({}):\n\n{table}",
+        cfg.name,
+        run.results.display()
+    );
     Ok(())
 }
 
@@ -347,12 +68,6 @@ pub struct MergeArgs {
     pub results: PathBuf,
 }
 
-pub fn sweep(a: &EvalArgs) -> Result<()> {
-    let cfg = a.run.cfg.load()?;
-    let n = a.episodes.unwrap_or(if cfg.eval.sweep_episodes > 0 {
-        cfg.eval.sweep_episodes
-    } else {
-        cfg.eval.episodes
-    });
-    sweep_stage(&cfg, &a.run.run_dir(&cfg), &a.results_dir(&cfg), n, a.shard)
+pub fn merge(a: &MergeArgs) -> Result<()> {
+    crate::pipeline::evaluate::merge(&a.dirs, &a.results)
 }

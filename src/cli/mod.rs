@@ -8,7 +8,6 @@ mod ensemble;
 mod evaluate;
 mod expert;
 mod info;
-mod pipeline;
 mod sim;
 mod sim_bench;
 
@@ -33,7 +32,7 @@ pub struct ConfigArgs {
     /// TOML experiment config (see configs/); defaults apply where it is silent.
     #[arg(long, short)]
     pub config: Option<PathBuf>,
-    /// Override one key, e.g. `--set gpu.profile=true` (repeatable).
+    /// Override one key, e.g. `--set eval.episodes=8` (repeatable).
     #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
     pub sets: Vec<String>,
 }
@@ -55,16 +54,14 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
-    pub fn run_dir(&self, cfg: &crate::config::Config) -> PathBuf {
-        self.out
-            .clone()
-            .unwrap_or_else(|| PathBuf::from("runs").join(&cfg.name))
+    /// The run's folders: `--out` (default runs/<name>) and `results` (default results/<name>).
+    pub fn dirs(
+        &self,
+        cfg: &crate::config::Config,
+        results: Option<&std::path::Path>,
+    ) -> crate::pipeline::RunDir {
+        crate::pipeline::RunDir::for_config(cfg, self.out.as_deref(), results)
     }
-}
-
-/// Progress on stderr: a bar in a terminal, a line every 30 s in a log.
-pub fn progress(len: u64, what: &str) -> crate::util::progress::Progress {
-    crate::util::progress::Progress::new(len, what)
 }
 
 #[derive(Subcommand, Debug)]
@@ -135,7 +132,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sample(a) => diffusion::sample(&a),
         Command::Sweep(a) => evaluate::sweep(&a),
         Command::Merge(a) => evaluate::merge(&a),
-        Command::Run(a) => pipeline::run(&a),
+        Command::Run(a) => evaluate::run(&a),
         Command::Data(c) => data::run(&c),
         Command::Bench(c) => bench::run(&c),
     }

@@ -114,6 +114,15 @@ impl Default for EvalConfig {
 }
 
 impl EvalConfig {
+    /// Episodes per sweep point when the evaluation plays `episodes`.
+    pub fn sweep_n(&self, episodes: u64) -> u64 {
+        if self.sweep_episodes > 0 {
+            self.sweep_episodes
+        } else {
+            episodes
+        }
+    }
+
     pub fn validate(&self) -> Result<()> {
         if self.episodes == 0 || self.n_envs == 0 {
             bail!("keys `eval.episodes` and `eval.n_envs` must be at least 1");

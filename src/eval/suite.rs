@@ -16,15 +16,11 @@ use crate::nn::unet::{TemporalUnet, UnetConfig};
 use crate::plan::planner::PlannerKind;
 use crate::plan::sources::{DiffusionSource, EnsembleSource};
 use anyhow::{Result, bail};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The evaluation episodes' seed stream (shared with `adaplan eval expert`).
 pub fn eval_seed(cfg: &Config) -> u64 {
     crate::util::rng::derive(cfg.seed, &[0xE7A1])
-}
-
-pub fn ensemble_path(run_dir: &Path) -> PathBuf {
-    run_dir.join("ensemble").join("ensemble.safetensors")
 }
 
 /// Checks a saved U-Net against the model the config describes: the first parameter whose
@@ -94,7 +90,7 @@ impl<'a> Stack<'a> {
                 norm.dim()
             );
         }
-        let ens_path = ensemble_path(run_dir);
+        let ens_path = crate::ensemble::EnsemblePaths::new(run_dir).model();
         let ens = MlpEnsemble::load(ctx, &ens_path)?;
         if ens.shape.obs != obs_dim {
             bail!(

@@ -1,0 +1,309 @@
+//! The evaluation stages: every configured planner over the seeded episodes (the paper's
+//! Table 1, Figure 2, fidelity, the kernel profile), the epsilon and interval grids (Figure 3,
+//! Pareto and NFE-vs-wall-clock plots), and the merge of sharded partial results.
+
+use super::RunDir;
+use crate::config::Config;
+use crate::data::dataset::Dataset;
+use crate::eval::fidelity::fidelity;
+use crate::eval::shard::{PARTIAL_FORMAT, Partial, Shard};
+use crate::eval::suite::Stack;
+use crate::gpu::GpuContext;
+use crate::plan::gate::Uncertainty;
+use crate::plan::planner::PlannerKind;
+use crate::report::write::{git_revision, write_eval, write_kernels, write_sweep};
+use anyhow::Result;
+use std::path::{Path, PathBuf};
+
+fn header(cfg: &Config, ctx: &GpuContext, episodes: u64, what: &str) -> String {
+    format!(
+        "# {what}: `{}`\n\n{episodes} episodes per planner on `{}` ({} lanes, {} vehicles, {} s), {} environments planned together; \
+         U-Net dim {} mults {:?}, H {}, K {} ({:?}), ensemble M {} hidden {}; adapter {} ({:?}); git {}.",
+        cfg.name,
+        cfg.env.preset,
+        cfg.env.lanes_count,
+        cfg.env.vehicles_count,
+        cfg.env.duration,
+        cfg.eval.n_envs,
+        cfg.diffusion.dim,
+        cfg.diffusion.dim_mults,
+        cfg.diffusion.horizon,
+        cfg.diffusion.k,
+        cfg.diffusion.sampler,
+        cfg.ensemble.members,
+        cfg.ensemble.hidden,
+        ctx.info.name,
+        ctx.info.backend,
+        git_revision()
+    )
+}
+
+/// One progress bar over the episodes of several planners run one after the other.
+struct PlannerTicks {
+    bar: crate::util::progress::Progress,
+    /// Episodes done by the planners before the current one.
+    base: u64,
+    last: String,
+}
+
+impl PlannerTicks {
+    fn new(total: usize, what: &str) -> PlannerTicks {
+        PlannerTicks {
+            bar: crate::util::progress::Progress::new(total as u64, what),
+            base: 0,
+            last: String::new(),
+        }
+    }
+
+    /// Planner `label` has finished `k` episodes.
+    fn tick(&mut self, label: &str, k: usize) {
+        if label != self.last {
+            self.base = self.bar.position();
+            self.last = label.to_string();
+        }
+        self.bar.set_position(self.base + k as u64);
+        self.bar.set_message(label.to_string());
+    }
+}
+
+/// What the evaluation and the sweep must agree on across shards: the config and the models,
+/// by content.
+fn shard_key(cfg: &Config, run: &RunDir) -> Result<serde_json::Value> {
+    use crate::util::digest::stage;
+    Ok(serde_json::json!({
+        "config": cfg.to_toml(),
+        "diffusion": stage(&run.diffusion().dir)?,
+        "ensemble": stage(&run.ensemble().dir)?,
+    }))
+}
+
+/// A shard's partial result, with what the merge writes once per run taken from shard 0.
+fn partial(
+    stage: &str,
+    (cfg, run): (&Config, &RunDir),
+    shard: Shard,
+    episodes: u64,
+    header: String,
+    runs: Vec<crate::eval::episodes::EvalRun>,
+) -> Result<Partial> {
+    Ok(Partial {
+        format: PARTIAL_FORMAT,
+        stage: stage.into(),
+        shard,
+        episodes,
+        key: shard_key(cfg, run)?,
+        git: git_revision(),
+        seed: cfg.seed,
+        header,
+        files: vec![("config.resolved.toml".into(), cfg.to_toml())],
+        kernels: None,
+        epsilons: cfg.eval.sweep_epsilons.clone(),
+        runs,
+    })
+}
+
+/// Writes a shard's partial under `results/shards/` and says where.
+fn save_partial(p: &Partial, results: &Path) -> Result<()> {
+    let path = p.shard.path(results, &p.stage);
+    p.write(&path)?;
+    let s = p.shard;
+    println!(
+        "{} shard {}/{}: wrote {}",
+        p.stage,
+        s.index,
+        s.count,
+        path.display()
+    );
+    Ok(())
+}
+
+/// Runs every configured planner over `episodes` seeded episodes and writes the Table 1
+/// report. With a shard, plays its block of the episodes and writes a partial result instead.
+pub fn evaluate(
+    ctx: &GpuContext,
+    cfg: &Config,
+    run: &RunDir,
+    episodes: u64,
+    shard: Option<Shard>,
+) -> Result<()> {
+    let results = &run.results;
+    let mut stack = Stack::load(ctx, cfg, &run.models)?;
+    let kinds = cfg.plan.kinds()?;
+    let part = shard.unwrap_or(Shard::ALL);
+    let range = part.episodes(episodes);
+    let mut ticks = PlannerTicks::new(range.clone().count() * kinds.len(), "eval");
+    let out = stack.evaluate(cfg, &kinds, range, true, |l, k| ticks.tick(l, k))?;
+    ticks.bar.finish_and_clear();
+    std::fs::create_dir_all(results)?;
+    // What is made once per run (fidelity, the kernel profile) is made by shard 0 only.
+    let once = part.index == 0;
+    let mut head = header(cfg, ctx, episodes, "Table 1");
+    let mut files = Vec::new();
+    if cfg.eval.fidelity_states > 0 && once {
+        let ds = Dataset::load(&run.data().dataset())?;
+        let f = fidelity(&mut stack, &ds, cfg.eval.fidelity_states, cfg.seed)?;
+        files.push((
+            "fidelity.json".to_string(),
+            serde_json::to_string_pretty(&f)?,
+        ));
+        head = format!("{head}\n\n{}", f.markdown());
+    }
+    if let Some(shard) = shard {
+        let mut p = partial("eval", (cfg, run), shard, episodes, head, Vec::new())?;
+        if let Some(t) = out
+            .iter()
+            .find_map(|(r, _)| r.trace.clone())
+            .filter(|_| once)
+        {
+            files.push(("trace.json".into(), t));
+        }
+        p.files.extend(files);
+        p.runs = out.into_iter().map(|(r, _)| r).collect();
+        if cfg.eval.kernel_profile && once {
+            let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
+            p.kernels = Some(profile.map_err(|e| format!("{e:#}")));
+        }
+        return save_partial(&p, results);
+    }
+    for (name, text) in &files {
+        crate::util::fsx::write_atomic(&results.join(name), text.as_bytes())?;
+    }
+    cfg.write_resolved(results)?;
+    write_eval(results, &head, &out)?;
+    // Profiling runs after everything else is written: its failure costs only its own table.
+    if cfg.eval.kernel_profile {
+        let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
+        if let Err(e) = &profile {
+            eprintln!("warning: kernel profile failed (the evaluation is written): {e:#}");
+        }
+        write_kernels(results, &profile)?;
+    }
+    print!("{}", std::fs::read_to_string(results.join("table.md"))?);
+    Ok(())
+}
+
+/// The sweep's planners: the epsilon grid (adaptive, total entropy), then the interval grid.
+fn sweep_kinds(cfg: &Config) -> (Vec<PlannerKind>, Vec<PlannerKind>) {
+    let e = &cfg.eval;
+    let adaptive = e
+        .sweep_epsilons
+        .iter()
+        .map(|&epsilon| PlannerKind::Adaptive {
+            epsilon,
+            uncertainty: Uncertainty::Total,
+        })
+        .collect();
+    let fixed = e
+        .sweep_intervals
+        .iter()
+        .map(|&k| PlannerKind::FixedInterval { k })
+        .collect();
+    (adaptive, fixed)
+}
+
+/// Writes sweep.md, sweep.json and the figures from the grid's runs (adaptive first).
+fn write_sweep_report(
+    results: &Path,
+    head: &str,
+    epsilons: &[f32],
+    runs: Vec<(
+        crate::eval::episodes::EvalRun,
+        crate::eval::metrics::Metrics,
+    )>,
+) -> Result<()> {
+    std::fs::create_dir_all(results)?;
+    let n_adaptive = epsilons.len();
+    let mut m: Vec<_> = runs.into_iter().map(|(_, m)| m).collect();
+    let fm = m.split_off(n_adaptive.min(m.len()));
+    write_sweep(results, epsilons, &m, &fm)?;
+    let body = std::fs::read_to_string(results.join("sweep.md"))?;
+    crate::util::fsx::write_atomic(
+        &results.join("sweep.md"),
+        format!("{head}\n\n{body}").as_bytes(),
+    )?;
+    print!("{head}\n\n{body}");
+    Ok(())
+}
+
+/// The epsilon grid (adaptive, total entropy) and the interval grid (fixed) over `episodes`
+/// seeded episodes. With a shard, plays its block of the episodes and writes a partial result.
+pub fn sweep(
+    ctx: &GpuContext,
+    cfg: &Config,
+    run: &RunDir,
+    episodes: u64,
+    shard: Option<Shard>,
+) -> Result<()> {
+    let results = &run.results;
+    let mut stack = Stack::load(ctx, cfg, &run.models)?;
+    let (adaptive, fixed) = sweep_kinds(cfg);
+    let range = shard.unwrap_or(Shard::ALL).episodes(episodes);
+    let total = range.clone().count() * (adaptive.len() + fixed.len());
+    let mut ticks = PlannerTicks::new(total, "sweep");
+    let mut runs = stack.evaluate(cfg, &adaptive, range.clone(), false, |l, k| {
+        ticks.tick(l, k)
+    })?;
+    runs.extend(stack.evaluate(cfg, &fixed, range, false, |l, k| ticks.tick(l, k))?);
+    ticks.bar.finish_and_clear();
+    let head = header(cfg, ctx, episodes, "Sweep");
+    if let Some(shard) = shard {
+        let runs = runs.into_iter().map(|(r, _)| r).collect();
+        let p = partial("sweep", (cfg, run), shard, episodes, head, runs)?;
+        return save_partial(&p, results);
+    }
+    write_sweep_report(results, &head, &cfg.eval.sweep_epsilons, runs)
+}
+
+/// The shards' partials found under `dirs` into the report one unsharded run writes to
+/// `results`.
+pub fn merge(dirs: &[PathBuf], results: &Path) -> Result<()> {
+    let files = crate::eval::shard::find(dirs)?;
+    let mut parts = Vec::new();
+    for f in &files {
+        parts.push((f.clone(), Partial::read(f)?));
+    }
+    let mut merged = 0;
+    for stage in ["eval", "sweep"] {
+        if !parts.iter().any(|(_, p)| p.stage == stage) {
+            continue;
+        }
+        let shards = crate::eval::shard::check(stage, parts.clone())?;
+        let read: Vec<String> = files
+            .iter()
+            .zip(&parts)
+            .filter(|(_, (_, p))| p.stage == stage)
+            .map(|(f, _)| f.display().to_string())
+            .collect();
+        eprintln!(
+            "merge: {stage}: {} shards: {}",
+            shards.len(),
+            read.join(", ")
+        );
+        let s0 = &shards[0];
+        let runs: Vec<_> = crate::eval::shard::join_runs(&shards)?
+            .into_iter()
+            .map(|r| {
+                let m = crate::eval::metrics::Metrics::from_run(&r, s0.seed);
+                (r, m)
+            })
+            .collect();
+        std::fs::create_dir_all(results)?;
+        for (name, text) in &s0.files {
+            crate::util::fsx::write_atomic(&results.join(name), text.as_bytes())?;
+        }
+        if stage == "eval" {
+            write_eval(results, &s0.header, &runs)?;
+            if let Some(k) = &s0.kernels {
+                write_kernels(results, &k.clone().map_err(|e| anyhow::anyhow!(e)))?;
+            }
+            print!("{}", std::fs::read_to_string(results.join("table.md"))?);
+        } else {
+            write_sweep_report(results, &s0.header, &s0.epsilons, runs)?;
+        }
+        merged += 1;
+    }
+    if merged == 0 {
+        anyhow::bail!("merge: no shard partials under {dirs:?}");
+    }
+    Ok(())
+}
