@@ -33,16 +33,12 @@ pub fn data(n: usize, seed: u64) -> Vec<f32> {
 /// Fails with the first offending index unless |got - want| <= atol + rtol * |want|.
 pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) {
     assert_eq!(got.len(), want.len(), "{what}: length");
-    let mut worst = (0.0f32, 0usize);
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
         let err = (g - w).abs();
         assert!(
             err <= atol + rtol * w.abs(),
             "{what}: index {i}: got {g}, want {w} (err {err})"
         );
-        if err > worst.0 {
-            worst = (err, i);
-        }
     }
 }
 

@@ -4,15 +4,14 @@
 use crate::common::{assert_rel, ctx, data, fixture, fixture_labels};
 use adaplan::nn::mlp_ensemble::{MlpEnsemble, Shape, pair_rows};
 
-fn fixture_path() -> std::path::PathBuf {
-    crate::common::fixture_path("invdyn")
-}
+/// The ensemble's PyTorch reference.
+const FIXTURE: &str = "invdyn";
 
 #[test]
 fn matches_invdyn_fixture_forward_loss_and_gradients() {
     let c = ctx();
     let f = fixture("invdyn");
-    let mut ens = MlpEnsemble::load(c, &fixture_path()).unwrap();
+    let mut ens = MlpEnsemble::load(c, &crate::common::fixture_path(FIXTURE)).unwrap();
     let s = ens.shape;
     assert_eq!((s.members, s.obs, s.hidden, s.classes), (5, 25, 64, 5));
     let st = f.f32("input.s").unwrap().data;

@@ -11,8 +11,8 @@ use std::path::Path;
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
-    /// Run name; outputs go under `results/<name>/` unless `--out` says otherwise.
-    /// Default: "default".
+    /// Run name: models go to `runs/<name>/` (or `--out`), the report to `results/<name>/`
+    /// (or `--results`). Default: "default".
     pub name: String,
     /// Master seed: every random stream of the run derives from it. Default: 0.
     pub seed: u64,
@@ -60,15 +60,12 @@ impl Default for Config {
 pub struct GpuConfig {
     /// Longest wait for one GPU submission before it counts as a hang, seconds. Default: 120.
     pub poll_timeout_s: f64,
-    /// Time every kernel (forces a wait per batch). Default: false.
-    pub profile: bool,
 }
 
 impl Default for GpuConfig {
     fn default() -> Self {
         Self {
             poll_timeout_s: 120.0,
-            profile: false,
         }
     }
 }
@@ -200,13 +197,13 @@ mod tests {
             None,
             &[
                 "seed=7".into(),
-                "gpu.profile=true".into(),
+                "eval.kernel_profile=false".into(),
                 "name=run1".into(),
             ],
         )
         .unwrap();
         assert_eq!(c.seed, 7);
-        assert!(c.gpu.profile);
+        assert!(!c.eval.kernel_profile);
         assert_eq!(c.name, "run1");
     }
 

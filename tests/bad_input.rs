@@ -15,12 +15,9 @@ use adaplan::nn::unet::TemporalUnet;
 use adaplan::sim::trace::Trace;
 use adaplan::util::st::{self, StFile};
 use std::path::Path;
-use std::sync::OnceLock;
 
-fn ctx() -> &'static GpuContext {
-    static CTX: OnceLock<GpuContext> = OnceLock::new();
-    CTX.get_or_init(|| GpuContext::new(&GpuOptions::default()).expect("a GPU adapter"))
-}
+mod common;
+use common::gpu as ctx;
 
 /// The error (with its whole context chain) of a config built from `--set` overrides.
 fn config_err(sets: &[&str]) -> String {

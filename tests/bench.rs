@@ -24,7 +24,7 @@ fn cfg(obs: usize, dim: usize, mults: &[usize], h: usize, cond: bool) -> UnetCon
 
 #[test]
 fn flop_counts_match_the_reference_tool() {
-    // shared/tools/torchref/flops.py (checked there against torch's FlopCounterMode), batch 1
+    // counted on the PyTorch reference model (torch's FlopCounterMode agrees), batch 1
     let cases = [
         (cfg(25, 128, &[1, 4, 8], 32, true), 1_031_921_920.0),
         (cfg(25, 32, &[1, 2, 4], 32, true), 18_659_392.0),

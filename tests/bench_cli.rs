@@ -1,9 +1,10 @@
 //! `adaplan bench all` end to end on the adapter in use (adaplan's side, tiny shapes) and, where
 //! bench/.venv exists, the PyTorch side's U-Net against the fixtures.
 
+mod common;
+
 use adaplan::diffusion::denoiser::UnetDenoiser;
 use adaplan::diffusion::sample::Denoiser;
-use adaplan::gpu::{GpuContext, GpuOptions};
 use adaplan::nn::unet::{Inputs, TemporalUnet};
 use std::path::Path;
 use std::process::Command;
@@ -93,9 +94,9 @@ fn fixture(name: &str) -> std::path::PathBuf {
 
 #[test]
 fn the_sampler_adapter_is_the_unet_forward() {
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
+    let ctx = common::gpu();
     let path = fixture("unet_C.safetensors");
-    let mut net = TemporalUnet::load(&ctx, &path).unwrap();
+    let mut net = TemporalUnet::load(ctx, &path).unwrap();
     let (b, h, d) = (3, net.cfg.horizon, net.cfg.obs_dim);
     let xs: Vec<f32> = (0..b * h * d)
         .map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0)
@@ -111,7 +112,7 @@ fn the_sampler_adapter_is_the_unet_forward() {
         returns: Some(&r),
         mask: Some(&m),
     };
-    let y = net.record_forward(&ctx, &mut batch, &inp).unwrap();
+    let y = net.record_forward(ctx, &mut batch, &inp).unwrap();
     batch.run().unwrap();
     let want = ctx.read_f32(&y).unwrap();
     let mut den = UnetDenoiser::new(net);
@@ -119,14 +120,14 @@ fn the_sampler_adapter_is_the_unet_forward() {
     assert!(den.conditional());
     let mut batch = ctx.batch("adapter");
     let eps = den
-        .encode_eps(&ctx, &mut batch, &x, 7, Some((&r, &m)))
+        .encode_eps(ctx, &mut batch, &x, 7, Some((&r, &m)))
         .unwrap();
     batch.run().unwrap();
     assert_eq!(ctx.read_f32(&eps).unwrap(), want);
     // another step index gives another output (t reaches the network)
     let mut batch = ctx.batch("adapter t=3");
     let eps = den
-        .encode_eps(&ctx, &mut batch, &x, 3, Some((&r, &m)))
+        .encode_eps(ctx, &mut batch, &x, 3, Some((&r, &m)))
         .unwrap();
     batch.run().unwrap();
     assert_ne!(ctx.read_f32(&eps).unwrap(), want);

@@ -1,13 +1,14 @@
 //! `adaplan bench kernels` at toy sizes: both phases are timed kernel by kernel and every
 //! kernel family of the U-Net shows up with a positive time.
 
+mod common;
+
 use adaplan::bench::kernels::{KernelBench, run};
-use adaplan::gpu::{GpuContext, GpuOptions};
 use adaplan::nn::unet::UnetConfig;
 
 /// `bench kernels` on a toy CFG U-Net (dim 8, mults 1,2, H 8, batch 2) with K steps.
 fn toy_bench(k: usize) -> String {
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
+    let ctx = common::gpu();
     let unet = UnetConfig {
         obs_dim: 5,
         dim: 8,
@@ -17,7 +18,7 @@ fn toy_bench(k: usize) -> String {
         kernel_size: 5,
         n_groups: 8,
     };
-    run(&ctx, &KernelBench { unet, batch: 2, k }).unwrap()
+    run(ctx, &KernelBench { unet, batch: 2, k }).unwrap()
 }
 
 #[test]

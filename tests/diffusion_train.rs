@@ -2,6 +2,8 @@
 //! ends with the same bytes as a straight one, a non-finite loss stops with its step number and
 //! keeps the last checkpoint, and the trained model samples plans through the batched sampler.
 
+mod common;
+
 use adaplan::data::dataset::{Dataset, EpisodeData};
 use adaplan::data::normalizer::{NormKind, Normalizer};
 use adaplan::diffusion::DiffusionConfig;
@@ -9,7 +11,7 @@ use adaplan::diffusion::denoiser::UnetDenoiser;
 use adaplan::diffusion::sample::sample;
 use adaplan::diffusion::schedule::Schedule;
 use adaplan::diffusion::train::{DiffusionPaths, INTERRUPTED, Trainer, run};
-use adaplan::gpu::{GpuContext, GpuOptions};
+use adaplan::gpu::GpuContext;
 use adaplan::nn::unet::TemporalUnet;
 use adaplan::util::st::StFile;
 
@@ -54,7 +56,7 @@ fn cfg(steps: usize) -> DiffusionConfig {
 
 #[test]
 fn training_learns_resumes_exactly_guards_nan_and_samples() {
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
+    let ctx = common::gpu();
     let ds = lines(20, 16);
     let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
     let dir = tempfile::tempdir().unwrap();
@@ -62,7 +64,7 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
     // Learning: 60 steps lower the loss (means of the first and last 10 steps' rows).
     let learn = DiffusionPaths::new(&dir.path().join("learn"));
     let mut t = Trainer::new(
-        &ctx,
+        ctx,
         &DiffusionConfig {
             log_every: 1,
             ..cfg(60)
@@ -80,14 +82,14 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
 
     // Straight: 12 steps.
     let straight = DiffusionPaths::new(&dir.path().join("a"));
-    let mut t = Trainer::new(&ctx, &cfg(12), 5, &ds, None).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(12), 5, &ds, None).unwrap();
     run(&mut t, &ds, &norm, &straight, |_, _, _| {}).unwrap();
 
     // 6 steps, then resume to 12.
     let split = DiffusionPaths::new(&dir.path().join("b"));
-    let mut t = Trainer::new(&ctx, &cfg(6), 5, &ds, None).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(6), 5, &ds, None).unwrap();
     run(&mut t, &ds, &norm, &split, |_, _, _| {}).unwrap();
-    let mut t = Trainer::new(&ctx, &cfg(12), 5, &ds, Some(&split.state())).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(12), 5, &ds, Some(&split.state())).unwrap();
     assert_eq!(t.step, 6);
     run(&mut t, &ds, &norm, &split, |_, _, _| {}).unwrap();
     let a = StFile::open(&straight.state()).unwrap();
@@ -113,12 +115,12 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
         assert!(resumed.contains(&r), "{r} missing from {resumed:?}");
     }
 
-    interrupt_checkpoints_and_resumes(&ctx, &ds, &norm, dir.path(), &straight);
+    interrupt_checkpoints_and_resumes(ctx, &ds, &norm, dir.path(), &straight);
 
     // A NaN in the data stops the resumed run at step 13; the step-12 checkpoint survives.
     let mut bad = ds.clone();
     bad.observations.iter_mut().for_each(|v| *v = f32::NAN);
-    let mut t = Trainer::new(&ctx, &cfg(20), 5, &bad, Some(&split.state())).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(20), 5, &bad, Some(&split.state())).unwrap();
     let e = run(&mut t, &bad, &norm, &split, |_, _, _| {})
         .unwrap_err()
         .to_string();
@@ -129,12 +131,12 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
     );
 
     // The EMA model samples a batch of plans that start at the given states.
-    let net = TemporalUnet::load(&ctx, &straight.model()).unwrap();
+    let net = TemporalUnet::load(ctx, &straight.model()).unwrap();
     let mut den = UnetDenoiser::new(net);
     let c = cfg(12);
     let s0 = vec![0.1f32, -0.2, 0.3, 0.0, 0.0, 0.0];
     let (plans, stats) = sample(
-        &ctx,
+        ctx,
         &mut den,
         &Schedule::cosine(c.k),
         &c.sampler(1),

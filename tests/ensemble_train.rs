@@ -2,10 +2,11 @@
 //! is readable from the state change is learned; the gate then sees low uncertainty on
 //! consistent pairs and high uncertainty on pairs no action explains.
 
+mod common;
+
 use adaplan::data::dataset::{Dataset, EpisodeData};
 use adaplan::data::normalizer::{NormKind, Normalizer};
 use adaplan::ensemble::train::{EnsembleConfig, train};
-use adaplan::gpu::{GpuContext, GpuOptions};
 use adaplan::plan::planner::ActionSource;
 use adaplan::plan::sources::EnsembleSource;
 use adaplan::util::rng::Stream;
@@ -35,7 +36,7 @@ fn synthetic(episodes: usize, len: usize) -> Dataset {
 
 #[test]
 fn ensemble_learns_inverse_dynamics_and_gates() {
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
+    let ctx = common::gpu();
     let ds = synthetic(60, 10);
     let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 4, 64).unwrap();
     let cfg = EnsembleConfig {
@@ -49,7 +50,7 @@ fn ensemble_learns_inverse_dynamics_and_gates() {
         // the synthetic episodes record no effective actions
         labels: "chosen".into(),
     };
-    let (ens, report) = train(&ctx, &cfg, 7, &ds, &norm, |_, _| {}).unwrap();
+    let (ens, report) = train(ctx, &cfg, 7, &ds, &norm, |_, _| {}).unwrap();
     assert!(report.mean.accuracy > 0.9, "{report:?}");
     assert!(
         report.members.iter().all(|m| m.accuracy > 0.8),
@@ -59,7 +60,7 @@ fn ensemble_learns_inverse_dynamics_and_gates() {
     let last = report.loss_curve.last().unwrap().1;
     assert!(last < first * 0.5, "loss {first} -> {last}");
     // Gate: a real transition vs. a pair no single action explains.
-    let mut src = EnsembleSource { ctx: &ctx, ens };
+    let mut src = EnsembleSource { ctx, ens };
     let mut real = [ds.obs(0), ds.obs(1)].concat();
     let mut odd = [ds.obs(0), ds.obs(0)].concat();
     for p in [&mut real, &mut odd] {

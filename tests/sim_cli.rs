@@ -89,3 +89,42 @@ fn render_writes_an_svg_strip() {
     let (ok, out) = adaplan(&["sim", "render", "--frames", "0"]);
     assert!(!ok && out.contains("--frames"), "{out}");
 }
+
+#[test]
+fn sim_bench_prints_its_rows_and_a_json_line_and_names_bad_arguments() {
+    let (ok, out) = adaplan(&[
+        "sim",
+        "bench",
+        "--preset",
+        "highway-fast-v0",
+        "--envs",
+        "2",
+        "--threads",
+        "1",
+        "--steps",
+        "5",
+        "--policy",
+        "idle",
+    ]);
+    assert!(ok, "{out}");
+    let rows: serde_json::Value = serde_json::from_str(out.trim_end().lines().last().unwrap())
+        .unwrap_or_else(|e| panic!("last line is not JSON ({e}): {out}"));
+    let r = &rows[0];
+    assert_eq!(
+        (r["envs"].as_u64(), r["threads"].as_u64()),
+        (Some(2), Some(1))
+    );
+    assert_eq!(
+        r["vehicles"].as_u64(),
+        Some(21),
+        "highway-fast-v0: 20 others + ego"
+    );
+    assert!(r["env_steps_per_s"].as_f64().unwrap() > 0.0, "{out}");
+    let (ok, out) = adaplan(&["sim", "bench", "--steps", "0"]);
+    assert!(!ok && out.contains("--steps: must be at least 1"), "{out}");
+    let (ok, out) = adaplan(&["sim", "bench", "--preset", "nope", "--steps", "1"]);
+    assert!(
+        !ok && out.contains("--preset") && out.contains("nope"),
+        "{out}"
+    );
+}

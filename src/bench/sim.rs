@@ -28,40 +28,75 @@ fn weighted_action(rng: &mut rand_pcg::Pcg64) -> usize {
     ACTION_WEIGHTS.len() - 1
 }
 
-/// `n` environments of one preset, each with its own action stream, stepped in parallel.
+/// The actions a simulator measurement plays.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SimPolicy {
+    /// The golden traces' weighted random meta-actions, one seeded stream per environment.
+    Weighted,
+    /// One action throughout (e.g. 1, IDLE).
+    Constant(usize),
+}
+
+/// What one simulator measurement runs.
+#[derive(Clone, Debug)]
+pub struct SimCase {
+    pub preset: String,
+    pub envs: usize,
+    /// rayon threads stepping the environments.
+    pub threads: usize,
+    /// Policy steps per environment per repetition.
+    pub steps: usize,
+    pub seed: u64,
+    pub policy: SimPolicy,
+}
+
+/// `envs` environments of one preset, each with its own action stream, stepped in parallel
+/// and reset inside the timed loop when their episode ends.
 pub struct SimRunner {
     envs: Vec<(HighwayEnv, rand_pcg::Pcg64)>,
     pool: rayon::ThreadPool,
-    /// Policy steps per environment per repetition.
-    pub steps: usize,
+    pub case: SimCase,
+    /// Vehicles on the road (the ego included).
+    pub vehicles: usize,
 }
 
 impl SimRunner {
-    pub fn new(preset: &str, n: usize, steps: usize, seed: u64) -> Result<SimRunner> {
-        let cfg = EnvConfig::preset(preset)?;
-        let envs = (0..n)
+    pub fn new(case: SimCase) -> Result<SimRunner> {
+        let cfg = EnvConfig::preset(&case.preset)?;
+        let envs = (0..case.envs)
             .map(|i| {
                 let mut env = HighwayEnv::new(&cfg)?;
-                env.reset(seed + i as u64);
-                Ok((env, rand_pcg::Pcg64::new(seed as u128, 0x5eed + i as u128)))
+                env.reset(case.seed + i as u64);
+                let rng = rand_pcg::Pcg64::new(case.seed as u128, 0x5eed + i as u128);
+                Ok((env, rng))
             })
             .collect::<Result<Vec<_>>>()?;
         let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(n)
+            .num_threads(case.threads)
             .build()
             .context("building the simulator thread pool")?;
-        Ok(SimRunner { envs, pool, steps })
+        let vehicles = cfg.vehicles_count + 1;
+        Ok(SimRunner {
+            envs,
+            pool,
+            case,
+            vehicles,
+        })
     }
 
-    /// Steps every environment `steps` times; the seconds it took.
+    /// Steps every environment `case.steps` times; the seconds it took.
     pub fn rep(&mut self) -> Result<f64> {
-        let steps = self.steps;
+        let (steps, policy) = (self.case.steps, self.case.policy);
         let envs = &mut self.envs;
         let (s, ()) = ab::seconds(|| {
             self.pool.install(|| {
                 envs.par_iter_mut().try_for_each(|(env, rng)| {
                     for _ in 0..steps {
-                        if env.step(weighted_action(rng))?.done() {
+                        let a = match policy {
+                            SimPolicy::Weighted => weighted_action(rng),
+                            SimPolicy::Constant(a) => a,
+                        };
+                        if env.step(a)?.done() {
                             env.reset_unseeded();
                         }
                     }
@@ -81,8 +116,15 @@ pub fn rows(plan: &Plan, mut py: Option<&mut PyWorker>, seed: u64) -> Result<Vec
         for n in [1, cores] {
             let label = format!("{preset}, {n} env{}", if n == 1 { "" } else { "s" });
             let name = format!("sim {label}");
-            let mut ours = SimRunner::new(preset, n, plan.sim.steps[i], seed)
-                .with_context(|| format!("case {name}"))?;
+            let mut ours = SimRunner::new(SimCase {
+                preset: preset.clone(),
+                envs: n,
+                threads: n,
+                steps: plan.sim.steps[i],
+                seed,
+                policy: SimPolicy::Weighted,
+            })
+            .with_context(|| format!("case {name}"))?;
             let ref_steps = plan.sim.ref_steps[i];
             let req = json!({"case": "sim", "preset": preset, "envs": n,
                              "steps": ref_steps, "seed": seed});

@@ -1,5 +1,5 @@
 //! `[diffusion]`: the planner's U-Net, its DDPM, training and sampling. Defaults are the
-//! Decision Diffuser / IROS values for highway (shared/spec/decision-diffuser.md).
+//! Decision Diffuser / IROS values for highway.
 
 use super::sample::{Prediction, SamplerKind, SamplerSpec};
 use crate::nn::unet::UnetConfig;

@@ -115,3 +115,20 @@ impl Schedule {
         ]
     }
 }
+
+impl Schedule {
+    /// DDIM (eta = 0) from t to `prev` (None: to the clean sample), written in the DDPM
+    /// step's form x' = c1 x0 + c2 x_t so the same kernel runs it.
+    pub fn ddim_step(&self, t: usize, prev: Option<usize>) -> StepCoefs {
+        let ac = self.alphas_cumprod[t];
+        let ap = prev.map_or(1.0, |p| self.alphas_cumprod[p]);
+        let c2 = ((1.0 - ap) / (1.0 - ac)).sqrt();
+        StepCoefs {
+            sqrt_recip_ac: self.sqrt_recip_alphas_cumprod[t] as f32,
+            sqrt_recipm1_ac: self.sqrt_recipm1_alphas_cumprod[t] as f32,
+            c1: (ap.sqrt() - c2 * ac.sqrt()) as f32,
+            c2: c2 as f32,
+            std: 0.0,
+        }
+    }
+}

@@ -1,4 +1,4 @@
-//! Collisions (spec section 9): highway-env's N(N-1)/2 pair loop, reproduced with a sweep along
+//! Collisions (highway-env's `Vehicle.handle_collisions` and `_is_colliding`): highway-env's N(N-1)/2 pair loop, reproduced with a sweep along
 //! x that visits only the pairs that can pass the distance prefilter, in the same order.
 
 use super::num::{dot2, norm2};

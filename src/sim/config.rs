@@ -23,9 +23,9 @@ pub struct EnvConfig {
     /// Preset the other keys start from: "highway-v0", "highway-fast-v0" or "paper" (= highway-v0
     /// with `lanes_count` 4, `vehicles_count` 200, `duration` 100). Default: "highway-v0".
     pub preset: String,
-    /// Kinematics observation options (spec section 11).
+    /// Kinematics observation options (highway-env's `KinematicObservation`).
     pub observation: ObservationConfig,
-    /// DiscreteMetaAction options (spec section 12).
+    /// DiscreteMetaAction options (highway-env's `DiscreteMetaAction`).
     pub action: ActionConfig,
     /// Simulation substeps per second, Hz. Default: 15 (highway-fast-v0: 5).
     pub simulation_frequency: u32,

@@ -1,4 +1,4 @@
-//! `ControlledVehicle` / `MDPVehicle` (the ego) and `DiscreteMetaAction` (spec sections 6, 12).
+//! `ControlledVehicle` / `MDPVehicle` (the ego) and `DiscreteMetaAction`.
 
 use super::num::{clip, not_zero, wrap_to_pi};
 use super::road::{is_reachable_from, lateral};

@@ -1,5 +1,6 @@
-//! `HighwayEnv`: one highway-v0 environment: reset from a seed (spec section 3), `step`
-//! (section 10), observation, reward, termination, truncation and info (sections 11-12).
+//! `HighwayEnv`: one highway-v0 environment: reset from a seed (highway-env's `_reset`,
+//! `_create_vehicles`), `step` (`AbstractEnv.step` / `_simulate`), observation, reward,
+//! termination, truncation and info.
 
 use super::collision::Sweep;
 use super::config::EnvConfig;

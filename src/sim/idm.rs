@@ -1,4 +1,4 @@
-//! `IDMVehicle`: IDM longitudinal control and MOBIL lane changes (spec section 7).
+//! `IDMVehicle`: IDM longitudinal control and MOBIL lane changes (highway-env's `IDMVehicle.acceleration`, `mobil`).
 
 use super::control::{MAX_STEERING_ANGLE, steering_control};
 use super::num::{clip, dot2, not_zero, py_min};

@@ -1,5 +1,5 @@
 //! The highway simulator: a bit-exact Rust port of highway-env 1.12.1's `highway-v0` (and
-//! `highway-fast-v0`), following `shared/spec/highway-env.md`. Nothing here knows about the GPU.
+//! `highway-fast-v0`), operation for operation. Nothing here knows about the GPU.
 //!
 //! ```no_run
 //! use adaplan::sim::{EnvConfig, HighwayEnv, VecEnv};

@@ -1,5 +1,5 @@
 //! Scalar helpers with Python/numpy semantics, so formulas read like highway-env's and round
-//! the same way (spec section 14).
+//! the same way (numpy's float64 `clip`, `interp`, banker's `round`, Python's `%`).
 
 use std::f64::consts::PI;
 

@@ -1,4 +1,4 @@
-//! The `Kinematics` observation (spec section 11): the ego row in absolute values, then the
+//! The `Kinematics` observation (highway-env's `KinematicObservation.observe`): the ego row in absolute values, then the
 //! nearest vehicles ahead (and up to 10 m behind) relative to it, normalised, as float32.
 
 use super::config::ObservationConfig;

@@ -1,4 +1,4 @@
-//! highway-v0's reward (spec section 12): the four parts, their weighted sum, normalisation.
+//! highway-v0's reward (`HighwayEnv._rewards` and `_reward`): the four parts, their weighted sum, normalisation.
 
 use super::config::EnvConfig;
 use super::num::{clip, lmap};

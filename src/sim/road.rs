@@ -1,4 +1,4 @@
-//! The highway: `lanes_count` straight lanes from (0, 4k) to (10000, 4k) (spec section 2), and
+//! The highway: `lanes_count` straight lanes from (0, 4k) to (10000, 4k) (highway-env's `StraightLane`s of `HighwayEnv._create_road`), and
 //! the neighbour search of section 8 made fast by per-lane sorted indices.
 //!
 //! For these lanes `local_coordinates(p)` is exactly `(s, r) = (x, y - 4k)`.

@@ -1,4 +1,4 @@
-//! Golden traces recorded from highway-env (spec section 15): load one, replay its actions from
+//! Golden traces recorded from highway-env (format: `tests/fixtures/highway/README.md`): load one, replay its actions from
 //! the reset snapshot (or from the seed), and compare every column after every step and
 //! substep, the observation, the reward and its parts, and the flags.
 

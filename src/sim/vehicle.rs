@@ -1,4 +1,4 @@
-//! A vehicle's state and the kinematic bicycle model (`Vehicle.step`, spec sections 4-5).
+//! A vehicle's state and the kinematic bicycle model (highway-env's `Vehicle.step`).
 
 use super::road::closest_lane;
 

@@ -6,17 +6,7 @@
 
 use super::conv1d::{Dir, dispatch_apply, dispatch_weight_grad, geometry};
 use crate::gpu::{Batch, GpuContext, Tensor};
-use anyhow::{Result, bail};
-
-/// Output length (L - 1) * stride - 2 pad + k (no output padding).
-pub fn transposed_len(l: usize, k: usize, stride: usize, pad: usize) -> Result<usize> {
-    let full = (l.max(1) - 1) * stride + k;
-    if l == 0 || full < 2 * pad + 1 {
-        bail!("conv_transpose1d: length {l}, k {k}, stride {stride}, pad {pad} gives no output");
-    }
-    // Its inverse, conv1d::out_len(result), is l again, so the kernels' geometry check agrees.
-    Ok(full - 2 * pad)
-}
+use anyhow::Result;
 
 /// y = conv_transpose1d(x, w) + bias; x [B, C_in, L], w [C_in, C_out, k], y [B, C_out, L_out].
 #[allow(clippy::too_many_arguments)]

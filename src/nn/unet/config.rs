@@ -242,7 +242,7 @@ mod tests {
 
     #[test]
     fn parameter_counts_match_the_spec() {
-        // spec/decision-diffuser.md: 59,745,049 with the return MLP, 58,761,113 without
+        // the reference PyTorch model's counts: 59,745,049 with the return MLP, 58,761,113 without
         let count = |c: &UnetConfig| -> usize {
             c.param_shapes()
                 .iter()
