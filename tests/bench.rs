@@ -263,15 +263,15 @@ fn plans_shrink_on_software_and_small() {
 #[test]
 fn end_to_end_rows_come_from_the_evaluations_metrics() {
     use adaplan::bench::eval::rows_from_metrics;
-    let json = r#"[{"planner": "continuous", "wall_ms_per_step": 250.0, "episodes": 2},
-                   {"planner": "adaptive(eps=0.1)", "wall_ms_per_step": 40.0}]"#;
+    let json = r#"{"planners": [{"planner": "continuous", "wall_ms_per_step": 250.0, "episodes": 2},
+                   {"planner": "adaptive(eps=0.1)", "wall_ms_per_step": 40.0}], "paired": []}"#;
     let rows = rows_from_metrics(json, "m.json", "configs/ci.toml").unwrap();
     assert_eq!(rows.len(), 2);
     // 250 ms per step: 250 s per 1000 steps, 4 steps/s
     assert_eq!(rows[0].adaplan.timing.median_s, 250.0);
     assert_eq!(rows[0].adaplan.rate(), 4.0);
     assert!(rows[1].case.contains("adaptive(eps=0.1)") && rows[1].reference.is_none());
-    for bad in ["{}", "[]", r#"[{"planner": "x"}]"#, "nope"] {
+    for bad in ["{}", "[]", r#"{"planners": [{"planner": "x"}]}"#, "nope"] {
         let e = rows_from_metrics(bad, "m.json", "c").unwrap_err();
         assert!(e.to_string().contains("m.json"), "{e}");
     }

@@ -54,6 +54,13 @@ fn ci_config_runs_end_to_end_deterministically() {
         table.contains("### Planner fidelity (256 dataset states)"),
         "{table}"
     );
+    // Every pair of the 5 planners, in 3 metrics, over the shared episodes.
+    let paired = &json(&ra.join("metrics.json"))["paired"];
+    assert_eq!(paired.as_array().unwrap().len(), 10 * 3, "{paired}");
+    assert!(
+        table.contains("| continuous | no-replan | 6 |"),
+        "paired row missing: {table}"
+    );
     for p in [
         "continuous",
         "no-replan",
@@ -173,10 +180,12 @@ fn sharded_matches_unsharded(run_dir: &Path, unsharded: &Path, out: &Path) {
     merge().unwrap();
     let bytes = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
     assert!(bytes(&merged, "episodes.json") == bytes(unsharded, "episodes.json"));
-    assert_eq!(
-        counts_only(&json(&merged.join("metrics.json"))),
-        counts_only(&json(&unsharded.join("metrics.json")))
+    let (mm, um) = (
+        json(&merged.join("metrics.json")),
+        json(&unsharded.join("metrics.json")),
     );
+    assert_eq!(counts_only(&mm["planners"]), counts_only(&um["planners"]));
+    assert_eq!(mm["paired"], um["paired"], "paired differences");
     let (ms, us) = (
         json(&merged.join("sweep.json")),
         json(&unsharded.join("sweep.json")),

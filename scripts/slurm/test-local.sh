@@ -42,7 +42,8 @@ def counts(path, keys):
     drop = lambda k: k.endswith("_s") or k.startswith("wall_") or "batched_nfe" in k
     return [{k: v for k, v in r.items() if not drop(k)} for r in rows]
 a, b = sys.argv[1], sys.argv[2]
-assert counts(f"{a}/metrics.json", [None]) == counts(f"{b}/metrics.json", [None]), "metrics.json"
+assert counts(f"{a}/metrics.json", ["planners"]) == counts(f"{b}/metrics.json", ["planners"]), "metrics.json"
+assert json.load(open(f"{a}/metrics.json"))["paired"] == json.load(open(f"{b}/metrics.json"))["paired"], "paired"
 assert counts(f"{a}/sweep.json", ["adaptive", "fixed"]) == counts(f"{b}/sweep.json", ["adaptive", "fixed"]), "sweep.json"
 PY
 echo "slurm test: ok (train, 2-task array and merge in ${slurm_s} s; merged = unsharded)"

@@ -8,12 +8,13 @@ use super::report::{Row, Side};
 use anyhow::{Context, Result, bail};
 use std::path::Path;
 
-/// Rows from an evaluation's `metrics.json` (an array with `planner`, `wall_ms_per_step`).
+/// Rows from an evaluation's `metrics.json` (`{"planners": [...], "paired": [...]}`, each
+/// planner with `planner` and `wall_ms_per_step`).
 pub fn rows_from_metrics(json: &str, what: &str, config: &str) -> Result<Vec<Row>> {
     let v: serde_json::Value =
         serde_json::from_str(json).with_context(|| format!("{what}: not JSON"))?;
-    let Some(list) = v.as_array().filter(|l| !l.is_empty()) else {
-        bail!("{what}: expected a non-empty array of planner metrics");
+    let Some(list) = v["planners"].as_array().filter(|l| !l.is_empty()) else {
+        bail!("{what}: expected a non-empty array of planner metrics under `planners`");
     };
     list.iter()
         .map(|m| {

@@ -4,5 +4,6 @@ pub mod config;
 pub mod episodes;
 pub mod fidelity;
 pub mod metrics;
+pub mod paired;
 pub mod shard;
 pub mod suite;

@@ -49,14 +49,8 @@ fn write_curve(paths: &ExpertPaths, rows: &[CurveRow]) -> Result<()> {
         "environment steps",
         "value",
         &[
-            Series {
-                name: "mean return".into(),
-                points: pts(&|r| r.mean_return),
-            },
-            Series {
-                name: "mean length".into(),
-                points: pts(&|r| r.mean_length),
-            },
+            Series::new("mean return", pts(&|r| r.mean_return)),
+            Series::new("mean length", pts(&|r| r.mean_length)),
         ],
         false,
     )

@@ -169,7 +169,7 @@ pub fn evaluate(
         crate::util::fsx::write_atomic(&results.join(name), text.as_bytes())?;
     }
     cfg.write_resolved(results)?;
-    write_eval(results, &head, &out)?;
+    write_eval(results, &head, &out, cfg.seed)?;
     // Profiling runs after everything else is written: its failure costs only its own table.
     if cfg.eval.kernel_profile {
         let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
@@ -292,7 +292,7 @@ pub fn merge(dirs: &[PathBuf], results: &Path) -> Result<()> {
             crate::util::fsx::write_atomic(&results.join(name), text.as_bytes())?;
         }
         if stage == "eval" {
-            write_eval(results, &s0.header, &runs)?;
+            write_eval(results, &s0.header, &runs, s0.seed)?;
             if let Some(k) = &s0.kernels {
                 write_kernels(results, &k.clone().map_err(|e| anyhow::anyhow!(e)))?;
             }

@@ -10,7 +10,7 @@ use serde_json::{Map, Value, json};
 use std::path::{Path, PathBuf};
 
 /// Bumped when what a stage writes changes shape, so old markers stop matching.
-pub const STAGE_FORMAT: u32 = 2;
+pub const STAGE_FORMAT: u32 = 3;
 
 /// One step of the pipeline: its short id (the marker's name), what the log calls it, the
 /// folder it writes, and the key of everything it reads.

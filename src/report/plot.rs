@@ -6,10 +6,22 @@ use anyhow::{Result, anyhow};
 use plotters::prelude::*;
 use std::path::Path;
 
-/// One named series of (x, y) points.
+/// One named series of (x, y) points, with a vertical whisker (lo, hi) per point where
+/// `whiskers` is not empty (e.g. a percentile CI, which need not be symmetric).
 pub struct Series {
     pub name: String,
     pub points: Vec<(f64, f64)>,
+    pub whiskers: Vec<(f64, f64)>,
+}
+
+impl Series {
+    pub fn new(name: &str, points: Vec<(f64, f64)>) -> Series {
+        Series {
+            name: name.into(),
+            points,
+            whiskers: Vec::new(),
+        }
+    }
 }
 
 const COLORS: [RGBColor; 6] = [
@@ -52,7 +64,10 @@ pub fn lines(
         let root = SVGBackend::with_string(&mut svg, (720, 450)).into_drawing_area();
         root.fill(&WHITE).map_err(err(path))?;
         let (x0, x1) = range(series.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
-        let (y0, y1) = range(series.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
+        let (y0, y1) = range(series.iter().flat_map(|s| {
+            let ends = s.whiskers.iter().flat_map(|w| [w.0, w.1]);
+            s.points.iter().map(|p| p.1).chain(ends)
+        }));
         let mut chart = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 20))
             .margin(12)
@@ -83,6 +98,14 @@ pub fn lines(
                         PathElement::new(vec![(x, y), (x + 16, y)], c.stroke_width(2))
                     });
             }
+            // Whiskers: a vertical segment per point whose ends are finite.
+            let whiskers = s
+                .points
+                .iter()
+                .zip(&s.whiskers)
+                .filter(|(p, w)| [p.0, w.0, w.1].iter().all(|v| v.is_finite()))
+                .map(|(p, w)| PathElement::new(vec![(p.0, w.0), (p.0, w.1)], c.stroke_width(1)));
+            chart.draw_series(whiskers).map_err(err(path))?;
             let marks = chart
                 .draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))
                 .map_err(err(path))?;
@@ -262,14 +285,30 @@ mod tests {
     fn writes_svg_files_with_the_labels() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("l.svg");
-        let s = [Series {
-            name: "adaptive".into(),
-            points: vec![(0.0, 1.0), (1.0, 2.0), (2.0, f64::NAN)],
-        }];
+        let mut s = [Series::new(
+            "adaptive",
+            vec![(0.0, 1.0), (1.0, 2.0), (2.0, f64::NAN)],
+        )];
         lines(&p, "title here", "epsilon", "length", &s, false).unwrap();
         let text = std::fs::read_to_string(&p).unwrap();
         assert!(
             text.starts_with("<svg") && text.contains("title here") && text.contains("adaptive")
+        );
+        // One whisker per point with finite ends (the NaN point draws none), and the axis
+        // reaches the whiskers' ends.
+        let polylines = |t: &str| t.matches("<polyline").count();
+        s[0].whiskers = vec![(0.5, 1.5), (1.2, 9.0), (0.0, 1.0)];
+        lines(&p, "title here", "epsilon", "length", &s, false).unwrap();
+        let with = std::fs::read_to_string(&p).unwrap();
+        assert_eq!(polylines(&with), polylines(&text) + 2, "{with}");
+        let top_tick = |t: &str| {
+            t.split("</text>")
+                .filter_map(|e| e.rsplit('>').next()?.trim().parse::<f64>().ok())
+                .fold(f64::MIN, f64::max)
+        };
+        assert!(
+            top_tick(&text) < 3.0 && top_tick(&with) >= 8.0,
+            "y axis reaches 9"
         );
         let b = dir.path().join("b.svg");
         let bar = |name: &str, value, lo, hi| Bar {

@@ -3,12 +3,12 @@
 use super::plot::{Bar, Series, bars, lines};
 use super::table::{table1, time_split};
 use crate::eval::episodes::EvalRun;
-use crate::eval::metrics::Metrics;
+use crate::eval::metrics::{Metrics, Spread};
 use crate::util::fsx::write_atomic;
 use anyhow::Result;
 use std::path::Path;
 
-/// The git revision of the working tree, when there is one, with "+changes" when the tree
+/// The git revision of the working tree, when there is one, with "-dirty" when the tree
 /// differs from it outside results/ (so a result's header says whether its code was committed;
 /// the run's own outputs do not count).
 pub fn git_revision() -> String {
@@ -30,7 +30,7 @@ pub fn git_revision() -> String {
             ".",
             ":(exclude)results",
         ]) {
-            Some(s) if !s.is_empty() => format!("{rev}+changes"),
+            Some(s) if !s.is_empty() => format!("{rev}-dirty"),
             _ => rev,
         },
     }
@@ -56,18 +56,27 @@ pub fn write_kernels(dir: &Path, profile: &Result<String>) -> Result<()> {
 }
 
 /// table.md, metrics.json, the Figure 2 bar chart and the trace.
-pub fn write_eval(dir: &Path, header: &str, results: &[(EvalRun, Metrics)]) -> Result<()> {
-    let metrics: Vec<&Metrics> = results.iter().map(|(_, m)| m).collect();
-    let owned: Vec<Metrics> = metrics.iter().map(|m| (*m).clone()).collect();
+/// `seed` keys the paired bootstrap.
+pub fn write_eval(
+    dir: &Path,
+    header: &str,
+    results: &[(EvalRun, Metrics)],
+    seed: u64,
+) -> Result<()> {
+    let owned: Vec<Metrics> = results.iter().map(|(_, m)| m.clone()).collect();
+    let runs: Vec<&EvalRun> = results.iter().map(|(r, _)| r).collect();
+    let paired = crate::eval::paired::all_pairs(&runs, seed);
     let md = format!(
-        "{header}\n\n{}\n### Where the time went\n\n{}",
+        "{header}\n\n{}\n{}\n### Where the time went\n\n{}",
         table1(&owned),
+        crate::eval::paired::markdown(&paired),
         time_split(&owned)
     );
     write_atomic(&dir.join("table.md"), md.as_bytes())?;
+    let json = serde_json::json!({"planners": owned, "paired": paired});
     write_atomic(
         &dir.join("metrics.json"),
-        serde_json::to_string_pretty(&owned)?.as_bytes(),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
     )?;
     let b: Vec<Bar> = owned
         .iter()
@@ -104,9 +113,20 @@ fn series(
     x: impl Fn(&Metrics) -> f64,
     y: impl Fn(&Metrics) -> f64,
 ) -> Series {
+    Series::new(name, runs.iter().map(|m| (x(m), y(m))).collect())
+}
+
+/// A series of a metric's means with their percentile CIs as whiskers.
+fn with_ci(
+    name: &str,
+    runs: &[Metrics],
+    x: impl Fn(&Metrics) -> f64,
+    y: impl Fn(&Metrics) -> &Spread,
+) -> Series {
     Series {
         name: name.into(),
-        points: runs.iter().map(|m| (x(m), y(m))).collect(),
+        points: runs.iter().map(|m| (x(m), y(m).mean)).collect(),
+        whiskers: runs.iter().map(|m| y(m).ci95).collect(),
     }
 }
 
@@ -114,17 +134,18 @@ fn series(
 /// of adaptive against fixed-interval, and NFE against wall-clock.
 pub fn write_sweep(dir: &Path, eps: &[f32], adaptive: &[Metrics], fixed: &[Metrics]) -> Result<()> {
     let e = |i: usize| eps[i] as f64;
-    let idx: Vec<usize> = (0..adaptive.len()).collect();
-    let by_eps = |name: &str, f: &dyn Fn(&Metrics) -> f64| Series {
+    let idx: Vec<usize> = (0..adaptive.len().min(eps.len())).collect();
+    let by_eps = |name: &str, f: &dyn Fn(&Metrics) -> &Spread| Series {
         name: name.into(),
-        points: idx.iter().map(|&i| (e(i), f(&adaptive[i]))).collect(),
+        points: idx.iter().map(|&i| (e(i), f(&adaptive[i]).mean)).collect(),
+        whiskers: idx.iter().map(|&i| f(&adaptive[i]).ci95).collect(),
     };
     lines(
         &dir.join("fig3_length.svg"),
         "Mean trajectory length vs epsilon",
         "epsilon (nats)",
         "steps",
-        &[by_eps("adaptive", &|m| m.length.mean)],
+        &[by_eps("adaptive", &|m| &m.length)],
         false,
     )?;
     lines(
@@ -132,7 +153,7 @@ pub fn write_sweep(dir: &Path, eps: &[f32], adaptive: &[Metrics], fixed: &[Metri
         "Mean reward vs epsilon",
         "epsilon (nats)",
         "episode reward",
-        &[by_eps("adaptive", &|m| m.reward.mean)],
+        &[by_eps("adaptive", &|m| &m.reward)],
         false,
     )?;
     lines(
@@ -140,21 +161,21 @@ pub fn write_sweep(dir: &Path, eps: &[f32], adaptive: &[Metrics], fixed: &[Metri
         "Collision rate vs epsilon",
         "epsilon (nats)",
         "collision rate",
-        &[by_eps("adaptive", &|m| m.collision_rate.mean)],
+        &[by_eps("adaptive", &|m| &m.collision_rate)],
         false,
     )?;
     let pareto = [
-        series(
+        with_ci(
             "adaptive (epsilon grid)",
             adaptive,
             |m| m.nfe_per_step,
-            |m| m.collision_rate.mean,
+            |m| &m.collision_rate,
         ),
-        series(
+        with_ci(
             "fixed interval (k grid)",
             fixed,
             |m| m.nfe_per_step,
-            |m| m.collision_rate.mean,
+            |m| &m.collision_rate,
         ),
     ];
     lines(

@@ -283,6 +283,11 @@ impl HighwayEnv {
     }
 
     /// Observation shape (rows, features).
+    /// How observations are encoded (features, ranges).
+    pub fn observer(&self) -> &Observer {
+        &self.observer
+    }
+
     pub fn obs_shape(&self) -> [usize; 2] {
         self.observer.shape()
     }

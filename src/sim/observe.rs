@@ -42,6 +42,52 @@ impl Observer {
         }
     }
 
+    /// The feature columns, in order.
+    pub fn features(&self) -> &[String] {
+        &self.cfg.features
+    }
+
+    /// The constant-velocity guess of the observation `dt` seconds on: every present row's x
+    /// and y move by its vx and vy (relative rows by the relative velocity), in the
+    /// observation's own units and clipping. `None` when the observation has no x / vx pair.
+    pub fn constant_velocity(&self, obs: &[f32], dt: f64) -> Option<Vec<f32>> {
+        let col = |f: &str| self.cfg.features.iter().position(|g| g == f);
+        let pairs: Vec<(usize, usize)> = [("x", "vx"), ("y", "vy")]
+            .iter()
+            .filter_map(|(p, v)| Some((col(p)?, col(v)?)))
+            .collect();
+        if pairs.is_empty() || !pairs.iter().any(|&(p, _)| Some(p) == col("x")) {
+            return None;
+        }
+        // Normalised values: a velocity's unit over a position's unit.
+        let scale = |p: usize, v: usize| match (self.cfg.normalize, self.ranges[p], self.ranges[v])
+        {
+            (true, Some(rp), Some(rv)) => Some((rv[1] - rv[0]) / (rp[1] - rp[0])),
+            (true, _, _) => None,
+            (false, _, _) => Some(1.0),
+        };
+        let scales: Vec<(usize, usize, f64)> = pairs
+            .iter()
+            .map(|&(p, v)| Some((p, v, scale(p, v)?)))
+            .collect::<Option<_>>()?;
+        let n_f = self.cfg.features.len();
+        let presence = col("presence");
+        let mut out = obs.to_vec();
+        for row in out.chunks_mut(n_f) {
+            if presence.is_some_and(|c| row[c] == 0.0) {
+                continue;
+            }
+            for &(p, v, s) in &scales {
+                let mut moved = row[p] as f64 + row[v] as f64 * s * dt;
+                if self.cfg.normalize && self.cfg.clip {
+                    moved = clip(moved, -1.0, 1.0);
+                }
+                row[p] = moved as f32;
+            }
+        }
+        Some(out)
+    }
+
     /// Rows x features, row-major.
     pub fn shape(&self) -> [usize; 2] {
         [self.cfg.vehicles_count, self.cfg.features.len()]
@@ -122,5 +168,38 @@ mod tests {
         assert_eq!(out[5..10], [1.0, -0.025, -0.25, 0.0, 0.0]);
         assert_eq!(out[10..15], [1.0, 0.25, 0.25, 0.0, 0.0]);
         assert!(out[15..].iter().all(|&v| v == 0.0), "padding rows are zero");
+    }
+
+    #[test]
+    fn constant_velocity_matches_moving_every_vehicle_by_its_speed() {
+        let cfg = ObservationConfig::default();
+        let obs = Observer::new(&cfg, 4);
+        let mut vs = vec![Vehicle::test_at(100.0, 4.0)];
+        vs.push(Vehicle::test_at(150.0, 8.0));
+        vs.push(Vehicle::test_at(120.0, 0.0));
+        vs[1].speed = 25.0;
+        vs[2].speed = 15.0;
+        let mut now = Vec::new();
+        obs.observe(&vs, 0, &mut now);
+        for v in &mut vs {
+            v.x += v.speed * 1.5; // heading 0: vx = speed
+        }
+        let mut later = Vec::new();
+        obs.observe(&vs, 0, &mut later);
+        let guess = obs.constant_velocity(&now, 1.5).unwrap();
+        for (i, (g, l)) in guess.iter().zip(&later).enumerate() {
+            assert!((g - l).abs() < 1e-6, "index {i}: {g} vs {l}");
+        }
+        assert_ne!(now, later, "the test moves something");
+        // Without positions there is nothing to extrapolate.
+        let no_x = ObservationConfig {
+            features: vec!["presence".into(), "vx".into()],
+            ..ObservationConfig::default()
+        };
+        assert!(
+            Observer::new(&no_x, 4)
+                .constant_velocity(&[1.0, 0.2], 1.0)
+                .is_none()
+        );
     }
 }

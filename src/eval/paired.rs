@@ -1,0 +1,182 @@
+//! Paired differences between planners. Every planner plays the same seeded episodes, so the
+//! fair comparison of two planners is the mean of their per-episode differences, with a
+//! bootstrap that resamples episodes (both planners' values of an episode together). Two
+//! marginal CIs that overlap say little; this interval says whether the difference is real.
+
+use super::episodes::{EpisodeRecord, EvalRun};
+use crate::util::rng::Stream;
+use serde::{Deserialize, Serialize};
+
+/// Bootstrap resamples of each paired interval.
+pub const RESAMPLES: usize = 2000;
+
+/// a minus b in one metric over the episodes both played.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PairedDiff {
+    pub a: String,
+    pub b: String,
+    /// "length", "collision_rate" or "reward".
+    pub metric: String,
+    /// Shared episodes.
+    pub episodes: usize,
+    pub diff: f64,
+    /// 95 % paired-bootstrap percentile interval of `diff`.
+    pub ci95: [f64; 2],
+}
+
+/// One episode's value of a metric.
+type PerEpisode = fn(&EpisodeRecord) -> f64;
+
+/// The per-episode value of each reported metric.
+pub const METRICS: [(&str, PerEpisode); 3] = [
+    ("length", |e| e.len as f64),
+    ("collision_rate", |e| e.crashed as u8 as f64),
+    ("reward", |e| e.ret),
+];
+
+/// Mean of `d` and its seeded percentile-bootstrap 95 % interval.
+pub fn mean_ci(d: &[f64], resamples: usize, seed: u64) -> (f64, [f64; 2]) {
+    let n = d.len();
+    if n == 0 {
+        return (f64::NAN, [f64::NAN; 2]);
+    }
+    let mean = d.iter().sum::<f64>() / n as f64;
+    if resamples == 0 {
+        return (mean, [mean; 2]);
+    }
+    let mut rng = Stream::new(seed, &[0xFA12]);
+    let mut means: Vec<f64> = (0..resamples)
+        .map(|_| (0..n).map(|_| d[rng.below(n)]).sum::<f64>() / n as f64)
+        .collect();
+    means.sort_by(f64::total_cmp);
+    let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
+    (mean, [at(0.025), at(0.975)])
+}
+
+/// Per-episode differences a - b over the episode indices both runs hold, in index order.
+fn differences(a: &EvalRun, b: &EvalRun, f: PerEpisode) -> Vec<f64> {
+    let by_index: std::collections::BTreeMap<u64, &EpisodeRecord> =
+        b.episodes.iter().map(|e| (e.index, e)).collect();
+    a.episodes
+        .iter()
+        .filter_map(|ea| by_index.get(&ea.index).map(|eb| f(ea) - f(eb)))
+        .collect()
+}
+
+/// Every unordered pair of runs (in the order given: a before b), every metric.
+pub fn all_pairs(runs: &[&EvalRun], seed: u64) -> Vec<PairedDiff> {
+    let mut out = Vec::new();
+    for (i, a) in runs.iter().enumerate() {
+        for b in &runs[i + 1..] {
+            for (metric, f) in METRICS {
+                let d = differences(a, b, f);
+                let (diff, ci95) = mean_ci(&d, RESAMPLES, seed);
+                out.push(PairedDiff {
+                    a: a.planner.clone(),
+                    b: b.planner.clone(),
+                    metric: metric.into(),
+                    episodes: d.len(),
+                    diff,
+                    ci95,
+                });
+            }
+        }
+    }
+    out
+}
+
+/// A markdown table of the differences: one row per pair, one column per metric.
+pub fn markdown(pairs: &[PairedDiff]) -> String {
+    let mut s = String::from(
+        "### Paired differences (a - b over the shared seeded episodes, 95 % paired-bootstrap CI)\n\n\
+         | a | b | episodes | length | collision rate | reward |\n|---|---|---:|---:|---:|---:|\n",
+    );
+    for row in pairs.chunks(METRICS.len()) {
+        let cell = |p: &PairedDiff| {
+            let digits = if p.metric == "collision_rate" { 3 } else { 1 };
+            format!(
+                "{:+.d$} [{:+.d$}, {:+.d$}]",
+                p.diff,
+                p.ci95[0],
+                p.ci95[1],
+                d = digits
+            )
+        };
+        let cells: Vec<String> = row.iter().map(cell).collect();
+        s += &format!(
+            "| {} | {} | {} | {} |\n",
+            row[0].a,
+            row[0].b,
+            row[0].episodes,
+            cells.join(" | ")
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plan::planner::{Accounting, PlannerKind};
+
+    fn run(name: &str, lens: &[(u64, usize)]) -> EvalRun {
+        EvalRun {
+            planner: name.into(),
+            kind: PlannerKind::Continuous,
+            episodes: lens
+                .iter()
+                .map(|&(index, len)| EpisodeRecord {
+                    index,
+                    seed: index,
+                    len,
+                    crashed: len < 100,
+                    ret: len as f64 / 2.0,
+                    high_speed: 0.0,
+                    plans: 1,
+                })
+                .collect(),
+            acct: Accounting::default(),
+            nfe_per_plan: 1,
+            wall_s: 0.0,
+            trace: None,
+        }
+    }
+
+    #[test]
+    fn a_constant_paired_gap_is_certain_even_when_the_marginals_overlap() {
+        // Episode difficulty varies widely, b is always 3 steps shorter: the marginal means'
+        // intervals overlap, the paired one is exactly [3, 3].
+        let la: Vec<(u64, usize)> = (0..40).map(|i| (i, 10 + (i as usize * 37) % 80)).collect();
+        let lb: Vec<(u64, usize)> = la.iter().map(|&(i, l)| (i, l - 3)).collect();
+        let p = all_pairs(&[&run("a", &la), &run("b", &lb)], 7);
+        assert_eq!(p.len(), 3);
+        let len = &p[0];
+        assert_eq!((len.metric.as_str(), len.episodes), ("length", 40));
+        assert!(
+            (len.diff - 3.0).abs() < 1e-12 && len.ci95 == [3.0, 3.0],
+            "{len:?}"
+        );
+        let la_v: Vec<f64> = la.iter().map(|x| x.1 as f64).collect();
+        let lb_v: Vec<f64> = lb.iter().map(|x| x.1 as f64).collect();
+        let (ma, ca) = mean_ci(&la_v, RESAMPLES, 7);
+        let (mb, cb) = mean_ci(&lb_v, RESAMPLES, 7);
+        assert!(
+            ca[0] < mb && cb[1] > ma,
+            "the marginals should overlap here"
+        );
+        assert!((p[2].diff - 1.5).abs() < 1e-12, "reward = len / 2");
+    }
+
+    #[test]
+    fn only_shared_episodes_are_paired_and_noise_widens_the_interval() {
+        let a = run("a", &[(0, 50), (1, 60), (2, 70), (5, 100)]);
+        let b = run("b", &[(1, 40), (2, 90), (0, 50), (9, 1)]);
+        let p = &all_pairs(&[&a, &b], 1)[0];
+        assert_eq!(p.episodes, 3);
+        // differences 0, +20, -20
+        assert!(p.diff.abs() < 1e-12);
+        assert!(p.ci95[0] < 0.0 && p.ci95[1] > 0.0, "{p:?}");
+        let md = markdown(&all_pairs(&[&a, &b], 1));
+        assert!(md.contains("| a | b | 3 | +0.0 ["), "{md}");
+    }
+}
