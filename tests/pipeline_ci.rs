@@ -51,7 +51,7 @@ fn ci_config_runs_end_to_end_deterministically() {
     }
     let table = std::fs::read_to_string(ra.join("table.md")).unwrap();
     assert!(
-        table.contains("### Planner fidelity (256 dataset states)"),
+        table.contains("### Planner fidelity (256 dataset states, 8 plans each)"),
         "{table}"
     );
     // Every pair of the 5 planners, in 3 metrics, over the shared episodes.

@@ -96,6 +96,8 @@ pub struct EvalConfig {
     pub kernel_profile: bool,
     /// Dataset states planned from for the planner-fidelity table (0: none). Default 256.
     pub fidelity_states: usize,
+    /// Plans drawn from each of those states (best-of-n and mean-of-n errors). Default 8.
+    pub fidelity_plans: usize,
 }
 
 impl Default for EvalConfig {
@@ -109,6 +111,7 @@ impl Default for EvalConfig {
             trace_spans: 5000,
             kernel_profile: true,
             fidelity_states: 256,
+            fidelity_plans: 8,
         }
     }
 }
@@ -133,6 +136,9 @@ impl EvalConfig {
             .find(|e| !(e.is_finite() && **e >= 0.0))
         {
             bail!("key `eval.sweep_epsilons`: {e} is not a number >= 0");
+        }
+        if self.fidelity_plans == 0 {
+            bail!("key `eval.fidelity_plans` must be at least 1");
         }
         if self.sweep_intervals.contains(&0) {
             bail!("key `eval.sweep_intervals`: intervals must be at least 1");

@@ -1,7 +1,11 @@
-//! How well the planner predicts the expert's data: plans drawn from dataset states, set
-//! beside what the expert actually did next. It tells a weak planner apart from a weak gate:
-//! if the ensemble, shown the plan's next state, rarely picks the expert's action, no
-//! replanning rule can make the planners drive like the expert.
+//! How well the planner predicts the data: several plans drawn from each of many dataset
+//! states, set beside what the data policy actually did next, per observation feature, and
+//! beside two guesses that need no model ("nothing moves" and constant velocity). A plan is a
+//! sample, so one plan against one recorded future favours a blurred point guess; the best of
+//! n plans says whether the recorded future is among what the model proposes, the mean of n
+//! what a typical plan looks like. Action match is scored against the labels the ensemble was
+//! trained on (the effective actions where the dataset has them), so a perfect plan reaches the
+//! recorded pair's score, not a cap set by sampled labels.
 
 use super::suite::Stack;
 use crate::data::dataset::Dataset;
@@ -13,35 +17,124 @@ use serde::Serialize;
 /// Plans per sampling call (bounds the GPU workspace).
 const CHUNK: usize = 64;
 
-#[derive(Clone, Debug, Default, Serialize, PartialEq)]
-pub struct Fidelity {
+/// A guess of the next raw observation from the current one (`None`: no guess possible).
+pub type Extrapolate<'a> = &'a dyn Fn(&[f32]) -> Option<Vec<f32>>;
+
+/// What to score and how the observation reads.
+pub struct FidelitySpec<'a> {
     /// Dataset states planned from.
     pub states: usize,
-    /// Mean |s_hat_1 - s_1| per state dimension (normalised units).
-    pub next_error: f64,
-    /// The same for "nothing moves" (s_hat_1 = s_0): the baseline a planner must beat.
-    pub persist_next_error: f64,
-    /// Mean |s_hat_h - s_h| over h = 1..H-1 while the episode lasts.
-    pub plan_error: f64,
-    /// The same for s_hat_h = s_0.
-    pub persist_plan_error: f64,
-    /// Share of states where the ensemble's action on (s_0, s_hat_1) is the expert's a_0.
+    /// Plans drawn from each state.
+    pub plans_per_state: usize,
+    pub seed: u64,
+    /// The observation's feature columns (rows x features, row-major).
+    pub features: Vec<String>,
+    /// The constant-velocity guess of the next raw observation, where the observation has one.
+    pub constant_velocity: Option<Extrapolate<'a>>,
+}
+
+/// Mean absolute errors (normalised units) of one feature group.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct Errors {
+    /// Over all plans.
+    pub plan_mean: f64,
+    /// Of the plan closest to the recorded future (chosen over all features).
+    pub plan_best: f64,
+    /// "Nothing moves": the current state repeated.
+    pub persistence: f64,
+    /// Constant velocity from the current state (`None`: the observation has no x / vx).
+    pub constant_velocity: Option<f64>,
+}
+
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct FeatureErrors {
+    /// A feature column's name, or "all".
+    pub feature: String,
+    /// The next state, s_1.
+    pub next: Errors,
+    /// Every planned state h = 1..H-1 while the episode lasts.
+    pub horizon: Errors,
+}
+
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct Fidelity {
+    pub states: usize,
+    pub plans_per_state: usize,
+    /// "all" first, then one row per feature column.
+    pub features: Vec<FeatureErrors>,
+    /// "effective" or "executed": what the action match is scored against.
+    pub labels: String,
+    /// Share of plans where the ensemble's action on (s_0, s_hat_1) is the label a_0.
     pub plan_action_match: f64,
-    /// The same on the recorded pair (s_0, s_1): the most the plan's first step can reach.
+    /// The same on the recorded pair (s_0, s_1): what a perfect plan's first step scores.
     pub data_action_match: f64,
 }
 
-/// Draws `n` seeded dataset states (each with a next state in its episode), plans from each
-/// with the stack's diffusion model and scores the plans against the recorded futures.
-pub fn fidelity(stack: &mut Stack, ds: &Dataset, n: usize, seed: u64) -> Result<Fidelity> {
-    score(
-        &mut stack.plans,
-        &mut stack.actions,
-        &stack.norm,
-        ds,
-        n,
-        seed,
-    )
+impl Fidelity {
+    /// The all-feature row.
+    pub fn all(&self) -> &FeatureErrors {
+        &self.features[0]
+    }
+}
+
+/// Sums of absolute errors per feature group (index 0: all), and their counts.
+#[derive(Clone, Default)]
+struct Acc {
+    sum: Vec<f64>,
+    count: Vec<usize>,
+}
+
+impl Acc {
+    fn new(groups: usize) -> Acc {
+        Acc {
+            sum: vec![0.0; groups],
+            count: vec![0; groups],
+        }
+    }
+    fn add(&mut self, other: &[f64], n_per_group: &[usize]) {
+        for (g, v) in other.iter().enumerate() {
+            self.sum[g] += v;
+            self.count[g] += n_per_group[g];
+        }
+    }
+    fn mean(&self, g: usize) -> f64 {
+        self.sum[g] / self.count[g].max(1) as f64
+    }
+}
+
+/// Per-group absolute error sums of `a` against `b` (group 0: all dims; group f + 1: the dims
+/// of feature column f).
+fn group_errors(a: &[f32], b: &[f32], n_features: usize) -> Vec<f64> {
+    let mut out = vec![0.0; n_features + 1];
+    for (j, (x, y)) in a.iter().zip(b).enumerate() {
+        let e = (x - y).abs() as f64;
+        out[0] += e;
+        out[1 + j % n_features] += e;
+    }
+    out
+}
+
+/// Draws `states` seeded dataset states, plans `eval.fidelity_plans` times from each with the
+/// stack's diffusion model and scores the plans against the recorded futures, reading the
+/// observation as the config's `[env]` encodes it.
+pub fn fidelity(
+    stack: &mut Stack,
+    ds: &Dataset,
+    cfg: &crate::config::Config,
+    states: usize,
+) -> Result<Fidelity> {
+    let env = crate::sim::HighwayEnv::new(&cfg.env)?;
+    let obs = env.observer();
+    let dt = 1.0 / cfg.env.policy_frequency as f64;
+    let cv = |s: &[f32]| obs.constant_velocity(s, dt);
+    let spec = FidelitySpec {
+        states,
+        plans_per_state: cfg.eval.fidelity_plans,
+        seed: cfg.seed,
+        features: obs.features().to_vec(),
+        constant_velocity: Some(&cv),
+    };
+    score(&mut stack.plans, &mut stack.actions, &stack.norm, ds, &spec)
 }
 
 /// `fidelity` with any plan and action source.
@@ -50,11 +143,18 @@ pub fn score(
     actions: &mut dyn ActionSource,
     norm: &Normalizer,
     ds: &Dataset,
-    n: usize,
-    seed: u64,
+    spec: &FidelitySpec,
 ) -> Result<Fidelity> {
     let d = ds.obs_dim;
     let h = plans.horizon();
+    let nf = spec.features.len();
+    if nf == 0 || !d.is_multiple_of(nf) {
+        bail!(
+            "planner fidelity: {} feature names do not divide observations of {d} values",
+            nf
+        );
+    }
+    let (n, per) = (spec.states, spec.plans_per_state.max(1));
     // t is usable when t + 1 is in t's episode
     let usable: Vec<(usize, usize)> = (0..ds.n_episodes())
         .flat_map(|e| {
@@ -65,80 +165,166 @@ pub fn score(
     if usable.is_empty() || n == 0 {
         bail!("planner fidelity: the dataset has no transition with a next state to compare");
     }
-    let mut rng = crate::util::rng::Stream::new(seed, &[0xF1DE]);
+    let (labels, label_name) = match &ds.effective_actions {
+        Some(e) => (e, "effective"),
+        None => (&ds.actions, "executed"),
+    };
+    let mut rng = crate::util::rng::Stream::new(spec.seed, &[0xF1DE]);
     let picks: Vec<(usize, usize)> = (0..n).map(|_| usable[rng.below(usable.len())]).collect();
-    let norm_obs = |t: usize| {
-        let mut v = ds.obs(t).to_vec();
+    let normed = |v: &[f32]| {
+        let mut v = v.to_vec();
         norm.normalize(&mut v);
         v
     };
-    let mean_abs = |a: &[f32], b: &[f32]| {
-        a.iter()
-            .zip(b)
-            .map(|(x, y)| (x - y).abs() as f64)
-            .sum::<f64>()
-    };
-    let mut f = Fidelity {
-        states: n,
-        ..Fidelity::default()
-    };
-    let (mut plan_n, mut plan_matches, mut data_matches) = (0usize, 0usize, 0usize);
-    for (c, chunk) in picks.chunks(CHUNK).enumerate() {
-        let s0: Vec<f32> = chunk.iter().flat_map(|&(t, _)| norm_obs(t)).collect();
-        let req: Vec<u32> = (0..chunk.len()).map(|i| (c * CHUNK + i) as u32).collect();
+    let groups = nf + 1;
+    let dims: Vec<usize> = std::iter::once(d)
+        .chain(std::iter::repeat_n(d / nf, nf))
+        .collect();
+    let mut acc: [[Acc; 4]; 2] = std::array::from_fn(|_| std::array::from_fn(|_| Acc::new(groups)));
+    let cv = spec.constant_velocity;
+    let mut cv_ok = cv.is_some();
+    let (mut plan_matches, mut data_matches) = (0usize, 0usize);
+    let states_per_call = (CHUNK / per).max(1);
+    for (c, chunk) in picks.chunks(states_per_call).enumerate() {
+        let s0: Vec<f32> = chunk
+            .iter()
+            .flat_map(|&(t, _)| std::iter::repeat_n(normed(ds.obs(t)), per).flatten())
+            .collect();
+        let base = (c * states_per_call * per) as u32;
+        let req: Vec<u32> = (0..(chunk.len() * per) as u32).map(|i| base + i).collect();
         let drawn = plans.plan(&s0, &req)?;
-        let mut pairs = Vec::with_capacity(chunk.len() * 4 * d);
+        let mut pairs = Vec::with_capacity(chunk.len() * (per + 1) * 2 * d);
         for (i, &(t, end)) in chunk.iter().enumerate() {
-            let plan = &drawn[i * h * d..(i + 1) * h * d];
-            let s_0 = &s0[i * d..(i + 1) * d];
-            for k in 1..h.min(end - t) {
-                let truth = norm_obs(t + k);
-                let e = mean_abs(&plan[k * d..(k + 1) * d], &truth);
-                let p = mean_abs(s_0, &truth);
-                if k == 1 {
-                    f.next_error += e;
-                    f.persist_next_error += p;
+            let s_0 = &s0[i * per * d..(i * per + 1) * d];
+            let steps = h.min(end - t);
+            // The constant-velocity guesses of s_1.. in raw units, then normalised.
+            let mut guess = ds.obs(t).to_vec();
+            let mut cv_rows = Vec::new();
+            for _ in 1..steps {
+                match cv.and_then(|f| f(&guess)) {
+                    Some(g) => {
+                        cv_rows.push(normed(&g));
+                        guess = g;
+                    }
+                    None => cv_ok = false,
                 }
-                f.plan_error += e;
-                f.persist_plan_error += p;
-                plan_n += 1;
+            }
+            let truth: Vec<Vec<f32>> = (1..steps).map(|k| normed(ds.obs(t + k))).collect();
+            // [0]: next state, [1]: horizon; per plan, per group.
+            let plan_errs: Vec<[Vec<f64>; 2]> = (0..per)
+                .map(|j| {
+                    let plan = &drawn[(i * per + j) * h * d..(i * per + j + 1) * h * d];
+                    let mut hor = vec![0.0; groups];
+                    let mut next = vec![0.0; groups];
+                    for (k, tr) in truth.iter().enumerate() {
+                        let e = group_errors(&plan[(k + 1) * d..(k + 2) * d], tr, nf);
+                        if k == 0 {
+                            next = e.clone();
+                        }
+                        hor.iter_mut().zip(&e).for_each(|(a, b)| *a += b);
+                    }
+                    [next, hor]
+                })
+                .collect();
+            let horizon_dims: Vec<usize> = dims.iter().map(|x| x * truth.len()).collect();
+            for (w, count) in [(0, &dims), (1, &horizon_dims)] {
+                for e in &plan_errs {
+                    acc[w][0].add(&e[w], count);
+                }
+                let best = plan_errs
+                    .iter()
+                    .min_by(|a, b| a[w][0].total_cmp(&b[w][0]))
+                    .expect("at least one plan");
+                acc[w][1].add(&best[w], count);
+            }
+            for (k, tr) in truth.iter().enumerate() {
+                let p = group_errors(s_0, tr, nf);
+                let cvk = cv_rows.get(k).map(|g| group_errors(g, tr, nf));
+                if k == 0 {
+                    acc[0][2].add(&p, &dims);
+                    if let Some(e) = &cvk {
+                        acc[0][3].add(e, &dims);
+                    }
+                }
+                acc[1][2].add(&p, &dims);
+                if let Some(e) = &cvk {
+                    acc[1][3].add(e, &dims);
+                }
+            }
+            for j in 0..per {
+                let plan = &drawn[(i * per + j) * h * d..(i * per + j + 1) * h * d];
+                pairs.extend_from_slice(s_0);
+                pairs.extend_from_slice(&plan[d..2 * d]);
             }
             pairs.extend_from_slice(s_0);
-            pairs.extend_from_slice(&plan[d..2 * d]);
-            pairs.extend_from_slice(s_0);
-            pairs.extend(norm_obs(t + 1));
+            pairs.extend(normed(ds.obs(t + 1)));
         }
         let pred = actions.predict(&pairs)?;
         for (i, &(t, _)) in chunk.iter().enumerate() {
-            let a = ds.actions[t] as usize;
-            plan_matches += usize::from(pred[2 * i].action == a);
-            data_matches += usize::from(pred[2 * i + 1].action == a);
+            let a = labels[t] as usize;
+            let row = &pred[i * (per + 1)..(i + 1) * (per + 1)];
+            plan_matches += row[..per].iter().filter(|p| p.action == a).count();
+            data_matches += usize::from(row[per].action == a);
         }
     }
-    let per_dim = |s: f64, count: usize| s / (count.max(1) * d) as f64;
-    f.next_error = per_dim(f.next_error, n);
-    f.persist_next_error = per_dim(f.persist_next_error, n);
-    f.plan_error = per_dim(f.plan_error, plan_n);
-    f.persist_plan_error = per_dim(f.persist_plan_error, plan_n);
-    f.plan_action_match = plan_matches as f64 / n as f64;
-    f.data_action_match = data_matches as f64 / n as f64;
-    Ok(f)
+    let errors = |w: usize, g: usize| Errors {
+        plan_mean: acc[w][0].mean(g),
+        plan_best: acc[w][1].mean(g),
+        persistence: acc[w][2].mean(g),
+        constant_velocity: cv_ok.then(|| acc[w][3].mean(g)),
+    };
+    let features = std::iter::once("all".to_string())
+        .chain(spec.features.iter().cloned())
+        .enumerate()
+        .map(|(g, feature)| FeatureErrors {
+            feature,
+            next: errors(0, g),
+            horizon: errors(1, g),
+        })
+        .collect();
+    Ok(Fidelity {
+        states: n,
+        plans_per_state: per,
+        features,
+        labels: label_name.into(),
+        plan_action_match: plan_matches as f64 / (n * per) as f64,
+        data_action_match: data_matches as f64 / n as f64,
+    })
 }
 
 impl Fidelity {
     /// A markdown section for table.md.
     pub fn markdown(&self) -> String {
+        let cv = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.4}"));
+        let table = |pick: &dyn Fn(&FeatureErrors) -> &Errors| {
+            let mut s = format!(
+                "| feature | plan (mean of {0}) | best of {0} | \"nothing moves\" | constant velocity |\n|---|---:|---:|---:|---:|\n",
+                self.plans_per_state
+            );
+            for f in &self.features {
+                let e = pick(f);
+                s += &format!(
+                    "| {} | {:.4} | {:.4} | {:.4} | {} |\n",
+                    f.feature,
+                    e.plan_mean,
+                    e.plan_best,
+                    e.persistence,
+                    cv(e.constant_velocity)
+                );
+            }
+            s
+        };
         format!(
-            "### Planner fidelity ({} dataset states)\n\n\
-             | measure | plan | \"nothing moves\" / recorded pair |\n|---|---:|---:|\n\
-             | mean abs error of the next state (normalised) | {:.4} | {:.4} |\n\
-             | mean abs error over the plan | {:.4} | {:.4} |\n\
-             | ensemble picks the expert's action | {:.3} | {:.3} |\n",
+            "### Planner fidelity ({} dataset states, {} plans each)\n\n\
+             Mean absolute error of the next state, per feature (normalised units):\n\n{}\n\
+             Over the plan (h = 1..H-1 while the episode lasts):\n\n{}\n\
+             | ensemble picks the {} action | on (s_0, plan's s_1) | on the recorded (s_0, s_1) |\n|---|---:|---:|\n\
+             | share | {:.3} | {:.3} |\n",
             self.states,
-            self.next_error,
-            self.persist_next_error,
-            self.plan_error,
-            self.persist_plan_error,
+            self.plans_per_state,
+            table(&|f| &f.next),
+            table(&|f| &f.horizon),
+            self.labels,
             self.plan_action_match,
             self.data_action_match
         )
@@ -198,21 +384,25 @@ mod tests {
         }
     }
 
-    /// Plans the recorded future (Oracle) or "nothing moves" (Still).
+    /// Plans the recorded future (oracle) or "nothing moves"; plan j of a state is shifted by
+    /// `spread * j` after its first row, so only one of n plans is exact.
     struct Stub<'a> {
         ds: &'a Dataset,
         oracle: bool,
+        spread: f32,
+        per: u32,
     }
     impl PlanSource for Stub<'_> {
         fn horizon(&self) -> usize {
             H
         }
-        fn plan(&mut self, s0: &[f32], _: &[u32]) -> Result<Vec<f32>> {
+        fn plan(&mut self, s0: &[f32], req: &[u32]) -> Result<Vec<f32>> {
             let obs = &self.ds.observations;
             let oracle = self.oracle;
             Ok(s0
                 .iter()
-                .flat_map(|&s| {
+                .zip(req)
+                .flat_map(|(&s, &r)| {
                     // the nearest state: the normaliser round-trip may move the last bit
                     let gap = |o: f32| (o - s).abs();
                     let t = (0..obs.len())
@@ -223,9 +413,13 @@ mod tests {
                         .find(|r| r.contains(&t))
                         .unwrap()
                         .end;
-                    (0..H).map(move |k| match oracle && t + k < end {
-                        true => obs[t + k],
-                        false => s,
+                    let shift = self.spread * (r % self.per) as f32;
+                    (0..H).map(move |k| {
+                        let v = match oracle && t + k < end {
+                            true => obs[t + k],
+                            false => s,
+                        };
+                        if k == 0 { v } else { v + shift }
                     })
                 })
                 .collect())
@@ -235,31 +429,75 @@ mod tests {
         }
     }
 
-    fn run(oracle: bool) -> Fidelity {
-        let ds = data();
+    /// "Constant velocity" for these states: one STEP on.
+    fn one_step(s: &[f32]) -> Option<Vec<f32>> {
+        Some(s.iter().map(|x| x + STEP).collect())
+    }
+
+    fn spec(per: usize) -> FidelitySpec<'static> {
+        FidelitySpec {
+            states: 100,
+            plans_per_state: per,
+            seed: 7,
+            features: vec!["x".into()],
+            constant_velocity: Some(&one_step),
+        }
+    }
+
+    fn run(ds: &Dataset, oracle: bool, spread: f32, per: usize) -> Fidelity {
         // min-max over [-1, 1] is the identity on these states
         let norm = Normalizer::fit(NormKind::Minmax, &[-1.0, 1.0], 1, 8).unwrap();
-        let mut plans = Stub { ds: &ds, oracle };
-        score(&mut plans, &mut StepReader, &norm, &ds, 100, 7).unwrap()
+        let mut plans = Stub {
+            ds,
+            oracle,
+            spread,
+            per: per as u32,
+        };
+        score(&mut plans, &mut StepReader, &norm, ds, &spec(per)).unwrap()
     }
 
     #[test]
     fn a_perfect_plan_scores_zero_error_and_the_recorded_actions() {
-        let f = run(true);
-        assert_eq!(f.states, 100);
-        assert!(f.next_error < 1e-6 && f.plan_error < 1e-6, "{f:?}");
+        let f = run(&data(), true, 0.0, 1);
+        assert_eq!((f.states, f.labels.as_str()), (100, "executed"));
+        let all = f.all();
+        assert!(
+            all.next.plan_mean < 1e-6 && all.horizon.plan_mean < 1e-6,
+            "{f:?}"
+        );
+        assert_eq!(f.features[1].feature, "x");
         assert_eq!(f.data_action_match, 1.0);
         assert_eq!(f.plan_action_match, 1.0);
-        // persistence misses by one to five steps
-        assert!(f.persist_next_error >= STEP as f64 * 0.99, "{f:?}");
-        assert!(f.persist_plan_error > f.persist_next_error, "{f:?}");
+        // persistence misses by one to five steps; constant velocity (one step) by zero to four
+        assert!(all.next.persistence >= STEP as f64 * 0.99, "{f:?}");
+        assert!(all.horizon.persistence > all.next.persistence, "{f:?}");
+        let cv = all.next.constant_velocity.unwrap();
+        assert!(cv < all.next.persistence - STEP as f64 * 0.99, "{f:?}");
+    }
+
+    #[test]
+    fn best_of_n_finds_the_one_exact_plan_among_shifted_ones() {
+        let f = run(&data(), true, 0.003, 8);
+        let all = f.all();
+        assert!(all.next.plan_best < 1e-6, "{f:?}");
+        // shifts 0, 0.003, ..., 0.021: a mean of 0.0105
+        assert!((all.next.plan_mean - 0.0105).abs() < 1e-5, "{f:?}");
+        assert!((all.horizon.plan_mean - 0.0105).abs() < 1e-5, "{f:?}");
+        assert_eq!(f.plans_per_state, 8);
     }
 
     #[test]
     fn a_still_plan_scores_the_persistence_baseline() {
-        let f = run(false);
-        assert!((f.next_error - f.persist_next_error).abs() < 1e-9, "{f:?}");
-        assert!((f.plan_error - f.persist_plan_error).abs() < 1e-9, "{f:?}");
+        let f = run(&data(), false, 0.0, 2);
+        let all = f.all();
+        assert!(
+            (all.next.plan_mean - all.next.persistence).abs() < 1e-9,
+            "{f:?}"
+        );
+        assert!(
+            (all.horizon.plan_mean - all.horizon.persistence).abs() < 1e-9,
+            "{f:?}"
+        );
         // a zero step reads as action 0, which is about a fifth of the data
         assert!(
             f.plan_action_match > 0.05 && f.plan_action_match < 0.5,
@@ -269,14 +507,36 @@ mod tests {
     }
 
     #[test]
+    fn action_match_is_scored_against_the_effective_labels_where_recorded() {
+        // Executed labels shifted by one: only the effective ones are what the steps show.
+        let mut ds = data();
+        ds.effective_actions = Some(ds.actions.clone());
+        ds.actions.iter_mut().for_each(|a| *a = (*a + 1) % 5);
+        let f = run(&ds, true, 0.0, 1);
+        assert_eq!(f.labels, "effective");
+        assert_eq!((f.plan_action_match, f.data_action_match), (1.0, 1.0));
+        let md = f.markdown();
+        assert!(
+            md.contains("### Planner fidelity (100 dataset states, 1 plans each)"),
+            "{md}"
+        );
+        assert!(
+            md.contains("| ensemble picks the effective action |"),
+            "{md}"
+        );
+    }
+
+    #[test]
     fn an_empty_dataset_is_an_error() {
         let ds = Dataset::new(1, 5, "{}".into());
         let norm = Normalizer::fit(NormKind::Minmax, &[-1.0, 1.0], 1, 8).unwrap();
         let mut plans = Stub {
             ds: &ds,
             oracle: true,
+            spread: 0.0,
+            per: 1,
         };
-        let e = score(&mut plans, &mut StepReader, &norm, &ds, 4, 0).unwrap_err();
+        let e = score(&mut plans, &mut StepReader, &norm, &ds, &spec(1)).unwrap_err();
         assert!(e.to_string().contains("no transition"), "{e}");
     }
 }

@@ -90,7 +90,7 @@ pub fn sample(ctx: &GpuContext, cfg: &Config, run: &RunDir, req: &SampleRequest)
         1e3 * dt / st.nfe.max(1) as f64
     );
     if req.fidelity > 0 {
-        let f = crate::eval::fidelity::fidelity(&mut stack, &ds, req.fidelity, cfg.seed)?;
+        let f = crate::eval::fidelity::fidelity(&mut stack, &ds, cfg, req.fidelity)?;
         print!("\n{}", f.markdown());
     }
     if req.show {

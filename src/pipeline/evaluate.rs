@@ -141,7 +141,7 @@ pub fn evaluate(
     let mut files = Vec::new();
     if cfg.eval.fidelity_states > 0 && once {
         let ds = Dataset::load(&run.data().dataset())?;
-        let f = fidelity(&mut stack, &ds, cfg.eval.fidelity_states, cfg.seed)?;
+        let f = fidelity(&mut stack, &ds, cfg, cfg.eval.fidelity_states)?;
         files.push((
             "fidelity.json".to_string(),
             serde_json::to_string_pretty(&f)?,

@@ -9,6 +9,10 @@ use anyhow::Result;
 use serde_json::json;
 use std::cell::OnceCell;
 
+/// Bumped when the evaluation's or the sweep's reports change shape (3: paired statistics and
+/// the n-plan fidelity table), so only those two stages rerun.
+const REPORT_FORMAT: u32 = 3;
+
 /// The one context of a run, made when the first stage that needs it runs (a run that skips
 /// every stage opens no device).
 struct LazyGpu<'a> {
@@ -82,6 +86,7 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
         "models": {"data": data, "diffusion": contents(&run.diffusion().dir)?,
                    "ensemble": contents(&run.ensemble().dir)?},
         "results": run.results,
+        "report_format": REPORT_FORMAT,
     });
     st.run(
         Stage {

@@ -9,8 +9,9 @@ use anyhow::Result;
 use serde_json::{Map, Value, json};
 use std::path::{Path, PathBuf};
 
-/// Bumped when what a stage writes changes shape, so old markers stop matching.
-pub const STAGE_FORMAT: u32 = 3;
+/// Bumped when what every stage writes changes shape, so old markers stop matching (a change
+/// in one stage's outputs bumps that stage's own key instead, e.g. `REPORT_FORMAT`).
+pub const STAGE_FORMAT: u32 = 2;
 
 /// One step of the pipeline: its short id (the marker's name), what the log calls it, the
 /// folder it writes, and the key of everything it reads.
