@@ -43,52 +43,133 @@ fn a_broken_shader_is_rejected_with_file_and_line() {
     assert!(e.contains("shaders/broken.wgsl:2"), "{e}");
 }
 
-/// Size of WGSL struct `ty` in `shader`, as naga lays it out.
-pub fn wgsl_struct_size(shader: &str, ty: &str) -> u32 {
+/// Size and named members (name, offset; padding members, named `_...`, left out) of WGSL
+/// struct `ty` in `shader`, as naga lays it out.
+pub fn wgsl_struct_layout(shader: &str, ty: &str) -> (u32, Vec<(String, u32)>) {
     let src = adaplan::gpu::shaders::source(shader).unwrap();
     let module = naga::front::wgsl::parse_str(src).unwrap();
     let mut layouter = naga::proc::Layouter::default();
     layouter.update(module.to_ctx()).unwrap();
-    let (handle, _) = module
+    let (handle, t) = module
         .types
         .iter()
         .find(|(_, t)| t.name.as_deref() == Some(ty))
         .unwrap_or_else(|| panic!("no struct {ty} in {shader}"));
-    layouter[handle].size
+    let naga::TypeInner::Struct { members, .. } = &t.inner else {
+        panic!("{ty} in {shader} is not a struct");
+    };
+    let named = members
+        .iter()
+        .filter_map(|m| Some((m.name.clone()?, m.offset)))
+        .filter(|(n, _)| !n.starts_with('_'))
+        .collect();
+    (layouter[handle].size, named)
 }
 
+/// (name, offset) of the listed fields of a host struct, as the compiler lays it out.
+macro_rules! host_members {
+    ($t:ty; $($f:ident),* $(,)?) => {
+        vec![$((stringify!($f).to_string(), std::mem::offset_of!($t, $f) as u32)),*]
+    };
+}
+
+/// The host `Params` of every op against its shader's: the same size, and every named member
+/// at the same offset under the same name, so two swapped fields fail, not only a wrong size.
 #[test]
 fn host_structs_match_wgsl_layout() {
     use adaplan::nn::ops::*;
     use std::mem::size_of;
-    let sizes = [
-        ("activation", size_of::<activation::Params>()),
-        ("conv1d", size_of::<conv1d::Params>()),
-        ("ddpm", size_of::<ddpm::Params>()),
-        ("elementwise", size_of::<elementwise::Params>()),
-        ("embed", size_of::<embed::Params>()),
-        ("ensemble", size_of::<ensemble::Params>()),
-        ("group_norm", size_of::<group_norm::Params>()),
-        ("linear", size_of::<linear::Params>()),
-        ("loss", size_of::<loss::Params>()),
-        ("mish", size_of::<mish::Params>()),
-        ("optim", size_of::<optim::Params>()),
-        ("softmax_ce", size_of::<softmax_ce::Params>()),
+    let host = [
+        (
+            "activation",
+            size_of::<activation::Params>(),
+            host_members!(activation::Params; n),
+        ),
+        (
+            "conv1d",
+            size_of::<conv1d::Params>(),
+            host_members!(conv1d::Params; b, cx, lx, cy, ly, k, stride, pad, flags),
+        ),
+        (
+            "ddpm",
+            size_of::<ddpm::Params>(),
+            host_members!(ddpm::Params; n, row, dim, seed, step, noise_mode, cfg, sqrt_recip_ac, sqrt_recipm1_ac, c1, c2, noise_scale, guidance),
+        ),
+        (
+            "elementwise",
+            size_of::<elementwise::Params>(),
+            host_members!(elementwise::Params; n, alpha),
+        ),
+        (
+            "embed",
+            size_of::<embed::Params>(),
+            host_members!(embed::Params; b, c, l, n, dst_c, dst_off, src_off, flags),
+        ),
+        (
+            "ensemble",
+            size_of::<ensemble::Params>(),
+            host_members!(ensemble::Params; members, rows, classes),
+        ),
+        (
+            "group_norm",
+            size_of::<group_norm::Params>(),
+            host_members!(group_norm::Params; b, c, l, g, eps, flags),
+        ),
+        (
+            "linear",
+            size_of::<linear::Params>(),
+            host_members!(linear::Params; rows, cols, depth, flags, a_batch, a_row, a_k, bias_batch, b_batch, b_k, b_col, c_batch, c_row, a_off, b_off, c_off),
+        ),
+        (
+            "loss",
+            size_of::<loss::Params>(),
+            host_members!(loss::Params; n, wn, scale),
+        ),
+        (
+            "mish",
+            size_of::<mish::Params>(),
+            host_members!(mish::Params; n),
+        ),
+        (
+            "optim",
+            size_of::<optim::Params>(),
+            host_members!(optim::Params; n, lr_step, bc2_sqrt, eps, beta1, beta2, c1, c2),
+        ),
+        (
+            "softmax_ce",
+            size_of::<softmax_ce::Params>(),
+            host_members!(softmax_ce::Params; rows, classes, period, label_period),
+        ),
     ];
-    for (shader, size) in sizes {
-        assert_eq!(
-            wgsl_struct_size(shader, "Params") as usize,
-            size,
-            "{shader}"
-        );
+    for (shader, size, members) in &host {
+        let (wsize, wmembers) = wgsl_struct_layout(shader, "Params");
+        assert_eq!(wsize as usize, *size, "{shader}: size");
+        assert_eq!(&wmembers, members, "{shader}: members (name, offset)");
     }
     // Every shader with a Params block is in the table above.
     for (name, src) in adaplan::gpu::shaders::SHADERS {
         if src.contains("struct Params") {
             assert!(
-                sizes.iter().any(|(s, _)| s == name),
+                host.iter().any(|(s, _, _)| s == name),
                 "no layout check for shaders/{name}.wgsl"
             );
         }
     }
+}
+
+#[test]
+fn a_swapped_pair_of_fields_is_caught() {
+    #[repr(C)]
+    #[allow(dead_code)]
+    struct Swapped {
+        n: u32,
+        rows: u32,
+        cols: u32,
+        depth: u32,
+    }
+    let (_, w) = wgsl_struct_layout("linear", "Params");
+    let host = host_members!(Swapped; n, rows, cols, depth);
+    // linear's Params starts rows, cols, depth: every shared name sits elsewhere here
+    let at = |v: &[(String, u32)], name: &str| v.iter().find(|m| m.0 == name).map(|m| m.1);
+    assert_ne!(at(&w, "rows"), at(&host, "rows"));
 }
