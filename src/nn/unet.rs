@@ -9,6 +9,7 @@
 mod backward;
 pub mod config;
 mod forward;
+mod names;
 
 pub use config::{GROUPS, KERNEL, Res, UnetConfig};
 
@@ -198,7 +199,7 @@ impl TemporalUnet {
         name: &str,
         shape: &[usize],
     ) -> Result<(Tensor, bool)> {
-        let key = format!("g.{name}");
+        let key = names::grad(name);
         let t = self.buf(ctx, &key, shape)?;
         let acc = !self.ws.written.insert(key);
         Ok((t, acc))

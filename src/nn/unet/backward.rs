@@ -3,6 +3,7 @@
 //! two consumers (a skip, a block input with an identity residual, the shared embedding) gets
 //! its gradient written by the first and accumulated by the second.
 
+use super::names::{self, Block};
 use super::{GROUPS, InputGrads, KERNEL, Res, TemporalUnet};
 use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::ops::linear::{self, Grads};
@@ -56,7 +57,7 @@ impl TemporalUnet {
         gy: &Tensor,
     ) -> Result<Tensor> {
         let x = self.saved(x_name)?;
-        let gx = self.buf(ctx, &format!("g.{x_name}"), &x.shape)?;
+        let gx = self.buf(ctx, &names::grad(x_name), &x.shape)?;
         mish::backward(ctx, batch, &x, gy, &gx)?;
         Ok(gx)
     }
@@ -96,15 +97,16 @@ impl TemporalUnet {
         &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
-        pre: &str,
+        blk: &Block,
         x_name: &str,
         gm: &Tensor,
     ) -> Result<()> {
-        let gn = self.mish_bwd(ctx, batch, &format!("{pre}.n"), gm)?;
-        let z = self.saved(&format!("{pre}.z"))?;
-        let stats = self.saved(&format!("{pre}.stats"))?;
+        let pre = &blk.0;
+        let gn = self.mish_bwd(ctx, batch, &blk.norm_out(), gm)?;
+        let z = self.saved(&blk.conv_out())?;
+        let stats = self.saved(&blk.stats())?;
         let gamma = self.p(&format!("{pre}.norm.weight"))?;
-        let gz = self.buf(ctx, &format!("g.{pre}.z"), &z.shape)?;
+        let gz = self.buf(ctx, &names::grad(&blk.conv_out()), &z.shape)?;
         let (gg, gb) = (
             self.g(&format!("{pre}.norm.weight"))?,
             self.g(&format!("{pre}.norm.bias"))?,
@@ -113,15 +115,7 @@ impl TemporalUnet {
         group_norm::backward(
             ctx, batch, &z, &gamma, &stats, GROUPS, &gn, &gz, &gg, &gb, acc_p,
         )?;
-        self.conv_bwd(
-            ctx,
-            batch,
-            &format!("{pre}.conv"),
-            x_name,
-            &gz,
-            (1, KERNEL / 2),
-            false,
-        )
+        self.conv_bwd(ctx, batch, &blk.conv(), x_name, &gz, (1, KERNEL / 2), false)
     }
 
     /// Backward of residual block `r` with input activation `x_name`; its output's gradient is
@@ -133,11 +127,12 @@ impl TemporalUnet {
         r: &Res,
         x_name: &str,
     ) -> Result<()> {
-        let gout = self.saved(&format!("g.{}", r.name))?;
-        let a_name = format!("{}.block0.m", r.name);
-        self.block_bwd(ctx, batch, &format!("{}.block1", r.name), &a_name, &gout)?;
-        let ga = self.saved(&format!("g.{a_name}"))?;
-        let gep = self.buf(ctx, &format!("g.{}.ep", r.name), &[ga.shape[0], r.cout])?;
+        let gout = self.saved(&names::grad(&r.name))?;
+        let (b0, b1) = (names::block(&r.name, 0), names::block(&r.name, 1));
+        self.block_bwd(ctx, batch, &b1, &b0.out(), &gout)?;
+        let ga = self.saved(&names::grad(&b0.out()))?;
+        let gep_name = names::grad(&names::emb_out(&r.name));
+        let gep = self.buf(ctx, &gep_name, &[ga.shape[0], r.cout])?;
         embed::sum_over_len(ctx, batch, &ga, &gep, false)?;
         self.linear_bwd(
             ctx,
@@ -147,7 +142,7 @@ impl TemporalUnet {
             &gep,
             true,
         )?;
-        self.block_bwd(ctx, batch, &format!("{}.block0", r.name), x_name, &ga)?;
+        self.block_bwd(ctx, batch, &b0, x_name, &ga)?;
         if r.has_residual_conv() {
             self.conv_bwd(
                 ctx,
@@ -186,74 +181,67 @@ impl TemporalUnet {
         let (dim, n) = (cfg.dim, cfg.levels());
         gy.expect_shape(&[b, cfg.horizon, cfg.obs_dim])?;
         self.ws.written.clear();
-        let go = self.buf(ctx, "g.final.out", &[b, cfg.obs_dim, cfg.horizon])?;
+        let go = self.buf(
+            ctx,
+            &names::grad("final.out"),
+            &[b, cfg.obs_dim, cfg.horizon],
+        )?;
         embed::transpose(ctx, batch, gy, &go)?;
-        self.conv_bwd(ctx, batch, "final.out", "final.block.m", &go, (1, 0), false)?;
+        let fb = names::final_block();
+        self.conv_bwd(ctx, batch, "final.out", &fb.out(), &go, (1, 0), false)?;
         let top = if n > 1 {
-            format!("up.{}.upsample", n - 2)
+            names::upsample(n - 2)
         } else {
-            "mid.res1".to_string()
+            cfg.mid_res(1).name
         };
-        let gfb = self.saved("g.final.block.m")?;
-        self.block_bwd(ctx, batch, "final.block", &top, &gfb)?;
+        let gfb = self.saved(&names::grad(&fb.out()))?;
+        self.block_bwd(ctx, batch, &fb, &top, &gfb)?;
         for j in (0..n - 1).rev() {
-            let gu = self.saved(&format!("g.up.{j}.upsample"))?;
-            self.conv_bwd(
-                ctx,
-                batch,
-                &format!("up.{j}.upsample"),
-                &format!("up.{j}.res1"),
-                &gu,
-                (2, 1),
-                true,
-            )?;
-            self.res_bwd(ctx, batch, &cfg.up_res(j, 1), &format!("up.{j}.res0"))?;
-            self.res_bwd(ctx, batch, &cfg.up_res(j, 0), &format!("up.{j}.cat"))?;
+            let up = names::upsample(j);
+            let gu = self.saved(&names::grad(&up))?;
+            let res1 = cfg.up_res(j, 1).name;
+            self.conv_bwd(ctx, batch, &up, &res1, &gu, (2, 1), true)?;
+            self.res_bwd(ctx, batch, &cfg.up_res(j, 1), &cfg.up_res(j, 0).name)?;
+            self.res_bwd(ctx, batch, &cfg.up_res(j, 0), &names::up_cat(j))?;
             // split the concat's gradient: current path first, then the skip
-            let gcat = self.saved(&format!("g.up.{j}.cat"))?;
+            let gcat = self.saved(&names::grad(&names::up_cat(j)))?;
             let (_, co) = cfg.up_channels(j);
             let prev = if j == 0 {
-                "mid.res1".to_string()
+                cfg.mid_res(1).name
             } else {
-                format!("up.{}.upsample", j - 1)
+                names::upsample(j - 1)
             };
-            let skip = format!("down.{}.res1", n - 1 - j);
+            let skip = cfg.down_res(n - 1 - j, 1).name;
             for (name, off) in [(prev, 0), (skip, co)] {
                 let shape = self.saved(&name)?.shape;
                 let (g, acc) = self.grad_buf(ctx, &name, &shape)?;
                 embed::copy_channels(ctx, batch, &gcat, off, &g, 0, co, None, acc)?;
             }
         }
-        self.res_bwd(ctx, batch, &cfg.mid_res(1), "mid.res0")?;
-        self.res_bwd(ctx, batch, &cfg.mid_res(0), &format!("down.{}.res1", n - 1))?;
+        self.res_bwd(ctx, batch, &cfg.mid_res(1), &cfg.mid_res(0).name)?;
+        self.res_bwd(ctx, batch, &cfg.mid_res(0), &cfg.down_res(n - 1, 1).name)?;
         for i in (0..n).rev() {
             if i + 1 < n {
-                let gd = self.saved(&format!("g.down.{i}.downsample"))?;
-                self.conv_bwd(
-                    ctx,
-                    batch,
-                    &format!("down.{i}.downsample"),
-                    &format!("down.{i}.res1"),
-                    &gd,
-                    (2, 1),
-                    false,
-                )?;
+                let down = names::downsample(i);
+                let gd = self.saved(&names::grad(&down))?;
+                let res1 = cfg.down_res(i, 1).name;
+                self.conv_bwd(ctx, batch, &down, &res1, &gd, (2, 1), false)?;
             }
-            self.res_bwd(ctx, batch, &cfg.down_res(i, 1), &format!("down.{i}.res0"))?;
+            self.res_bwd(ctx, batch, &cfg.down_res(i, 1), &cfg.down_res(i, 0).name)?;
             let input = if i == 0 {
                 "x_t".to_string()
             } else {
-                format!("down.{}.downsample", i - 1)
+                names::downsample(i - 1)
             };
             self.res_bwd(ctx, batch, &cfg.down_res(i, 0), &input)?;
         }
-        let gx = self.buf(ctx, "g.x", &[b, cfg.horizon, cfg.obs_dim])?;
-        embed::transpose(ctx, batch, &self.saved("g.x_t")?, &gx)?;
+        let gx = self.buf(ctx, &names::grad("x"), &[b, cfg.horizon, cfg.obs_dim])?;
+        embed::transpose(ctx, batch, &self.saved(&names::grad("x_t"))?, &gx)?;
         // the embedding: mish, then split into the time part and the (masked) returns part
-        let gme = self.saved("g.emb_mish")?;
+        let gme = self.saved(&names::grad("emb_mish"))?;
         let ge = self.mish_bwd(ctx, batch, "emb", &gme)?;
         let col = |t: &Tensor| t.reshape(&[t.shape[0], t.shape[1], 1]);
-        let gtemb = self.buf(ctx, "g.temb", &[b, dim])?;
+        let gtemb = self.buf(ctx, &names::grad("temb"), &[b, dim])?;
         embed::copy_channels(
             ctx,
             batch,
@@ -270,7 +258,7 @@ impl TemporalUnet {
         self.linear_bwd(ctx, batch, "time_mlp.lin0", "temb_sin", &gh0, false)?;
         let greturns = match returns {
             Some(_) => {
-                let gr2 = self.buf(ctx, "g.returns_mlp.out", &[b, dim])?;
+                let gr2 = self.buf(ctx, &names::grad("returns_mlp.out"), &[b, dim])?;
                 embed::copy_channels(
                     ctx,
                     batch,

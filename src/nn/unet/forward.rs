@@ -1,5 +1,6 @@
 //! TemporalUnet forward (docs/kernels.md, "the temporal U-Net"), recorded into one batch.
 
+use super::names::{self, Block};
 use super::{GROUPS, Inputs, KERNEL, Res, Saved, TemporalUnet};
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
 use crate::nn::ops::{conv_transpose1d, conv1d, elementwise, embed, group_norm, linear, mish};
@@ -66,30 +67,27 @@ impl TemporalUnet {
         Ok(y)
     }
 
-    /// mish(groupnorm(conv_k5(h))), saving `<pre>.z` (conv), `.stats`, `.n` (norm), `.m` (out).
+    /// mish(groupnorm(conv_k5(h))), saving the block's activations (`names::Block`).
     fn block_fwd(
         &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
-        pre: &str,
+        blk: &Block,
         h: &Tensor,
         cout: usize,
     ) -> Result<Tensor> {
         let (b, l) = (h.shape[0], h.shape[2]);
-        let z = self.buf(ctx, &format!("{pre}.z"), &[b, cout, l])?;
+        let pre = &blk.0;
+        let z = self.buf(ctx, &blk.conv_out(), &[b, cout, l])?;
         let w = self.p(&format!("{pre}.conv.weight"))?;
         let bias = self.p(&format!("{pre}.conv.bias"))?;
         conv1d::forward(ctx, batch, h, &w, Some(&bias), &z, 1, KERNEL / 2)?;
-        let n = self.buf(ctx, &format!("{pre}.n"), &z.shape)?;
-        let stats = self.buf(
-            ctx,
-            &format!("{pre}.stats"),
-            &group_norm::stats_shape(b, GROUPS),
-        )?;
+        let n = self.buf(ctx, &blk.norm_out(), &z.shape)?;
+        let stats = self.buf(ctx, &blk.stats(), &group_norm::stats_shape(b, GROUPS))?;
         let gamma = self.p(&format!("{pre}.norm.weight"))?;
         let beta = self.p(&format!("{pre}.norm.bias"))?;
         group_norm::forward(ctx, batch, &z, &gamma, &beta, GROUPS, &n, &stats)?;
-        self.mish_fwd(ctx, batch, &n, &format!("{pre}.m"))
+        self.mish_fwd(ctx, batch, &n, &blk.out())
     }
 
     /// res(h, e) = block1(block0(h) + emb(mish(e))[:, :, None]) + residual(h); output `r.name`.
@@ -101,19 +99,14 @@ impl TemporalUnet {
         h: &Tensor,
         me: &Tensor,
     ) -> Result<Tensor> {
-        let a = self.block_fwd(ctx, batch, &format!("{}.block0", r.name), h, r.cout)?;
-        let ep = self.linear_fwd(
-            ctx,
-            batch,
-            &format!("{}.emb", r.name),
-            me,
-            &format!("{}.ep", r.name),
-        )?;
+        let a = self.block_fwd(ctx, batch, &names::block(&r.name, 0), h, r.cout)?;
+        let emb = format!("{}.emb", r.name);
+        let ep = self.linear_fwd(ctx, batch, &emb, me, &names::emb_out(&r.name))?;
         embed::add_over_len(ctx, batch, &ep, &a)?;
-        let m1 = self.block_fwd(ctx, batch, &format!("{}.block1", r.name), &a, r.cout)?;
+        let m1 = self.block_fwd(ctx, batch, &names::block(&r.name, 1), &a, r.cout)?;
         let out = self.buf(ctx, &r.name, &m1.shape)?;
         if r.has_residual_conv() {
-            let rr = self.buf(ctx, &format!("{}.resid", r.name), &m1.shape)?;
+            let rr = self.buf(ctx, &names::residual_out(&r.name), &m1.shape)?;
             let w = self.p(&format!("{}.residual.weight", r.name))?;
             let bias = self.p(&format!("{}.residual.bias", r.name))?;
             conv1d::forward(ctx, batch, h, &w, Some(&bias), &rr, 1, 0)?;
@@ -175,7 +168,7 @@ impl TemporalUnet {
             h = self.res_fwd(ctx, batch, &cfg.down_res(i, 1), &h, &me)?;
             skips.push(h.clone());
             if i + 1 < n {
-                let name = format!("down.{i}.downsample");
+                let name = names::downsample(i);
                 let d = self.buf(ctx, &name, &[b, h.shape[1], h.shape[2].div_ceil(2)])?;
                 let (w, bias) = (
                     self.p(&format!("{name}.weight"))?,
@@ -194,12 +187,12 @@ impl TemporalUnet {
                 .ok_or_else(|| anyhow::anyhow!("U-Net: no skip left for up level {j}"))?;
             let (ci, co) = cfg.up_channels(j);
             let l = h.shape[2];
-            let cat = self.buf(ctx, &format!("up.{j}.cat"), &[b, 2 * co, l])?;
+            let cat = self.buf(ctx, &names::up_cat(j), &[b, 2 * co, l])?;
             embed::copy_channels(ctx, batch, &h, 0, &cat, 0, co, None, false)?;
             embed::copy_channels(ctx, batch, &skip, 0, &cat, co, co, None, false)?;
             h = self.res_fwd(ctx, batch, &cfg.up_res(j, 0), &cat, &me)?;
             h = self.res_fwd(ctx, batch, &cfg.up_res(j, 1), &h, &me)?;
-            let name = format!("up.{j}.upsample");
+            let name = names::upsample(j);
             let u = self.buf(ctx, &name, &[b, ci, 2 * l])?;
             let (w, bias) = (
                 self.p(&format!("{name}.weight"))?,
@@ -208,7 +201,7 @@ impl TemporalUnet {
             conv_transpose1d::forward(ctx, batch, &h, &w, Some(&bias), &u, 2, 1)?;
             h = u;
         }
-        let fb = self.block_fwd(ctx, batch, "final.block", &h, dim)?;
+        let fb = self.block_fwd(ctx, batch, &names::final_block(), &h, dim)?;
         let o = self.buf(ctx, "final.out", &[b, cfg.obs_dim, cfg.horizon])?;
         let (w, bias) = (self.p("final.out.weight")?, self.p("final.out.bias")?);
         conv1d::forward(ctx, batch, &fb, &w, Some(&bias), &o, 1, 0)?;
