@@ -3,17 +3,16 @@
 //! environments together gives the same trajectories as planning them one by one, and that
 //! `adaplan render planner` draws the episode the evaluation plays.
 
-use adaplan::cli::{Cli, run};
+mod common;
+
 use adaplan::config::Config;
 use adaplan::eval::episodes::EpisodeRecord;
 use adaplan::eval::suite::Stack;
-use adaplan::gpu::{GpuContext, GpuOptions};
+use adaplan::pipeline::RunDir;
+use adaplan::pipeline::render::{RenderRequest, planner};
 use adaplan::plan::gate::Uncertainty;
 use adaplan::plan::planner::PlannerKind;
-use clap::Parser;
 use std::path::Path;
-
-const CFG: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/configs/ci.toml");
 
 /// The ci stages trained once per test binary, in cargo's scratch folder for integration tests.
 fn trained() -> &'static Path {
@@ -22,24 +21,13 @@ fn trained() -> &'static Path {
         let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("planners-ci");
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
-        train_stages(&dir);
+        common::train_stages(&common::ci_config(&[]), &run_dir(&dir));
         dir
     })
 }
 
-fn train_stages(dir: &Path) {
-    let d = dir.to_str().unwrap();
-    for stage in [
-        &["train", "expert"][..],
-        &["data", "gen"],
-        &["train", "diffusion"],
-        &["train", "ensemble"],
-    ] {
-        let mut args = vec!["adaplan"];
-        args.extend_from_slice(stage);
-        args.extend_from_slice(&["-c", CFG, "--out", d]);
-        run(Cli::parse_from(args)).unwrap();
-    }
+fn run_dir(models: &Path) -> RunDir {
+    RunDir::new(models, models.join("results"))
 }
 
 fn episodes(
@@ -56,9 +44,8 @@ fn episodes(
 
 #[test]
 fn planners_account_match_their_extremes_and_batch_invariantly() {
-    let cfg = Config::load(Some(Path::new(CFG)), &[]).unwrap();
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
-    let mut stack = Stack::load(&ctx, &cfg, trained()).unwrap();
+    let cfg = common::ci_config(&[]);
+    let mut stack = Stack::load(common::gpu(), &cfg, trained()).unwrap();
     let h = cfg.diffusion.horizon;
     let adaptive = |epsilon| PlannerKind::Adaptive {
         epsilon,
@@ -96,9 +83,8 @@ fn planners_account_match_their_extremes_and_batch_invariantly() {
 
 #[test]
 fn rendered_episode_is_the_evaluated_one() {
-    let cfg = Config::load(Some(Path::new(CFG)), &[]).unwrap();
-    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
-    let mut stack = Stack::load(&ctx, &cfg, trained()).unwrap();
+    let cfg = common::ci_config(&[]);
+    let mut stack = Stack::load(common::gpu(), &cfg, trained()).unwrap();
     for name in ["adaptive", "fixed(k=2)"] {
         let kind = cfg.plan.named(name).unwrap();
         // Evaluated three environments at a time; watched alone.
@@ -111,24 +97,14 @@ fn rendered_episode_is_the_evaluated_one() {
         }
     }
     let out = tempfile::tempdir().unwrap();
-    let args = [
-        "adaplan",
-        "render",
-        "planner",
-        "-c",
-        CFG,
-        "--out",
-        trained().to_str().unwrap(),
-        "--planner",
-        "adaptive(eps=0.1)",
-        "--episode",
-        "4",
-        "--panels",
-        "3",
-        "--results",
-        out.path().to_str().unwrap(),
-    ];
-    run(Cli::parse_from(args)).unwrap();
+    let req = RenderRequest {
+        planner: "adaptive(eps=0.1)".into(),
+        episode: 4,
+        panels: 3,
+        html: false,
+        out: Some(out.path().to_path_buf()),
+    };
+    planner(common::gpu(), &cfg, &run_dir(trained()), &req).unwrap();
     let svg = std::fs::read_to_string(out.path().join("adaptive-eps-0.1-episode-4.svg")).unwrap();
     let kind = cfg.plan.named("adaptive").unwrap();
     let want = &episodes(&mut stack, &cfg, kind, 3)[4];

@@ -6,15 +6,15 @@
 use super::ab::Timing;
 use super::report::{Row, Side};
 use anyhow::{Context, Result, bail};
-use clap::Parser;
 use std::path::Path;
 
-/// Rows from an evaluation's `metrics.json` (an array with `planner`, `wall_ms_per_step`).
+/// Rows from an evaluation's `metrics.json` (`{"planners": [...], "paired": [...]}`, each
+/// planner with `planner` and `wall_ms_per_step`).
 pub fn rows_from_metrics(json: &str, what: &str, config: &str) -> Result<Vec<Row>> {
     let v: serde_json::Value =
         serde_json::from_str(json).with_context(|| format!("{what}: not JSON"))?;
-    let Some(list) = v.as_array().filter(|l| !l.is_empty()) else {
-        bail!("{what}: expected a non-empty array of planner metrics");
+    let Some(list) = v["planners"].as_array().filter(|l| !l.is_empty()) else {
+        bail!("{what}: expected a non-empty array of planner metrics under `planners`");
     };
     list.iter()
         .map(|m| {
@@ -47,20 +47,11 @@ pub fn rows(work: &Path, config: &Path) -> Result<Vec<Row>> {
             config.display()
         );
     }
-    let (run, results) = (work.join("e2e-run"), work.join("e2e-results"));
+    let cfg = crate::config::Config::load(Some(config), &[])?;
+    let run = crate::pipeline::RunDir::new(work.join("e2e-run"), work.join("e2e-results"));
+    crate::pipeline::run(&cfg, &run, None).context("end to end: the pipeline on its config")?;
     let arg = |p: &Path| p.display().to_string();
-    let cli = crate::cli::Cli::try_parse_from([
-        "adaplan".to_string(),
-        "run".into(),
-        "-c".into(),
-        arg(config),
-        "--out".into(),
-        arg(&run),
-        "--results".into(),
-        arg(&results),
-    ])?;
-    crate::cli::run(cli).context("end to end: adaplan run")?;
-    let path = results.join("metrics.json");
+    let path = run.results.join("metrics.json");
     let json =
         std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     rows_from_metrics(&json, &arg(&path), &arg(config))

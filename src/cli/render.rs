@@ -1,9 +1,8 @@
 //! `adaplan render planner`: one evaluation episode of a trained planner as a time strip.
 
 use super::RunArgs;
-use crate::eval::suite::Stack;
 use crate::gpu::GpuContext;
-use crate::report::episode_strip;
+use crate::pipeline::render::RenderRequest;
 use anyhow::Result;
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
@@ -39,45 +38,18 @@ pub struct PlannerArgs {
 
 pub fn run(c: &RenderCommand) -> Result<()> {
     match c {
-        RenderCommand::Planner(a) => planner(a),
+        RenderCommand::Planner(a) => {
+            let cfg = a.run.cfg.load()?;
+            let ctx = GpuContext::new(&cfg.gpu.options())?;
+            let req = RenderRequest {
+                planner: a.planner.clone(),
+                episode: a.episode,
+                panels: a.panels as usize,
+                html: a.html,
+                out: a.results.clone(),
+            };
+            crate::pipeline::render::planner(&ctx, &cfg, &a.run.dirs(&cfg, None), &req)?;
+            Ok(())
+        }
     }
-}
-
-fn planner(a: &PlannerArgs) -> Result<()> {
-    let cfg = a.run.cfg.load()?;
-    let kind = cfg
-        .plan
-        .named(&a.planner)
-        .map_err(|e| anyhow::anyhow!("--planner: {e}"))?;
-    let dir = a
-        .results
-        .clone()
-        .unwrap_or_else(|| PathBuf::from("results").join(&cfg.name).join("render"));
-    let ctx = GpuContext::new(&cfg.gpu.options())?;
-    let mut stack = Stack::load(&ctx, &cfg, &a.run.run_dir(&cfg))?;
-    let t0 = std::time::Instant::now();
-    let watched = stack.watch(&cfg, kind, a.episode)?;
-    let played = t0.elapsed().as_secs_f64();
-    let stem = format!(
-        "{}-episode-{}",
-        episode_strip::slug(&kind.label()),
-        a.episode
-    );
-    let t1 = std::time::Instant::now();
-    let files = episode_strip::write(&watched, a.panels as usize, a.html, &dir, &stem)?;
-    let r = &watched.record;
-    println!(
-        "{}: episode {}: {} steps, crashed {}, {} plans, return {:.3} (played in {played:.1} s, drawn in {:.1} s)",
-        kind.label(),
-        r.index,
-        r.len,
-        r.crashed,
-        r.plans,
-        r.ret,
-        t1.elapsed().as_secs_f64()
-    );
-    for f in files {
-        println!("wrote {}", f.display());
-    }
-    Ok(())
 }

@@ -4,6 +4,7 @@ pub mod config;
 pub mod episodes;
 pub mod fidelity;
 pub mod metrics;
+pub mod paired;
 pub mod shard;
 pub mod suite;
 pub mod watch;
