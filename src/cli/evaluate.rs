@@ -59,6 +59,33 @@ pub fn run(a: &EvalArgs) -> Result<()> {
 }
 
 #[derive(Args, Debug, Clone)]
+pub struct CompareArgs {
+    /// Results folder of the first evaluation (a).
+    pub a: PathBuf,
+    /// Results folder of the second (b); the same folder to compare two of its planners.
+    pub b: PathBuf,
+    /// Compare this planner of a ...
+    #[arg(long, requires = "b_planner")]
+    pub a_planner: Option<String>,
+    /// ... against this planner of b (default: every label both ran, each against itself).
+    #[arg(long, requires = "a_planner")]
+    pub b_planner: Option<String>,
+    /// Seed of the paired bootstrap.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Paired differences between two evaluations of the same seeded episodes: a table, then the
+/// rows as one line of JSON.
+pub fn compare(a: &CompareArgs) -> Result<()> {
+    let labels = a.a_planner.as_deref().zip(a.b_planner.as_deref());
+    let d = crate::eval::compare::compare(&a.a, &a.b, labels, a.seed)?;
+    print!("{}", crate::eval::paired::markdown(&d));
+    println!("{}", serde_json::to_string(&d)?);
+    Ok(())
+}
+
+#[derive(Args, Debug, Clone)]
 pub struct MergeArgs {
     /// Results folders of the shards (each holding shards/), or shards/ folders themselves.
     #[arg(required = true)]

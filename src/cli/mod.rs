@@ -106,6 +106,9 @@ pub enum Command {
     Sweep(evaluate::EvalArgs),
     /// Combine sharded `eval planners` / `sweep` partial results into one report.
     Merge(evaluate::MergeArgs),
+    /// Paired differences between two evaluations of the same seeded episodes (an ablation
+    /// against its baseline), or between two planners of one.
+    Compare(evaluate::CompareArgs),
     /// The whole pipeline, skipping stages whose outputs match the config.
     Run(evaluate::EvalArgs),
     /// Benchmarks beside highway-env and PyTorch (results/bench.md, bench.json).
@@ -132,6 +135,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sample(a) => diffusion::sample(&a),
         Command::Sweep(a) => evaluate::sweep(&a),
         Command::Merge(a) => evaluate::merge(&a),
+        Command::Compare(a) => evaluate::compare(&a),
         Command::Run(a) => evaluate::run(&a),
         Command::Data(c) => data::run(&c),
         Command::Bench(c) => bench::run(&c),

@@ -68,6 +68,12 @@ pub struct Fidelity {
     pub plan_action_match: f64,
     /// The same on the recorded pair (s_0, s_1): what a perfect plan's first step scores.
     pub data_action_match: f64,
+    /// Mean signed error of the ego's vx at s_1 over all plans, plan minus recorded
+    /// (normalised units; `None` without a vx feature): above 0, plans speed the ego up more
+    /// than the data policy did.
+    pub ego_vx_bias: Option<f64>,
+    /// The recorded mean change of the ego's vx from s_0 to s_1, for scale.
+    pub ego_vx_change: Option<f64>,
 }
 
 impl Fidelity {
@@ -184,6 +190,9 @@ pub fn score(
     let cv = spec.constant_velocity;
     let mut cv_ok = cv.is_some();
     let (mut plan_matches, mut data_matches) = (0usize, 0usize);
+    // the ego is row 0: its vx is column `vx` of the first row
+    let vx = spec.features.iter().position(|f| f == "vx");
+    let (mut vx_bias, mut vx_change) = (0.0f64, 0.0f64);
     let states_per_call = (CHUNK / per).max(1);
     for (c, chunk) in picks.chunks(states_per_call).enumerate() {
         let s0: Vec<f32> = chunk
@@ -255,6 +264,12 @@ pub fn score(
                 let plan = &drawn[(i * per + j) * h * d..(i * per + j + 1) * h * d];
                 pairs.extend_from_slice(s_0);
                 pairs.extend_from_slice(&plan[d..2 * d]);
+                if let Some(c) = vx {
+                    vx_bias += (plan[d + c] - truth[0][c]) as f64;
+                }
+            }
+            if let Some(c) = vx {
+                vx_change += (truth[0][c] - s_0[c]) as f64;
             }
             pairs.extend_from_slice(s_0);
             pairs.extend(normed(ds.obs(t + 1)));
@@ -289,6 +304,8 @@ pub fn score(
         labels: label_name.into(),
         plan_action_match: plan_matches as f64 / (n * per) as f64,
         data_action_match: data_matches as f64 / n as f64,
+        ego_vx_bias: vx.map(|_| vx_bias / (n * per) as f64),
+        ego_vx_change: vx.map(|_| vx_change / n as f64),
     })
 }
 
@@ -319,14 +336,20 @@ impl Fidelity {
              Mean absolute error of the next state, per feature (normalised units):\n\n{}\n\
              Over the plan (h = 1..H-1 while the episode lasts):\n\n{}\n\
              | ensemble picks the {} action | on (s_0, plan's s_1) | on the recorded (s_0, s_1) |\n|---|---:|---:|\n\
-             | share | {:.3} | {:.3} |\n",
+             | share | {:.3} | {:.3} |\n{}",
             self.states,
             self.plans_per_state,
             table(&|f| &f.next),
             table(&|f| &f.horizon),
             self.labels,
             self.plan_action_match,
-            self.data_action_match
+            self.data_action_match,
+            match (self.ego_vx_bias, self.ego_vx_change) {
+                (Some(b), Some(c)) => format!(
+                    "\nThe ego's vx at s_1, signed: plan minus recorded {b:+.4} (the recorded change s_1 - s_0: {c:+.4}; normalised units).\n"
+                ),
+                _ => String::new(),
+            }
         )
     }
 }
@@ -478,6 +501,7 @@ mod tests {
     #[test]
     fn best_of_n_finds_the_one_exact_plan_among_shifted_ones() {
         let f = run(&data(), true, 0.003, 8);
+        assert_eq!(f.ego_vx_bias, None, "no vx feature");
         let all = f.all();
         assert!(all.next.plan_best < 1e-6, "{f:?}");
         // shifts 0, 0.003, ..., 0.021: a mean of 0.0105
@@ -523,6 +547,31 @@ mod tests {
         assert!(
             md.contains("| ensemble picks the effective action |"),
             "{md}"
+        );
+    }
+
+    #[test]
+    fn the_ego_vx_bias_is_the_plans_signed_error() {
+        // The one feature read as the ego's vx: shifted plans overshoot by 0.0105 on average.
+        let ds = data();
+        let norm = Normalizer::fit(NormKind::Minmax, &[-1.0, 1.0], 1, 8).unwrap();
+        let mut plans = Stub {
+            ds: &ds,
+            oracle: true,
+            spread: 0.003,
+            per: 8,
+        };
+        let mut sp = spec(8);
+        sp.features = vec!["vx".into()];
+        let f = score(&mut plans, &mut StepReader, &norm, &ds, &sp).unwrap();
+        assert!((f.ego_vx_bias.unwrap() - 0.0105).abs() < 1e-5, "{f:?}");
+        // recorded steps are STEP * (a + 1): between one and five steps
+        let c = f.ego_vx_change.unwrap();
+        assert!(c > STEP as f64 && c < 5.0 * STEP as f64, "{f:?}");
+        assert!(
+            f.markdown().contains("plan minus recorded +0.0105"),
+            "{}",
+            f.markdown()
         );
     }
 

@@ -1,5 +1,6 @@
 //! Evaluation: episodes played by a planner, the paper's metrics and ours.
 
+pub mod compare;
 pub mod config;
 pub mod episodes;
 pub mod fidelity;

@@ -63,23 +63,31 @@ fn differences(a: &EvalRun, b: &EvalRun, f: PerEpisode) -> Vec<f64> {
         .collect()
 }
 
+/// a - b in every metric over the episodes both played.
+pub fn pair(a: &EvalRun, b: &EvalRun, seed: u64) -> Vec<PairedDiff> {
+    METRICS
+        .iter()
+        .map(|&(metric, f)| {
+            let d = differences(a, b, f);
+            let (diff, ci95) = mean_ci(&d, RESAMPLES, seed);
+            PairedDiff {
+                a: a.planner.clone(),
+                b: b.planner.clone(),
+                metric: metric.into(),
+                episodes: d.len(),
+                diff,
+                ci95,
+            }
+        })
+        .collect()
+}
+
 /// Every unordered pair of runs (in the order given: a before b), every metric.
 pub fn all_pairs(runs: &[&EvalRun], seed: u64) -> Vec<PairedDiff> {
     let mut out = Vec::new();
     for (i, a) in runs.iter().enumerate() {
         for b in &runs[i + 1..] {
-            for (metric, f) in METRICS {
-                let d = differences(a, b, f);
-                let (diff, ci95) = mean_ci(&d, RESAMPLES, seed);
-                out.push(PairedDiff {
-                    a: a.planner.clone(),
-                    b: b.planner.clone(),
-                    metric: metric.into(),
-                    episodes: d.len(),
-                    diff,
-                    ci95,
-                });
-            }
+            out.extend(pair(a, b, seed));
         }
     }
     out

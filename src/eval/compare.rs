@@ -1,0 +1,126 @@
+//! Two evaluations of the same seeded episodes side by side (an ablation against its
+//! baseline): for every planner label both ran, the paired difference a - b in each metric
+//! over the shared episodes, with its paired-bootstrap CI (`eval::paired`).
+
+use super::episodes::{EpisodeRecord, EvalRun};
+use super::paired::{PairedDiff, pair};
+use crate::plan::planner::{Accounting, PlannerKind};
+use anyhow::{Context, Result, bail};
+use std::path::Path;
+
+/// The planners' episodes of an evaluation's `episodes.json` ([[label, [records]], ...]).
+pub fn read_episodes(dir: &Path) -> Result<Vec<EvalRun>> {
+    let path = dir.join("episodes.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let rows: Vec<(String, Vec<EpisodeRecord>)> = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not an evaluation's episodes", path.display()))?;
+    Ok(rows
+        .into_iter()
+        .map(|(planner, episodes)| EvalRun {
+            planner,
+            // only the episodes are compared; the kind is not recorded in episodes.json
+            kind: PlannerKind::Continuous,
+            episodes,
+            acct: Accounting::default(),
+            nfe_per_plan: 0,
+            wall_s: 0.0,
+            trace: None,
+        })
+        .collect())
+}
+
+/// Paired differences (a - b) of every planner label found in both evaluations, or, with
+/// `labels`, of planner `labels.0` of `a` against planner `labels.1` of `b` (which may be the
+/// same folder).
+pub fn compare(
+    a: &Path,
+    b: &Path,
+    labels: Option<(&str, &str)>,
+    seed: u64,
+) -> Result<Vec<PairedDiff>> {
+    let (ra, rb) = (read_episodes(a)?, read_episodes(b)?);
+    let matches = |x: &EvalRun, y: &EvalRun| match labels {
+        Some((la, lb)) => x.planner == la && y.planner == lb,
+        None => x.planner == y.planner,
+    };
+    let mut out = Vec::new();
+    for x in &ra {
+        if let Some(y) = rb.iter().find(|y| matches(x, y)) {
+            let mut d = pair(x, y, seed);
+            for p in &mut d {
+                p.a = format!("{} ({})", x.planner, a.display());
+                p.b = format!("{} ({})", y.planner, b.display());
+            }
+            out.extend(d);
+        }
+    }
+    if out.is_empty() {
+        let what = labels.map_or("no planner label is in both".to_string(), |(la, lb)| {
+            format!("no planner {la:?} in the first or {lb:?} in the second of")
+        });
+        bail!("compare: {what} {} and {}", a.display(), b.display());
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, rows: &[(&str, &[(u64, usize)])]) {
+        let rows: Vec<(String, Vec<EpisodeRecord>)> = rows
+            .iter()
+            .map(|(name, eps)| {
+                let recs = eps
+                    .iter()
+                    .map(|&(index, len)| EpisodeRecord {
+                        index,
+                        seed: index,
+                        len,
+                        crashed: len < 100,
+                        ret: len as f64,
+                        high_speed: 0.0,
+                        plans: 1,
+                    })
+                    .collect();
+                (name.to_string(), recs)
+            })
+            .collect();
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(
+            dir.join("episodes.json"),
+            serde_json::to_string(&rows).unwrap(),
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn shared_labels_are_paired_over_shared_episodes() {
+        let t = tempfile::tempdir().unwrap();
+        let (a, b) = (t.path().join("a"), t.path().join("b"));
+        write(
+            &a,
+            &[
+                ("continuous", &[(0, 30), (1, 50), (2, 100)]),
+                ("only-a", &[(0, 1)]),
+            ],
+        );
+        write(&b, &[("continuous", &[(1, 40), (2, 100), (7, 3)])]);
+        let d = compare(&a, &b, None, 3).unwrap();
+        assert_eq!(d.len(), 3, "one label, three metrics");
+        assert_eq!((d[0].metric.as_str(), d[0].episodes), ("length", 2));
+        assert!((d[0].diff - 5.0).abs() < 1e-12, "{:?}", d[0]);
+        assert!(d[0].a.starts_with("continuous (") && d[0].a.ends_with("/a)"));
+        let e = compare(&a, &t.path().join("none"), None, 3).unwrap_err();
+        assert!(format!("{e:#}").contains("none/episodes.json"), "{e:#}");
+        // Two planners of one evaluation: only-a's episode 0 (1 step) against continuous's (30).
+        let d = compare(&a, &a, Some(("only-a", "continuous")), 3).unwrap();
+        assert_eq!((d[0].episodes, d[0].diff), (1, -29.0));
+        write(&b, &[("other", &[(0, 1)])]);
+        let e = compare(&a, &b, None, 3).unwrap_err();
+        assert!(e.to_string().contains("no planner label is in both"), "{e}");
+        let e = compare(&a, &a, Some(("x", "continuous")), 3).unwrap_err();
+        assert!(e.to_string().contains("no planner \"x\""), "{e}");
+    }
+}
