@@ -50,18 +50,28 @@ pub fn spread(v: &[f64], resamples: usize, seed: u64) -> Spread {
     }
     let mean = v.iter().sum::<f64>() / n as f64;
     let std = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64).sqrt();
-    let mut rng = Stream::new(seed, &[0xB007]);
+    let [lo, hi] =
+        percentile_ci(v, resamples, &mut Stream::new(seed, &[0xB007])).unwrap_or([mean; 2]);
+    Spread {
+        mean,
+        std,
+        ci95: (lo, hi),
+    }
+}
+
+/// The 2.5 and 97.5 percentiles of the means of `resamples` bootstrap draws of `v` (`None`
+/// without data or draws).
+pub fn percentile_ci(v: &[f64], resamples: usize, rng: &mut Stream) -> Option<[f64; 2]> {
+    let n = v.len();
+    if n == 0 || resamples == 0 {
+        return None;
+    }
     let mut means: Vec<f64> = (0..resamples)
         .map(|_| (0..n).map(|_| v[rng.below(n)]).sum::<f64>() / n as f64)
         .collect();
     means.sort_by(f64::total_cmp);
     let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
-    let ci95 = if resamples > 0 {
-        (at(0.025), at(0.975))
-    } else {
-        (mean, mean)
-    };
-    Spread { mean, std, ci95 }
+    Some([at(0.025), at(0.975)])
 }
 
 impl Metrics {

@@ -4,6 +4,7 @@
 //! marginal CIs that overlap say little; this interval says whether the difference is real.
 
 use super::episodes::{EpisodeRecord, EvalRun};
+use super::metrics::percentile_ci;
 use crate::util::rng::Stream;
 use serde::{Deserialize, Serialize};
 
@@ -41,16 +42,8 @@ pub fn mean_ci(d: &[f64], resamples: usize, seed: u64) -> (f64, [f64; 2]) {
         return (f64::NAN, [f64::NAN; 2]);
     }
     let mean = d.iter().sum::<f64>() / n as f64;
-    if resamples == 0 {
-        return (mean, [mean; 2]);
-    }
-    let mut rng = Stream::new(seed, &[0xFA12]);
-    let mut means: Vec<f64> = (0..resamples)
-        .map(|_| (0..n).map(|_| d[rng.below(n)]).sum::<f64>() / n as f64)
-        .collect();
-    means.sort_by(f64::total_cmp);
-    let at = |q: f64| means[((q * (resamples - 1) as f64).round() as usize).min(resamples - 1)];
-    (mean, [at(0.025), at(0.975)])
+    let ci = percentile_ci(d, resamples, &mut Stream::new(seed, &[0xFA12]));
+    (mean, ci.unwrap_or([mean; 2]))
 }
 
 /// Per-episode differences a - b over the episode indices both runs hold, in index order.
