@@ -129,6 +129,30 @@ impl Accounting {
     }
 }
 
+/// What one `act` call decided per env, kept only when a recorder asks for it.
+struct StepLog {
+    why: Vec<Option<Replan>>,
+    checks: Vec<Option<Prediction>>,
+    executed: Vec<Option<Prediction>>,
+}
+
+impl StepLog {
+    fn new(n: usize) -> StepLog {
+        StepLog {
+            why: vec![None; n],
+            checks: vec![None; n],
+            executed: vec![None; n],
+        }
+    }
+
+    /// Applies `f` when recording (no allocation or clone otherwise).
+    fn set(log: &mut Option<StepLog>, f: impl FnOnce(&mut StepLog)) {
+        if let Some(l) = log {
+            f(l);
+        }
+    }
+}
+
 /// The planner state of every environment.
 pub struct Planner {
     pub kind: PlannerKind,
@@ -198,14 +222,12 @@ impl Planner {
         let mut out = vec![0usize; n];
         let mut replan: Vec<usize> = Vec::new();
         let mut gated: Vec<usize> = Vec::new();
-        // Per env: why it replans, the gate's verdict, the prediction executed.
-        let mut why: Vec<Option<Replan>> = vec![None; n];
-        let mut checks: Vec<Option<Prediction>> = vec![None; n];
-        let mut executed: Vec<Option<Prediction>> = vec![None; n];
+        // Per env, only when recording: why it replans, the gate's verdict, what was executed.
+        let mut log = decisions.is_some().then(|| StepLog::new(n));
         for i in (0..n).filter(|&i| active[i]) {
             let e = &mut self.envs[i];
             if e.plan.is_empty() {
-                why[i] = Some(Replan::Start);
+                StepLog::set(&mut log, |l| l.why[i] = Some(Replan::Start));
                 replan.push(i);
                 continue;
             }
@@ -214,14 +236,15 @@ impl Planner {
             let clock = matches!(self.kind, PlannerKind::FixedInterval { k } if e.index >= k);
             let always = self.kind == PlannerKind::Continuous;
             if exhausted || clock || always {
-                why[i] = Some(if always {
+                let reason = if always {
                     Replan::EveryStep
                 } else if clock {
                     Replan::Clock
                 } else {
                     self.acct.replans_by_exhaustion += 1;
                     Replan::Exhausted
-                });
+                };
+                StepLog::set(&mut log, |l| l.why[i] = Some(reason));
                 replan.push(i);
             } else {
                 gated.push(i);
@@ -242,13 +265,13 @@ impl Planner {
                     } => uncertainty.of(p) < epsilon,
                     _ => true,
                 };
-                checks[i] = Some(p.clone());
+                StepLog::set(&mut log, |l| l.checks[i] = Some(p.clone()));
                 if keep || !self.kind.needs_gate() {
                     out[i] = p.action;
-                    executed[i] = Some(p.clone());
+                    StepLog::set(&mut log, |l| l.executed[i] = Some(p.clone()));
                 } else {
                     self.acct.replans_by_gate += 1;
-                    why[i] = Some(Replan::Gate);
+                    StepLog::set(&mut log, |l| l.why[i] = Some(Replan::Gate));
                     replan.push(i);
                 }
             }
@@ -290,19 +313,19 @@ impl Planner {
             self.acct.ensemble_evals += replan.len() as u64;
             for (&i, p) in replan.iter().zip(&preds) {
                 out[i] = p.action;
-                executed[i] = Some(p.clone());
+                StepLog::set(&mut log, |l| l.executed[i] = Some(p.clone()));
             }
         }
         self.acct.env_steps += active.iter().filter(|&&a| a).count() as u64;
-        if let Some(rec) = decisions {
+        if let (Some(rec), Some(mut log)) = (decisions, log) {
             rec.clear();
             rec.extend((0..n).map(|i| {
                 let e = &self.envs[i];
                 Some(Decision {
                     action: out[i],
-                    replan: why[i],
-                    check: checks[i].take(),
-                    executed: executed[i].take()?,
+                    replan: log.why[i],
+                    check: log.checks[i].take(),
+                    executed: log.executed[i].take()?,
                     plan: e.plan.clone(),
                     index: e.index,
                     plans_so_far: e.plans_this_episode,
