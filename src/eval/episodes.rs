@@ -37,7 +37,7 @@ pub struct EvalRun {
     pub trace: Option<String>,
 }
 
-/// Sees every step of `run_planner_observed`, for drawing an episode; evaluation has none.
+/// Sees every step of `run_planner`, for drawing an episode; evaluation has none.
 pub trait StepObserver<E> {
     /// After the planner decided and before the envs step: the envs as they are, and per env
     /// the decision (None for idle envs).
@@ -49,35 +49,9 @@ pub trait StepObserver<E> {
 
 /// Plays episodes `episodes` (e.g. 0..n, or a shard's block) with `kind` and returns them in
 /// index order.
+/// `observer` sees every step (drawing an episode); the evaluation passes None.
 #[allow(clippy::too_many_arguments)]
 pub fn run_planner<E: Env>(
-    envs: Vec<E>,
-    seed: u64,
-    episodes: std::ops::Range<u64>,
-    kind: PlannerKind,
-    norm: &Normalizer,
-    plans: &mut dyn PlanSource,
-    actions: &mut dyn ActionSource,
-    trace_spans: usize,
-    progress: impl FnMut(usize),
-) -> Result<EvalRun> {
-    run_planner_observed(
-        envs,
-        seed,
-        episodes,
-        kind,
-        norm,
-        plans,
-        actions,
-        trace_spans,
-        progress,
-        None,
-    )
-}
-
-/// `run_planner` with an observer of every step (None: exactly `run_planner`).
-#[allow(clippy::too_many_arguments)]
-pub fn run_planner_observed<E: Env>(
     envs: Vec<E>,
     seed: u64,
     episodes: std::ops::Range<u64>,
@@ -194,6 +168,7 @@ mod tests {
                 &mut ReadObs(3),
                 100,
                 |_| {},
+                None,
             )
             .unwrap()
         };

@@ -143,6 +143,7 @@ impl<'a> Stack<'a> {
                 &mut self.actions,
                 spans,
                 |k| progress(&label, k),
+                None,
             )?;
             let m = Metrics::from_run(&run, cfg.seed);
             out.push((run, m));

@@ -6,7 +6,7 @@
 //! plan noise (keyed by (episode, plan number), not by batch position); the sampler and the
 //! ensemble treat every row on its own, so one env alone meets what a batch of them met.
 
-use super::episodes::{EpisodeRecord, StepObserver, run_planner_observed};
+use super::episodes::{EpisodeRecord, StepObserver, run_planner};
 use crate::data::normalizer::Normalizer;
 use crate::expert::env::Env;
 use crate::plan::decision::{Decision, Replan};
@@ -199,7 +199,7 @@ pub fn watch_episode<E: Env + Scene>(
         plans: Vec::new(),
         last: Vec::new(),
     };
-    let run = run_planner_observed(
+    let run = run_planner(
         vec![env],
         seed,
         index..index + 1,
@@ -402,6 +402,7 @@ mod tests {
             &mut Doubt,
             0,
             |_| {},
+            None,
         )
         .unwrap();
         // The episodes differ from each other, so a wrong seed or index shows.
