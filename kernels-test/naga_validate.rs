@@ -171,5 +171,13 @@ fn a_swapped_pair_of_fields_is_caught() {
     let host = host_members!(Swapped; n, rows, cols, depth);
     // linear's Params starts rows, cols, depth: every shared name sits elsewhere here
     let at = |v: &[(String, u32)], name: &str| v.iter().find(|m| m.0 == name).map(|m| m.1);
-    assert_ne!(at(&w, "rows"), at(&host, "rows"));
+    // naga reads the real layout: rows, cols, depth at 0, 4, 8 ...
+    assert_eq!(
+        (at(&w, "rows"), at(&w, "cols"), at(&w, "depth")),
+        (Some(0), Some(4), Some(8))
+    );
+    // ... and the swapped host struct puts every shared name elsewhere.
+    for name in ["rows", "cols", "depth"] {
+        assert_ne!(at(&w, name), at(&host, name), "{name}");
+    }
 }
