@@ -10,6 +10,7 @@ pub fn ctx() -> &'static GpuContext {
     CTX.get_or_init(|| {
         let opts = GpuOptions {
             poll_timeout: std::time::Duration::from_secs(60),
+            ..Default::default()
         };
         GpuContext::new(&opts).expect("a GPU or software adapter (install mesa-vulkan-drivers)")
     })

@@ -89,8 +89,8 @@ fn conv1d_matches_torch_fixtures() {
     fixture_cases("ops_conv1d_k1", Kind::Conv);
 }
 
-/// GPU against the CPU loop for one geometry (inputs from the LCG).
-pub fn against_cpu(kind: Kind, c: Conv) {
+/// GPU against the CPU loop for one geometry (inputs from the LCG); returns y, gx, gw, gb.
+pub fn against_cpu(kind: Kind, c: Conv) -> Vec<Vec<f32>> {
     let lo = if kind == Kind::Conv {
         c.lout()
     } else {
@@ -114,9 +114,11 @@ pub fn against_cpu(kind: Kind, c: Conv) {
     } else {
         cpu_ref::conv_transpose1d(c, &xd, &wd, &bd, &gyd)
     };
+    let got: Vec<Vec<f32>> = got.iter().map(read).collect();
     for (name, (g, w)) in ["y", "gx", "gw", "gb"].iter().zip(got.iter().zip(&want)) {
-        assert_close(&format!("{c:?} {name}"), &read(g), w, 2e-5, 1e-5);
+        assert_close(&format!("{c:?} {name}"), g, w, 2e-5, 1e-5);
     }
+    got
 }
 
 #[test]
@@ -142,6 +144,63 @@ fn conv1d_matches_cpu_on_awkward_shapes() {
             },
         );
     }
+}
+
+/// Awkward shapes of both kinds: a single position, odd channel counts, strides 2 and 3,
+/// column counts that leave partial blocks, channel counts past one block of 16.
+const VARIANT_SHAPES: [(Kind, [usize; 7]); 6] = [
+    (Kind::Conv, [3, 5, 7, 1, 5, 1, 2]),
+    (Kind::Conv, [2, 9, 19, 13, 5, 1, 2]),
+    (Kind::Conv, [1, 6, 5, 67, 3, 2, 1]),
+    (Kind::Conv, [2, 3, 2, 10, 4, 3, 0]),
+    (Kind::Transposed, [2, 17, 3, 13, 4, 2, 1]),
+    (Kind::Transposed, [2, 3, 2, 5, 3, 3, 0]),
+];
+
+/// Every conv variant, forced in turn, against the CPU loop and bit for bit against the
+/// Direct variant (the tuner may pick any of them, so none may change a result).
+#[test]
+fn every_conv_variant_matches_cpu_and_the_others_bit_for_bit() {
+    use adaplan::gpu::tune::{self, Variant as _};
+    use adaplan::nn::ops::conv1d::Variant;
+    for (kind, [b, ci, co, l, k, s, p]) in VARIANT_SHAPES {
+        let c = Conv {
+            b,
+            ci,
+            co,
+            l,
+            k,
+            s,
+            p,
+        };
+        let mut first: Option<Vec<Vec<f32>>> = None;
+        for v in Variant::candidates() {
+            let _forced = tune::force(conv1d::FAMILY, v.label());
+            let got = against_cpu(kind, c);
+            match &first {
+                None => first = Some(got),
+                Some(want) => assert!(
+                    *want == got,
+                    "{c:?}: variant {} differs from {} in some bit",
+                    v.label(),
+                    Variant::Direct.label()
+                ),
+            }
+        }
+    }
+}
+
+#[test]
+fn a_forced_unknown_conv_variant_is_a_named_error() {
+    let _forced = adaplan::gpu::tune::force(conv1d::FAMILY, "blocked-br3-wg7".into());
+    let cx = ctx();
+    let x = cx.zeros("x", &[1, 2, 4], adaplan::gpu::DType::F32).unwrap();
+    let w = cx.zeros("w", &[2, 2, 3], adaplan::gpu::DType::F32).unwrap();
+    let y = cx.zeros("y", &[1, 2, 4], adaplan::gpu::DType::F32).unwrap();
+    let mut bt = cx.batch("unknown variant");
+    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, 1, 1).unwrap_err();
+    let e = format!("{e:#}");
+    assert!(e.contains("blocked-br3-wg7") && e.contains("direct"), "{e}");
 }
 
 #[test]

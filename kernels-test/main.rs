@@ -23,5 +23,6 @@ mod optim;
 mod runtime;
 mod sampler;
 mod softmax_ce;
+mod tune;
 mod unet;
 mod verify_fixtures;

@@ -7,9 +7,11 @@
 //   transposed:  y side -> x side (+ bias[i])               Conv1d input grad, ConvT forward
 //   weight_grad: gw[o,i,j] = sum_{b,l} ys[b,o,l] * xs[b,i,l*STRIDE + j - PAD]
 //   bias_grad:   gb[c] = sum_{b,l} g[b,c,l]
-// Every sum runs in a fixed order (no atomics), so results repeat bit for bit.
+// Every sum runs in a fixed order (no atomics), so results repeat bit for bit, and every variant
+// of an entry (`forward` / `forward_blocked`, ...) runs the same order with the same fused
+// multiply-adds, so the variants agree bit for bit and the host may pick any (conv1d.rs).
 //
-// Work split: a workgroup owns RB channels (from workgroup_id.y, so every weight or gradient row
+// Work split of the first entries (the `Direct` variant): a workgroup owns RB channels (from workgroup_id.y, so every weight or gradient row
 // it reads is the same across the workgroup: a broadcast load on a GPU, a scalar load on a CPU
 // adapter), and each invocation owns LB "columns" WG apart, so neighbouring invocations touch
 // neighbouring positions. Columns are (b, l) pairs for `forward` / `transposed` and (i, j) pairs
@@ -115,7 +117,7 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
             for (var u = 0u; u < RB; u++) {
                 let wv = w[wrow[u] + i * p.k + j];
                 for (var v = 0u; v < LB; v++) {
-                    acc[u * MAX_LB + v] += wv * xv[v];
+                    acc[u * MAX_LB + v] = fma(wv, xv[v], acc[u * MAX_LB + v]);
                 }
             }
         }
@@ -159,7 +161,7 @@ fn transposed(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_i
             for (var u = 0u; u < RB; u++) {
                 let wv = w[wo + wcol[u]];
                 for (var v = 0u; v < LB; v++) {
-                    acc[u * MAX_LB + v] += wv * gv[v];
+                    acc[u * MAX_LB + v] = fma(wv, gv[v], acc[u * MAX_LB + v]);
                 }
             }
         }
@@ -196,7 +198,7 @@ fn weight_grad(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_
             }
             for (var u = 0u; u < RB; u++) {
                 for (var v = 0u; v < LB; v++) {
-                    acc[u * MAX_LB + v] += gv[u] * xv[v];
+                    acc[u * MAX_LB + v] = fma(gv[u], xv[v], acc[u * MAX_LB + v]);
                 }
             }
         }
@@ -237,3 +239,146 @@ fn bias_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
     }
     dst[o] = prev + s;
 }
+
+
+// ---- Blocked variants (`*_blocked`): the same sums in the same order as the entries above, with
+// BR channels per workgroup (uniform, so their weight or gradient loads are scalar broadcasts)
+// and 4 columns per invocation, WG apart, kept as one vec4 accumulator per channel. Constant
+// indices keep every accumulator in registers; this is the shape that runs near the adapter's
+// GEMM rate on a CPU adapter, where the entries above spend most of their time on the indexing
+// of their MAX_RB x MAX_LB block.
+
+const MAX_BR: u32 = 16u;
+override BR: u32 = 8u;
+
+// The 4 columns of this invocation.
+fn columns4(wid: vec3<u32>, lid: u32) -> vec4<u32> {
+    return wid.x * WG * 4u + lid + vec4(0u, 1u, 2u, 3u) * WG;
+}
+
+fn gather4(at: vec4<u32>, inside: vec4<bool>) -> vec4<f32> {
+    return select(vec4(0.0), vec4(src[at.x], src[at.y], src[at.z], src[at.w]), inside);
+}
+
+// dst [B, C, L] (+)= acc (+ bias) for (b, l) columns `cols`, channels c0.. of this workgroup.
+fn store_blocked(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, c0: u32, c: u32, l: u32) {
+    let ncol = p.b * l;
+    for (var v = 0u; v < 4u; v++) {
+        let col = cols[v];
+        for (var u = 0u; u < BR; u++) {
+            let ch = c0 + u;
+            if col < ncol && ch < c {
+                let at = ((col / l) * c + ch) * l + col % l;
+                var add = 0.0;
+                if (p.flags & 1u) != 0u {
+                    add = bias[ch];
+                }
+                var prev = 0.0;
+                if (p.flags & 2u) != 0u {
+                    prev = dst[at];
+                }
+                dst[at] = prev + (*acc)[u][v] + add;
+            }
+        }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn forward_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * BR;
+    let cols = columns4(wid, lid);
+    let c = min(cols, vec4(p.b * p.ly - 1u));
+    let lcol = c % p.ly;
+    let xbase = (c / p.ly) * (p.cx * p.lx);
+    var wrow: array<u32, MAX_BR>;
+    for (var u = 0u; u < BR; u++) {
+        wrow[u] = min(o0 + u, p.cy - 1u) * p.cx * p.k;
+    }
+    var acc: array<vec4<f32>, MAX_BR>;
+    let last = vec4(i32(p.lx) - 1);
+    for (var j = 0u; j < p.k; j++) {
+        let q = vec4<i32>(lcol * p.stride + j) - i32(p.pad);
+        let inside = q >= vec4(0) & q <= last;
+        let pos = xbase + vec4<u32>(clamp(q, vec4(0), last));
+        for (var i = 0u; i < p.cx; i++) {
+            let xv = gather4(pos + i * p.lx, inside);
+            let wi = i * p.k + j;
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(w[wrow[u] + wi]), xv, acc[u]);
+            }
+        }
+    }
+    store_blocked(&acc, cols, o0, p.cy, p.ly);
+}
+
+@compute @workgroup_size(WG)
+fn transposed_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i0 = wid.y * BR;
+    let cols = columns4(wid, lid);
+    let c = min(cols, vec4(p.b * p.lx - 1u));
+    let mcol = c % p.lx;
+    let gbase = (c / p.lx) * (p.cy * p.ly);
+    var wcol: array<u32, MAX_BR>;
+    for (var u = 0u; u < BR; u++) {
+        wcol[u] = min(i0 + u, p.cx - 1u) * p.k;
+    }
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var j = 0u; j < p.k; j++) {
+        let num = vec4<i32>(mcol + p.pad) - i32(j);
+        let un = vec4<u32>(max(num, vec4(0)));
+        let l = un / p.stride;
+        let inside = num >= vec4(0) & un % p.stride == vec4(0u) & l < vec4(p.ly);
+        let pos = gbase + min(l, vec4(p.ly - 1u));
+        for (var o = 0u; o < p.cy; o++) {
+            let gv = gather4(pos + o * p.ly, inside);
+            let wo = o * p.cx * p.k + j;
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(w[wo + wcol[u]]), gv, acc[u]);
+            }
+        }
+    }
+    store_blocked(&acc, cols, i0, p.cx, p.lx);
+}
+
+@compute @workgroup_size(WG)
+fn weight_grad_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * BR;
+    let ncol = p.cx * p.k;
+    let cols = columns4(wid, lid);
+    let c = min(cols, vec4(ncol - 1u));
+    let tap = c % p.k;
+    let xrow = (c / p.k) * p.lx;
+    var grow: array<u32, MAX_BR>;
+    for (var u = 0u; u < BR; u++) {
+        grow[u] = min(o0 + u, p.cy - 1u) * p.ly;
+    }
+    var acc: array<vec4<f32>, MAX_BR>;
+    let last = vec4(i32(p.lx) - 1);
+    for (var b = 0u; b < p.b; b++) {
+        let xb = b * p.cx * p.lx + xrow;
+        let gb = b * p.cy * p.ly;
+        for (var l = 0u; l < p.ly; l++) {
+            let q = vec4<i32>(l * p.stride + tap) - i32(p.pad);
+            let ok = q >= vec4(0) & q <= last;
+            let at = xb + vec4<u32>(clamp(q, vec4(0), last));
+            let xv = select(vec4(0.0), vec4(other[at.x], other[at.y], other[at.z], other[at.w]), ok);
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(src[gb + grow[u] + l]), xv, acc[u]);
+            }
+        }
+    }
+    for (var v = 0u; v < 4u; v++) {
+        for (var u = 0u; u < BR; u++) {
+            let o = o0 + u;
+            if cols[v] < ncol && o < p.cy {
+                let at = o * ncol + cols[v];
+                var prev = 0.0;
+                if (p.flags & 2u) != 0u {
+                    prev = dst[at];
+                }
+                dst[at] = prev + acc[u][v];
+            }
+        }
+    }
+}
+

@@ -60,12 +60,17 @@ impl Default for Config {
 pub struct GpuConfig {
     /// Longest wait for one GPU submission before it counts as a hang, seconds. Default: 120.
     pub poll_timeout_s: f64,
+    /// Time each kernel family's variants on the shapes a run meets and keep the fastest, cached
+    /// per adapter under the user's cache directory (docs/kernels.md). Results do not depend on
+    /// it. Default: true.
+    pub autotune: bool,
 }
 
 impl Default for GpuConfig {
     fn default() -> Self {
         Self {
             poll_timeout_s: 120.0,
+            autotune: true,
         }
     }
 }
@@ -74,6 +79,8 @@ impl GpuConfig {
     pub fn options(&self) -> crate::gpu::GpuOptions {
         crate::gpu::GpuOptions {
             poll_timeout: std::time::Duration::from_secs_f64(self.poll_timeout_s),
+            autotune: self.autotune,
+            ..Default::default()
         }
     }
 }

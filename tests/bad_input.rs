@@ -483,6 +483,7 @@ fn gpu_poll_timeout_names_what_was_running() {
     use adaplan::nn::ops::elementwise;
     let ctx = GpuContext::new(&GpuOptions {
         poll_timeout: std::time::Duration::from_nanos(1),
+        ..Default::default()
     })
     .unwrap();
     let n = 1 << 22;

@@ -6,8 +6,11 @@ mod common;
 use adaplan::bench::kernels::{KernelBench, run};
 use adaplan::nn::unet::UnetConfig;
 
-/// `bench kernels` on a toy CFG U-Net (dim 8, mults 1,2, H 8, batch 2) with K steps.
+/// `bench kernels` on a toy CFG U-Net (dim 8, mults 1,2, H 8, batch 2) with K steps. One at a
+/// time: profiling is the context's, and the tests share one context.
 fn toy_bench(k: usize) -> String {
+    static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     let ctx = common::gpu();
     let unet = UnetConfig {
         obs_dim: 5,
@@ -18,12 +21,22 @@ fn toy_bench(k: usize) -> String {
         kernel_size: 5,
         n_groups: 8,
     };
-    run(ctx, &KernelBench { unet, batch: 2, k }).unwrap()
+    run(
+        ctx,
+        &KernelBench {
+            unet,
+            batch: 2,
+            k,
+            peak_n: 64,
+        },
+    )
+    .unwrap()
 }
 
 #[test]
 fn kernel_bench_reports_every_family() {
     let md = toy_bench(3);
+    let tables = md.split("## One training step").nth(1).unwrap();
     for k in [
         "conv1d::forward",
         "conv1d::weight_grad",
@@ -33,7 +46,7 @@ fn kernel_bench_reports_every_family() {
         "ddpm::step",
         "ddpm::init",
     ] {
-        let row = md
+        let row = tables
             .lines()
             .find(|l| l.starts_with(&format!("| {k}")))
             .unwrap_or_else(|| panic!("{k} missing:\n{md}"));
@@ -41,6 +54,30 @@ fn kernel_bench_reports_every_family() {
         assert!(total > 0.0, "{row}");
     }
     assert!(md.contains("One sampling call: 2 plans, K 3"), "{md}");
+    // the summary: the last line is JSON with the ceiling, both sides and the conv families
+    let json: serde_json::Value = serde_json::from_str(md.lines().last().unwrap()).unwrap();
+    assert!(json["peak_gemm_gflops"].as_f64().unwrap() > 0.0, "{json}");
+    assert!(
+        json["baseline"]["sample_call_s"].as_f64().unwrap() > 0.0,
+        "{json}"
+    );
+    let fams = json["families"].as_array().unwrap();
+    for f in [
+        "conv1d::forward",
+        "conv1d::transposed",
+        "conv1d::weight_grad",
+    ] {
+        let row = fams
+            .iter()
+            .find(|r| r["name"] == f)
+            .unwrap_or_else(|| panic!("{f}: {json}"));
+        assert!(row["gflops"].as_f64().unwrap() > 0.0 && row["ratio"].as_f64().unwrap() > 0.0);
+    }
+    // the U-Net forward's own dispatches, counted where it records them
+    assert!(
+        json["dispatches_per_forward"].as_u64().unwrap() > 20,
+        "{json}"
+    );
     assert!(
         md.contains(", 3 NFE)"),
         "one NFE per step, CFG's halves in one forward: {md}"

@@ -1,7 +1,10 @@
-//! `adaplan bench kernels`: where the GPU time of the planner goes, kernel by kernel. One
-//! U-Net forward + backward + Adam step and one K-step CFG sampling call are timed with every
-//! dispatch profiled (timestamp queries where the adapter has them), after a warm-up pass that
-//! pays shader compilation.
+//! `adaplan bench kernels`: where the GPU time of the planner goes, kernel by kernel, against
+//! the adapter's own ceiling. One U-Net forward + backward + Adam step and one K-step CFG
+//! sampling call are timed with every dispatch profiled (timestamp queries where the adapter
+//! has them) after a warm-up pass that pays shader compilation, and again unprofiled (wall
+//! clock, best of a few). Both phases run twice, side by side: with the conv kernels the tuner
+//! (or the default) chooses, and with the first ones (`conv1d::Variant::Direct`) as the
+//! baseline. The ceiling is the best linear GEMM variant on a square product.
 
 use super::flops;
 use crate::diffusion::denoiser::UnetDenoiser;
@@ -9,7 +12,9 @@ use crate::diffusion::init::init_values;
 use crate::diffusion::sample::{SamplerKind, SamplerSpec, sample};
 use crate::diffusion::schedule::Schedule;
 use crate::gpu::GpuContext;
+use crate::gpu::tune;
 use crate::nn::ops::optim::Adam;
+use crate::nn::ops::{conv1d, linear};
 use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
 use anyhow::Result;
 use std::time::Instant;
@@ -19,9 +24,12 @@ pub struct KernelBench {
     pub unet: UnetConfig,
     pub batch: usize,
     pub k: usize,
+    /// Side of the square GEMM that measures the ceiling (1024 on the command line).
+    pub peak_n: usize,
 }
 
-fn train_step(ctx: &GpuContext, net: &mut TemporalUnet, b: usize) -> Result<()> {
+/// One training step; returns how many dispatches its forward recorded.
+fn train_step(ctx: &GpuContext, net: &mut TemporalUnet, b: usize) -> Result<usize> {
     let c = net.cfg.clone();
     let x = ctx.upload_f32(
         "x",
@@ -45,47 +53,80 @@ fn train_step(ctx: &GpuContext, net: &mut TemporalUnet, b: usize) -> Result<()> 
     };
     let mut batch = ctx.batch("bench kernels: train step");
     net.record_forward(ctx, &mut batch, &inp)?;
+    let forward = batch.len();
     net.record_backward(ctx, &mut batch, &gy)?;
     net.record_adam(ctx, &mut batch, &Adam::default())?;
-    batch.run()
+    batch.run()?;
+    Ok(forward)
 }
 
-/// Runs both phases and returns the report (markdown).
-pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
+/// The adapter's ceiling: GFLOP/s of `linear::gemm` (its vec4 `gemm_kdot` variant) on an
+/// n x n x n product, best of two after a warm-up.
+pub fn peak_gemm(ctx: &GpuContext, n: usize) -> Result<f64> {
+    let t = |name: &str| ctx.zeros(name, &[n, n], crate::gpu::DType::F32);
+    let (a, b, c) = (t("peak a")?, t("peak b")?, t("peak c")?);
+    let once = || -> Result<f64> {
+        let g = linear::Gemm {
+            a: linear::Operand::new(&a, 0, n, 1),
+            b: linear::Operand::new(&b, 0, 1, n),
+            c: linear::Operand::new(&c, 0, n, 1),
+            bias: None,
+            batch: 1,
+            rows: n,
+            cols: n,
+            depth: n,
+            accumulate: false,
+        };
+        let ((), s) = ctx.profiled(|| {
+            let mut bt = ctx.batch("bench kernels: peak gemm");
+            linear::gemm(ctx, &mut bt, &g)?;
+            bt.run()
+        })?;
+        Ok(2.0 * (n as f64).powi(3) / s / 1e9)
+    };
+    once()?;
+    Ok(once()?.max(once()?))
+}
+
+/// One configuration's measurements (chosen variants or the baseline).
+struct Side {
+    train_s: f64,
+    train_wall_s: f64,
+    train_table: String,
+    sample_s: f64,
+    sample_wall_s: f64,
+    sample_table: String,
+    nfe: usize,
+    families: Vec<(&'static str, f64)>,
+    dispatches_per_forward: usize,
+}
+
+fn best_wall(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    let mut best = f64::INFINITY;
+    for _ in 0..reps {
+        let t0 = Instant::now();
+        f()?;
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    Ok(best)
+}
+
+fn measure(ctx: &GpuContext, kb: &KernelBench) -> Result<Side> {
     let cfg = &kb.unet;
     let mut net = TemporalUnet::new(ctx, cfg.clone(), &init_values(cfg, 0))?;
-    let mut out = format!(
-        "# Kernel benchmark on {} ({:?}, {:?})\n\nU-Net obs {} dim {} mults {:?} H {} (returns MLP: {}), batch {}, K {}; times from {}.\n",
-        ctx.info.name,
-        ctx.info.backend,
-        ctx.info.device_type,
-        cfg.obs_dim,
-        cfg.dim,
-        cfg.dim_mults,
-        cfg.horizon,
-        cfg.returns_condition,
-        kb.batch,
-        kb.k,
-        if ctx.has_timestamps() {
-            "GPU timestamp queries"
-        } else {
-            "wall-clock per dispatch"
+    let dispatches_per_forward = train_step(ctx, &mut net, kb.batch)?; // warm-up, tuning
+    let (_, train_s) = ctx.profiled(|| train_step(ctx, &mut net, kb.batch))?;
+    let train_table = ctx.kernel_table();
+    let mut families: Vec<(&'static str, f64)> = Vec::new();
+    let add_families = |families: &mut Vec<(&'static str, f64)>| {
+        for (name, st) in ctx.family_stats() {
+            if let Some(g) = st.gflops() {
+                families.push((name, g));
+            }
         }
-    );
-    train_step(ctx, &mut net, kb.batch)?; // warm-up: shader compilation
-    let t0 = Instant::now();
-    let ((), gpu_s) = ctx.profiled(|| train_step(ctx, &mut net, kb.batch))?;
-    let wall = t0.elapsed().as_secs_f64();
-    let fl = flops::unet_train(cfg, kb.batch);
-    out += &format!(
-        "\n## One training step (forward + backward + Adam), batch {}\n\nkernel time {:.3} s, {:.2} GFLOP/s over the conv and linear FLOPs ({:.2} GFLOP); wall {:.3} s with per-dispatch timing on\n\n{}",
-        kb.batch,
-        gpu_s,
-        fl / gpu_s / 1e9,
-        fl / 1e9,
-        wall,
-        ctx.kernel_table()
-    );
+    };
+    add_families(&mut families);
+    let train_wall_s = best_wall(3, || train_step(ctx, &mut net, kb.batch).map(|_| ()))?;
     let mut den = UnetDenoiser::new(net);
     let spec = SamplerSpec {
         prediction: crate::diffusion::sample::Prediction::Eps,
@@ -100,12 +141,111 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
     let req: Vec<u32> = (0..kb.batch as u32).collect();
     let ret = vec![0.9f32; kb.batch];
     let cond = cfg.returns_condition.then_some(&ret[..]);
-    sample(ctx, &mut den, &schedule, &spec, &s0, &req, cond)?; // warm-up
-    let ((_, stats), gpu_s) =
-        ctx.profiled(|| sample(ctx, &mut den, &schedule, &spec, &s0, &req, cond))?;
-    let fl = flops::unet_sample(cfg, kb.batch, kb.k);
+    let mut call = || sample(ctx, &mut den, &schedule, &spec, &s0, &req, cond);
+    call()?; // warm-up
+    let ((_, stats), sample_s) = ctx.profiled(&mut call)?;
+    let sample_table = ctx.kernel_table();
+    // the sampling call's forward-only families, named apart from the training step's
+    let mut sample_families = Vec::new();
+    add_families(&mut sample_families);
+    for (name, g) in sample_families {
+        if name == "conv1d::forward" {
+            families.push(("sample:conv1d::forward", g));
+        }
+    }
+    let sample_wall_s = best_wall(2, || call().map(|_| ()))?;
+    Ok(Side {
+        train_s,
+        train_wall_s,
+        train_table,
+        sample_s,
+        sample_wall_s,
+        sample_table,
+        nfe: stats.nfe,
+        families,
+        dispatches_per_forward,
+    })
+}
+
+/// Runs both phases with the chosen and the baseline conv kernels; returns the report
+/// (markdown) whose last line is its JSON summary.
+pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
+    let cfg = &kb.unet;
+    let peak = peak_gemm(ctx, kb.peak_n)?;
+    let chosen = measure(ctx, kb)?;
+    let base = {
+        use crate::gpu::tune::Variant as _;
+        let _forced = tune::force(conv1d::FAMILY, conv1d::Variant::Direct.label());
+        measure(ctx, kb)?
+    };
+    let train_fl = flops::unet_train(cfg, kb.batch);
+    let sample_fl = flops::unet_sample(cfg, kb.batch, kb.k);
+    let mut out = format!(
+        "# Kernel benchmark on {} ({:?}, {:?})\n\nU-Net obs {} dim {} mults {:?} H {} (returns MLP: {}), batch {}, K {}; times from {}; conv variants {}.\n",
+        ctx.info.name,
+        ctx.info.backend,
+        ctx.info.device_type,
+        cfg.obs_dim,
+        cfg.dim,
+        cfg.dim_mults,
+        cfg.horizon,
+        cfg.returns_condition,
+        kb.batch,
+        kb.k,
+        if ctx.has_timestamps() {
+            "GPU timestamp queries"
+        } else {
+            "wall-clock per dispatch"
+        },
+        if ctx.tuner.enabled() {
+            "tuned on this adapter (gpu::tune)"
+        } else {
+            "at their fixed default (tuning off)"
+        }
+    );
     out += &format!(
-        "\n## One sampling call: {} plans, K {} DDPM{}\n\nkernel time {:.3} s ({:.2} ms per NFE, {} NFE), {:.2} GFLOP/s\n\n{}",
+        "\n## Ceiling\n\nlinear::gemm (gemm_kdot) on {n} x {n} x {n}: {peak:.2} GFLOP/s\n",
+        n = kb.peak_n
+    );
+    let row =
+        |what: &str, b: f64, c: f64| format!("| {what} | {b:.4} | {c:.4} | {:.2}x |\n", b / c);
+    out += "\n## Chosen conv variants against the first ones, same run\n\n| seconds | baseline (direct conv) | chosen | speed-up |\n|---|---:|---:|---:|\n";
+    out += &row("training step, kernel time", base.train_s, chosen.train_s);
+    out += &row(
+        "training step, wall (unprofiled)",
+        base.train_wall_s,
+        chosen.train_wall_s,
+    );
+    out += &row("sampling call, kernel time", base.sample_s, chosen.sample_s);
+    out += &row(
+        "sampling call, wall (unprofiled)",
+        base.sample_wall_s,
+        chosen.sample_wall_s,
+    );
+    out += "\n| family | chosen GFLOP/s | of peak | baseline GFLOP/s |\n|---|---:|---:|---:|\n";
+    for (name, g) in &chosen.families {
+        let b = base
+            .families
+            .iter()
+            .find(|f| f.0 == *name)
+            .map_or(f64::NAN, |f| f.1);
+        out += &format!("| {name} | {g:.2} | {:.0} % | {b:.2} |\n", 100.0 * g / peak);
+    }
+    out += &format!(
+        "\nDispatches per U-Net forward: {}.\n",
+        chosen.dispatches_per_forward
+    );
+    out += &format!(
+        "\n## One training step (forward + backward + Adam), batch {}\n\nkernel time {:.3} s, {:.2} GFLOP/s over the conv and linear FLOPs ({:.2} GFLOP); wall {:.3} s unprofiled\n\n{}",
+        kb.batch,
+        chosen.train_s,
+        train_fl / chosen.train_s / 1e9,
+        train_fl / 1e9,
+        chosen.train_wall_s,
+        chosen.train_table
+    );
+    out += &format!(
+        "\n## One sampling call: {} plans, K {} DDPM{}\n\nkernel time {:.3} s ({:.2} ms per NFE, {} NFE), {:.2} GFLOP/s; wall {:.3} s unprofiled\n\n{}",
         kb.batch,
         kb.k,
         if cfg.returns_condition {
@@ -113,11 +253,37 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         } else {
             ""
         },
-        gpu_s,
-        1e3 * gpu_s / stats.nfe.max(1) as f64,
-        stats.nfe,
-        fl / gpu_s / 1e9,
-        ctx.kernel_table()
+        chosen.sample_s,
+        1e3 * chosen.sample_s / chosen.nfe.max(1) as f64,
+        chosen.nfe,
+        sample_fl / chosen.sample_s / 1e9,
+        chosen.sample_wall_s,
+        chosen.sample_table
     );
+    let fam = |side: &Side| {
+        side.families
+            .iter()
+            .map(|(n, g)| serde_json::json!({"name": n, "gflops": g, "ratio": g / peak}))
+            .collect::<Vec<_>>()
+    };
+    let json = serde_json::json!({
+        "adapter": ctx.info.name,
+        "peak_gemm_gflops": peak,
+        "train_step_s": chosen.train_s,
+        "train_step_gflops": train_fl / chosen.train_s / 1e9,
+        "sample_call_s": chosen.sample_s,
+        "sample_call_gflops": sample_fl / chosen.sample_s / 1e9,
+        "dispatches_per_forward": chosen.dispatches_per_forward,
+        "families": fam(&chosen),
+        "wall": {"train_step_s": chosen.train_wall_s, "sample_call_s": chosen.sample_wall_s},
+        "baseline": {
+            "conv": "direct",
+            "train_step_s": base.train_s,
+            "sample_call_s": base.sample_s,
+            "wall": {"train_step_s": base.train_wall_s, "sample_call_s": base.sample_wall_s},
+            "families": fam(&base),
+        },
+    });
+    out += &format!("\n{json}\n");
     Ok(out)
 }

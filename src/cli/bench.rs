@@ -30,6 +30,12 @@ pub struct KernelArgs {
     /// Diffusion steps of the sampling call.
     #[arg(long, default_value_t = 10)]
     pub k: usize,
+    /// Side of the square GEMM that measures the adapter's ceiling.
+    #[arg(long, default_value_t = 1024)]
+    pub peak_n: usize,
+    /// Run each conv family's fixed default instead of timing its variants.
+    #[arg(long)]
+    pub no_tune: bool,
     /// Write the report here as well as printing it.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -46,11 +52,15 @@ fn kernels(a: &KernelArgs) -> Result<()> {
         n_groups: crate::nn::unet::GROUPS,
     };
     unet.validate()?;
-    let ctx = GpuContext::new(&Default::default())?;
+    let ctx = GpuContext::new(&crate::gpu::GpuOptions {
+        autotune: !a.no_tune,
+        ..Default::default()
+    })?;
     let kb = crate::bench::kernels::KernelBench {
         unet,
         batch: a.batch,
         k: a.k,
+        peak_n: a.peak_n,
     };
     let md = crate::bench::kernels::run(&ctx, &kb)?;
     print!("{md}");

@@ -19,12 +19,19 @@ use std::time::Duration;
 pub struct GpuOptions {
     /// Longest wait for one submission before it is reported as a hang.
     pub poll_timeout: Duration,
+    /// Choose kernel variants by measurement (`tune`); off runs each family's fixed default.
+    pub autotune: bool,
+    /// Where measured choices persist; None keeps them in memory.
+    pub tune_cache: Option<std::path::PathBuf>,
 }
 
 impl Default for GpuOptions {
+    /// Tuning off: tests and library users get the fixed defaults unless they ask.
     fn default() -> Self {
         Self {
             poll_timeout: Duration::from_secs(120),
+            autotune: false,
+            tune_cache: super::tune::default_cache_dir(),
         }
     }
 }
@@ -39,6 +46,7 @@ pub struct GpuContext {
     pub poll_timeout: Duration,
     pub(crate) pipelines: PipelineCache,
     pub(crate) profiler: Mutex<Profiler>,
+    pub tuner: super::tune::Tuner,
     /// Errors wgpu reported outside an error scope (kept, then raised at the next submit).
     pub(crate) uncaptured: Arc<Mutex<Vec<String>>>,
 }
@@ -149,7 +157,9 @@ impl GpuContext {
             sink.lock().unwrap().push(e.to_string());
         }));
         let profiler = Profiler::new();
+        let tuner = super::tune::Tuner::new(opts.autotune, opts.tune_cache.clone(), &info);
         Ok(Self {
+            tuner,
             device,
             queue,
             info,

@@ -5,6 +5,7 @@ pub mod pipeline;
 pub mod shaders;
 pub mod tensor;
 pub mod timing;
+pub mod tune;
 
 pub use context::{GpuContext, GpuOptions};
 pub use pipeline::{Batch, Bind, Kernel, TIMED_DISPATCHES_PER_SET};

@@ -222,6 +222,8 @@ struct Cmd {
     params: Option<(u64, u64)>,
     binds: Vec<(u32, Bind)>,
     groups: [u32; 3],
+    /// Family and arithmetic for the profiler (`Batch::count`).
+    family: Option<(&'static str, f64)>,
 }
 
 /// Distinct kernel names an error message lists before "...".
@@ -230,6 +232,37 @@ const KERNELS_NAMED: usize = 5;
 /// Dispatches timed per query set: wgpu caps a set at `QUERY_SET_MAX_QUERIES` (4096), two
 /// timestamps per dispatch.
 pub const TIMED_DISPATCHES_PER_SET: usize = (wgpu::QUERY_SET_MAX_QUERIES / 2) as usize;
+
+/// The bind group of one recorded dispatch: its slice of the batch's parameter buffer at
+/// binding 0, then its storage bindings.
+fn bind_group(ctx: &GpuContext, c: &Cmd, params_buf: Option<&wgpu::Buffer>) -> wgpu::BindGroup {
+    let mut entries = Vec::with_capacity(c.binds.len() + 1);
+    if let (Some((off, size)), Some(buf)) = (c.params, params_buf) {
+        entries.push(wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: buf,
+                offset: off,
+                size: std::num::NonZeroU64::new(size),
+            }),
+        });
+    }
+    for (i, b) in &c.binds {
+        entries.push(wgpu::BindGroupEntry {
+            binding: *i,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &b.buffer,
+                offset: b.offset,
+                size: b.size.and_then(std::num::NonZeroU64::new),
+            }),
+        });
+    }
+    ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some(&c.kernel.name),
+        layout: &c.kernel.layout,
+        entries: &entries,
+    })
+}
 
 /// Dispatches recorded in order and sent as one submission; nothing is read back until the
 /// caller asks for a tensor.
@@ -287,8 +320,18 @@ impl Batch<'_> {
             params,
             binds: binds.to_vec(),
             groups,
+            family: None,
         });
         Ok(())
+    }
+
+    /// Names the family of the last recorded dispatch (e.g. `conv1d::forward`, whatever
+    /// variant runs it) and the floating-point operations it does, for the profile's per-family
+    /// rates.
+    pub fn count(&mut self, family: &'static str, flops: f64) {
+        if let Some(c) = self.cmds.last_mut() {
+            c.family = Some((family, flops));
+        }
     }
 
     fn bind_groups(&self) -> Result<Vec<wgpu::BindGroup>> {
@@ -303,47 +346,28 @@ impl Batch<'_> {
                 },
             )
         });
-        self.cmds
-            .iter()
-            .map(|c| {
-                let mut entries = Vec::with_capacity(c.binds.len() + 1);
-                if let (Some((off, size)), Some(buf)) = (c.params, params_buf.as_ref()) {
-                    entries.push(wgpu::BindGroupEntry {
-                        binding: 0,
-                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                            buffer: buf,
-                            offset: off,
-                            size: std::num::NonZeroU64::new(size),
-                        }),
-                    });
-                }
-                for (i, b) in &c.binds {
-                    entries.push(wgpu::BindGroupEntry {
-                        binding: *i,
-                        resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                            buffer: &b.buffer,
-                            offset: b.offset,
-                            size: b.size.and_then(std::num::NonZeroU64::new),
-                        }),
-                    });
-                }
-                scoped(
-                    ctx,
-                    || format!("binding buffers for kernel {}", c.kernel.name),
-                    || {
-                        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                            label: Some(&c.kernel.name),
-                            layout: &c.kernel.layout,
-                            entries: &entries,
-                        })
-                    },
+        // One error scope for the whole batch: a scope per bind group costs more than the
+        // binding itself on a fast path of thousands of dispatches.
+        scoped(
+            ctx,
+            || {
+                format!(
+                    "binding buffers for {}",
+                    self.kernels_in(0..self.cmds.len())
                 )
-            })
-            .collect()
+            },
+            || {
+                self.cmds
+                    .iter()
+                    .map(|c| bind_group(ctx, c, params_buf.as_ref()))
+                    .collect()
+            },
+        )
     }
 
-    /// Records dispatches `range`; with `queries`, dispatch i writes timestamps 2 (i - start)
-    /// and 2 (i - start) + 1 of that set.
+    /// Records dispatches `range`; without `queries` all in one compute pass (wgpu orders the
+    /// dispatches inside it by their buffer use), with them one pass per dispatch, whose
+    /// timestamps are 2 (i - start) and 2 (i - start) + 1 of that set.
     fn encode(
         &self,
         enc: &mut wgpu::CommandEncoder,
@@ -351,18 +375,30 @@ impl Batch<'_> {
         groups: &[wgpu::BindGroup],
         queries: Option<&wgpu::QuerySet>,
     ) {
+        let Some(set) = queries else {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(&self.label),
+                timestamp_writes: None,
+            });
+            for i in range {
+                let c = &self.cmds[i];
+                pass.set_pipeline(&c.kernel.pipeline);
+                pass.set_bind_group(0, &groups[i], &[]);
+                pass.dispatch_workgroups(c.groups[0], c.groups[1], c.groups[2]);
+            }
+            return;
+        };
         let first = range.start;
         for i in range {
             let c = &self.cmds[i];
             let q = 2 * (i - first) as u32;
-            let timestamp_writes = queries.map(|set| wgpu::ComputePassTimestampWrites {
-                query_set: set,
-                beginning_of_pass_write_index: Some(q),
-                end_of_pass_write_index: Some(q + 1),
-            });
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(&c.kernel.name),
-                timestamp_writes,
+                timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                    query_set: set,
+                    beginning_of_pass_write_index: Some(q),
+                    end_of_pass_write_index: Some(q + 1),
+                }),
             });
             pass.set_pipeline(&c.kernel.pipeline);
             pass.set_bind_group(0, &groups[i], &[]);
@@ -460,7 +496,7 @@ impl Batch<'_> {
             }
             let mut prof = ctx.profiler.lock().unwrap();
             for (i, ns) in range.zip(times) {
-                prof.add(&self.cmds[i].kernel.name, ns);
+                prof.add(&self.cmds[i].kernel.name, ns, self.cmds[i].family);
             }
             last = Some(idx);
         }

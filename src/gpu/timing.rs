@@ -9,9 +9,16 @@ use std::collections::BTreeMap;
 pub struct KernelStat {
     pub count: u64,
     pub total_ns: f64,
+    /// Arithmetic the dispatches declared (`Batch::count`); 0 for kernels that declare none.
+    pub flops: f64,
 }
 
 impl KernelStat {
+    /// GFLOP/s over the declared arithmetic, when there is some.
+    pub fn gflops(&self) -> Option<f64> {
+        (self.flops > 0.0 && self.total_ns > 0.0).then(|| self.flops / self.total_ns)
+    }
+
     pub fn mean_ns(&self) -> f64 {
         if self.count == 0 {
             0.0
@@ -24,6 +31,8 @@ impl KernelStat {
 pub struct Profiler {
     pub(crate) enabled: bool,
     stats: BTreeMap<String, KernelStat>,
+    /// The same times summed by family (an op's entry whatever variant ran it).
+    families: BTreeMap<&'static str, KernelStat>,
 }
 
 pub(crate) struct TimedSet {
@@ -81,6 +90,7 @@ impl Profiler {
         Self {
             enabled: false,
             stats: BTreeMap::new(),
+            families: BTreeMap::new(),
         }
     }
 
@@ -94,10 +104,17 @@ impl Profiler {
         }
     }
 
-    pub(crate) fn add(&mut self, kernel: &str, ns: f64) {
-        let s = self.stats.entry(kernel.to_string()).or_default();
-        s.count += 1;
-        s.total_ns += ns;
+    pub(crate) fn add(&mut self, kernel: &str, ns: f64, family: Option<(&'static str, f64)>) {
+        let flops = family.map_or(0.0, |f| f.1);
+        let add = |s: &mut KernelStat| {
+            s.count += 1;
+            s.total_ns += ns;
+            s.flops += flops;
+        };
+        add(self.stats.entry(kernel.to_string()).or_default());
+        if let Some((name, _)) = family {
+            add(self.families.entry(name).or_default());
+        }
     }
 }
 
@@ -124,8 +141,16 @@ impl GpuContext {
         p.stats.iter().map(|(k, v)| (k.clone(), *v)).collect()
     }
 
+    /// Times by family (see `Batch::count`), in name order.
+    pub fn family_stats(&self) -> Vec<(&'static str, KernelStat)> {
+        let p = self.profiler.lock().unwrap();
+        p.families.iter().map(|(k, v)| (*k, *v)).collect()
+    }
+
     pub fn reset_kernel_stats(&self) {
-        self.profiler.lock().unwrap().stats.clear();
+        let mut p = self.profiler.lock().unwrap();
+        p.stats.clear();
+        p.families.clear();
     }
 
     /// The per-kernel table (count, total, mean), most expensive first.
@@ -137,10 +162,13 @@ impl GpuContext {
         } else {
             "wall-clock"
         };
-        let mut s = "| kernel | count | total ms | mean us |\n|---|---:|---:|---:|\n".to_string();
+        let mut s =
+            "| kernel | count | total ms | mean us | GFLOP/s |\n|---|---:|---:|---:|---:|\n"
+                .to_string();
         for (k, v) in rows {
+            let rate = v.gflops().map_or(String::new(), |g| format!("{g:.2}"));
             s += &format!(
-                "| {k} | {} | {:.3} | {:.1} |\n",
+                "| {k} | {} | {:.3} | {:.1} | {rate} |\n",
                 v.count,
                 v.total_ns / 1e6,
                 v.mean_ns() / 1e3

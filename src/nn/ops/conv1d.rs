@@ -1,14 +1,16 @@
 //! Host side of `shaders/conv1d.wgsl`: Conv1d forward and its gradients. ConvTranspose1d
 //! (`conv_transpose1d.rs`) runs on the same kernels with the roles of the two sides swapped.
 
-use crate::gpu::{Batch, GpuContext, Kernel, Tensor};
+use crate::gpu::tune;
+use crate::gpu::{Batch, Bind, DType, GpuContext, Kernel, Tensor};
 use anyhow::{Result, bail};
 use std::sync::Arc;
 
 const SHADER: &str = "conv1d";
+/// The tuner's name for this family (one choice per entry and shape).
+pub const FAMILY: &str = "conv1d";
 const WG: u32 = 64;
-/// Register block: channels per workgroup x columns per thread. Small blocks suit a CPU
-/// adapter; a real GPU can take up to 16 x 4 (the shader's MAX_RB / MAX_LB).
+/// The Direct variant's register block: channels per workgroup x columns per thread.
 const RB: u32 = 4;
 const LB: u32 = 4;
 const FLAG_BIAS: u32 = 1;
@@ -102,48 +104,178 @@ fn check_bias(bias: &Tensor, c: u32) -> Result<()> {
     bias.expect_shape(&[c as usize])
 }
 
-/// Workgroup width and columns per invocation for one dispatch over `ncol` columns.
-#[derive(Clone, Copy)]
-struct Launch {
-    wg: u32,
-    lb: u32,
+/// Which of the file's three sums a dispatch runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Entry {
+    /// y side from x side (Conv1d forward, ConvTranspose1d input gradient).
+    Forward,
+    /// x side from y side (Conv1d input gradient, ConvTranspose1d forward).
+    Transposed,
+    /// gw [CY, CX, K] from both sides.
+    WeightGrad,
 }
 
-impl Launch {
-    /// LB columns per invocation unless that leaves fewer invocations than one SIMD vector of a
-    /// CPU adapter (8) or a GPU warp (32); then a workgroup just wide enough, up to WG. Idle
-    /// lanes would run the whole loop for nothing.
-    fn new(ctx: &GpuContext, ncol: usize) -> Launch {
-        let min = if ctx.is_software() { 8 } else { 32 };
-        let mut lb = LB;
-        while lb > 1 && ncol.div_ceil(lb as usize) < min as usize {
-            lb /= 2;
+impl Entry {
+    /// The profile's family name, whatever variant runs the entry.
+    pub fn family(self) -> &'static str {
+        match self {
+            Entry::Forward => "conv1d::forward",
+            Entry::Transposed => "conv1d::transposed",
+            Entry::WeightGrad => "conv1d::weight_grad",
         }
-        let wg = (ncol.div_ceil(lb as usize).next_power_of_two() as u32).clamp(min, WG);
-        Launch { wg, lb }
     }
 
-    fn kernel(self, ctx: &GpuContext, entry: &'static str) -> Result<Arc<Kernel>> {
-        let c = [
-            ("WG", self.wg as f64),
-            ("RB", RB as f64),
-            ("LB", self.lb as f64),
-        ];
-        ctx.kernel(SHADER, entry, &c)
+    /// Output channels (split over workgroups) and columns (split over invocations).
+    fn extent(self, p: &Params) -> (u32, usize) {
+        match self {
+            Entry::Forward => (p.cy, p.b as usize * p.ly as usize),
+            Entry::Transposed => (p.cx, p.b as usize * p.lx as usize),
+            Entry::WeightGrad => (p.cy, (p.cx * p.k) as usize),
+        }
+    }
+}
+
+/// How an entry spreads its work over invocations. Every variant sums each output in the same
+/// order with the same fused multiply-adds, so they agree bit for bit (tested); which one runs
+/// is measured per shape (`gpu::tune`) or [`Variant::DEFAULT`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Variant {
+    /// The first kernels: an RB x LB block per invocation indexed through one array, the
+    /// workgroup just wide enough for the columns. Kept as the baseline the benchmark beats.
+    Direct,
+    /// `br` channels x 4 columns per invocation in vec4 registers, `wg` invocations per
+    /// workgroup (the `*_blocked` entries).
+    Blocked { br: u32, wg: u32 },
+}
+
+impl crate::gpu::tune::Variant for Variant {
+    fn label(&self) -> String {
+        match self {
+            Variant::Direct => "direct".into(),
+            Variant::Blocked { br, wg } => format!("blocked-br{br}-wg{wg}"),
+        }
+    }
+}
+
+impl Variant {
+    pub const DEFAULT: Variant = Variant::Blocked { br: 8, wg: 32 };
+
+    /// What the tuner times: the baseline and every block shape the shader allows.
+    pub fn candidates() -> Vec<Variant> {
+        let mut v = vec![Variant::Direct];
+        for br in [4, 8, 16] {
+            for wg in [8, 32, 64] {
+                v.push(Variant::Blocked { br, wg });
+            }
+        }
+        v
     }
 
-    /// Workgroups for `ncol` columns by `channels` (RB per workgroup).
-    fn grid(self, ctx: &GpuContext, ncol: usize, channels: u32) -> Result<[u32; 3]> {
-        let x = ncol.div_ceil((self.wg * self.lb) as usize);
-        let y = channels.div_ceil(RB) as usize;
+    fn entry_point(self, e: Entry) -> &'static str {
+        match (self, e) {
+            (Variant::Direct, Entry::Forward) => "forward",
+            (Variant::Direct, Entry::Transposed) => "transposed",
+            (Variant::Direct, Entry::WeightGrad) => "weight_grad",
+            (Variant::Blocked { .. }, Entry::Forward) => "forward_blocked",
+            (Variant::Blocked { .. }, Entry::Transposed) => "transposed_blocked",
+            (Variant::Blocked { .. }, Entry::WeightGrad) => "weight_grad_blocked",
+        }
+    }
+
+    /// The pipeline and the workgroup grid for entry `e` on geometry `p`.
+    fn launch(self, ctx: &GpuContext, e: Entry, p: &Params) -> Result<(Arc<Kernel>, [u32; 3])> {
+        let (channels, ncol) = e.extent(p);
+        let (consts, per_group, rows) = match self {
+            Variant::Direct => {
+                let (wg, lb) = direct_shape(ctx, ncol);
+                let c = vec![("WG", wg as f64), ("RB", RB as f64), ("LB", lb as f64)];
+                (c, wg * lb, RB)
+            }
+            Variant::Blocked { br, wg } => (vec![("WG", wg as f64), ("BR", br as f64)], wg * 4, br),
+        };
+        let x = ncol.div_ceil(per_group as usize);
+        let y = channels.div_ceil(rows) as usize;
         let max = ctx.limits.max_compute_workgroups_per_dimension as usize;
         if x > max || y > max {
             bail!(
                 "conv1d: {ncol} columns x {channels} channels need more than {max} workgroups per dimension"
             );
         }
-        Ok([x as u32, y as u32, 1])
+        Ok((
+            ctx.kernel(SHADER, self.entry_point(e), &consts)?,
+            [x as u32, y as u32, 1],
+        ))
     }
+}
+
+/// The Direct variant's workgroup width and columns per invocation: LB columns unless that
+/// leaves fewer invocations than one SIMD vector of a CPU adapter (8) or a GPU warp (32); then
+/// a workgroup just wide enough, up to WG.
+fn direct_shape(ctx: &GpuContext, ncol: usize) -> (u32, u32) {
+    let min = if ctx.is_software() { 8 } else { 32 };
+    let mut lb = LB;
+    while lb > 1 && ncol.div_ceil(lb as usize) < min as usize {
+        lb /= 2;
+    }
+    let wg = (ncol.div_ceil(lb as usize).next_power_of_two() as u32).clamp(min, WG);
+    (wg, lb)
+}
+
+/// The variant for entry `e` on geometry `p`: forced, cached, measured on scratch outputs of
+/// the same shape, or the default.
+fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Result<Variant> {
+    let shape = format!(
+        "{e:?} b{} cx{} lx{} cy{} ly{} k{} s{} p{}",
+        p.b, p.cx, p.lx, p.cy, p.ly, p.k, p.stride, p.pad
+    );
+    let out_len = match e {
+        Entry::Forward => p.b * p.cy * p.ly,
+        Entry::Transposed => p.b * p.cx * p.lx,
+        Entry::WeightGrad => p.cy * p.cx * p.k,
+    };
+    let mut scratch = None;
+    tune::choose(
+        ctx,
+        FAMILY,
+        &shape,
+        &Variant::candidates(),
+        Variant::DEFAULT,
+        |v| {
+            if scratch.is_none() {
+                scratch =
+                    Some(ctx.zeros("conv1d tuning output", &[out_len as usize], DType::F32)?);
+            }
+            let out = scratch.as_ref().expect("made above");
+            let mut b: Vec<(u32, Bind)> = binds.to_vec();
+            for (i, bind) in b.iter_mut() {
+                if *i == 4 {
+                    *bind = out.into();
+                }
+            }
+            let (k, groups) = v.launch(ctx, e, p)?;
+            let mut batch = ctx.batch("conv1d tuning");
+            batch.dispatch(&k, Some(bytemuck::bytes_of(p)), &b, groups)?;
+            let t0 = std::time::Instant::now();
+            batch.run()?;
+            Ok(t0.elapsed().as_secs_f64())
+        },
+    )
+}
+
+/// Records entry `e` with `binds` (binding 4 is the output) in the chosen variant.
+fn dispatch(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    e: Entry,
+    p: &Params,
+    binds: &[(u32, Bind)],
+) -> Result<()> {
+    let v = variant(ctx, e, p, binds)?;
+    let (k, groups) = v.launch(ctx, e, p)?;
+    batch.dispatch(&k, Some(bytemuck::bytes_of(p)), binds, groups)?;
+    let macs = p.b as f64 * p.cy as f64 * p.ly as f64 * p.cx as f64 * p.k as f64;
+    batch.count(e.family(), 2.0 * macs);
+    Ok(())
 }
 
 /// Which way a conv entry maps: `Forward` writes the y side from the x side (bias over CY),
@@ -167,30 +299,23 @@ pub(crate) fn dispatch_apply(
     dst: &Tensor,
     accumulate: bool,
 ) -> Result<()> {
-    let (entry, c, l) = match dir {
-        Dir::Forward => ("forward", p.cy, p.ly),
-        Dir::Transposed => ("transposed", p.cx, p.lx),
+    let (e, c) = match dir {
+        Dir::Forward => (Entry::Forward, p.cy),
+        Dir::Transposed => (Entry::Transposed, p.cx),
     };
     if let Some(bt) = bias {
         check_bias(bt, c)?;
     }
     p.flags = flags(bias.is_some(), accumulate);
-    let ncol = p.b as usize * l as usize;
-    let launch = Launch::new(ctx, ncol);
-    let (k, groups) = (launch.kernel(ctx, entry)?, launch.grid(ctx, ncol, c)?);
     // Without a bias the shader never reads binding 3; any read-only buffer fills the slot.
     let bias = bias.unwrap_or(w);
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &[
-            (1, src.into()),
-            (2, w.into()),
-            (3, bias.into()),
-            (4, dst.into()),
-        ],
-        groups,
-    )
+    let binds = [
+        (1, src.into()),
+        (2, w.into()),
+        (3, bias.into()),
+        (4, dst.into()),
+    ];
+    dispatch(ctx, batch, e, &p, &binds)
 }
 
 /// `weight_grad` entry: gw [CY, CX, K] from the y side `ys` and the x side `xs`.
@@ -205,18 +330,8 @@ pub(crate) fn dispatch_weight_grad(
 ) -> Result<()> {
     gw.expect_shape(&[p.cy as usize, p.cx as usize, p.k as usize])?;
     p.flags = flags(false, accumulate);
-    let ncol = (p.cx * p.k) as usize;
-    let launch = Launch::new(ctx, ncol);
-    let (k, groups) = (
-        launch.kernel(ctx, "weight_grad")?,
-        launch.grid(ctx, ncol, p.cy)?,
-    );
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &[(1, ys.into()), (4, gw.into()), (5, xs.into())],
-        groups,
-    )
+    let binds = [(1, ys.into()), (4, gw.into()), (5, xs.into())];
+    dispatch(ctx, batch, Entry::WeightGrad, &p, &binds)
 }
 
 /// gb[c] (+)= sum over batch and length of g [B, C, L] (the bias gradient of any conv).
@@ -236,7 +351,7 @@ pub fn bias_grad(
         flags: flags(false, accumulate),
         ..bytemuck::Zeroable::zeroed()
     };
-    let k = Launch { wg: WG, lb: 1 }.kernel(ctx, "bias_grad")?;
+    let k = ctx.kernel(SHADER, "bias_grad", &[("WG", WG as f64)])?;
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),

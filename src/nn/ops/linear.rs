@@ -191,7 +191,10 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
             (4, g.c.t.into()),
         ],
         groups,
-    )
+    )?;
+    let macs = g.batch as f64 * g.rows as f64 * g.cols as f64 * g.depth as f64;
+    batch.count("linear::gemm", 2.0 * macs);
+    Ok(())
 }
 
 /// The shader entry point [`gemm`] uses, by which operand runs contiguously where, each only

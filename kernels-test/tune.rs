@@ -1,0 +1,109 @@
+//! The autotune cache (`gpu::tune`): measured choices persist per adapter; a corrupt, foreign
+//! or stale cache is ignored, never trusted; a valid entry is used as it says.
+
+use adaplan::gpu::{DType, GpuContext, GpuOptions};
+use adaplan::nn::ops::conv1d;
+use serde_json::Value;
+use std::path::Path;
+
+fn tuned_ctx(dir: &Path) -> GpuContext {
+    GpuContext::new(&GpuOptions {
+        autotune: true,
+        tune_cache: Some(dir.to_path_buf()),
+        ..Default::default()
+    })
+    .unwrap()
+}
+
+/// Runs one conv forward under profiling; returns the kernel names that ran.
+fn conv_once(ctx: &GpuContext) -> Vec<String> {
+    let x = ctx.zeros("x", &[2, 3, 6], DType::F32).unwrap();
+    let w = ctx.zeros("w", &[4, 3, 5], DType::F32).unwrap();
+    let y = ctx.zeros("y", &[2, 4, 6], DType::F32).unwrap();
+    let ((), _) = ctx
+        .profiled(|| {
+            let mut bt = ctx.batch("tuned conv");
+            conv1d::forward(ctx, &mut bt, &x, &w, None, &y, 1, 2)?;
+            bt.run()
+        })
+        .unwrap();
+    ctx.kernel_stats().into_iter().map(|(n, _)| n).collect()
+}
+
+fn read(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("autotune.json");
+    // corrupt: ignored, tuned afresh, rewritten whole
+    std::fs::write(&file, "{ not json").unwrap();
+    let ran = conv_once(&tuned_ctx(dir.path()));
+    assert_eq!(ran.len(), 1, "tuning runs stay out of the profile: {ran:?}");
+    let v = read(&file);
+    assert_eq!(v["format"], 1);
+    let adapters = v["adapters"].as_object().unwrap();
+    assert_eq!(adapters.len(), 1);
+    let (adapter, choices) = adapters.iter().next().unwrap();
+    let (key, label) = choices.as_object().unwrap().iter().next().unwrap();
+    assert!(
+        key.starts_with("conv1d:Forward b2 cx3 lx6 cy4 ly6 k5"),
+        "{key}"
+    );
+    let labels: Vec<String> = conv1d::Variant::candidates()
+        .iter()
+        .map(adaplan::gpu::tune::Variant::label)
+        .collect();
+    assert!(
+        labels.contains(&label.as_str().unwrap().to_string()),
+        "{label}"
+    );
+
+    // valid and ours: used as written (the cache says direct, the direct entry runs), and a
+    // foreign adapter's entry is kept but not used
+    let mut edited = v.clone();
+    edited["adapters"][adapter][key] = "direct".into();
+    edited["adapters"]["some other GPU | Vulkan | x | y"] =
+        serde_json::json!({ key.clone(): "blocked-br16-wg64" });
+    std::fs::write(&file, edited.to_string()).unwrap();
+    let ran = conv_once(&tuned_ctx(dir.path()));
+    assert!(ran[0].starts_with("conv1d::forward["), "{ran:?}");
+
+    // a label this build does not know: tuned again and replaced
+    edited["adapters"][adapter][key] = "im2col-from-the-future".into();
+    std::fs::write(&file, edited.to_string()).unwrap();
+    conv_once(&tuned_ctx(dir.path()));
+    let again = read(&file);
+    let label = again["adapters"][adapter][key]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert!(labels.contains(&label), "{label}");
+    assert_eq!(
+        again["adapters"]["some other GPU | Vulkan | x | y"][key],
+        "blocked-br16-wg64"
+    );
+
+    // another format: ignored whole
+    std::fs::write(&file, r#"{"format": 99, "adapters": {}}"#).unwrap();
+    conv_once(&tuned_ctx(dir.path()));
+    assert_eq!(read(&file)["format"], 1);
+}
+
+#[test]
+fn tuning_off_runs_the_default_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = GpuContext::new(&GpuOptions {
+        tune_cache: Some(dir.path().to_path_buf()),
+        ..Default::default()
+    })
+    .unwrap();
+    let ran = conv_once(&ctx);
+    assert!(
+        ran[0].starts_with("conv1d::forward_blocked[WG=32,BR=8]"),
+        "{ran:?}"
+    );
+    assert!(!dir.path().join("autotune.json").exists());
+}
