@@ -147,20 +147,25 @@ fn conv1d_matches_cpu_on_awkward_shapes() {
 }
 
 /// Awkward shapes of both kinds: a single position, odd channel counts, strides 2 and 3,
-/// column counts that leave partial blocks, channel counts past one block of 16.
-const VARIANT_SHAPES: [(Kind, [usize; 7]); 6] = [
+/// column counts that leave partial blocks, channel counts past one block of 16, and stride-1
+/// shapes with lengths a multiple of 4 (where the window variants apply; pads 0 to 3).
+const VARIANT_SHAPES: [(Kind, [usize; 7]); 10] = [
     (Kind::Conv, [3, 5, 7, 1, 5, 1, 2]),
     (Kind::Conv, [2, 9, 19, 13, 5, 1, 2]),
     (Kind::Conv, [1, 6, 5, 67, 3, 2, 1]),
     (Kind::Conv, [2, 3, 2, 10, 4, 3, 0]),
+    (Kind::Conv, [3, 9, 19, 12, 5, 1, 2]),
+    (Kind::Conv, [1, 5, 6, 4, 3, 1, 1]),
+    (Kind::Conv, [2, 7, 11, 8, 1, 1, 0]),
+    (Kind::Conv, [1, 3, 4, 8, 7, 1, 3]),
     (Kind::Transposed, [2, 17, 3, 13, 4, 2, 1]),
-    (Kind::Transposed, [2, 3, 2, 5, 3, 3, 0]),
+    (Kind::Transposed, [2, 17, 3, 12, 5, 1, 2]),
 ];
 
-/// Every conv variant, forced in turn, against the CPU loop and bit for bit against the
-/// Direct variant (the tuner may pick any of them, so none may change a result).
+/// Every conv variant, forced in turn, against the CPU loop; the ones the tuner picks among
+/// also bit for bit against one another (it may pick any, so none may change a result).
 #[test]
-fn every_conv_variant_matches_cpu_and_the_others_bit_for_bit() {
+fn every_conv_variant_matches_cpu_and_the_tuned_ones_agree_bit_for_bit() {
     use adaplan::gpu::tune::{self, Variant as _};
     use adaplan::nn::ops::conv1d::Variant;
     for (kind, [b, ci, co, l, k, s, p]) in VARIANT_SHAPES {
@@ -173,17 +178,19 @@ fn every_conv_variant_matches_cpu_and_the_others_bit_for_bit() {
             s,
             p,
         };
-        let mut first: Option<Vec<Vec<f32>>> = None;
-        for v in Variant::candidates() {
+        let mut first: Option<(String, Vec<Vec<f32>>)> = None;
+        for v in Variant::all() {
             let _forced = tune::force(conv1d::FAMILY, v.label());
             let got = against_cpu(kind, c);
+            if !v.tuned() {
+                continue;
+            }
             match &first {
-                None => first = Some(got),
-                Some(want) => assert!(
+                None => first = Some((v.label(), got)),
+                Some((label, want)) => assert!(
                     *want == got,
-                    "{c:?}: variant {} differs from {} in some bit",
-                    v.label(),
-                    Variant::Direct.label()
+                    "{c:?}: variant {} differs from {label} in some bit",
+                    v.label()
                 ),
             }
         }

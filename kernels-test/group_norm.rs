@@ -189,3 +189,63 @@ fn channels_not_divisible_by_groups_is_an_error() {
         .to_string();
     assert!(e.contains("act_x") && e.contains("12 channels"), "{e}");
 }
+
+/// The fused GroupNorm -> Mish (-> + embedding) forward against the three kernels it replaces,
+/// bit for bit, on both variants, with and without the embedding; large values (past Mish's
+/// threshold) included through a big beta.
+#[test]
+fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
+    use adaplan::nn::ops::{embed, mish};
+    let c = ctx();
+    for (b, ch, l) in [(3, 16, 5), (2, 24, 33), (1, 8, 1)] {
+        let x = c
+            .upload_f32("x", &[b, ch, l], &data(b * ch * l, 21))
+            .unwrap();
+        let gamma = c.upload_f32("gamma", &[ch], &data(ch, 22)).unwrap();
+        let beta_v: Vec<f32> = data(ch, 23)
+            .iter()
+            .enumerate()
+            .map(|(i, v)| if i == 1 { 25.0 } else { *v })
+            .collect();
+        let beta = c.upload_f32("beta", &[ch], &beta_v).unwrap();
+        let emb = c.upload_f32("emb", &[b, ch], &data(b * ch, 24)).unwrap();
+        for v in VARIANTS {
+            for with_emb in [false, true] {
+                let (y0, s0, a0) = (
+                    poisoned("y0", &x.shape),
+                    poisoned("s0", &[b, G, 2]),
+                    poisoned("a0", &x.shape),
+                );
+                let (y1, s1, a1) = (
+                    poisoned("y1", &x.shape),
+                    poisoned("s1", &[b, G, 2]),
+                    poisoned("a1", &x.shape),
+                );
+                run("fused vs unfused", |bt| {
+                    group_norm::forward_with(c, bt, Some(v), &x, &gamma, &beta, G, &y0, &s0)
+                        .unwrap();
+                    mish::forward(c, bt, &y0, &a0).unwrap();
+                    if with_emb {
+                        embed::add_over_len(c, bt, &emb, &a0).unwrap();
+                    }
+                    let norm = group_norm::Norm {
+                        x: &x,
+                        gamma: &gamma,
+                        beta: &beta,
+                        groups: G,
+                        y: &y1,
+                        stats: &s1,
+                        variant: Some(v),
+                    };
+                    group_norm::forward_act(c, bt, &norm, &a1, with_emb.then_some(&emb)).unwrap();
+                });
+                let what = format!("{v:?} emb {with_emb} [{b}, {ch}, {l}]");
+                assert_eq!(read(&y0), read(&y1), "{what}: y");
+                assert_eq!(read(&s0), read(&s1), "{what}: stats");
+                let (u, f) = (read(&a0), read(&a1));
+                assert!(u.iter().all(|v| v.is_finite()), "{what}: {u:?}");
+                assert_eq!(u, f, "{what}: act");
+            }
+        }
+    }
+}

@@ -22,14 +22,17 @@ fn every_shader_validates() {
             continue;
         }
         let name = path.file_stem().unwrap().to_str().unwrap().to_string();
-        let src = std::fs::read_to_string(&path).unwrap();
-        if let Err(e) = validate(&name, &src) {
+        let file = std::fs::read_to_string(&path).unwrap();
+        let src = adaplan::gpu::shaders::source(&name)
+            .unwrap_or_else(|| panic!("shaders/{name}.wgsl is not listed in src/gpu/shaders.rs"));
+        // what runs is the file itself, after any shared functions of shaders/include/
+        assert!(
+            src.ends_with(&file),
+            "shaders/{name}.wgsl: embedded source differs"
+        );
+        if let Err(e) = validate(&name, src) {
             panic!("{e}");
         }
-        assert!(
-            adaplan::gpu::shaders::source(&name).is_some(),
-            "shaders/{name}.wgsl is not listed in src/gpu/shaders.rs"
-        );
         seen += 1;
     }
     assert_eq!(seen, adaplan::gpu::shaders::SHADERS.len());

@@ -52,7 +52,7 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
         key.starts_with("conv1d:Forward b2 cx3 lx6 cy4 ly6 k5"),
         "{key}"
     );
-    let labels: Vec<String> = conv1d::Variant::candidates()
+    let labels: Vec<String> = conv1d::Variant::all()
         .iter()
         .map(adaplan::gpu::tune::Variant::label)
         .collect();
@@ -102,7 +102,7 @@ fn tuning_off_runs_the_default_and_writes_nothing() {
     .unwrap();
     let ran = conv_once(&ctx);
     assert!(
-        ran[0].starts_with("conv1d::forward_blocked[WG=32,BR=8]"),
+        ran[0].starts_with("conv1d::forward_blocked[WG=32,BR=8,KT=5]"),
         "{ran:?}"
     );
     assert!(!dir.path().join("autotune.json").exists());

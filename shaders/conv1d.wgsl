@@ -7,9 +7,9 @@
 //   transposed:  y side -> x side (+ bias[i])               Conv1d input grad, ConvT forward
 //   weight_grad: gw[o,i,j] = sum_{b,l} ys[b,o,l] * xs[b,i,l*STRIDE + j - PAD]
 //   bias_grad:   gb[c] = sum_{b,l} g[b,c,l]
-// Every sum runs in a fixed order (no atomics), so results repeat bit for bit, and every variant
-// of an entry (`forward` / `forward_blocked`, ...) runs the same order with the same fused
-// multiply-adds, so the variants agree bit for bit and the host may pick any (conv1d.rs).
+// Every sum runs in a fixed order (no atomics), so results repeat bit for bit, with fused
+// multiply-adds. The variants the host tunes among (conv1d.rs) run the same order per entry, so
+// they agree bit for bit and the host may pick any.
 //
 // Work split of the first entries (the `Direct` variant): a workgroup owns RB channels (from workgroup_id.y, so every weight or gradient row
 // it reads is the same across the workgroup: a broadcast load on a GPU, a scalar load on a CPU
@@ -241,15 +241,28 @@ fn bias_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
 }
 
 
-// ---- Blocked variants (`*_blocked`): the same sums in the same order as the entries above, with
-// BR channels per workgroup (uniform, so their weight or gradient loads are scalar broadcasts)
-// and 4 columns per invocation, WG apart, kept as one vec4 accumulator per channel. Constant
-// indices keep every accumulator in registers; this is the shape that runs near the adapter's
-// GEMM rate on a CPU adapter, where the entries above spend most of their time on the indexing
-// of their MAX_RB x MAX_LB block.
+// ---- Blocked and window variants (`*_blocked`, `*_window`). A workgroup owns BR channels
+// (uniform, so their weight loads are scalar broadcasts) and each invocation 4 columns, kept as
+// one vec4 accumulator per channel: constant indices keep every accumulator in registers, which
+// the indexed block above cannot count on. For `forward` and `transposed` the taps are the
+// inner loop (KT, the kernel size, is an override: a pipeline per size, loops unrolled), so
+// `*_blocked` and `*_window` sum in the same order and agree bit for bit; `weight_grad_blocked`
+// keeps `weight_grad`'s order and agrees with it.
+//   blocked: the 4 columns WG apart, each input gathered once per tap;
+//   window (stride 1, L a multiple of 4, same length in and out): 4 neighbouring positions of
+//   one row, whose taps all fall in the three aligned vec4s around them (pad <= 4 and
+//   KT - 1 - pad <= 4 on the side the taps reach), loaded once per channel: 3 vector loads
+//   where `blocked` makes 4 KT scalar gathers.
 
 const MAX_BR: u32 = 16u;
+const MAX_K: u32 = 8u;
 override BR: u32 = 8u;
+override KT: u32 = 5u;
+// the padding, as an override for the window variants' constant window indices
+override PT: u32 = 2u;
+
+// The same buffer as `src`, read four elements at a time by the window variants.
+@group(0) @binding(6) var<storage, read> src4: array<vec4<f32>>;
 
 // The 4 columns of this invocation.
 fn columns4(wid: vec3<u32>, lid: u32) -> vec4<u32> {
@@ -283,6 +296,49 @@ fn store_blocked(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, 
     }
 }
 
+// Row offsets (times `stride`) of channels c0 .. c0 + BR, the last valid one repeated.
+fn rows(c0: u32, c: u32, stride: u32) -> array<u32, MAX_BR> {
+    var r: array<u32, MAX_BR>;
+    for (var u = 0u; u < BR; u++) {
+        r[u] = min(c0 + u, c - 1u) * stride;
+    }
+    return r;
+}
+
+// The window variants' invocation: the aligned vec4 of positions it owns in a row of `len`
+// (a multiple of 4), its columns for `store_blocked` (past the end for idle invocations), and
+// which of its neighbouring vec4s exist.
+struct Window {
+    b: u32,
+    q4: u32,
+    cols: vec4<u32>,
+    has_lo: bool,
+    has_hi: bool,
+}
+
+fn window(wid: vec3<u32>, lid: u32, len: u32) -> Window {
+    let nq = len / 4u;
+    let col = wid.x * WG + lid;
+    let c = min(col, p.b * nq - 1u);
+    var w: Window;
+    w.b = c / nq;
+    w.q4 = c % nq;
+    let first = w.b * len + 4u * w.q4;
+    w.cols = select(vec4(first) + vec4(0u, 1u, 2u, 3u), vec4(p.b * len), col >= p.b * nq);
+    w.has_lo = w.q4 > 0u;
+    w.has_hi = w.q4 + 1u < nq;
+    return w;
+}
+
+// The 12 values around the window's vec4 in the row starting at vec4 index `row`: positions
+// 4 q4 - 4 .. 4 q4 + 7, zero outside the row.
+fn window12(w: Window, row: u32) -> array<f32, 12> {
+    let lo = select(vec4(0.0), src4[row + max(w.q4, 1u) - 1u], w.has_lo);
+    let mid = src4[row + w.q4];
+    let hi = select(vec4(0.0), src4[row + select(w.q4, w.q4 + 1u, w.has_hi)], w.has_hi);
+    return array<f32, 12>(lo.x, lo.y, lo.z, lo.w, mid.x, mid.y, mid.z, mid.w, hi.x, hi.y, hi.z, hi.w);
+}
+
 @compute @workgroup_size(WG)
 fn forward_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let o0 = wid.y * BR;
@@ -290,25 +346,46 @@ fn forward_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
     let c = min(cols, vec4(p.b * p.ly - 1u));
     let lcol = c % p.ly;
     let xbase = (c / p.ly) * (p.cx * p.lx);
-    var wrow: array<u32, MAX_BR>;
-    for (var u = 0u; u < BR; u++) {
-        wrow[u] = min(o0 + u, p.cy - 1u) * p.cx * p.k;
+    let wrow = rows(o0, p.cy, p.cx * KT);
+    var pos: array<vec4<u32>, MAX_K>;
+    var inside: array<vec4<bool>, MAX_K>;
+    let last = vec4(i32(p.lx) - 1);
+    for (var j = 0u; j < KT; j++) {
+        let q = vec4<i32>(lcol * p.stride + j) - i32(p.pad);
+        inside[j] = q >= vec4(0) & q <= last;
+        pos[j] = xbase + vec4<u32>(clamp(q, vec4(0), last));
     }
     var acc: array<vec4<f32>, MAX_BR>;
-    let last = vec4(i32(p.lx) - 1);
-    for (var j = 0u; j < p.k; j++) {
-        let q = vec4<i32>(lcol * p.stride + j) - i32(p.pad);
-        let inside = q >= vec4(0) & q <= last;
-        let pos = xbase + vec4<u32>(clamp(q, vec4(0), last));
-        for (var i = 0u; i < p.cx; i++) {
-            let xv = gather4(pos + i * p.lx, inside);
-            let wi = i * p.k + j;
+    for (var i = 0u; i < p.cx; i++) {
+        for (var j = 0u; j < KT; j++) {
+            let xv = gather4(pos[j] + i * p.lx, inside[j]);
             for (var u = 0u; u < BR; u++) {
-                acc[u] = fma(vec4(w[wrow[u] + wi]), xv, acc[u]);
+                acc[u] = fma(vec4(w[wrow[u] + i * KT + j]), xv, acc[u]);
             }
         }
     }
     store_blocked(&acc, cols, o0, p.cy, p.ly);
+}
+
+@compute @workgroup_size(WG)
+fn forward_window(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * BR;
+    let win = window(wid, lid, p.ly);
+    let nq = p.lx / 4u;
+    let wrow = rows(o0, p.cy, p.cx * KT);
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var i = 0u; i < p.cx; i++) {
+        let x = window12(win, (win.b * p.cx + i) * nq);
+        for (var j = 0u; j < KT; j++) {
+            // position 4 q4 + v + j - PT sits at window index v + j - PT + 4
+            let s = j + 4u - PT;
+            let xv = vec4(x[s], x[s + 1u], x[s + 2u], x[s + 3u]);
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(w[wrow[u] + i * KT + j]), xv, acc[u]);
+            }
+        }
+    }
+    store_blocked(&acc, win.cols, o0, p.cy, p.ly);
 }
 
 @compute @workgroup_size(WG)
@@ -318,26 +395,50 @@ fn transposed_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invo
     let c = min(cols, vec4(p.b * p.lx - 1u));
     let mcol = c % p.lx;
     let gbase = (c / p.lx) * (p.cy * p.ly);
-    var wcol: array<u32, MAX_BR>;
-    for (var u = 0u; u < BR; u++) {
-        wcol[u] = min(i0 + u, p.cx - 1u) * p.k;
-    }
-    var acc: array<vec4<f32>, MAX_BR>;
-    for (var j = 0u; j < p.k; j++) {
+    let wcol = rows(i0, p.cx, KT);
+    var pos: array<vec4<u32>, MAX_K>;
+    var inside: array<vec4<bool>, MAX_K>;
+    for (var j = 0u; j < KT; j++) {
+        // m = l*STRIDE + j - PAD  <=>  l = (m + PAD - j) / STRIDE when it divides
         let num = vec4<i32>(mcol + p.pad) - i32(j);
         let un = vec4<u32>(max(num, vec4(0)));
         let l = un / p.stride;
-        let inside = num >= vec4(0) & un % p.stride == vec4(0u) & l < vec4(p.ly);
-        let pos = gbase + min(l, vec4(p.ly - 1u));
-        for (var o = 0u; o < p.cy; o++) {
-            let gv = gather4(pos + o * p.ly, inside);
-            let wo = o * p.cx * p.k + j;
+        inside[j] = num >= vec4(0) & un % p.stride == vec4(0u) & l < vec4(p.ly);
+        pos[j] = gbase + min(l, vec4(p.ly - 1u));
+    }
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var o = 0u; o < p.cy; o++) {
+        for (var j = 0u; j < KT; j++) {
+            let gv = gather4(pos[j] + o * p.ly, inside[j]);
+            let wo = o * p.cx * KT + j;
             for (var u = 0u; u < BR; u++) {
                 acc[u] = fma(vec4(w[wo + wcol[u]]), gv, acc[u]);
             }
         }
     }
     store_blocked(&acc, cols, i0, p.cx, p.lx);
+}
+
+@compute @workgroup_size(WG)
+fn transposed_window(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i0 = wid.y * BR;
+    let win = window(wid, lid, p.lx);
+    let nq = p.ly / 4u;
+    let wcol = rows(i0, p.cx, KT);
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var o = 0u; o < p.cy; o++) {
+        let g = window12(win, (win.b * p.cy + o) * nq);
+        for (var j = 0u; j < KT; j++) {
+            // l = m + PT - j for m = 4 q4 + v sits at window index v + PT - j + 4
+            let s = PT + 4u - j;
+            let gv = vec4(g[s], g[s + 1u], g[s + 2u], g[s + 3u]);
+            let wo = o * p.cx * KT + j;
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(w[wo + wcol[u]]), gv, acc[u]);
+            }
+        }
+    }
+    store_blocked(&acc, win.cols, i0, p.cx, p.lx);
 }
 
 @compute @workgroup_size(WG)
@@ -348,10 +449,7 @@ fn weight_grad_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     let c = min(cols, vec4(ncol - 1u));
     let tap = c % p.k;
     let xrow = (c / p.k) * p.lx;
-    var grow: array<u32, MAX_BR>;
-    for (var u = 0u; u < BR; u++) {
-        grow[u] = min(o0 + u, p.cy - 1u) * p.ly;
-    }
+    let grow = rows(o0, p.cy, p.ly);
     var acc: array<vec4<f32>, MAX_BR>;
     let last = vec4(i32(p.lx) - 1);
     for (var b = 0u; b < p.b; b++) {

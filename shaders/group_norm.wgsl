@@ -13,6 +13,9 @@
 //   groups (n = 32 in the quick U-Net), where the tree's barriers cost more than the sums:
 //   on lavapipe each barrier switches every invocation of the workgroup.
 // Both sum in a fixed order: deterministic for a given shape.
+// `forward_act`, `forward_serial_act`: the same, and also act = mish(y) (+ emb[b, c] when
+// flags bit 2 is set), the U-Net block's GroupNorm -> Mish (-> + time embedding) in one pass;
+// act holds exactly what mish::forward and embed::add_over_len would have written.
 
 struct Params {
     b: u32,
@@ -20,7 +23,7 @@ struct Params {
     l: u32,
     g: u32,
     eps: f32,
-    // bit 1: backward_affine adds into ggamma / gbeta
+    // bit 1: backward_affine adds into ggamma / gbeta; bit 2: the act entries add emb
     flags: u32,
     _pad1: u32,
     _pad2: u32,
@@ -39,6 +42,8 @@ override WG: u32 = 64u;
 @group(0) @binding(8) var<storage, read> stats_in: array<f32>;
 @group(0) @binding(9) var<storage, read_write> ggamma: array<f32>;
 @group(0) @binding(10) var<storage, read_write> gbeta: array<f32>;
+@group(0) @binding(11) var<storage, read_write> act: array<f32>;
+@group(0) @binding(12) var<storage, read> emb: array<f32>;
 
 var<workgroup> red: array<vec2<f32>, WG>;
 
@@ -102,6 +107,22 @@ fn write_y(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: 
     }
 }
 
+// write_y, and act = mish(y) (+ emb[b, ch]).
+fn write_y_act(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: u32) {
+    let c0 = first_channel(grp);
+    let erow = (grp / p.g) * p.c;
+    for (var i = start; i < n; i += step) {
+        let ch = c0 + i / p.l;
+        let v = (x[base + i] - mean) * rstd * gamma[ch] + beta[ch];
+        y[base + i] = v;
+        var a = v * mish_parts(v).x;
+        if (p.flags & 4u) != 0u {
+            a += emb[erow + ch];
+        }
+        act[base + i] = a;
+    }
+}
+
 // (sum d, sum d * xhat) over this invocation's elements.
 fn sum_back(grp: u32, base: u32, n: u32, start: u32, step: u32) -> vec2<f32> {
     let mean = stats_in[2u * grp];
@@ -127,6 +148,20 @@ fn write_gx(grp: u32, base: u32, n: u32, m: vec2<f32>, start: u32, step: u32) {
     }
 }
 
+// (mean, biased variance) of the group at `base`, summed over the workgroup.
+fn tree_stats(lid: u32, base: u32, n: u32) -> vec2<f32> {
+    let shift = x[base];
+    let mean = shift + workgroup_sum(lid, vec2(sum_x(base, n, shift, lid, WG), 0.0)).x / f32(n);
+    return vec2(mean, workgroup_sum(lid, vec2(sum_sq_dev(base, n, mean, lid, WG), 0.0)).x / f32(n));
+}
+
+// The same by one invocation.
+fn serial_stats(base: u32, n: u32) -> vec2<f32> {
+    let shift = x[base];
+    let mean = shift + sum_x(base, n, shift, 0u, 1u) / f32(n);
+    return vec2(mean, sum_sq_dev(base, n, mean, 0u, 1u) / f32(n));
+}
+
 fn save_stats(grp: u32, mean: f32, var_: f32) {
     stats[2u * grp] = mean;
     stats[2u * grp + 1u] = 1.0 / sqrt(var_ + p.eps);
@@ -141,13 +176,25 @@ fn forward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         return;
     }
     let n = group_len();
-    let base = grp * n;
-    let shift = x[base];
-    let mean = shift + workgroup_sum(lid, vec2(sum_x(base, n, shift, lid, WG), 0.0)).x / f32(n);
-    let var_ = workgroup_sum(lid, vec2(sum_sq_dev(base, n, mean, lid, WG), 0.0)).x / f32(n);
-    write_y(grp, base, n, mean, 1.0 / sqrt(var_ + p.eps), lid, WG);
+    let mv = tree_stats(lid, grp * n, n);
+    write_y(grp, grp * n, n, mv.x, 1.0 / sqrt(mv.y + p.eps), lid, WG);
     if lid == 0u {
-        save_stats(grp, mean, var_);
+        save_stats(grp, mv.x, mv.y);
+    }
+}
+
+@compute @workgroup_size(WG)
+fn forward_act(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+               @builtin(local_invocation_index) lid: u32) {
+    let grp = group_index(wid, nwg);
+    if grp >= p.b * p.g {
+        return;
+    }
+    let n = group_len();
+    let mv = tree_stats(lid, grp * n, n);
+    write_y_act(grp, grp * n, n, mv.x, 1.0 / sqrt(mv.y + p.eps), lid, WG);
+    if lid == 0u {
+        save_stats(grp, mv.x, mv.y);
     }
 }
 
@@ -177,12 +224,22 @@ fn forward_serial(@builtin(global_invocation_id) gid: vec3<u32>,
         return;
     }
     let n = group_len();
-    let base = grp * n;
-    let shift = x[base];
-    let mean = shift + sum_x(base, n, shift, 0u, 1u) / f32(n);
-    let var_ = sum_sq_dev(base, n, mean, 0u, 1u) / f32(n);
-    write_y(grp, base, n, mean, 1.0 / sqrt(var_ + p.eps), 0u, 1u);
-    save_stats(grp, mean, var_);
+    let mv = serial_stats(grp * n, n);
+    write_y(grp, grp * n, n, mv.x, 1.0 / sqrt(mv.y + p.eps), 0u, 1u);
+    save_stats(grp, mv.x, mv.y);
+}
+
+@compute @workgroup_size(WG)
+fn forward_serial_act(@builtin(global_invocation_id) gid: vec3<u32>,
+                      @builtin(num_workgroups) nwg: vec3<u32>) {
+    let grp = thread_index(gid, nwg);
+    if grp >= p.b * p.g {
+        return;
+    }
+    let n = group_len();
+    let mv = serial_stats(grp * n, n);
+    write_y_act(grp, grp * n, n, mv.x, 1.0 / sqrt(mv.y + p.eps), 0u, 1u);
+    save_stats(grp, mv.x, mv.y);
 }
 
 @compute @workgroup_size(WG)

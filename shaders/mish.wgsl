@@ -1,7 +1,5 @@
-// Mish y = x * tanh(softplus(x)) and its derivative, element-wise.
-// tanh(softplus(x)) is computed as n(n+2) / (n(n+2) + 2) with n = e^x, which never forms
-// tanh of a large argument; above x = 20 softplus(x) = x (PyTorch's threshold) and the
-// tanh is 1 to f32 precision, which also avoids e^x overflowing past x = 88.
+// Mish y = x * tanh(softplus(x)) and its derivative, element-wise (`mish_parts`, in
+// include/mish_parts.wgsl, gives tanh(softplus(x)) and sigmoid(x)).
 
 struct Params {
     n: u32,
@@ -22,21 +20,11 @@ fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return gid.x + gid.y * nwg.x * WG;
 }
 
-// (tanh(softplus(v)), sigmoid(v))
-fn parts(v: f32) -> vec2<f32> {
-    if v > 20.0 {
-        return vec2(1.0, 1.0);
-    }
-    let n = exp(v);
-    let q = n * (n + 2.0);
-    return vec2(q / (q + 2.0), n / (1.0 + n));
-}
-
 @compute @workgroup_size(WG)
 fn forward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = index(gid, nwg);
     if i < p.n {
-        y[i] = x[i] * parts(x[i]).x;
+        y[i] = x[i] * mish_parts(x[i]).x;
     }
 }
 
@@ -46,7 +34,7 @@ fn backward(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgrou
     let i = index(gid, nwg);
     if i < p.n {
         let v = x[i];
-        let ts = parts(v);
+        let ts = mish_parts(v);
         gx[i] = gy[i] * (ts.x + v * (1.0 - ts.x * ts.x) * ts.y);
     }
 }

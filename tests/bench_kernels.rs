@@ -28,6 +28,7 @@ fn toy_bench(k: usize) -> String {
             batch: 2,
             k,
             peak_n: 64,
+            baseline: true,
         },
     )
     .unwrap()

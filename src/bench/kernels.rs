@@ -2,9 +2,11 @@
 //! the adapter's own ceiling. One U-Net forward + backward + Adam step and one K-step CFG
 //! sampling call are timed with every dispatch profiled (timestamp queries where the adapter
 //! has them) after a warm-up pass that pays shader compilation, and again unprofiled (wall
-//! clock, best of a few). Both phases run twice, side by side: with the conv kernels the tuner
-//! (or the default) chooses, and with the first ones (`conv1d::Variant::Direct`) as the
-//! baseline. The ceiling is the best linear GEMM variant on a square product.
+//! clock, best of a few). Both phases run for two sides, alternated, best of two rounds each:
+//! with the conv kernels the tuner (or the default) chooses, and a baseline on a second device
+//! whose shaders carry wgpu's loop counters, with the first conv kernels
+//! (`conv1d::Variant::Direct`). The ceiling is the best linear GEMM variant on a square
+//! product.
 
 use super::flops;
 use crate::diffusion::denoiser::UnetDenoiser;
@@ -26,6 +28,8 @@ pub struct KernelBench {
     pub k: usize,
     /// Side of the square GEMM that measures the ceiling (1024 on the command line).
     pub peak_n: usize,
+    /// Measure the baseline side too (the first conv kernels with loop counters).
+    pub baseline: bool,
 }
 
 /// One training step; returns how many dispatches its forward recorded.
@@ -101,6 +105,48 @@ struct Side {
     dispatches_per_forward: usize,
 }
 
+impl Side {
+    /// The better of two rounds of the same side: the least time and the highest rate per
+    /// entry (noise on a shared machine only adds time); tables from the faster round.
+    fn best(self, o: Side) -> Side {
+        let fam = self
+            .families
+            .iter()
+            .map(|(n, g)| {
+                let h = o.families.iter().find(|f| f.0 == *n).map_or(*g, |f| f.1);
+                (*n, g.max(h))
+            })
+            .collect();
+        let (train_table, sample_table) = (
+            if self.train_s <= o.train_s {
+                self.train_table
+            } else {
+                o.train_table
+            },
+            if self.sample_s <= o.sample_s {
+                self.sample_table
+            } else {
+                o.sample_table
+            },
+        );
+        Side {
+            train_s: self.train_s.min(o.train_s),
+            train_wall_s: self.train_wall_s.min(o.train_wall_s),
+            train_table,
+            sample_s: self.sample_s.min(o.sample_s),
+            sample_wall_s: self.sample_wall_s.min(o.sample_wall_s),
+            sample_table,
+            nfe: self.nfe,
+            families: fam,
+            dispatches_per_forward: self.dispatches_per_forward,
+        }
+    }
+}
+
+/// Rounds of each side, alternated (now, baseline, now, baseline) so that slow spells of a
+/// shared machine fall on both.
+const ROUNDS: usize = 2;
+
 fn best_wall(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     let mut best = f64::INFINITY;
     for _ in 0..reps {
@@ -172,12 +218,23 @@ fn measure(ctx: &GpuContext, kb: &KernelBench) -> Result<Side> {
 pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
     let cfg = &kb.unet;
     let peak = peak_gemm(ctx, kb.peak_n)?;
-    let chosen = measure(ctx, kb)?;
-    let base = {
+    let old = GpuContext::new(&crate::gpu::GpuOptions {
+        loop_bounding: true,
+        ..Default::default()
+    })?;
+    let baseline = || {
         use crate::gpu::tune::Variant as _;
         let _forced = tune::force(conv1d::FAMILY, conv1d::Variant::Direct.label());
-        measure(ctx, kb)?
+        measure(&old, kb)
     };
+    let mut chosen = measure(ctx, kb)?;
+    let mut base = kb.baseline.then(&baseline).transpose()?;
+    for _ in 1..ROUNDS {
+        chosen = chosen.best(measure(ctx, kb)?);
+        if let Some(b) = base.take() {
+            base = Some(b.best(baseline()?));
+        }
+    }
     let train_fl = flops::unet_train(cfg, kb.batch);
     let sample_fl = flops::unet_sample(cfg, kb.batch, kb.k);
     let mut out = format!(
@@ -209,25 +266,28 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
     );
     let row =
         |what: &str, b: f64, c: f64| format!("| {what} | {b:.4} | {c:.4} | {:.2}x |\n", b / c);
-    out += "\n## Chosen conv variants against the first ones, same run\n\n| seconds | baseline (direct conv) | chosen | speed-up |\n|---|---:|---:|---:|\n";
-    out += &row("training step, kernel time", base.train_s, chosen.train_s);
-    out += &row(
-        "training step, wall (unprofiled)",
-        base.train_wall_s,
-        chosen.train_wall_s,
-    );
-    out += &row("sampling call, kernel time", base.sample_s, chosen.sample_s);
-    out += &row(
-        "sampling call, wall (unprofiled)",
-        base.sample_wall_s,
-        chosen.sample_wall_s,
-    );
-    out += "\n| family | chosen GFLOP/s | of peak | baseline GFLOP/s |\n|---|---:|---:|---:|\n";
+    if let Some(base) = &base {
+        out += &format!(
+            "\n## Against the first kernels, same run\n\nbaseline: the first conv kernels (direct), shaders with wgpu's loop counters; both sides share the rest (the fused GroupNorm -> Mish, one compute pass per batch); best of {ROUNDS} alternated rounds per side\n\n| seconds | baseline | now | speed-up |\n|---|---:|---:|---:|\n"
+        );
+        out += &row("training step, kernel time", base.train_s, chosen.train_s);
+        out += &row(
+            "training step, wall (unprofiled)",
+            base.train_wall_s,
+            chosen.train_wall_s,
+        );
+        out += &row("sampling call, kernel time", base.sample_s, chosen.sample_s);
+        out += &row(
+            "sampling call, wall (unprofiled)",
+            base.sample_wall_s,
+            chosen.sample_wall_s,
+        );
+    }
+    out += "\n| family | now GFLOP/s | of peak | baseline GFLOP/s |\n|---|---:|---:|---:|\n";
     for (name, g) in &chosen.families {
         let b = base
-            .families
-            .iter()
-            .find(|f| f.0 == *name)
+            .as_ref()
+            .and_then(|b| b.families.iter().find(|f| f.0 == *name))
             .map_or(f64::NAN, |f| f.1);
         out += &format!("| {name} | {g:.2} | {:.0} % | {b:.2} |\n", 100.0 * g / peak);
     }
@@ -276,13 +336,14 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         "dispatches_per_forward": chosen.dispatches_per_forward,
         "families": fam(&chosen),
         "wall": {"train_step_s": chosen.train_wall_s, "sample_call_s": chosen.sample_wall_s},
-        "baseline": {
+        "baseline": base.as_ref().map(|base| serde_json::json!({
             "conv": "direct",
+            "loop_bounding": true,
             "train_step_s": base.train_s,
             "sample_call_s": base.sample_s,
             "wall": {"train_step_s": base.train_wall_s, "sample_call_s": base.sample_wall_s},
-            "families": fam(&base),
-        },
+            "families": fam(base),
+        })),
     });
     out += &format!("\n{json}\n");
     Ok(out)

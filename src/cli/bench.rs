@@ -36,6 +36,9 @@ pub struct KernelArgs {
     /// Run each conv family's fixed default instead of timing its variants.
     #[arg(long)]
     pub no_tune: bool,
+    /// Skip the baseline side (the first conv kernels, shaders with loop counters).
+    #[arg(long)]
+    pub no_baseline: bool,
     /// Write the report here as well as printing it.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -61,6 +64,7 @@ fn kernels(a: &KernelArgs) -> Result<()> {
         batch: a.batch,
         k: a.k,
         peak_n: a.peak_n,
+        baseline: !a.no_baseline,
     };
     let md = crate::bench::kernels::run(&ctx, &kb)?;
     print!("{md}");

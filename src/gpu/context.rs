@@ -23,6 +23,11 @@ pub struct GpuOptions {
     pub autotune: bool,
     /// Where measured choices persist; None keeps them in memory.
     pub tune_cache: Option<std::path::PathBuf>,
+    /// Let wgpu add a counter to every shader loop that breaks out of an endless one. Off by
+    /// default: our loops all end, and the counter keeps the compiler from unrolling the short
+    /// constant loops of the register blocks (`bench kernels` runs its baseline with it on;
+    /// results/bench-kernels.md).
+    pub loop_bounding: bool,
 }
 
 impl Default for GpuOptions {
@@ -32,6 +37,7 @@ impl Default for GpuOptions {
             poll_timeout: Duration::from_secs(120),
             autotune: false,
             tune_cache: super::tune::default_cache_dir(),
+            loop_bounding: false,
         }
     }
 }
@@ -47,6 +53,7 @@ pub struct GpuContext {
     pub(crate) pipelines: PipelineCache,
     pub(crate) profiler: Mutex<Profiler>,
     pub tuner: super::tune::Tuner,
+    pub(crate) loop_bounding: bool,
     /// Errors wgpu reported outside an error scope (kept, then raised at the next submit).
     pub(crate) uncaptured: Arc<Mutex<Vec<String>>>,
 }
@@ -160,6 +167,7 @@ impl GpuContext {
         let tuner = super::tune::Tuner::new(opts.autotune, opts.tune_cache.clone(), &info);
         Ok(Self {
             tuner,
+            loop_bounding: opts.loop_bounding,
             device,
             queue,
             info,

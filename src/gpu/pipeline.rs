@@ -77,11 +77,16 @@ impl GpuContext {
             self,
             || format!("compiling shaders/{shader}.wgsl"),
             || {
-                self.device
-                    .create_shader_module(wgpu::ShaderModuleDescriptor {
-                        label: Some(shader),
-                        source: wgpu::ShaderSource::Wgsl(source.into()),
-                    })
+                let desc = wgpu::ShaderModuleDescriptor {
+                    label: Some(shader),
+                    source: wgpu::ShaderSource::Wgsl(source.into()),
+                };
+                let mut checks = wgpu::ShaderRuntimeChecks::checked();
+                checks.force_loop_bounding = self.loop_bounding;
+                // SAFETY: the one check that may be off is loop bounding, a guard against
+                // infinite loops; every loop in shaders/ runs to a bound read from its
+                // parameters or a constant. Bounds and division checks stay on.
+                unsafe { self.device.create_shader_module_trusted(desc, checks) }
             },
         )?;
         let m = Arc::new(m);

@@ -1,5 +1,6 @@
-//! Every WGSL file in `shaders/`, embedded at build time. A test checks that each file on disk
-//! is listed here and validates it with naga.
+//! Every WGSL file in `shaders/`, embedded at build time, with the shared functions of
+//! `shaders/include/` it calls prepended (WGSL has no includes). A test checks that each file
+//! on disk is listed here and validates each assembled source with naga.
 
 /// (name, source) for each shader; the name is the file stem.
 pub const SHADERS: &[(&str, &str)] = &[
@@ -15,9 +16,21 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("softmax_ce", include_str!("../../shaders/softmax_ce.wgsl")),
     ("ensemble", include_str!("../../shaders/ensemble.wgsl")),
     ("embed", include_str!("../../shaders/embed.wgsl")),
-    ("group_norm", include_str!("../../shaders/group_norm.wgsl")),
+    (
+        "group_norm",
+        concat!(
+            include_str!("../../shaders/include/mish_parts.wgsl"),
+            include_str!("../../shaders/group_norm.wgsl")
+        ),
+    ),
     ("loss", include_str!("../../shaders/loss.wgsl")),
-    ("mish", include_str!("../../shaders/mish.wgsl")),
+    (
+        "mish",
+        concat!(
+            include_str!("../../shaders/include/mish_parts.wgsl"),
+            include_str!("../../shaders/mish.wgsl")
+        ),
+    ),
 ];
 
 pub fn source(name: &str) -> Option<&'static str> {

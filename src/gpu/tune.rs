@@ -22,6 +22,11 @@ const REPS: usize = 3;
 /// A variant of one kernel family: a label for the cache and the reports.
 pub trait Variant: Copy + PartialEq {
     fn label(&self) -> String;
+    /// Whether the tuner times it; a baseline kept for comparison says no (it can still be
+    /// forced).
+    fn tuned(&self) -> bool {
+        true
+    }
 }
 
 #[derive(Default, Serialize, Deserialize)]
@@ -151,23 +156,26 @@ impl Tuner {
     }
 }
 
-/// The variant of `family` for the shape named by `shape`: forced, cached, measured (each
-/// candidate timed by `time`, which returns seconds), or `default` when tuning is off.
+/// The variant of `family` for the shape named by `shape`, among the variants in `all` that
+/// `applies` accepts: forced (a forced variant that does not apply to this shape runs the
+/// default), cached, measured (each tuned candidate timed by `time`, which returns seconds), or
+/// `default` when tuning is off.
 pub fn choose<V: Variant>(
     ctx: &GpuContext,
     family: &'static str,
     shape: &str,
-    candidates: &[V],
+    all: &[V],
+    applies: impl Fn(V) -> bool,
     default: V,
     mut time: impl FnMut(V) -> Result<f64>,
 ) -> Result<V> {
     let t = &ctx.tuner;
-    let by_label = |label: &str| candidates.iter().copied().find(|v| v.label() == label);
+    let by_label = |label: &str| all.iter().copied().find(|v| v.label() == label);
     let key = format!("{family}:{shape}");
     if let Some(l) = FORCED.with(|f| f.borrow().get(family).cloned()) {
-        return by_label(&l).ok_or_else(|| {
-            anyhow::anyhow!("{family}: no variant `{l}` (have {})", labels(candidates))
-        });
+        let v = by_label(&l)
+            .ok_or_else(|| anyhow::anyhow!("{family}: no variant `{l}` (have {})", labels(all)))?;
+        return Ok(if applies(v) { v } else { default });
     }
     {
         let mut s = t.state.lock().unwrap();
@@ -176,18 +184,21 @@ pub fn choose<V: Variant>(
         }
         t.load(&mut s);
         let cached = s.file.adapters.get(&t.adapter).and_then(|m| m.get(&key));
-        if let Some(v) = cached.and_then(|l| by_label(l)) {
+        if let Some(v) = cached.and_then(|l| by_label(l)).filter(|v| applies(*v)) {
             return Ok(v);
         }
         if let Some(l) = cached {
-            eprintln!("warning: autotune cache names `{l}` for {key}, unknown here; tuning again");
+            eprintln!(
+                "warning: autotune cache names `{l}` for {key}, unknown or not applicable here; tuning again"
+            );
         }
     }
     // Measure with profiling off: tuning runs are not part of what a profile reports.
     let profiling = ctx.profiler.lock().unwrap().enabled;
     ctx.set_profiling(false);
-    let timed: Result<Vec<(V, f64)>> = candidates
+    let timed: Result<Vec<(V, f64)>> = all
         .iter()
+        .filter(|v| v.tuned() && applies(**v))
         .map(|&v| {
             time(v)?; // warm-up: first-use costs
             let best = (0..REPS).map(|_| time(v)).collect::<Result<Vec<f64>>>()?;

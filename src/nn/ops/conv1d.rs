@@ -18,7 +18,7 @@ const FLAG_ACCUMULATE: u32 = 2;
 
 /// Mirrors `Params` in the shader (checked by a layout test).
 #[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Params {
     pub b: u32,
     pub cx: u32,
@@ -135,40 +135,76 @@ impl Entry {
     }
 }
 
-/// How an entry spreads its work over invocations. Every variant sums each output in the same
-/// order with the same fused multiply-adds, so they agree bit for bit (tested); which one runs
-/// is measured per shape (`gpu::tune`) or [`Variant::DEFAULT`].
+/// How an entry spreads its work over invocations (shaders/conv1d.wgsl). The variants the tuner
+/// picks among ([`Variant::tuned`]) sum each output in the same order with the same fused
+/// multiply-adds, so they agree bit for bit (tested); which one runs is measured per shape
+/// (`gpu::tune`) or [`Variant::default_for`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Variant {
     /// The first kernels: an RB x LB block per invocation indexed through one array, the
-    /// workgroup just wide enough for the columns. Kept as the baseline the benchmark beats.
+    /// workgroup just wide enough for the columns, taps outside the channel loop. Kept as the
+    /// baseline the benchmark beats (forced only; the tuner never picks it).
     Direct,
-    /// `br` channels x 4 columns per invocation in vec4 registers, `wg` invocations per
-    /// workgroup (the `*_blocked` entries).
+    /// `br` channels x 4 columns (`wg` apart) per invocation in vec4 registers, `wg`
+    /// invocations per workgroup (the `*_blocked` entries).
     Blocked { br: u32, wg: u32 },
+    /// `br` channels x 4 neighbouring positions per invocation, each channel's inputs loaded as
+    /// three aligned vec4s shared by every tap (`forward_window`, `transposed_window`; stride 1,
+    /// lengths a multiple of 4, see [`Variant::applies`]).
+    Window { br: u32, wg: u32 },
 }
+
+/// Taps the blocked and window entries hold per invocation (the shader's MAX_K).
+const MAX_K: u32 = 8;
 
 impl crate::gpu::tune::Variant for Variant {
     fn label(&self) -> String {
         match self {
             Variant::Direct => "direct".into(),
             Variant::Blocked { br, wg } => format!("blocked-br{br}-wg{wg}"),
+            Variant::Window { br, wg } => format!("window-br{br}-wg{wg}"),
         }
+    }
+
+    fn tuned(&self) -> bool {
+        *self != Variant::Direct
     }
 }
 
 impl Variant {
-    pub const DEFAULT: Variant = Variant::Blocked { br: 8, wg: 32 };
-
-    /// What the tuner times: the baseline and every block shape the shader allows.
-    pub fn candidates() -> Vec<Variant> {
+    /// Every variant: the baseline and each block shape of the blocked and window entries.
+    pub fn all() -> Vec<Variant> {
         let mut v = vec![Variant::Direct];
         for br in [4, 8, 16] {
             for wg in [8, 32, 64] {
                 v.push(Variant::Blocked { br, wg });
+                v.push(Variant::Window { br, wg });
             }
         }
         v
+    }
+
+    /// Whether this variant can run entry `e` on geometry `p`.
+    pub fn applies(self, e: Entry, p: &Params) -> bool {
+        match self {
+            Variant::Direct => true,
+            Variant::Blocked { .. } => e == Entry::WeightGrad || p.k <= MAX_K,
+            // the taps of 4 neighbouring positions stay inside the 12 values around them
+            Variant::Window { .. } => {
+                e != Entry::WeightGrad
+                    && p.stride == 1
+                    && p.lx == p.ly
+                    && p.lx.is_multiple_of(4)
+                    && p.pad <= 4
+                    && p.k <= p.pad + 5
+            }
+        }
+    }
+
+    /// The variant that runs with tuning off: blocked, 8 channels, 32 invocations.
+    pub fn default_for(e: Entry, p: &Params) -> Variant {
+        let v = Variant::Blocked { br: 8, wg: 32 };
+        if v.applies(e, p) { v } else { Variant::Direct }
     }
 
     fn entry_point(self, e: Entry) -> &'static str {
@@ -179,19 +215,47 @@ impl Variant {
             (Variant::Blocked { .. }, Entry::Forward) => "forward_blocked",
             (Variant::Blocked { .. }, Entry::Transposed) => "transposed_blocked",
             (Variant::Blocked { .. }, Entry::WeightGrad) => "weight_grad_blocked",
+            (Variant::Window { .. }, Entry::Forward) => "forward_window",
+            // not applicable (`applies`); never launched
+            (Variant::Window { .. }, _) => "transposed_window",
+        }
+    }
+
+    /// The binding the shader reads the source through: the window entries read it as vec4s.
+    fn source_binding(self) -> u32 {
+        match self {
+            Variant::Window { .. } => 6,
+            _ => 1,
         }
     }
 
     /// The pipeline and the workgroup grid for entry `e` on geometry `p`.
     fn launch(self, ctx: &GpuContext, e: Entry, p: &Params) -> Result<(Arc<Kernel>, [u32; 3])> {
+        if !self.applies(e, p) {
+            bail!("conv1d: variant {self:?} does not apply to {e:?} on {p:?}");
+        }
         let (channels, ncol) = e.extent(p);
+        let taps = |c: &mut Vec<(&'static str, f64)>| {
+            if e != Entry::WeightGrad {
+                c.push(("KT", p.k as f64));
+            }
+        };
         let (consts, per_group, rows) = match self {
             Variant::Direct => {
                 let (wg, lb) = direct_shape(ctx, ncol);
                 let c = vec![("WG", wg as f64), ("RB", RB as f64), ("LB", lb as f64)];
                 (c, wg * lb, RB)
             }
-            Variant::Blocked { br, wg } => (vec![("WG", wg as f64), ("BR", br as f64)], wg * 4, br),
+            Variant::Blocked { br, wg } => {
+                let mut c = vec![("WG", wg as f64), ("BR", br as f64)];
+                taps(&mut c);
+                (c, wg * 4, br)
+            }
+            Variant::Window { br, wg } => {
+                let mut c = vec![("WG", wg as f64), ("BR", br as f64), ("PT", p.pad as f64)];
+                taps(&mut c);
+                (c, wg * 4, br)
+            }
         };
         let x = ncol.div_ceil(per_group as usize);
         let y = channels.div_ceil(rows) as usize;
@@ -205,6 +269,15 @@ impl Variant {
             ctx.kernel(SHADER, self.entry_point(e), &consts)?,
             [x as u32, y as u32, 1],
         ))
+    }
+
+    /// `binds` as this variant's entry reads them.
+    fn bindings(self, binds: &[(u32, Bind)]) -> Vec<(u32, Bind)> {
+        let src = self.source_binding();
+        binds
+            .iter()
+            .map(|(i, b)| (if *i == 1 { src } else { *i }, b.clone()))
+            .collect()
     }
 }
 
@@ -234,19 +307,22 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
         Entry::WeightGrad => p.cy * p.cx * p.k,
     };
     let mut scratch = None;
+    let applies = |v: Variant| v.applies(e, p);
+    let default = Variant::default_for(e, p);
     tune::choose(
         ctx,
         FAMILY,
         &shape,
-        &Variant::candidates(),
-        Variant::DEFAULT,
+        &Variant::all(),
+        applies,
+        default,
         |v| {
             if scratch.is_none() {
                 scratch =
                     Some(ctx.zeros("conv1d tuning output", &[out_len as usize], DType::F32)?);
             }
             let out = scratch.as_ref().expect("made above");
-            let mut b: Vec<(u32, Bind)> = binds.to_vec();
+            let mut b = v.bindings(binds);
             for (i, bind) in b.iter_mut() {
                 if *i == 4 {
                     *bind = out.into();
@@ -272,7 +348,7 @@ fn dispatch(
 ) -> Result<()> {
     let v = variant(ctx, e, p, binds)?;
     let (k, groups) = v.launch(ctx, e, p)?;
-    batch.dispatch(&k, Some(bytemuck::bytes_of(p)), binds, groups)?;
+    batch.dispatch(&k, Some(bytemuck::bytes_of(p)), &v.bindings(binds), groups)?;
     let macs = p.b as f64 * p.cy as f64 * p.ly as f64 * p.cx as f64 * p.k as f64;
     batch.count(e.family(), 2.0 * macs);
     Ok(())

@@ -38,6 +38,13 @@ impl Variant {
         }
     }
 
+    fn forward_act_entry(self) -> &'static str {
+        match self {
+            Variant::Workgroup => "forward_act",
+            Variant::Serial => "forward_serial_act",
+        }
+    }
+
     fn backward_x_entry(self) -> &'static str {
         match self {
             Variant::Workgroup => "backward_x",
@@ -154,6 +161,56 @@ pub fn forward_with(
             (3, beta.into()),
             (4, y.into()),
             (5, stats.into()),
+        ],
+        v.grid(ctx, &p),
+    )
+}
+
+/// The tensors of one GroupNorm forward: y = groupnorm(x) * gamma + beta over `groups`
+/// groups, with the per-group (mean, rstd) saved to `stats` [B, G, 2].
+pub struct Norm<'a> {
+    pub x: &'a Tensor,
+    pub gamma: &'a Tensor,
+    pub beta: &'a Tensor,
+    pub groups: usize,
+    pub y: &'a Tensor,
+    pub stats: &'a Tensor,
+    /// None: by the group size, as `forward` does.
+    pub variant: Option<Variant>,
+}
+
+/// The U-Net block's GroupNorm -> Mish (-> + embedding) in one pass: the GroupNorm of `n`
+/// (y and stats written as `forward` writes them) and act = mish(y), plus emb [B, C] over the
+/// length when given; act equals mish::forward of y followed by embed::add_over_len, bit for
+/// bit.
+pub fn forward_act(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    n: &Norm,
+    act: &Tensor,
+    emb: Option<&Tensor>,
+) -> Result<()> {
+    let mut p = params(n.x, n.gamma, n.groups, &[n.beta, n.y, n.stats, act])?;
+    n.stats.expect_shape(&stats_shape(p.b as usize, n.groups))?;
+    if let Some(e) = emb {
+        e.expect_shape(&[p.b as usize, p.c as usize])?;
+        p.flags |= 4;
+    }
+    let v = n.variant.unwrap_or_else(|| auto(&p));
+    let k = ctx.kernel(SHADER, v.forward_act_entry(), &[("WG", WG as f64)])?;
+    // without an embedding the shader never reads binding 12; gamma fills the slot
+    let emb = emb.unwrap_or(n.gamma);
+    batch.dispatch(
+        &k,
+        Some(bytemuck::bytes_of(&p)),
+        &[
+            (1, n.x.into()),
+            (2, n.gamma.into()),
+            (3, n.beta.into()),
+            (4, n.y.into()),
+            (5, n.stats.into()),
+            (11, act.into()),
+            (12, emb.into()),
         ],
         v.grid(ctx, &p),
     )

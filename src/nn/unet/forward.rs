@@ -67,13 +67,14 @@ impl TemporalUnet {
         Ok(y)
     }
 
-    /// mish(groupnorm(conv_k5(h))), saving the block's activations (`names::Block`).
+    /// mish(groupnorm(conv_k5(h))) (+ emb [B, cout] over the length), saving the block's
+    /// activations (`names::Block`); GroupNorm, Mish and the add are one dispatch.
     fn block_fwd(
         &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
         blk: &Block,
-        h: &Tensor,
+        (h, emb): (&Tensor, Option<&Tensor>),
         cout: usize,
     ) -> Result<Tensor> {
         let (b, l) = (h.shape[0], h.shape[2]);
@@ -86,8 +87,18 @@ impl TemporalUnet {
         let stats = self.buf(ctx, &blk.stats(), &group_norm::stats_shape(b, GROUPS))?;
         let gamma = self.p(&format!("{pre}.norm.weight"))?;
         let beta = self.p(&format!("{pre}.norm.bias"))?;
-        group_norm::forward(ctx, batch, &z, &gamma, &beta, GROUPS, &n, &stats)?;
-        self.mish_fwd(ctx, batch, &n, &blk.out())
+        let out = self.buf(ctx, &blk.out(), &z.shape)?;
+        let norm = group_norm::Norm {
+            x: &z,
+            gamma: &gamma,
+            beta: &beta,
+            groups: GROUPS,
+            y: &n,
+            stats: &stats,
+            variant: None,
+        };
+        group_norm::forward_act(ctx, batch, &norm, &out, emb)?;
+        Ok(out)
     }
 
     /// res(h, e) = block1(block0(h) + emb(mish(e))[:, :, None]) + residual(h); output `r.name`.
@@ -99,11 +110,12 @@ impl TemporalUnet {
         h: &Tensor,
         me: &Tensor,
     ) -> Result<Tensor> {
-        let a = self.block_fwd(ctx, batch, &names::block(&r.name, 0), h, r.cout)?;
         let emb = format!("{}.emb", r.name);
         let ep = self.linear_fwd(ctx, batch, &emb, me, &names::emb_out(&r.name))?;
-        embed::add_over_len(ctx, batch, &ep, &a)?;
-        let m1 = self.block_fwd(ctx, batch, &names::block(&r.name, 1), &a, r.cout)?;
+        let b0 = names::block(&r.name, 0);
+        let a = self.block_fwd(ctx, batch, &b0, (h, Some(&ep)), r.cout)?;
+        let b1 = names::block(&r.name, 1);
+        let m1 = self.block_fwd(ctx, batch, &b1, (&a, None), r.cout)?;
         let out = self.buf(ctx, &r.name, &m1.shape)?;
         if r.has_residual_conv() {
             let rr = self.buf(ctx, &names::residual_out(&r.name), &m1.shape)?;
@@ -201,7 +213,7 @@ impl TemporalUnet {
             conv_transpose1d::forward(ctx, batch, &h, &w, Some(&bias), &u, 2, 1)?;
             h = u;
         }
-        let fb = self.block_fwd(ctx, batch, &names::final_block(), &h, dim)?;
+        let fb = self.block_fwd(ctx, batch, &names::final_block(), (&h, None), dim)?;
         let o = self.buf(ctx, "final.out", &[b, cfg.obs_dim, cfg.horizon])?;
         let (w, bias) = (self.p("final.out.weight")?, self.p("final.out.bias")?);
         conv1d::forward(ctx, batch, &fb, &w, Some(&bias), &o, 1, 0)?;
