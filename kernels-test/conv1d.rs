@@ -34,13 +34,16 @@ pub fn gpu_conv(
     run("conv", |bt| {
         let cx = ctx();
         if kind == Kind::Conv {
-            conv1d::forward(cx, bt, x, w, Some(b), &y, c.s, c.p).unwrap();
-            conv1d::input_grad(cx, bt, gy, w, &gx, c.s, c.p, false).unwrap();
-            conv1d::weight_grad(cx, bt, gy, x, &gw, c.s, c.p, false).unwrap();
+            conv1d::forward(cx, bt, x, w, Some(b), &y, conv1d::Geom::new(c.s, c.p)).unwrap();
+            conv1d::input_grad(cx, bt, gy, w, &gx, conv1d::Geom::new(c.s, c.p), false).unwrap();
+            conv1d::weight_grad(cx, bt, gy, x, &gw, conv1d::Geom::new(c.s, c.p), false).unwrap();
         } else {
-            conv_transpose1d::forward(cx, bt, x, w, Some(b), &y, c.s, c.p).unwrap();
-            conv_transpose1d::input_grad(cx, bt, gy, w, &gx, c.s, c.p, false).unwrap();
-            conv_transpose1d::weight_grad(cx, bt, gy, x, &gw, c.s, c.p, false).unwrap();
+            conv_transpose1d::forward(cx, bt, x, w, Some(b), &y, conv1d::Geom::new(c.s, c.p))
+                .unwrap();
+            conv_transpose1d::input_grad(cx, bt, gy, w, &gx, conv1d::Geom::new(c.s, c.p), false)
+                .unwrap();
+            conv_transpose1d::weight_grad(cx, bt, gy, x, &gw, conv1d::Geom::new(c.s, c.p), false)
+                .unwrap();
         }
         conv1d::bias_grad(cx, bt, gy, &gb, false).unwrap();
     });
@@ -205,7 +208,7 @@ fn a_forced_unknown_conv_variant_is_a_named_error() {
     let w = cx.zeros("w", &[2, 2, 3], adaplan::gpu::DType::F32).unwrap();
     let y = cx.zeros("y", &[1, 2, 4], adaplan::gpu::DType::F32).unwrap();
     let mut bt = cx.batch("unknown variant");
-    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, 1, 1).unwrap_err();
+    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 1)).unwrap_err();
     let e = format!("{e:#}");
     assert!(e.contains("blocked-br3-wg7") && e.contains("direct"), "{e}");
 }
@@ -232,7 +235,7 @@ fn conv1d_weight_grad_matches_finite_differences() {
     let loss = |w: &Tensor, x: &Tensor| -> f64 {
         let y = poisoned("y", &[2, 5, 4]);
         run("fd", |bt| {
-            conv1d::forward(cx, bt, x, w, Some(&b), &y, 2, 1).unwrap()
+            conv1d::forward(cx, bt, x, w, Some(&b), &y, conv1d::Geom::new(2, 1)).unwrap()
         });
         read(&y)
             .iter()
@@ -289,8 +292,8 @@ fn accumulate_adds_into_the_input_gradient() {
     let gx = cx.upload_f32("gx", &[2, 3, 5], &base).unwrap();
     let fresh = poisoned("fresh", &[2, 3, 5]);
     run("acc", |bt| {
-        conv1d::input_grad(cx, bt, &gy, &w, &gx, c.s, c.p, true).unwrap();
-        conv1d::input_grad(cx, bt, &gy, &w, &fresh, c.s, c.p, false).unwrap();
+        conv1d::input_grad(cx, bt, &gy, &w, &gx, conv1d::Geom::new(c.s, c.p), true).unwrap();
+        conv1d::input_grad(cx, bt, &gy, &w, &fresh, conv1d::Geom::new(c.s, c.p), false).unwrap();
     });
     let want: Vec<f32> = base.iter().zip(read(&fresh)).map(|(a, b)| a + b).collect();
     assert_close("accumulated gx", &read(&gx), &want, 1e-6, 1e-6);
@@ -309,14 +312,14 @@ fn bad_conv_shapes_are_named_errors() {
         .zeros("out_y", &[2, 4, 8], adaplan::gpu::DType::F32)
         .unwrap();
     let mut bt = cx.batch("bad");
-    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, 1, 1)
+    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 1))
         .unwrap_err()
         .to_string();
     assert!(e.contains("weight_w") && e.contains("input_x"), "{e}");
     let w = cx
         .zeros("weight_w", &[4, 3, 3], adaplan::gpu::DType::F32)
         .unwrap();
-    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, 2, 1)
+    let e = conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(2, 1))
         .unwrap_err()
         .to_string();
     assert!(e.contains("out_y") && e.contains("length 8"), "{e}");
@@ -342,15 +345,21 @@ fn conv_bench() {
     let runs: [(&str, Rec); 3] = [
         (
             "forward",
-            Box::new(|bt| conv1d::forward(cx, bt, &x, &w, None, &y, 1, 2).unwrap()),
+            Box::new(|bt| {
+                conv1d::forward(cx, bt, &x, &w, None, &y, conv1d::Geom::new(1, 2)).unwrap()
+            }),
         ),
         (
             "input_grad",
-            Box::new(|bt| conv1d::input_grad(cx, bt, &y, &w, &x, 1, 2, false).unwrap()),
+            Box::new(|bt| {
+                conv1d::input_grad(cx, bt, &y, &w, &x, conv1d::Geom::new(1, 2), false).unwrap()
+            }),
         ),
         (
             "weight_grad",
-            Box::new(|bt| conv1d::weight_grad(cx, bt, &y, &x, &w, 1, 2, false).unwrap()),
+            Box::new(|bt| {
+                conv1d::weight_grad(cx, bt, &y, &x, &w, conv1d::Geom::new(1, 2), false).unwrap()
+            }),
         ),
     ];
     for (name, rec) in runs {

@@ -23,7 +23,7 @@ fn conv_once(ctx: &GpuContext) -> Vec<String> {
     let ((), _) = ctx
         .profiled(|| {
             let mut bt = ctx.batch("tuned conv");
-            conv1d::forward(ctx, &mut bt, &x, &w, None, &y, 1, 2)?;
+            conv1d::forward(ctx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2))?;
             bt.run()
         })
         .unwrap();

@@ -158,7 +158,8 @@ note "kernel tests: $(grep -E '^test result' "$out/kernels.log" | tail -1)"
 if [ $small = 1 ]; then
   kb=(--dim 8 --mults 1,2 --horizon 8 --batch 2 --k 100)
 else
-  kb=(--dim 128 --mults 1,4,8 --horizon 32 --batch 64 --k 100)
+  # the baseline side (first conv kernels, loop counters) would double the step's time
+  kb=(--dim 128 --mults 1,4,8 --horizon 32 --batch 64 --k 100 --no-baseline)
 fi
 step bench-kernels 120 "$out/bench.log" "$ADAPLAN" bench kernels "${kb[@]}" --out "$out/bench-kernels.md"
 

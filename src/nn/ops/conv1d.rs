@@ -32,6 +32,19 @@ pub struct Params {
     pub _pad: [u32; 3],
 }
 
+/// Stride and padding of one convolution.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Geom {
+    pub stride: usize,
+    pub pad: usize,
+}
+
+impl Geom {
+    pub fn new(stride: usize, pad: usize) -> Geom {
+        Geom { stride, pad }
+    }
+}
+
 /// Output length of a Conv1d: floor((L + 2 pad - k) / stride) + 1.
 pub fn out_len(l: usize, k: usize, stride: usize, pad: usize) -> Result<usize> {
     if stride == 0 {
@@ -56,13 +69,8 @@ fn dims3(t: &Tensor) -> Result<[usize; 3]> {
 
 /// The geometry shared by every entry: x side [B, CX, LX], y side [B, CY, LY], w [CY, CX, K].
 /// Checks that the three tensors agree and that LY is the conv output length of LX.
-pub(crate) fn geometry(
-    xs: &Tensor,
-    w: &Tensor,
-    ys: &Tensor,
-    stride: usize,
-    pad: usize,
-) -> Result<Params> {
+pub(crate) fn geometry(xs: &Tensor, w: &Tensor, ys: &Tensor, g: Geom) -> Result<Params> {
+    let Geom { stride, pad } = g;
     let [b, cx, lx] = dims3(xs)?;
     let [cy, wcx, k] = dims3(w)?;
     let [yb, ycy, ly] = dims3(ys)?;
@@ -362,34 +370,38 @@ pub(crate) enum Dir {
     Transposed,
 }
 
-/// The `forward` or `transposed` entry; `accumulate` adds into `dst` instead of overwriting.
-#[allow(clippy::too_many_arguments)]
+/// One `forward` or `transposed` dispatch: `dst` (+)= conv of `src` with `w` (+ bias).
+pub(crate) struct Apply<'a> {
+    pub dir: Dir,
+    pub src: &'a Tensor,
+    pub w: &'a Tensor,
+    pub bias: Option<&'a Tensor>,
+    pub dst: &'a Tensor,
+    /// Add into `dst` instead of overwriting it.
+    pub accumulate: bool,
+}
+
 pub(crate) fn dispatch_apply(
     ctx: &GpuContext,
     batch: &mut Batch,
-    dir: Dir,
     mut p: Params,
-    src: &Tensor,
-    w: &Tensor,
-    bias: Option<&Tensor>,
-    dst: &Tensor,
-    accumulate: bool,
+    a: &Apply,
 ) -> Result<()> {
-    let (e, c) = match dir {
+    let (e, c) = match a.dir {
         Dir::Forward => (Entry::Forward, p.cy),
         Dir::Transposed => (Entry::Transposed, p.cx),
     };
-    if let Some(bt) = bias {
+    if let Some(bt) = a.bias {
         check_bias(bt, c)?;
     }
-    p.flags = flags(bias.is_some(), accumulate);
+    p.flags = flags(a.bias.is_some(), a.accumulate);
     // Without a bias the shader never reads binding 3; any read-only buffer fills the slot.
-    let bias = bias.unwrap_or(w);
+    let bias = a.bias.unwrap_or(a.w);
     let binds = [
-        (1, src.into()),
-        (2, w.into()),
+        (1, a.src.into()),
+        (2, a.w.into()),
         (3, bias.into()),
-        (4, dst.into()),
+        (4, a.dst.into()),
     ];
     dispatch(ctx, batch, e, &p, &binds)
 }
@@ -441,7 +453,6 @@ fn flags(bias: bool, accumulate: bool) -> u32 {
 }
 
 /// y = conv1d(x, w) + bias; x [B, C_in, L], w [C_out, C_in, k], y [B, C_out, L_out].
-#[allow(clippy::too_many_arguments)]
 pub fn forward(
     ctx: &GpuContext,
     batch: &mut Batch,
@@ -449,41 +460,52 @@ pub fn forward(
     w: &Tensor,
     bias: Option<&Tensor>,
     y: &Tensor,
-    stride: usize,
-    pad: usize,
+    g: Geom,
 ) -> Result<()> {
-    let p = geometry(x, w, y, stride, pad)?;
-    dispatch_apply(ctx, batch, Dir::Forward, p, x, w, bias, y, false)
+    let p = geometry(x, w, y, g)?;
+    let a = Apply {
+        dir: Dir::Forward,
+        src: x,
+        w,
+        bias,
+        dst: y,
+        accumulate: false,
+    };
+    dispatch_apply(ctx, batch, p, &a)
 }
 
 /// gx (+)= dL/dx from gy [B, C_out, L_out]; `accumulate` adds into gx instead of overwriting.
-#[allow(clippy::too_many_arguments)]
 pub fn input_grad(
     ctx: &GpuContext,
     batch: &mut Batch,
     gy: &Tensor,
     w: &Tensor,
     gx: &Tensor,
-    stride: usize,
-    pad: usize,
+    g: Geom,
     accumulate: bool,
 ) -> Result<()> {
-    let p = geometry(gx, w, gy, stride, pad)?;
-    dispatch_apply(ctx, batch, Dir::Transposed, p, gy, w, None, gx, accumulate)
+    let p = geometry(gx, w, gy, g)?;
+    let a = Apply {
+        dir: Dir::Transposed,
+        src: gy,
+        w,
+        bias: None,
+        dst: gx,
+        accumulate,
+    };
+    dispatch_apply(ctx, batch, p, &a)
 }
 
 /// gw (+)= dL/dw [C_out, C_in, k] from gy and the forward input x.
-#[allow(clippy::too_many_arguments)]
 pub fn weight_grad(
     ctx: &GpuContext,
     batch: &mut Batch,
     gy: &Tensor,
     x: &Tensor,
     gw: &Tensor,
-    stride: usize,
-    pad: usize,
+    g: Geom,
     accumulate: bool,
 ) -> Result<()> {
-    let p = geometry(x, gw, gy, stride, pad)?;
+    let p = geometry(x, gw, gy, g)?;
     dispatch_weight_grad(ctx, batch, p, gy, x, gw, accumulate)
 }

@@ -84,11 +84,35 @@ impl TemporalUnet {
         conv1d::bias_grad(ctx, batch, gy, &gb, acc_p)?;
         let (gx, acc) = self.grad_buf(ctx, x_name, &x.shape)?;
         if transposed {
-            conv_transpose1d::weight_grad(ctx, batch, gy, &x, &gw, stride, pad, acc_p)?;
-            conv_transpose1d::input_grad(ctx, batch, gy, &w, &gx, stride, pad, acc)
+            conv_transpose1d::weight_grad(
+                ctx,
+                batch,
+                gy,
+                &x,
+                &gw,
+                conv1d::Geom::new(stride, pad),
+                acc_p,
+            )?;
+            conv_transpose1d::input_grad(
+                ctx,
+                batch,
+                gy,
+                &w,
+                &gx,
+                conv1d::Geom::new(stride, pad),
+                acc,
+            )
         } else {
-            conv1d::weight_grad(ctx, batch, gy, &x, &gw, stride, pad, acc_p)?;
-            conv1d::input_grad(ctx, batch, gy, &w, &gx, stride, pad, acc)
+            conv1d::weight_grad(
+                ctx,
+                batch,
+                gy,
+                &x,
+                &gw,
+                conv1d::Geom::new(stride, pad),
+                acc_p,
+            )?;
+            conv1d::input_grad(ctx, batch, gy, &w, &gx, conv1d::Geom::new(stride, pad), acc)
         }
     }
 

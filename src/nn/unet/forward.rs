@@ -82,7 +82,15 @@ impl TemporalUnet {
         let z = self.buf(ctx, &blk.conv_out(), &[b, cout, l])?;
         let w = self.p(&format!("{pre}.conv.weight"))?;
         let bias = self.p(&format!("{pre}.conv.bias"))?;
-        conv1d::forward(ctx, batch, h, &w, Some(&bias), &z, 1, KERNEL / 2)?;
+        conv1d::forward(
+            ctx,
+            batch,
+            h,
+            &w,
+            Some(&bias),
+            &z,
+            conv1d::Geom::new(1, KERNEL / 2),
+        )?;
         let n = self.buf(ctx, &blk.norm_out(), &z.shape)?;
         let stats = self.buf(ctx, &blk.stats(), &group_norm::stats_shape(b, GROUPS))?;
         let gamma = self.p(&format!("{pre}.norm.weight"))?;
@@ -121,7 +129,7 @@ impl TemporalUnet {
             let rr = self.buf(ctx, &names::residual_out(&r.name), &m1.shape)?;
             let w = self.p(&format!("{}.residual.weight", r.name))?;
             let bias = self.p(&format!("{}.residual.bias", r.name))?;
-            conv1d::forward(ctx, batch, h, &w, Some(&bias), &rr, 1, 0)?;
+            conv1d::forward(ctx, batch, h, &w, Some(&bias), &rr, conv1d::Geom::new(1, 0))?;
             elementwise::add(ctx, batch, &m1, &rr, &out)?;
         } else {
             elementwise::add(ctx, batch, &m1, h, &out)?;
@@ -186,7 +194,7 @@ impl TemporalUnet {
                     self.p(&format!("{name}.weight"))?,
                     self.p(&format!("{name}.bias"))?,
                 );
-                conv1d::forward(ctx, batch, &h, &w, Some(&bias), &d, 2, 1)?;
+                conv1d::forward(ctx, batch, &h, &w, Some(&bias), &d, conv1d::Geom::new(2, 1))?;
                 h = d;
             }
         }
@@ -210,13 +218,29 @@ impl TemporalUnet {
                 self.p(&format!("{name}.weight"))?,
                 self.p(&format!("{name}.bias"))?,
             );
-            conv_transpose1d::forward(ctx, batch, &h, &w, Some(&bias), &u, 2, 1)?;
+            conv_transpose1d::forward(
+                ctx,
+                batch,
+                &h,
+                &w,
+                Some(&bias),
+                &u,
+                conv1d::Geom::new(2, 1),
+            )?;
             h = u;
         }
         let fb = self.block_fwd(ctx, batch, &names::final_block(), (&h, None), dim)?;
         let o = self.buf(ctx, "final.out", &[b, cfg.obs_dim, cfg.horizon])?;
         let (w, bias) = (self.p("final.out.weight")?, self.p("final.out.bias")?);
-        conv1d::forward(ctx, batch, &fb, &w, Some(&bias), &o, 1, 0)?;
+        conv1d::forward(
+            ctx,
+            batch,
+            &fb,
+            &w,
+            Some(&bias),
+            &o,
+            conv1d::Geom::new(1, 0),
+        )?;
         let y = self.buf(ctx, "out", &[b, cfg.horizon, cfg.obs_dim])?;
         embed::transpose(ctx, batch, &o, &y)?;
         self.saved = Some(Saved {

@@ -115,13 +115,13 @@ fn conv_case(c: &Case, transposed: bool, (k, s, p): (usize, usize, usize)) -> Re
     );
     let mut bt = ctx.batch(&c.name);
     if transposed {
-        conv_transpose1d::forward(ctx, &mut bt, &x, &w, Some(&b), &y, s, p)?;
-        conv_transpose1d::input_grad(ctx, &mut bt, &gy, &w, &gx, s, p, false)?;
-        conv_transpose1d::weight_grad(ctx, &mut bt, &gy, &x, &gw, s, p, false)?;
+        conv_transpose1d::forward(ctx, &mut bt, &x, &w, Some(&b), &y, conv1d::Geom::new(s, p))?;
+        conv_transpose1d::input_grad(ctx, &mut bt, &gy, &w, &gx, conv1d::Geom::new(s, p), false)?;
+        conv_transpose1d::weight_grad(ctx, &mut bt, &gy, &x, &gw, conv1d::Geom::new(s, p), false)?;
     } else {
-        conv1d::forward(ctx, &mut bt, &x, &w, Some(&b), &y, s, p)?;
-        conv1d::input_grad(ctx, &mut bt, &gy, &w, &gx, s, p, false)?;
-        conv1d::weight_grad(ctx, &mut bt, &gy, &x, &gw, s, p, false)?;
+        conv1d::forward(ctx, &mut bt, &x, &w, Some(&b), &y, conv1d::Geom::new(s, p))?;
+        conv1d::input_grad(ctx, &mut bt, &gy, &w, &gx, conv1d::Geom::new(s, p), false)?;
+        conv1d::weight_grad(ctx, &mut bt, &gy, &x, &gw, conv1d::Geom::new(s, p), false)?;
     }
     conv1d::bias_grad(ctx, &mut bt, &gy, &gb, false)?;
     bt.run()?;
