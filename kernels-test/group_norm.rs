@@ -6,7 +6,27 @@ use crate::common::{assert_close, ctx, data, fixture};
 use crate::cpu_ref;
 use crate::fixture_check::{assert_f64, cases, check, load, poisoned, read, run};
 use adaplan::gpu::Tensor;
-use adaplan::nn::ops::group_norm::{self, Affine, Variant};
+use adaplan::nn::ops::group_norm::{self, Affine, Norm, NormGrad, Variant};
+
+/// The forward's tensors with variant `v` (None: by shape).
+fn norm<'a>(
+    v: Option<Variant>,
+    x: &'a Tensor,
+    gamma: &'a Tensor,
+    beta: &'a Tensor,
+    y: &'a Tensor,
+    stats: &'a Tensor,
+) -> Norm<'a> {
+    Norm {
+        x,
+        gamma,
+        beta,
+        groups: G,
+        y,
+        stats,
+        variant: v,
+    }
+}
 
 const G: usize = 8;
 const VARIANTS: [Variant; 2] = [Variant::Workgroup, Variant::Serial];
@@ -26,13 +46,23 @@ fn gpu_with(
     let gg = poisoned("ggamma", &gamma.shape);
     let gb = poisoned("gbeta", &gamma.shape);
     run("group_norm", |b| {
-        group_norm::forward_with(c, b, v, x, gamma, beta, G, &y, &stats).unwrap();
+        group_norm::forward(c, b, &norm(v, x, gamma, beta, &y, &stats)).unwrap();
         let affine = Affine {
             ggamma: &gg,
             gbeta: &gb,
             accumulate: false,
         };
-        group_norm::backward_with(c, b, v, x, gamma, &stats, G, gy, &gx, affine).unwrap();
+        let grads = NormGrad {
+            x,
+            gamma,
+            stats: &stats,
+            groups: G,
+            gy,
+            gx: &gx,
+            affine,
+            variant: v,
+        };
+        group_norm::backward(c, b, &grads).unwrap();
     });
     [y, gx, gg, gb]
 }
@@ -128,7 +158,7 @@ fn input_grad_matches_finite_differences(v: Variant) {
         let stats = poisoned("stats", &[b, G, 2]);
         let x = cx.upload_f32("x", &[b, c, l], xd).unwrap();
         run("fd", |bt| {
-            group_norm::forward_with(cx, bt, Some(v), &x, &gamma, &beta, G, &y, &stats).unwrap()
+            group_norm::forward(cx, bt, &norm(Some(v), &x, &gamma, &beta, &y, &stats)).unwrap()
         });
         read(&y)
             .iter()
@@ -184,7 +214,7 @@ fn channels_not_divisible_by_groups_is_an_error() {
         .zeros("stats", &[1, 8, 2], adaplan::gpu::DType::F32)
         .unwrap();
     let mut b = cx.batch("bad");
-    let e = group_norm::forward(cx, &mut b, &x, &g, &g, G, &x, &s)
+    let e = group_norm::forward(cx, &mut b, &norm(None, &x, &g, &g, &x, &s))
         .unwrap_err()
         .to_string();
     assert!(e.contains("act_x") && e.contains("12 channels"), "{e}");
@@ -222,22 +252,14 @@ fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
                     poisoned("a1", &x.shape),
                 );
                 run("fused vs unfused", |bt| {
-                    group_norm::forward_with(c, bt, Some(v), &x, &gamma, &beta, G, &y0, &s0)
+                    group_norm::forward(c, bt, &norm(Some(v), &x, &gamma, &beta, &y0, &s0))
                         .unwrap();
                     mish::forward(c, bt, &y0, &a0).unwrap();
                     if with_emb {
                         embed::add_over_len(c, bt, &emb, &a0).unwrap();
                     }
-                    let norm = group_norm::Norm {
-                        x: &x,
-                        gamma: &gamma,
-                        beta: &beta,
-                        groups: G,
-                        y: &y1,
-                        stats: &s1,
-                        variant: Some(v),
-                    };
-                    group_norm::forward_act(c, bt, &norm, &a1, with_emb.then_some(&emb)).unwrap();
+                    let n = norm(Some(v), &x, &gamma, &beta, &y1, &s1);
+                    group_norm::forward_act(c, bt, &n, &a1, with_emb.then_some(&emb)).unwrap();
                 });
                 let what = format!("{v:?} emb {with_emb} [{b}, {ch}, {l}]");
                 assert_eq!(read(&y0), read(&y1), "{what}: y");

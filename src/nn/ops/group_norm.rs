@@ -119,53 +119,6 @@ fn auto(p: &Params) -> Variant {
     Variant::for_shape(p.c as usize, p.l as usize, p.g as usize)
 }
 
-/// y = groupnorm(x) * gamma + beta; writes `stats` [B, G, 2] for `backward`.
-#[allow(clippy::too_many_arguments)]
-pub fn forward(
-    ctx: &GpuContext,
-    batch: &mut Batch,
-    x: &Tensor,
-    gamma: &Tensor,
-    beta: &Tensor,
-    groups: usize,
-    y: &Tensor,
-    stats: &Tensor,
-) -> Result<()> {
-    forward_with(ctx, batch, None, x, gamma, beta, groups, y, stats)
-}
-
-/// `forward` with the variant forced (`None`: by shape, as `forward` does). For tests and
-/// benchmarks of each variant.
-#[allow(clippy::too_many_arguments)]
-pub fn forward_with(
-    ctx: &GpuContext,
-    batch: &mut Batch,
-    variant: Option<Variant>,
-    x: &Tensor,
-    gamma: &Tensor,
-    beta: &Tensor,
-    groups: usize,
-    y: &Tensor,
-    stats: &Tensor,
-) -> Result<()> {
-    let p = params(x, gamma, groups, &[beta, y, stats])?;
-    stats.expect_shape(&stats_shape(p.b as usize, groups))?;
-    let v = variant.unwrap_or_else(|| auto(&p));
-    let k = ctx.kernel(SHADER, v.forward_entry(), &[("WG", WG as f64)])?;
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &[
-            (1, x.into()),
-            (2, gamma.into()),
-            (3, beta.into()),
-            (4, y.into()),
-            (5, stats.into()),
-        ],
-        v.grid(ctx, &p),
-    )
-}
-
 /// The tensors of one GroupNorm forward: y = groupnorm(x) * gamma + beta over `groups`
 /// groups, with the per-group (mean, rstd) saved to `stats` [B, G, 2].
 pub struct Norm<'a> {
@@ -177,6 +130,26 @@ pub struct Norm<'a> {
     pub stats: &'a Tensor,
     /// None: by the group size, as `forward` does.
     pub variant: Option<Variant>,
+}
+
+/// y = groupnorm(x) * gamma + beta; writes `stats` [B, G, 2] for `backward`.
+pub fn forward(ctx: &GpuContext, batch: &mut Batch, n: &Norm) -> Result<()> {
+    let p = params(n.x, n.gamma, n.groups, &[n.beta, n.y, n.stats])?;
+    n.stats.expect_shape(&stats_shape(p.b as usize, n.groups))?;
+    let v = n.variant.unwrap_or_else(|| auto(&p));
+    let k = ctx.kernel(SHADER, v.forward_entry(), &[("WG", WG as f64)])?;
+    batch.dispatch(
+        &k,
+        Some(bytemuck::bytes_of(&p)),
+        &[
+            (1, n.x.into()),
+            (2, n.gamma.into()),
+            (3, n.beta.into()),
+            (4, n.y.into()),
+            (5, n.stats.into()),
+        ],
+        v.grid(ctx, &p),
+    )
 }
 
 /// The U-Net block's GroupNorm -> Mish (-> + embedding) in one pass: the GroupNorm of `n`
@@ -216,31 +189,8 @@ pub fn forward_act(
     )
 }
 
-/// Gradients from gy: gx [B, C, L], ggamma and gbeta [C]. `x` and `stats` are the forward's;
-/// `accumulate_affine` adds into ggamma / gbeta (gx is always overwritten).
-#[allow(clippy::too_many_arguments)]
-pub fn backward(
-    ctx: &GpuContext,
-    batch: &mut Batch,
-    x: &Tensor,
-    gamma: &Tensor,
-    stats: &Tensor,
-    groups: usize,
-    gy: &Tensor,
-    gx: &Tensor,
-    ggamma: &Tensor,
-    gbeta: &Tensor,
-    accumulate_affine: bool,
-) -> Result<()> {
-    let affine = Affine {
-        ggamma,
-        gbeta,
-        accumulate: accumulate_affine,
-    };
-    backward_with(ctx, batch, None, x, gamma, stats, groups, gy, gx, affine)
-}
-
 /// Where `backward` writes the affine gradients.
+#[derive(Clone, Copy)]
 pub struct Affine<'a> {
     pub ggamma: &'a Tensor,
     pub gbeta: &'a Tensor,
@@ -248,25 +198,38 @@ pub struct Affine<'a> {
     pub accumulate: bool,
 }
 
-/// `backward` with the variant of backward_x forced (`None`: by shape).
-#[allow(clippy::too_many_arguments)]
-pub fn backward_with(
-    ctx: &GpuContext,
-    batch: &mut Batch,
-    variant: Option<Variant>,
-    x: &Tensor,
-    gamma: &Tensor,
-    stats: &Tensor,
-    groups: usize,
-    gy: &Tensor,
-    gx: &Tensor,
-    affine: Affine,
-) -> Result<()> {
+/// The tensors of one GroupNorm backward: gx [B, C, L] from gy, and the affine gradients;
+/// `x` and `stats` are the forward's (gx is always overwritten).
+#[derive(Clone, Copy)]
+pub struct NormGrad<'a> {
+    pub x: &'a Tensor,
+    pub gamma: &'a Tensor,
+    pub stats: &'a Tensor,
+    pub groups: usize,
+    pub gy: &'a Tensor,
+    pub gx: &'a Tensor,
+    pub affine: Affine<'a>,
+    /// backward_x's variant; None: by the group size.
+    pub variant: Option<Variant>,
+}
+
+/// Gradients from gy: gx, ggamma and gbeta (see [`NormGrad`]).
+pub fn backward(ctx: &GpuContext, batch: &mut Batch, g: &NormGrad) -> Result<()> {
+    let NormGrad {
+        x,
+        gamma,
+        stats,
+        groups,
+        gy,
+        gx,
+        variant,
+        ..
+    } = *g;
     let Affine {
         ggamma,
         gbeta,
         accumulate: accumulate_affine,
-    } = affine;
+    } = g.affine;
     let mut p = params(x, gamma, groups, &[gy, gx, ggamma, gbeta, stats])?;
     stats.expect_shape(&stats_shape(p.b as usize, groups))?;
     let pb = bytemuck::bytes_of(&p);

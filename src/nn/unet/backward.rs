@@ -136,9 +136,21 @@ impl TemporalUnet {
             self.g(&format!("{pre}.norm.bias"))?,
         );
         let acc_p = self.accumulate_grads;
-        group_norm::backward(
-            ctx, batch, &z, &gamma, &stats, GROUPS, &gn, &gz, &gg, &gb, acc_p,
-        )?;
+        let grads = group_norm::NormGrad {
+            x: &z,
+            gamma: &gamma,
+            stats: &stats,
+            groups: GROUPS,
+            gy: &gn,
+            gx: &gz,
+            affine: group_norm::Affine {
+                ggamma: &gg,
+                gbeta: &gb,
+                accumulate: acc_p,
+            },
+            variant: None,
+        };
+        group_norm::backward(ctx, batch, &grads)?;
         self.conv_bwd(ctx, batch, &blk.conv(), x_name, &gz, (1, KERNEL / 2), false)
     }
 

@@ -153,10 +153,31 @@ fn group_norm_case(c: &Case) -> Result<Vec<Row>> {
         c.out("grad.beta", &beta.shape)?,
     );
     let mut bt = ctx.batch(&c.name);
-    group_norm::forward(ctx, &mut bt, &x, &gamma, &beta, groups, &y, &stats)?;
-    group_norm::backward(
-        ctx, &mut bt, &x, &gamma, &stats, groups, &gy, &gx, &gg, &gb, false,
-    )?;
+    let norm = group_norm::Norm {
+        x: &x,
+        gamma: &gamma,
+        beta: &beta,
+        groups,
+        y: &y,
+        stats: &stats,
+        variant: None,
+    };
+    group_norm::forward(ctx, &mut bt, &norm)?;
+    let grads = group_norm::NormGrad {
+        x: &x,
+        gamma: &gamma,
+        stats: &stats,
+        groups,
+        gy: &gy,
+        gx: &gx,
+        affine: group_norm::Affine {
+            ggamma: &gg,
+            gbeta: &gb,
+            accumulate: false,
+        },
+        variant: None,
+    };
+    group_norm::backward(ctx, &mut bt, &grads)?;
     bt.run()?;
     // one element per group, or constant groups: the exact output is beta, gradients ~0
     let degenerate = x.shape.get(2) == Some(&1) || c.name.ends_with("const");
