@@ -205,6 +205,12 @@ impl Bind {
 }
 
 impl Bind {
+    /// Bytes the binding spans (to the buffer's end when it has no size).
+    pub fn byte_len(&self) -> u64 {
+        self.size
+            .unwrap_or_else(|| self.buffer.size().saturating_sub(self.offset))
+    }
+
     fn overlaps(&self, other: &Bind) -> bool {
         let end = |b: &Bind| b.size.map_or(u64::MAX, |s| b.offset + s);
         self.offset < end(other) && other.offset < end(self)

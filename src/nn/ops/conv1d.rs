@@ -315,7 +315,12 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
         Entry::WeightGrad => p.cy * p.cx * p.k,
     };
     let mut scratch = None;
-    let applies = |v: Variant| v.applies(e, p);
+    // the window entries read the source as vec4s: its binding must hold whole ones
+    let vec4_source = binds
+        .iter()
+        .any(|(i, b)| *i == 1 && b.byte_len().is_multiple_of(16));
+    let applies =
+        |v: Variant| v.applies(e, p) && (vec4_source || !matches!(v, Variant::Window { .. }));
     let default = Variant::default_for(e, p);
     tune::choose(
         ctx,
