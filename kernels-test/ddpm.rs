@@ -43,7 +43,13 @@ fn reverse_step_matches_fixture() {
             };
             let mut b = c.batch("ddpm-step");
             let coefs = sched.step(tr as usize);
-            ddpm::step(c, &mut b, &x, &eps, &s, &req, coefs, Some(1.2), noise, 0.5).unwrap();
+            let st = ddpm::Step {
+                coefs,
+                guidance: Some(1.2),
+                noise,
+                noise_scale: 0.5,
+            };
+            ddpm::step(c, &mut b, &x, &eps, &s, &req, &st).unwrap();
             b.run().unwrap();
             let got = c.read_f32(&x).unwrap();
             let w: Vec<f32> = want[r * row..(r + 1) * row]
@@ -137,7 +143,8 @@ fn fan_out_and_q_sample_match_loops() {
     let xn = c.zeros("x_noisy", &[b, h, d], DType::F32).unwrap();
     let mut batch = c.batch("train-input");
     ddpm::fan_out(c, &mut batch, &x0, &x2).unwrap();
-    ddpm::q_sample(c, &mut batch, &x0, &coef, &req, 3, 17, &nz, &xn).unwrap();
+    let noise = Noise::Counter { seed: 3, step: 17 };
+    ddpm::q_sample(c, &mut batch, &x0, &coef, &req, noise, (&nz, &xn)).unwrap();
     batch.run().unwrap();
     assert_eq!(
         c.read_f32(&x2).unwrap(),
@@ -185,7 +192,16 @@ fn q_sample_with_given_noise_copies_and_mixes_it() {
         .upload_f32("x_noisy", &[b, h, d], &vec![f32::NAN; n])
         .unwrap();
     let mut batch = c.batch("q_sample given");
-    ddpm::q_sample_with(c, &mut batch, &x0, &coef, &req, Noise::Given(&z), &nz, &xn).unwrap();
+    ddpm::q_sample(
+        c,
+        &mut batch,
+        &x0,
+        &coef,
+        &req,
+        Noise::Given(&z),
+        (&nz, &xn),
+    )
+    .unwrap();
     batch.run().unwrap();
     assert_eq!(c.read_f32(&nz).unwrap(), zv);
     let want = q_sample_loop(&x0v, &zv, &coefv, h * d, d);
@@ -193,15 +209,14 @@ fn q_sample_with_given_noise_copies_and_mixes_it() {
     // A given noise tensor of the wrong shape is a named error.
     let bad = c.zeros("short_noise", &[b, h, d - 1], DType::F32).unwrap();
     let mut batch = c.batch("q_sample bad");
-    let e = ddpm::q_sample_with(
+    let e = ddpm::q_sample(
         c,
         &mut batch,
         &x0,
         &coef,
         &req,
         Noise::Given(&bad),
-        &nz,
-        &xn,
+        (&nz, &xn),
     )
     .unwrap_err()
     .to_string();
@@ -222,7 +237,8 @@ fn counter_noise_matches_the_f64_truth_near_u1_equal_one() {
     let nz = c.zeros("noise", &[1, h, d], DType::F32).unwrap();
     let xn = c.zeros("x_noisy", &[1, h, d], DType::F32).unwrap();
     let mut batch = c.batch("noise");
-    ddpm::q_sample(c, &mut batch, &x0, &coef, &req, 8, 2, &nz, &xn).unwrap();
+    let noise = Noise::Counter { seed: 8, step: 2 };
+    ddpm::q_sample(c, &mut batch, &x0, &coef, &req, noise, (&nz, &xn)).unwrap();
     batch.run().unwrap();
     let got = c.read_f32(&nz).unwrap();
     let want: Vec<f32> = (0..n as u32).map(|e| noise::normal(8, 11, 2, e)).collect();

@@ -114,12 +114,12 @@ fn concat_split_and_transpose_match_loops() {
     let mask = c.upload_f32("mask", &[b], &[0.0, 2.5]).unwrap();
     let masked = poisoned("masked", &[b, c1, l]);
     run("layout", |bt| {
-        embed::copy_channels(c, bt, &ta, 0, &cat, 0, c1, None, false).unwrap();
-        embed::copy_channels(c, bt, &ts, 0, &cat, c1, c2, None, false).unwrap();
-        embed::copy_channels(c, bt, &cat, 0, &back_a, 0, c1, None, false).unwrap();
-        embed::copy_channels(c, bt, &cat, c1, &back_s, 0, c2, None, true).unwrap();
+        embed::copy_channels(c, bt, (&ta, 0), (&cat, 0), c1, None, false).unwrap();
+        embed::copy_channels(c, bt, (&ts, 0), (&cat, c1), c2, None, false).unwrap();
+        embed::copy_channels(c, bt, (&cat, 0), (&back_a, 0), c1, None, false).unwrap();
+        embed::copy_channels(c, bt, (&cat, c1), (&back_s, 0), c2, None, true).unwrap();
         embed::transpose(c, bt, &ta, &tr).unwrap();
-        embed::copy_channels(c, bt, &ta, 0, &masked, 0, c1, Some(&mask), false).unwrap();
+        embed::copy_channels(c, bt, (&ta, 0), (&masked, 0), c1, Some(&mask), false).unwrap();
     });
     let mut want = Vec::new();
     for bi in 0..b {
@@ -150,7 +150,8 @@ fn concat_split_and_transpose_match_loops() {
         .collect();
     assert_close("row-scaled copy", &read(&masked), &mw, 0.0, 0.0);
     let mut bt = c.batch("bad");
-    let e = embed::copy_channels(c, &mut bt, &ts, 0, &cat, c1 + 1, c2, None, false).unwrap_err();
+    let e =
+        embed::copy_channels(c, &mut bt, (&ts, 0), (&cat, c1 + 1), c2, None, false).unwrap_err();
     assert!(
         e.to_string().contains("skip") && e.to_string().contains("cat"),
         "{e}"

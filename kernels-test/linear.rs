@@ -372,7 +372,8 @@ fn every_gemm_variant_matches_a_strided_loop() {
             depth,
             accumulate: true,
         };
-        assert_eq!(linear::variant(&g), want_variant, "{rows}x{cols}x{depth}");
+        let v = linear::Variant::for_gemm(&g);
+        assert_eq!(v.entry_point(), want_variant, "{rows}x{cols}x{depth}");
         let mut batch = c.batch("gemm variants");
         linear::gemm(c, &mut batch, &g).unwrap();
         batch.run().unwrap();

@@ -186,18 +186,13 @@ pub fn sample(
         } else {
             Noise::None
         };
-        ddpm::step(
-            ctx,
-            &mut batch,
-            &x,
-            &eps,
-            &s0_t,
-            &req,
-            coefs.for_prediction(spec.prediction),
-            cfg,
+        let st = ddpm::Step {
+            coefs: coefs.for_prediction(spec.prediction),
+            guidance: cfg,
             noise,
-            spec.noise_scale,
-        )?;
+            noise_scale: spec.noise_scale,
+        };
+        ddpm::step(ctx, &mut batch, &x, &eps, &s0_t, &req, &st)?;
     }
     batch.run()?;
     let out = ctx.read_f32(&x)?;

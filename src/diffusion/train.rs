@@ -246,17 +246,12 @@ impl<'a> Trainer<'a> {
             let mut batch = ctx.batch("diffusion train");
             let io = &self.io;
             let seed = fold_seed(self.seed);
-            ddpm::q_sample(
-                ctx,
-                &mut batch,
-                &io.x0,
-                &io.coef,
-                &io.request,
+            let noise = ddpm::Noise::Counter {
                 seed,
-                self.step as u32,
-                &io.noise,
-                &io.x_noisy,
-            )?;
+                step: self.step as u32,
+            };
+            let out = (&io.noise, &io.x_noisy);
+            ddpm::q_sample(ctx, &mut batch, &io.x0, &io.coef, &io.request, noise, out)?;
             let returns = self.net.cfg.returns_condition.then_some(&io.returns);
             let mask = returns.map(|_| &io.mask);
             let inp = Inputs {

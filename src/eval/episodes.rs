@@ -47,22 +47,30 @@ pub trait StepObserver<E> {
     fn finished(&mut self, envs: &[E]);
 }
 
-/// Plays episodes `episodes` (e.g. 0..n, or a shard's block) with `kind` and returns them in
-/// index order.
+/// The normaliser and the two sources the planner plays with.
+pub struct Models<'a> {
+    pub norm: &'a Normalizer,
+    pub plans: &'a mut dyn PlanSource,
+    pub actions: &'a mut dyn ActionSource,
+}
+
+/// Plays episodes `episodes` (e.g. 0..n, or a shard's block) of the seed stream `seed` with
+/// `kind` and returns them in index order.
 /// `observer` sees every step (drawing an episode); the evaluation passes None.
-#[allow(clippy::too_many_arguments)]
 pub fn run_planner<E: Env>(
     envs: Vec<E>,
-    seed: u64,
-    episodes: std::ops::Range<u64>,
+    (seed, episodes): (u64, std::ops::Range<u64>),
     kind: PlannerKind,
-    norm: &Normalizer,
-    plans: &mut dyn PlanSource,
-    actions: &mut dyn ActionSource,
+    models: Models,
     trace_spans: usize,
     mut progress: impl FnMut(usize),
     mut observer: Option<&mut dyn StepObserver<E>>,
 ) -> Result<EvalRun> {
+    let Models {
+        norm,
+        plans,
+        actions,
+    } = models;
     let t_start = std::time::Instant::now();
     let n = envs.len();
     let mut runner = Runner::starting_at(envs, seed, episodes.start, Some(episodes.end));
@@ -158,19 +166,12 @@ mod tests {
             Normalizer::fit(NormKind::Minmax, &[0.0, 1.0, 0.0, 1.0, 0.0, 1.0], 3, 8).unwrap();
         let go = |kind| {
             let envs = (0..3).map(|_| MatchEnv::new(3, 6)).collect();
-            run_planner(
-                envs,
-                4,
-                0..7,
-                kind,
-                &norm,
-                &mut Still(4),
-                &mut ReadObs(3),
-                100,
-                |_| {},
-                None,
-            )
-            .unwrap()
+            let models = Models {
+                norm: &norm,
+                plans: &mut Still(4),
+                actions: &mut ReadObs(3),
+            };
+            run_planner(envs, (4, 0..7), kind, models, 100, |_| {}, None).unwrap()
         };
         let cont = go(PlannerKind::Continuous);
         let long = go(PlannerKind::NoReplan);

@@ -133,14 +133,16 @@ impl<'a> Stack<'a> {
             } else {
                 0
             };
+            let models = crate::eval::episodes::Models {
+                norm: &self.norm,
+                plans: &mut self.plans,
+                actions: &mut self.actions,
+            };
             let run = run_planner(
                 envs,
-                eval_seed(cfg),
-                episodes.clone(),
+                (eval_seed(cfg), episodes.clone()),
                 kind,
-                &self.norm,
-                &mut self.plans,
-                &mut self.actions,
+                models,
                 spans,
                 |k| progress(&label, k),
                 None,

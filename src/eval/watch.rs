@@ -6,12 +6,13 @@
 //! plan noise (keyed by (episode, plan number), not by batch position); the sampler and the
 //! ensemble treat every row on its own, so one env alone meets what a batch of them met.
 
+pub use super::episodes::Models;
 use super::episodes::{EpisodeRecord, StepObserver, run_planner};
 use crate::data::normalizer::Normalizer;
 use crate::expert::env::Env;
 use crate::plan::decision::{Decision, Replan};
 use crate::plan::gate::Uncertainty;
-use crate::plan::planner::{ActionSource, PlanSource, PlannerKind};
+use crate::plan::planner::PlannerKind;
 use crate::sim::observe::Observer;
 use crate::sim::vehicle::Vehicle;
 use crate::sim::{EnvConfig, HighwayEnv};
@@ -176,13 +177,6 @@ impl Watched {
     }
 }
 
-/// The normaliser and the two sources the planner plays with.
-pub struct Models<'a> {
-    pub norm: &'a Normalizer,
-    pub plans: &'a mut dyn PlanSource,
-    pub actions: &'a mut dyn ActionSource,
-}
-
 /// Plays evaluation episode `index` of the seed stream `seed` alone in `env`, recording it.
 pub fn watch_episode<E: Env + Scene>(
     env: E,
@@ -201,12 +195,9 @@ pub fn watch_episode<E: Env + Scene>(
     };
     let run = run_planner(
         vec![env],
-        seed,
-        index..index + 1,
+        (seed, index..index + 1),
         kind,
-        models.norm,
-        models.plans,
-        models.actions,
+        models,
         0,
         |_| {},
         Some(&mut rec),
@@ -266,6 +257,7 @@ pub(crate) mod stand_in {
     use crate::data::normalizer::NormKind;
     use crate::expert::env::MatchEnv;
     use crate::plan::gate::{Prediction, Uncertainty};
+    use crate::plan::planner::{ActionSource, PlanSource};
     use crate::sim::vehicle::Driver;
 
     /// Where the stand-in ego always is.
@@ -392,19 +384,12 @@ mod tests {
         };
         let envs = (0..3).map(|_| env()).collect();
         let kind = adaptive();
-        let batched = run_planner(
-            envs,
-            SEED,
-            0..7,
-            kind,
-            &norm,
-            &mut plans,
-            &mut Doubt,
-            0,
-            |_| {},
-            None,
-        )
-        .unwrap();
+        let models = Models {
+            norm: &norm,
+            plans: &mut plans,
+            actions: &mut Doubt,
+        };
+        let batched = run_planner(envs, (SEED, 0..7), kind, models, 0, |_| {}, None).unwrap();
         // The episodes differ from each other, so a wrong seed or index shows.
         let rets: std::collections::BTreeSet<u64> =
             batched.episodes.iter().map(|e| e.ret as u64).collect();

@@ -142,9 +142,18 @@ pub fn init(
     run(ctx, batch, "init", &p, &binds)
 }
 
-/// One reverse step in place on x. `eps` is [B, H, D], or [2B, H, D] (conditional rows then
-/// unconditional) when `guidance` is given. The noise is multiplied by `noise_scale * std`.
-#[allow(clippy::too_many_arguments)]
+/// How one reverse step mixes and perturbs: the schedule's coefficients at t, the CFG weight
+/// (with one, eps holds [2B, H, D]: conditional rows then unconditional), the noise and its
+/// scale (the noise is multiplied by `noise_scale * std`).
+#[derive(Clone, Copy)]
+pub struct Step<'a> {
+    pub coefs: StepCoefs,
+    pub guidance: Option<f32>,
+    pub noise: Noise<'a>,
+    pub noise_scale: f32,
+}
+
+/// One reverse step in place on x [B, H, D]; `eps` is [B, H, D], or [2B, H, D] with guidance.
 pub fn step(
     ctx: &GpuContext,
     batch: &mut Batch,
@@ -152,11 +161,14 @@ pub fn step(
     eps: &Tensor,
     s0: &Tensor,
     request: &Tensor,
-    coefs: StepCoefs,
-    guidance: Option<f32>,
-    noise: Noise,
-    noise_scale: f32,
+    st: &Step,
 ) -> Result<()> {
+    let Step {
+        coefs,
+        guidance,
+        noise,
+        noise_scale,
+    } = *st;
     check_rows(x, s0, request)?;
     let (b, h, d) = dims(x)?;
     let rows = if guidance.is_some() { 2 * b } else { b };
@@ -183,36 +195,18 @@ pub fn fan_out(ctx: &GpuContext, batch: &mut Batch, x: &Tensor, x2: &Tensor) -> 
     run(ctx, batch, "fan_out", &p, &binds)
 }
 
-/// Training input: `noise_out` := counter noise, `x_noisy` := coef[b,0] x0 + coef[b,1] noise,
-/// row 0 kept from x0. `coef` is [B, 2] = (sqrt(acp[t_b]), sqrt(1 - acp[t_b])).
-#[allow(clippy::too_many_arguments)]
+/// Training input: `noise_out` := the noise, `x_noisy` := coef[b,0] x0 + coef[b,1] noise,
+/// row 0 kept from x0. `coef` is [B, 2] = (sqrt(acp[t_b]), sqrt(1 - acp[t_b])). Training draws
+/// `Noise::Counter`; `Noise::Given` replays a fixture's noise (copied into `noise_out`),
+/// `Noise::None` leaves `coef[b,0] x0`.
 pub fn q_sample(
     ctx: &GpuContext,
     batch: &mut Batch,
     x0: &Tensor,
     coef: &Tensor,
     request: &Tensor,
-    seed: u32,
-    step: u32,
-    noise_out: &Tensor,
-    x_noisy: &Tensor,
-) -> Result<()> {
-    let noise = Noise::Counter { seed, step };
-    q_sample_with(ctx, batch, x0, coef, request, noise, noise_out, x_noisy)
-}
-
-/// [`q_sample`] with any noise source: `Noise::Given` replays a fixture's noise (copied into
-/// `noise_out`), `Noise::None` leaves `coef[b,0] x0`.
-#[allow(clippy::too_many_arguments)]
-pub fn q_sample_with(
-    ctx: &GpuContext,
-    batch: &mut Batch,
-    x0: &Tensor,
-    coef: &Tensor,
-    request: &Tensor,
     noise: Noise,
-    noise_out: &Tensor,
-    x_noisy: &Tensor,
+    (noise_out, x_noisy): (&Tensor, &Tensor),
 ) -> Result<()> {
     let (b, _, _) = dims(x0)?;
     coef.expect_shape(&[b, 2])?;

@@ -173,14 +173,11 @@ pub fn sum_over_len(
 /// dst[:, dst_off..dst_off+n, :] (+)= src[:, src_off..src_off+n, :] for [B, C, L] tensors of
 /// one B and L, each row b times `rowscale[b]` when given (the CFG mask, [B]). Concat is two
 /// copies into one tensor; split is two copies out of it.
-#[allow(clippy::too_many_arguments)]
 pub fn copy_channels(
     ctx: &GpuContext,
     batch: &mut Batch,
-    src: &Tensor,
-    src_off: usize,
-    dst: &Tensor,
-    dst_off: usize,
+    (src, src_off): (&Tensor, usize),
+    (dst, dst_off): (&Tensor, usize),
     n: usize,
     rowscale: Option<&Tensor>,
     accumulate: bool,

@@ -1,7 +1,7 @@
 //! Host side of `shaders/group_norm.wgsl`: GroupNorm forward (saving per-group mean and rstd)
 //! and backward (input, gamma and beta gradients).
 
-use crate::gpu::{Batch, GpuContext, Tensor};
+use crate::gpu::{Batch, Bind, GpuContext, Tensor};
 use anyhow::{Result, bail};
 
 const SHADER: &str = "group_norm";
@@ -134,22 +134,7 @@ pub struct Norm<'a> {
 
 /// y = groupnorm(x) * gamma + beta; writes `stats` [B, G, 2] for `backward`.
 pub fn forward(ctx: &GpuContext, batch: &mut Batch, n: &Norm) -> Result<()> {
-    let p = params(n.x, n.gamma, n.groups, &[n.beta, n.y, n.stats])?;
-    n.stats.expect_shape(&stats_shape(p.b as usize, n.groups))?;
-    let v = n.variant.unwrap_or_else(|| auto(&p));
-    let k = ctx.kernel(SHADER, v.forward_entry(), &[("WG", WG as f64)])?;
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &[
-            (1, n.x.into()),
-            (2, n.gamma.into()),
-            (3, n.beta.into()),
-            (4, n.y.into()),
-            (5, n.stats.into()),
-        ],
-        v.grid(ctx, &p),
-    )
+    record_forward(ctx, batch, n, None)
 }
 
 /// The U-Net block's GroupNorm -> Mish (-> + embedding) in one pass: the GroupNorm of `n`
@@ -163,30 +148,43 @@ pub fn forward_act(
     act: &Tensor,
     emb: Option<&Tensor>,
 ) -> Result<()> {
-    let mut p = params(n.x, n.gamma, n.groups, &[n.beta, n.y, n.stats, act])?;
+    record_forward(ctx, batch, n, Some((act, emb)))
+}
+
+/// `forward`, or with `act` (and its optional embedding) `forward_act`.
+fn record_forward(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    n: &Norm,
+    act: Option<(&Tensor, Option<&Tensor>)>,
+) -> Result<()> {
+    let mut checked = vec![n.beta, n.y, n.stats];
+    checked.extend(act.map(|a| a.0));
+    let mut p = params(n.x, n.gamma, n.groups, &checked)?;
     n.stats.expect_shape(&stats_shape(p.b as usize, n.groups))?;
-    if let Some(e) = emb {
-        e.expect_shape(&[p.b as usize, p.c as usize])?;
-        p.flags |= 4;
-    }
     let v = n.variant.unwrap_or_else(|| auto(&p));
-    let k = ctx.kernel(SHADER, v.forward_act_entry(), &[("WG", WG as f64)])?;
-    // without an embedding the shader never reads binding 12; gamma fills the slot
-    let emb = emb.unwrap_or(n.gamma);
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &[
-            (1, n.x.into()),
-            (2, n.gamma.into()),
-            (3, n.beta.into()),
-            (4, n.y.into()),
-            (5, n.stats.into()),
-            (11, act.into()),
-            (12, emb.into()),
-        ],
-        v.grid(ctx, &p),
-    )
+    let mut binds: Vec<(u32, Bind)> = vec![
+        (1, n.x.into()),
+        (2, n.gamma.into()),
+        (3, n.beta.into()),
+        (4, n.y.into()),
+        (5, n.stats.into()),
+    ];
+    let entry = match act {
+        None => v.forward_entry(),
+        Some((act, emb)) => {
+            if let Some(e) = emb {
+                e.expect_shape(&[p.b as usize, p.c as usize])?;
+                p.flags |= 4;
+            }
+            // without an embedding the shader never reads binding 12; gamma fills the slot
+            binds.push((11, act.into()));
+            binds.push((12, emb.unwrap_or(n.gamma).into()));
+            v.forward_act_entry()
+        }
+    };
+    let k = ctx.kernel(SHADER, entry, &[("WG", WG as f64)])?;
+    batch.dispatch(&k, Some(bytemuck::bytes_of(&p)), &binds, v.grid(ctx, &p))
 }
 
 /// Where `backward` writes the affine gradients.

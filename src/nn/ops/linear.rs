@@ -163,8 +163,12 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
         c_off: u32_of("c offset", g.c.offset)?,
     };
     let (wgx, wgy) = tiling(ctx);
-    let entry = variant(g);
-    let k = ctx.kernel(SHADER, entry, &[("WGX", wgx as f64), ("WGY", wgy as f64)])?;
+    let v = Variant::for_gemm(g);
+    let k = ctx.kernel(
+        SHADER,
+        v.entry_point(),
+        &[("WGX", wgx as f64), ("WGY", wgy as f64)],
+    )?;
     let groups = check_groups(
         ctx,
         [
@@ -176,11 +180,7 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     )?;
     // Without a bias the shader never reads binding 3; `a` stands in (read-only aliasing is fine).
     let bias = g.bias.map_or(g.a.t, |b| b.0);
-    let (ia, ib) = match entry {
-        "gemm_kdot" | "gemm_outer" | "gemm_kvec" => (5, 6),
-        "gemm_bvec" => (1, 6),
-        _ => (1, 2),
-    };
+    let (ia, ib) = v.operand_bindings();
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),
@@ -197,31 +197,61 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     Ok(())
 }
 
-/// The shader entry point [`gemm`] uses, by which operand runs contiguously where, each only
-/// when every offset and stride involved is a whole number of vec4s:
-/// - `gemm_kdot`: A and B both along the shared dimension (forward, `x W^T`);
-/// - `gemm_outer`: A along its rows and B along its columns (`dW = dy^T x`);
-/// - `gemm_kvec`: A along the shared dimension and B along its columns (`dx = dy W`);
-/// - `gemm_bvec`: B along its columns, any A;
-/// - `gemm`: scalar loads through any strides.
-pub fn variant(g: &Gemm) -> &'static str {
-    let v4 = |n: usize| n.is_multiple_of(4);
-    let aligned = |o: &Operand| v4(o.offset) && v4(o.batch) && v4(o.t.numel());
-    let (a, b) = (&g.a, &g.b);
-    let a_along_k = a.inner == 1 && v4(g.depth) && v4(a.outer) && aligned(a);
-    let a_along_rows = a.outer == 1 && v4(g.rows) && v4(a.inner) && aligned(a);
-    let b_along_k = b.outer == 1 && v4(g.depth) && v4(b.inner) && aligned(b);
-    let b_along_cols = b.inner == 1 && v4(g.cols) && v4(b.outer) && aligned(b);
-    if a_along_k && b_along_k {
-        "gemm_kdot"
-    } else if a_along_rows && b_along_cols {
-        "gemm_outer"
-    } else if a_along_k && b_along_cols {
-        "gemm_kvec"
-    } else if b_along_cols {
-        "gemm_bvec"
-    } else {
-        "gemm"
+/// The shader entry [`gemm`] runs, by which operand runs contiguously where, each only when
+/// every offset and stride involved is a whole number of vec4s.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Variant {
+    /// A and B both along the shared dimension (forward, `x W^T`).
+    KDot,
+    /// A along its rows and B along its columns (`dW = dy^T x`).
+    Outer,
+    /// A along the shared dimension and B along its columns (`dx = dy W`).
+    KVec,
+    /// B along its columns, any A.
+    BVec,
+    /// Scalar loads through any strides.
+    Scalar,
+}
+
+impl Variant {
+    pub fn for_gemm(g: &Gemm) -> Variant {
+        let v4 = |n: usize| n.is_multiple_of(4);
+        let aligned = |o: &Operand| v4(o.offset) && v4(o.batch) && v4(o.t.numel());
+        let (a, b) = (&g.a, &g.b);
+        let a_along_k = a.inner == 1 && v4(g.depth) && v4(a.outer) && aligned(a);
+        let a_along_rows = a.outer == 1 && v4(g.rows) && v4(a.inner) && aligned(a);
+        let b_along_k = b.outer == 1 && v4(g.depth) && v4(b.inner) && aligned(b);
+        let b_along_cols = b.inner == 1 && v4(g.cols) && v4(b.outer) && aligned(b);
+        if a_along_k && b_along_k {
+            Variant::KDot
+        } else if a_along_rows && b_along_cols {
+            Variant::Outer
+        } else if a_along_k && b_along_cols {
+            Variant::KVec
+        } else if b_along_cols {
+            Variant::BVec
+        } else {
+            Variant::Scalar
+        }
+    }
+
+    pub fn entry_point(self) -> &'static str {
+        match self {
+            Variant::KDot => "gemm_kdot",
+            Variant::Outer => "gemm_outer",
+            Variant::KVec => "gemm_kvec",
+            Variant::BVec => "gemm_bvec",
+            Variant::Scalar => "gemm",
+        }
+    }
+
+    /// The bindings A and B are read through: the vec4 views (5, 6) or the scalar ones (1, 2).
+    fn operand_bindings(self) -> (u32, u32) {
+        match self {
+            Variant::KDot | Variant::Outer | Variant::KVec => (5, 6),
+            Variant::BVec => (1, 6),
+            Variant::Scalar => (1, 2),
+        }
     }
 }
 

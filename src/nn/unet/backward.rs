@@ -62,14 +62,13 @@ impl TemporalUnet {
         Ok(gx)
     }
 
-    /// A conv's weight and bias gradients from gy and its input x; dL/dx into `g.<x_name>`.
-    #[allow(clippy::too_many_arguments)]
+    /// Conv `name`'s weight and bias gradients from gy and its input activation `x_name`;
+    /// dL/dx into `g.<x_name>`.
     fn conv_bwd(
         &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
-        name: &str,
-        x_name: &str,
+        (name, x_name): (&str, &str),
         gy: &Tensor,
         (stride, pad): (usize, usize),
         transposed: bool,
@@ -83,36 +82,13 @@ impl TemporalUnet {
         let acc_p = self.accumulate_grads;
         conv1d::bias_grad(ctx, batch, gy, &gb, acc_p)?;
         let (gx, acc) = self.grad_buf(ctx, x_name, &x.shape)?;
+        let g = conv1d::Geom::new(stride, pad);
         if transposed {
-            conv_transpose1d::weight_grad(
-                ctx,
-                batch,
-                gy,
-                &x,
-                &gw,
-                conv1d::Geom::new(stride, pad),
-                acc_p,
-            )?;
-            conv_transpose1d::input_grad(
-                ctx,
-                batch,
-                gy,
-                &w,
-                &gx,
-                conv1d::Geom::new(stride, pad),
-                acc,
-            )
+            conv_transpose1d::weight_grad(ctx, batch, gy, &x, &gw, g, acc_p)?;
+            conv_transpose1d::input_grad(ctx, batch, gy, &w, &gx, g, acc)
         } else {
-            conv1d::weight_grad(
-                ctx,
-                batch,
-                gy,
-                &x,
-                &gw,
-                conv1d::Geom::new(stride, pad),
-                acc_p,
-            )?;
-            conv1d::input_grad(ctx, batch, gy, &w, &gx, conv1d::Geom::new(stride, pad), acc)
+            conv1d::weight_grad(ctx, batch, gy, &x, &gw, g, acc_p)?;
+            conv1d::input_grad(ctx, batch, gy, &w, &gx, g, acc)
         }
     }
 
@@ -151,7 +127,14 @@ impl TemporalUnet {
             variant: None,
         };
         group_norm::backward(ctx, batch, &grads)?;
-        self.conv_bwd(ctx, batch, &blk.conv(), x_name, &gz, (1, KERNEL / 2), false)
+        self.conv_bwd(
+            ctx,
+            batch,
+            (&blk.conv(), x_name),
+            &gz,
+            (1, KERNEL / 2),
+            false,
+        )
     }
 
     /// Backward of residual block `r` with input activation `x_name`; its output's gradient is
@@ -183,8 +166,7 @@ impl TemporalUnet {
             self.conv_bwd(
                 ctx,
                 batch,
-                &format!("{}.residual", r.name),
-                x_name,
+                (&format!("{}.residual", r.name), x_name),
                 &gout,
                 (1, 0),
                 false,
@@ -224,7 +206,7 @@ impl TemporalUnet {
         )?;
         embed::transpose(ctx, batch, gy, &go)?;
         let fb = names::final_block();
-        self.conv_bwd(ctx, batch, "final.out", &fb.out(), &go, (1, 0), false)?;
+        self.conv_bwd(ctx, batch, ("final.out", &fb.out()), &go, (1, 0), false)?;
         let top = if n > 1 {
             names::upsample(n - 2)
         } else {
@@ -236,7 +218,7 @@ impl TemporalUnet {
             let up = names::upsample(j);
             let gu = self.saved(&names::grad(&up))?;
             let res1 = cfg.up_res(j, 1).name;
-            self.conv_bwd(ctx, batch, &up, &res1, &gu, (2, 1), true)?;
+            self.conv_bwd(ctx, batch, (&up, &res1), &gu, (2, 1), true)?;
             self.res_bwd(ctx, batch, &cfg.up_res(j, 1), &cfg.up_res(j, 0).name)?;
             self.res_bwd(ctx, batch, &cfg.up_res(j, 0), &names::up_cat(j))?;
             // split the concat's gradient: current path first, then the skip
@@ -251,7 +233,7 @@ impl TemporalUnet {
             for (name, off) in [(prev, 0), (skip, co)] {
                 let shape = self.saved(&name)?.shape;
                 let (g, acc) = self.grad_buf(ctx, &name, &shape)?;
-                embed::copy_channels(ctx, batch, &gcat, off, &g, 0, co, None, acc)?;
+                embed::copy_channels(ctx, batch, (&gcat, off), (&g, 0), co, None, acc)?;
             }
         }
         self.res_bwd(ctx, batch, &cfg.mid_res(1), &cfg.mid_res(0).name)?;
@@ -261,7 +243,7 @@ impl TemporalUnet {
                 let down = names::downsample(i);
                 let gd = self.saved(&names::grad(&down))?;
                 let res1 = cfg.down_res(i, 1).name;
-                self.conv_bwd(ctx, batch, &down, &res1, &gd, (2, 1), false)?;
+                self.conv_bwd(ctx, batch, (&down, &res1), &gd, (2, 1), false)?;
             }
             self.res_bwd(ctx, batch, &cfg.down_res(i, 1), &cfg.down_res(i, 0).name)?;
             let input = if i == 0 {
@@ -281,10 +263,8 @@ impl TemporalUnet {
         embed::copy_channels(
             ctx,
             batch,
-            &col(&ge)?,
-            0,
-            &col(&gtemb)?,
-            0,
+            (&col(&ge)?, 0),
+            (&col(&gtemb)?, 0),
             dim,
             None,
             false,
@@ -298,10 +278,8 @@ impl TemporalUnet {
                 embed::copy_channels(
                     ctx,
                     batch,
-                    &col(&ge)?,
-                    dim,
-                    &col(&gr2)?,
-                    0,
+                    (&col(&ge)?, dim),
+                    (&col(&gr2)?, 0),
                     dim,
                     mask.as_ref(),
                     false,

@@ -157,7 +157,15 @@ impl TemporalUnet {
         let temb = self.linear_fwd(ctx, batch, "time_mlp.lin1", &m0, "temb")?;
         let e = self.buf(ctx, "emb", &[b, e_dim])?;
         let col = |t: &Tensor| t.reshape(&[t.shape[0], t.shape[1], 1]);
-        embed::copy_channels(ctx, batch, &col(&temb)?, 0, &col(&e)?, 0, dim, None, false)?;
+        embed::copy_channels(
+            ctx,
+            batch,
+            (&col(&temb)?, 0),
+            (&col(&e)?, 0),
+            dim,
+            None,
+            false,
+        )?;
         if let Some(ret) = inp.returns {
             // the returns MLP's first weight gradient reads its input
             self.ws.tensors.insert("returns".into(), ret.clone());
@@ -169,10 +177,8 @@ impl TemporalUnet {
             embed::copy_channels(
                 ctx,
                 batch,
-                &col(&r2)?,
-                0,
-                &col(&e)?,
-                dim,
+                (&col(&r2)?, 0),
+                (&col(&e)?, dim),
                 dim,
                 inp.mask,
                 false,
@@ -208,8 +214,8 @@ impl TemporalUnet {
             let (ci, co) = cfg.up_channels(j);
             let l = h.shape[2];
             let cat = self.buf(ctx, &names::up_cat(j), &[b, 2 * co, l])?;
-            embed::copy_channels(ctx, batch, &h, 0, &cat, 0, co, None, false)?;
-            embed::copy_channels(ctx, batch, &skip, 0, &cat, co, co, None, false)?;
+            embed::copy_channels(ctx, batch, (&h, 0), (&cat, 0), co, None, false)?;
+            embed::copy_channels(ctx, batch, (&skip, 0), (&cat, co), co, None, false)?;
             h = self.res_fwd(ctx, batch, &cfg.up_res(j, 0), &cat, &me)?;
             h = self.res_fwd(ctx, batch, &cfg.up_res(j, 1), &h, &me)?;
             let name = names::upsample(j);

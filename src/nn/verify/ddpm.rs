@@ -30,18 +30,13 @@ impl Guided<'_> {
         noise: Noise,
     ) -> Result<()> {
         let (s0, req) = (self.s0, self.request);
-        ddpm::step(
-            ctx,
-            bt,
-            x,
-            eps,
-            s0,
-            req,
+        let st = ddpm::Step {
             coefs,
-            Some(self.w),
+            guidance: Some(self.w),
             noise,
-            self.scale,
-        )
+            noise_scale: self.scale,
+        };
+        ddpm::step(ctx, bt, x, eps, s0, req, &st)
     }
 }
 

@@ -159,7 +159,15 @@ fn train_rows(ctx: &GpuContext, f: &StFile, net: &mut TemporalUnet) -> Result<Ve
     net.accumulate_grads = false;
     let mut bt = ctx.batch("train check");
     let given = Noise::Given(&noise);
-    ddpm::q_sample_with(ctx, &mut bt, &x0, &coef, &req, given, &noise_out, &x_noisy)?;
+    ddpm::q_sample(
+        ctx,
+        &mut bt,
+        &x0,
+        &coef,
+        &req,
+        given,
+        (&noise_out, &x_noisy),
+    )?;
     let inp = Inputs {
         x: &x_noisy,
         t: &t,
