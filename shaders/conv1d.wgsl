@@ -243,9 +243,9 @@ fn bias_grad(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgro
 
 // ---- Blocked and window variants (`*_blocked`, `*_window`). A workgroup owns BR channels
 // (uniform, so their weight loads are scalar broadcasts) and each invocation 4 columns, kept as
-// one vec4 accumulator per channel: constant indices keep every accumulator in registers, which
-// the indexed block above cannot count on. For `forward` and `transposed` the taps are the
-// inner loop (KT, the kernel size, is an override: a pipeline per size, loops unrolled), so
+// one vec4 accumulator per channel: constant indices let the compiler keep every accumulator in
+// registers, where the indexed block above indexes one array at run time. For `forward` and `transposed` the taps are the
+// inner loop (KT, the kernel size, is an override: a pipeline per size, constant loop bounds), so
 // `*_blocked` and `*_window` sum in the same order and agree bit for bit; `weight_grad_blocked`
 // keeps `weight_grad`'s order and agrees with it.
 //   blocked: the 4 columns WG apart, each input gathered once per tap;

@@ -24,9 +24,8 @@ pub struct GpuOptions {
     /// Where measured choices persist; None keeps them in memory.
     pub tune_cache: Option<std::path::PathBuf>,
     /// Let wgpu add a counter to every shader loop that breaks out of an endless one. Off by
-    /// default: our loops all end, and the counter keeps the compiler from unrolling the short
-    /// constant loops of the register blocks (`bench kernels` runs its baseline with it on;
-    /// results/bench-kernels.md).
+    /// default: our loops all end, and with the counters the first conv kernels ran slower on
+    /// lavapipe (docs/kernels.md; `bench kernels` runs its baseline with them on).
     pub loop_bounding: bool,
 }
 
