@@ -182,7 +182,7 @@ fn every_conv_variant_matches_cpu_and_the_tuned_ones_agree_bit_for_bit() {
             p,
         };
         let mut first: Option<(String, Vec<Vec<f32>>)> = None;
-        for v in Variant::all() {
+        for &v in Variant::all() {
             let _forced = tune::force(conv1d::FAMILY, v.label());
             let got = against_cpu(kind, c);
             if !v.tuned() {

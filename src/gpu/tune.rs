@@ -48,6 +48,9 @@ pub struct Tuner {
 struct State {
     loaded: bool,
     file: CacheFile,
+    /// family:shape key -> index into the family's `all`, once resolved in this process (so a
+    /// dispatch on the hot path neither re-reads labels nor formats them).
+    resolved: std::collections::HashMap<String, usize>,
 }
 
 thread_local! {
@@ -163,7 +166,7 @@ impl Tuner {
 pub fn choose<V: Variant>(
     ctx: &GpuContext,
     family: &'static str,
-    shape: &str,
+    shape: impl FnOnce() -> String,
     all: &[V],
     applies: impl Fn(V) -> bool,
     default: V,
@@ -171,20 +174,25 @@ pub fn choose<V: Variant>(
 ) -> Result<V> {
     let t = &ctx.tuner;
     let by_label = |label: &str| all.iter().copied().find(|v| v.label() == label);
-    let key = format!("{family}:{shape}");
     if let Some(l) = FORCED.with(|f| f.borrow().get(family).cloned()) {
         let v = by_label(&l)
             .ok_or_else(|| anyhow::anyhow!("{family}: no variant `{l}` (have {})", labels(all)))?;
         return Ok(if applies(v) { v } else { default });
     }
+    if !t.enabled {
+        return Ok(default);
+    }
+    let key = format!("{family}:{}", shape());
     {
         let mut s = t.state.lock().unwrap();
-        if !t.enabled {
-            return Ok(default);
+        if let Some(&i) = s.resolved.get(&key) {
+            return Ok(all[i]);
         }
         t.load(&mut s);
         let cached = s.file.adapters.get(&t.adapter).and_then(|m| m.get(&key));
         if let Some(v) = cached.and_then(|l| by_label(l)).filter(|v| applies(*v)) {
+            let i = all.iter().position(|a| *a == v).expect("found in all");
+            s.resolved.insert(key, i);
             return Ok(v);
         }
         if let Some(l) = cached {
@@ -215,8 +223,11 @@ pub fn choose<V: Variant>(
         .adapters
         .entry(t.adapter.clone())
         .or_default()
-        .insert(key, best.label());
+        .insert(key.clone(), best.label());
     t.save(&s);
+    if let Some(i) = all.iter().position(|a| *a == best) {
+        s.resolved.insert(key, i);
+    }
     Ok(best)
 }
 

@@ -181,15 +181,18 @@ impl crate::gpu::tune::Variant for Variant {
 
 impl Variant {
     /// Every variant: the baseline and each block shape of the blocked and window entries.
-    pub fn all() -> Vec<Variant> {
-        let mut v = vec![Variant::Direct];
-        for br in [4, 8, 16] {
-            for wg in [8, 32, 64] {
-                v.push(Variant::Blocked { br, wg });
-                v.push(Variant::Window { br, wg });
+    pub fn all() -> &'static [Variant] {
+        static ALL: std::sync::OnceLock<Vec<Variant>> = std::sync::OnceLock::new();
+        ALL.get_or_init(|| {
+            let mut v = vec![Variant::Direct];
+            for br in [4, 8, 16] {
+                for wg in [8, 32, 64] {
+                    v.push(Variant::Blocked { br, wg });
+                    v.push(Variant::Window { br, wg });
+                }
             }
-        }
-        v
+            v
+        })
     }
 
     /// Whether this variant can run entry `e` on geometry `p`.
@@ -305,10 +308,12 @@ fn direct_shape(ctx: &GpuContext, ncol: usize) -> (u32, u32) {
 /// The variant for entry `e` on geometry `p`: forced, cached, measured on scratch outputs of
 /// the same shape, or the default.
 fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Result<Variant> {
-    let shape = format!(
-        "{e:?} b{} cx{} lx{} cy{} ly{} k{} s{} p{}",
-        p.b, p.cx, p.lx, p.cy, p.ly, p.k, p.stride, p.pad
-    );
+    let shape = || {
+        format!(
+            "{e:?} b{} cx{} lx{} cy{} ly{} k{} s{} p{}",
+            p.b, p.cx, p.lx, p.cy, p.ly, p.k, p.stride, p.pad
+        )
+    };
     let out_len = match e {
         Entry::Forward => p.b * p.cy * p.ly,
         Entry::Transposed => p.b * p.cx * p.lx,
@@ -322,33 +327,24 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
     let applies =
         |v: Variant| v.applies(e, p) && (vec4_source || !matches!(v, Variant::Window { .. }));
     let default = Variant::default_for(e, p);
-    tune::choose(
-        ctx,
-        FAMILY,
-        &shape,
-        &Variant::all(),
-        applies,
-        default,
-        |v| {
-            if scratch.is_none() {
-                scratch =
-                    Some(ctx.zeros("conv1d tuning output", &[out_len as usize], DType::F32)?);
+    tune::choose(ctx, FAMILY, shape, Variant::all(), applies, default, |v| {
+        if scratch.is_none() {
+            scratch = Some(ctx.zeros("conv1d tuning output", &[out_len as usize], DType::F32)?);
+        }
+        let out = scratch.as_ref().expect("made above");
+        let mut b = v.bindings(binds);
+        for (i, bind) in b.iter_mut() {
+            if *i == 4 {
+                *bind = out.into();
             }
-            let out = scratch.as_ref().expect("made above");
-            let mut b = v.bindings(binds);
-            for (i, bind) in b.iter_mut() {
-                if *i == 4 {
-                    *bind = out.into();
-                }
-            }
-            let (k, groups) = v.launch(ctx, e, p)?;
-            let mut batch = ctx.batch("conv1d tuning");
-            batch.dispatch(&k, Some(bytemuck::bytes_of(p)), &b, groups)?;
-            let t0 = std::time::Instant::now();
-            batch.run()?;
-            Ok(t0.elapsed().as_secs_f64())
-        },
-    )
+        }
+        let (k, groups) = v.launch(ctx, e, p)?;
+        let mut batch = ctx.batch("conv1d tuning");
+        batch.dispatch(&k, Some(bytemuck::bytes_of(p)), &b, groups)?;
+        let t0 = std::time::Instant::now();
+        batch.run()?;
+        Ok(t0.elapsed().as_secs_f64())
+    })
 }
 
 /// Records entry `e` with `binds` (binding 4 is the output) in the chosen variant.
