@@ -225,7 +225,8 @@ fn channels_not_divisible_by_groups_is_an_error() {
 /// threshold) included through a big beta.
 #[test]
 fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
-    use adaplan::nn::ops::{embed, mish};
+    use adaplan::nn::ops::group_norm::Epilogue;
+    use adaplan::nn::ops::{elementwise, embed, mish};
     let c = ctx();
     for (b, ch, l) in [(3, 16, 5), (2, 24, 33), (1, 8, 1)] {
         let x = c
@@ -238,13 +239,23 @@ fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
             .map(|(i, v)| if i == 1 { 25.0 } else { *v })
             .collect();
         let beta = c.upload_f32("beta", &[ch], &beta_v).unwrap();
-        let emb = c.upload_f32("emb", &[b, ch], &data(b * ch, 24)).unwrap();
+        // The fused kernel reads rows 2.. of a larger table, the unfused add its own copy.
+        let table = data((b + 3) * ch, 24);
+        let emb_table = c.upload_f32("emb_table", &[b + 3, ch], &table).unwrap();
+        let emb = c
+            .upload_f32("emb", &[b, ch], &table[2 * ch..(b + 2) * ch])
+            .unwrap();
+        let res = c
+            .upload_f32("res", &[b, ch, l], &data(b * ch * l, 25))
+            .unwrap();
         for v in VARIANTS {
-            for with_emb in [false, true] {
-                let (y0, s0, a0) = (
+            for (with_emb, with_res) in [(false, false), (true, false), (false, true), (true, true)]
+            {
+                let (y0, s0, a0, o0) = (
                     poisoned("y0", &x.shape),
                     poisoned("s0", &[b, G, 2]),
                     poisoned("a0", &x.shape),
+                    poisoned("o0", &x.shape),
                 );
                 let (y1, s1, a1) = (
                     poisoned("y1", &x.shape),
@@ -258,16 +269,37 @@ fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
                     if with_emb {
                         embed::add_over_len(c, bt, &emb, &a0).unwrap();
                     }
+                    if with_res {
+                        elementwise::add(c, bt, &a0, &res, &o0).unwrap();
+                    }
                     let n = norm(Some(v), &x, &gamma, &beta, &y1, &s1);
-                    group_norm::forward_act(c, bt, &n, &a1, with_emb.then_some(&emb)).unwrap();
+                    let post = Epilogue {
+                        emb: with_emb.then_some((&emb_table, 2)),
+                        residual: with_res.then_some(&res),
+                    };
+                    group_norm::forward_act(c, bt, &n, &a1, post).unwrap();
                 });
-                let what = format!("{v:?} emb {with_emb} [{b}, {ch}, {l}]");
+                let what = format!("{v:?} emb {with_emb} res {with_res} [{b}, {ch}, {l}]");
                 assert_eq!(read(&y0), read(&y1), "{what}: y");
                 assert_eq!(read(&s0), read(&s1), "{what}: stats");
-                let (u, f) = (read(&a0), read(&a1));
+                let (u, f) = (read(if with_res { &o0 } else { &a0 }), read(&a1));
                 assert!(u.iter().all(|v| v.is_finite()), "{what}: {u:?}");
                 assert_eq!(u, f, "{what}: act");
             }
         }
+        // An embedding table too short for the batch is refused, naming the tensor.
+        let (y, s, a) = (
+            poisoned("y", &x.shape),
+            poisoned("s", &[b, G, 2]),
+            poisoned("a", &x.shape),
+        );
+        let mut bt = c.batch("short table");
+        let post = Epilogue {
+            emb: Some((&emb_table, 4)),
+            residual: None,
+        };
+        let n = norm(None, &x, &gamma, &beta, &y, &s);
+        let err = group_norm::forward_act(c, &mut bt, &n, &a, post).unwrap_err();
+        assert!(err.to_string().contains("emb_table"), "{err}");
     }
 }

@@ -116,7 +116,7 @@ fn host_structs_match_wgsl_layout() {
         (
             "group_norm",
             size_of::<group_norm::Params>(),
-            host_members!(group_norm::Params; b, c, l, g, eps, flags),
+            host_members!(group_norm::Params; b, c, l, g, eps, flags, emb_row0),
         ),
         (
             "linear",

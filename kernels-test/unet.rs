@@ -423,3 +423,88 @@ fn one_level_unet_gradients_match_finite_differences() {
     let gr = c.read_f32(gin.returns.as_ref().unwrap()).unwrap();
     assert!(gr[0] != 0.0 && gr[1] == 0.0, "{gr:?}");
 }
+
+/// The sampler hands every step's embedding to the U-Net in one pass (`Denoiser::prepare`);
+/// the plans must equal, bit for bit, those of a model that embeds afresh at every step, with
+/// guidance (unet_C, returns-conditioned) and without (unet_B).
+#[test]
+fn a_prepared_embedding_table_samples_the_same_plans_bit_for_bit() {
+    use adaplan::diffusion::denoiser::UnetDenoiser;
+    use adaplan::diffusion::sample::{Denoiser, SamplerKind, SamplerSpec, sample};
+    use adaplan::diffusion::schedule::Schedule;
+    use adaplan::gpu::{Batch, GpuContext, Tensor};
+    use adaplan::nn::unet::TemporalUnet;
+
+    /// Delegates the forward and keeps the trait's do-nothing `prepare`.
+    struct Afresh(UnetDenoiser);
+    impl Denoiser for Afresh {
+        fn shape(&self) -> (usize, usize) {
+            self.0.shape()
+        }
+        fn conditional(&self) -> bool {
+            self.0.conditional()
+        }
+        fn encode_eps(
+            &mut self,
+            c: &GpuContext,
+            batch: &mut Batch,
+            x: &Tensor,
+            t: u32,
+            cond: Option<(&Tensor, &Tensor)>,
+        ) -> anyhow::Result<Tensor> {
+            self.0.encode_eps(c, batch, x, t, cond)
+        }
+    }
+
+    let c = ctx();
+    for (name, guidance) in [("unet_C", Some(1.2)), ("unet_B", None)] {
+        let f = crate::common::fixture(name);
+        let load = || UnetDenoiser::new(TemporalUnet::from_st(c, &f).unwrap());
+        let (h, d) = load().shape();
+        let spec = SamplerSpec {
+            kind: SamplerKind::Ddpm,
+            prediction: Default::default(),
+            ddim_steps: 0,
+            guidance,
+            noise_scale: 0.5,
+            seed: 5,
+        };
+        let schedule = Schedule::cosine(6);
+        let b = 3;
+        let s0 = crate::common::data(b * d, 41);
+        let req = [4, 9, 2];
+        let ret = [0.9f32, 0.2, 0.5];
+        let cond = guidance.map(|_| &ret[..]);
+        let mut prepared = load();
+        let (p1, st) = sample(c, &mut prepared, &schedule, &spec, &s0, &req, cond).unwrap();
+        let (p0, _) = sample(c, &mut Afresh(load()), &schedule, &spec, &s0, &req, cond).unwrap();
+        assert_eq!(st.nfe, 6);
+        assert_eq!(p1.len(), b * h * d);
+        assert!(p1.iter().all(|v| v.is_finite()), "{name}");
+        assert_eq!(p0, p1, "{name}: prepared table vs afresh");
+        // the same model samples again (the table was released, then made anew)
+        let (p2, _) = sample(c, &mut prepared, &schedule, &spec, &s0, &req, cond).unwrap();
+        assert_eq!(p1, p2, "{name}: second call");
+    }
+    // ... and the prepared path is the one taken: a step's forward on the table records fewer
+    // dispatches than one that embeds afresh (after `release`).
+    let f = crate::common::fixture("unet_B");
+    let mut den = UnetDenoiser::new(TemporalUnet::from_st(c, &f).unwrap());
+    let (h, d) = den.shape();
+    let x = c.zeros("x", &[2, h, d], adaplan::gpu::DType::F32).unwrap();
+    let count = |den: &mut UnetDenoiser, prepare: bool| {
+        let mut bt = c.batch("count");
+        if prepare {
+            den.prepare(c, &mut bt, &[5, 4], 2, None).unwrap();
+        }
+        let before = bt.len();
+        den.encode_eps(c, &mut bt, &x, 4, None).unwrap();
+        let n = bt.len() - before;
+        bt.run().unwrap();
+        n
+    };
+    let on_table = count(&mut den, true);
+    den.release();
+    let afresh = count(&mut den, false);
+    assert!(on_table + 10 < afresh, "{on_table} vs {afresh}");
+}

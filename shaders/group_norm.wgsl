@@ -13,9 +13,11 @@
 //   groups (n = 32 in the quick U-Net), where the tree's barriers cost more than the sums:
 //   on lavapipe each barrier switches every invocation of the workgroup.
 // Both sum in a fixed order: deterministic for a given shape.
-// `forward_act`, `forward_serial_act`: the same, and also act = mish(y) (+ emb[b, c] when
-// flags bit 2 is set), the U-Net block's GroupNorm -> Mish (-> + time embedding) in one pass;
-// act holds exactly what mish::forward and embed::add_over_len would have written.
+// `forward_act`, `forward_serial_act`: the same, and also act = mish(y) (+ emb[emb_row0 + b, c]
+// when flags bit 2 is set) (+ res[b, c, l] when bit 3 is set): the U-Net block's GroupNorm ->
+// Mish (-> + time embedding) (-> + the residual path) in one pass; act holds exactly what
+// mish::forward, embed::add_over_len and elementwise::add would have written. emb_row0 lets a
+// sampling call read one table of every step's embeddings.
 
 struct Params {
     b: u32,
@@ -23,9 +25,10 @@ struct Params {
     l: u32,
     g: u32,
     eps: f32,
-    // bit 1: backward_affine adds into ggamma / gbeta; bit 2: the act entries add emb
+    // bit 1: backward_affine adds into ggamma / gbeta; bit 2: the act entries add emb;
+    // bit 3: they add res
     flags: u32,
-    _pad1: u32,
+    emb_row0: u32,
     _pad2: u32,
 }
 
@@ -44,6 +47,7 @@ override WG: u32 = 64u;
 @group(0) @binding(10) var<storage, read_write> gbeta: array<f32>;
 @group(0) @binding(11) var<storage, read_write> act: array<f32>;
 @group(0) @binding(12) var<storage, read> emb: array<f32>;
+@group(0) @binding(13) var<storage, read> res: array<f32>;
 
 var<workgroup> red: array<vec2<f32>, WG>;
 
@@ -107,10 +111,10 @@ fn write_y(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: 
     }
 }
 
-// write_y, and act = mish(y) (+ emb[b, ch]).
+// write_y, and act = mish(y) (+ emb[emb_row0 + b, ch]) (+ res).
 fn write_y_act(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: u32) {
     let c0 = first_channel(grp);
-    let erow = (grp / p.g) * p.c;
+    let erow = (p.emb_row0 + grp / p.g) * p.c;
     for (var i = start; i < n; i += step) {
         let ch = c0 + i / p.l;
         let v = (x[base + i] - mean) * rstd * gamma[ch] + beta[ch];
@@ -118,6 +122,9 @@ fn write_y_act(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, st
         var a = v * mish_parts(v).x;
         if (p.flags & 4u) != 0u {
             a += emb[erow + ch];
+        }
+        if (p.flags & 8u) != 0u {
+            a += res[base + i];
         }
         act[base + i] = a;
     }

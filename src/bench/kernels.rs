@@ -64,6 +64,29 @@ fn train_step(ctx: &GpuContext, net: &mut TemporalUnet, b: usize) -> Result<usiz
     Ok(forward)
 }
 
+/// Dispatches of one sampling step's forward: the U-Net on rows of an embedding table that
+/// the sampling call records once for all its steps (`Denoiser::prepare`).
+fn sampling_forward_dispatches(
+    ctx: &GpuContext,
+    net: &mut TemporalUnet,
+    b: usize,
+) -> Result<usize> {
+    let c = net.cfg.clone();
+    let rows = if c.returns_condition { 2 * b } else { b };
+    let x = ctx.zeros("x", &[rows, c.horizon, c.obs_dim], crate::gpu::DType::F32)?;
+    let t = ctx.upload_u32("t", &[rows], &vec![3; rows])?;
+    let r = ctx.upload_f32("r", &[rows, 1], &vec![0.5; rows])?;
+    let m = ctx.upload_f32("m", &[rows], &vec![1.0; rows])?;
+    let mut batch = ctx.batch("bench kernels: sampling forward");
+    let cond = c.returns_condition.then_some((&r, Some(&m)));
+    net.record_embedding(ctx, &mut batch, &t, cond)?;
+    let before = batch.len();
+    net.record_forward_from_table(ctx, &mut batch, &x, 0)?;
+    let n = batch.len() - before;
+    batch.run()?;
+    Ok(n)
+}
+
 /// The adapter's ceiling: GFLOP/s of `linear::gemm` (its vec4 `gemm_kdot` variant) on an
 /// n x n x n product, best of two after a warm-up.
 pub fn peak_gemm(ctx: &GpuContext, n: usize) -> Result<f64> {
@@ -103,6 +126,7 @@ struct Side {
     nfe: usize,
     families: Vec<(&'static str, f64)>,
     dispatches_per_forward: usize,
+    sampling_dispatches_per_forward: usize,
 }
 
 impl Side {
@@ -139,6 +163,7 @@ impl Side {
             nfe: self.nfe,
             families: fam,
             dispatches_per_forward: self.dispatches_per_forward,
+            sampling_dispatches_per_forward: self.sampling_dispatches_per_forward,
         }
     }
 }
@@ -161,6 +186,7 @@ fn measure(ctx: &GpuContext, kb: &KernelBench) -> Result<Side> {
     let cfg = &kb.unet;
     let mut net = TemporalUnet::new(ctx, cfg.clone(), &init_values(cfg, 0))?;
     let dispatches_per_forward = train_step(ctx, &mut net, kb.batch)?; // warm-up, tuning
+    let sampling_dispatches_per_forward = sampling_forward_dispatches(ctx, &mut net, kb.batch)?;
     let (_, train_s) = ctx.profiled(|| train_step(ctx, &mut net, kb.batch))?;
     let train_table = ctx.kernel_table();
     let mut families: Vec<(&'static str, f64)> = Vec::new();
@@ -210,6 +236,7 @@ fn measure(ctx: &GpuContext, kb: &KernelBench) -> Result<Side> {
         nfe: stats.nfe,
         families,
         dispatches_per_forward,
+        sampling_dispatches_per_forward,
     })
 }
 
@@ -292,8 +319,9 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         out += &format!("| {name} | {g:.2} | {:.0} % | {b:.2} |\n", 100.0 * g / peak);
     }
     out += &format!(
-        "\nDispatches per U-Net forward: {}.\n",
-        chosen.dispatches_per_forward
+        "\nDispatches per U-Net forward: {} in training, {} per step of a sampling call (its \
+         time and return embeddings recorded once per call).\n",
+        chosen.dispatches_per_forward, chosen.sampling_dispatches_per_forward
     );
     out += &format!(
         "\n## One training step (forward + backward + Adam), batch {}\n\nkernel time {:.3} s, {:.2} GFLOP/s over the conv and linear FLOPs ({:.2} GFLOP); wall {:.3} s unprofiled\n\n{}",
@@ -334,6 +362,7 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         "sample_call_s": chosen.sample_s,
         "sample_call_gflops": sample_fl / chosen.sample_s / 1e9,
         "dispatches_per_forward": chosen.dispatches_per_forward,
+        "sampling_dispatches_per_forward": chosen.sampling_dispatches_per_forward,
         "families": fam(&chosen),
         "wall": {"train_step_s": chosen.train_wall_s, "sample_call_s": chosen.sample_wall_s},
         "baseline": base.as_ref().map(|base| serde_json::json!({

@@ -26,6 +26,23 @@ pub trait Denoiser {
         t: u32,
         cond: Option<(&Tensor, &Tensor)>,
     ) -> Result<Tensor>;
+    /// Records, once per sampling call, what the model computes from the step and condition
+    /// alone, for every step of `ts` and `n` rows each (the U-Net's time and return
+    /// embeddings); the call's `encode_eps` at those steps, with `n` rows and the same
+    /// condition (`cond` = host returns [n] and keep-mask [n]), reuse it until `release`.
+    /// The default keeps nothing.
+    fn prepare(
+        &mut self,
+        _ctx: &GpuContext,
+        _batch: &mut Batch,
+        _ts: &[u32],
+        _n: usize,
+        _cond: Option<(&[f32], &[f32])>,
+    ) -> Result<()> {
+        Ok(())
+    }
+    /// Forgets what `prepare` recorded.
+    fn release(&mut self) {}
 }
 
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
@@ -145,18 +162,24 @@ pub fn sample(
     let s0_t = ctx.upload_f32("s0", &[b, d], s0)?;
     let req = ctx.upload_u32("requests", &[b], requests)?;
     // With guidance the model sees [x; x] with the return kept in the first half only.
-    let guided = match (cfg, returns) {
+    let cond_host = match (cfg, returns) {
         (Some(_), Some(r)) => {
             if r.len() != b {
                 bail!("sample: {} returns for {b} requests", r.len());
             }
-            let x2 = ctx.zeros("plan2", &[2 * b, h, d], DType::F32)?;
-            let r2 = ctx.upload_f32("returns2", &[2 * b, 1], &[r, r].concat())?;
             let mask: Vec<f32> = (0..2 * b).map(|i| (i < b) as u8 as f32).collect();
-            let m2 = ctx.upload_f32("cfg_mask", &[2 * b], &mask)?;
-            Some((x2, r2, m2))
+            Some(([r, r].concat(), mask))
         }
         _ => None,
+    };
+    let guided = match &cond_host {
+        Some((r2, mask)) => {
+            let x2 = ctx.zeros("plan2", &[2 * b, h, d], DType::F32)?;
+            let r2 = ctx.upload_f32("returns2", &[2 * b, 1], r2)?;
+            let m2 = ctx.upload_f32("cfg_mask", &[2 * b], mask)?;
+            Some((x2, r2, m2))
+        }
+        None => None,
     };
     let mut batch = ctx.batch("sample");
     let k = schedule.k as u32;
@@ -170,6 +193,10 @@ pub fn sample(
         spec.noise_scale,
     )?;
     let plan = steps(schedule, spec);
+    let ts: Vec<u32> = plan.iter().map(|s| s.0 as u32).collect();
+    let rows = if guided.is_some() { 2 * b } else { b };
+    let cond = cond_host.as_ref().map(|(r, m)| (&r[..], &m[..]));
+    model.prepare(ctx, &mut batch, &ts, rows, cond)?;
     for &(t, coefs, noisy) in &plan {
         let eps = match &guided {
             Some((x2, r2, m2)) => {
@@ -194,7 +221,9 @@ pub fn sample(
         };
         ddpm::step(ctx, &mut batch, &x, &eps, &s0_t, &req, &st)?;
     }
-    batch.run()?;
+    let ran = batch.run();
+    model.release();
+    ran?;
     let out = ctx.read_f32(&x)?;
     let passes = if cfg.is_some() { 2 } else { 1 };
     Ok((

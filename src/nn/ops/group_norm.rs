@@ -71,7 +71,8 @@ pub struct Params {
     pub g: u32,
     pub eps: f32,
     pub flags: u32,
-    pub _pad: [u32; 2],
+    pub emb_row0: u32,
+    pub _pad: u32,
 }
 
 /// Shape of the saved statistics for x [B, C, L]: [B, G, 2] (mean, rstd).
@@ -111,7 +112,8 @@ fn params(x: &Tensor, gamma: &Tensor, groups: usize, others: &[&Tensor]) -> Resu
         g: groups as u32,
         eps: EPS,
         flags: 0,
-        _pad: [0; 2],
+        emb_row0: 0,
+        _pad: 0,
     })
 }
 
@@ -137,29 +139,40 @@ pub fn forward(ctx: &GpuContext, batch: &mut Batch, n: &Norm) -> Result<()> {
     record_forward(ctx, batch, n, None)
 }
 
-/// The U-Net block's GroupNorm -> Mish (-> + embedding) in one pass: the GroupNorm of `n`
-/// (y and stats written as `forward` writes them) and act = mish(y), plus emb [B, C] over the
-/// length when given; act equals mish::forward of y followed by embed::add_over_len, bit for
-/// bit.
+/// What the fused entries add to act = mish(y), in this order.
+#[derive(Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    /// emb [rows, C] over the length, batch row b taking row `row0 + b` (a sampling call keeps
+    /// every step's embedding in one table).
+    pub emb: Option<(&'a Tensor, usize)>,
+    /// A [B, C, L] tensor added elementwise (a residual block's skip path).
+    pub residual: Option<&'a Tensor>,
+}
+
+/// The U-Net block's GroupNorm -> Mish (-> + embedding) (-> + residual) in one pass: the
+/// GroupNorm of `n` (y and stats written as `forward` writes them) and act = mish(y) plus
+/// `post`; act equals mish::forward of y followed by embed::add_over_len and
+/// elementwise::add, bit for bit.
 pub fn forward_act(
     ctx: &GpuContext,
     batch: &mut Batch,
     n: &Norm,
     act: &Tensor,
-    emb: Option<&Tensor>,
+    post: Epilogue,
 ) -> Result<()> {
-    record_forward(ctx, batch, n, Some((act, emb)))
+    record_forward(ctx, batch, n, Some((act, post)))
 }
 
-/// `forward`, or with `act` (and its optional embedding) `forward_act`.
+/// `forward`, or with `act` (and its epilogue) `forward_act`.
 fn record_forward(
     ctx: &GpuContext,
     batch: &mut Batch,
     n: &Norm,
-    act: Option<(&Tensor, Option<&Tensor>)>,
+    act: Option<(&Tensor, Epilogue)>,
 ) -> Result<()> {
     let mut checked = vec![n.beta, n.y, n.stats];
     checked.extend(act.map(|a| a.0));
+    checked.extend(act.and_then(|a| a.1.residual));
     let mut p = params(n.x, n.gamma, n.groups, &checked)?;
     n.stats.expect_shape(&stats_shape(p.b as usize, n.groups))?;
     let v = n.variant.unwrap_or_else(|| auto(&p));
@@ -172,14 +185,27 @@ fn record_forward(
     ];
     let entry = match act {
         None => v.forward_entry(),
-        Some((act, emb)) => {
-            if let Some(e) = emb {
-                e.expect_shape(&[p.b as usize, p.c as usize])?;
+        Some((act, post)) => {
+            if let Some((e, row0)) = post.emb {
+                let (b, c) = (p.b as usize, p.c as usize);
+                if e.shape.len() != 2 || e.shape[1] != c || e.shape[0] < row0 + b {
+                    bail!(
+                        "group_norm: embedding `{}` {:?} has no rows {row0}..{} of {c} channels",
+                        e.name,
+                        e.shape,
+                        row0 + b
+                    );
+                }
                 p.flags |= 4;
+                p.emb_row0 = row0 as u32;
             }
-            // without an embedding the shader never reads binding 12; gamma fills the slot
+            if post.residual.is_some() {
+                p.flags |= 8;
+            }
+            // the shader never reads bindings 12 / 13 without their flag; gamma fills the slots
             binds.push((11, act.into()));
-            binds.push((12, emb.unwrap_or(n.gamma).into()));
+            binds.push((12, post.emb.map_or(n.gamma, |e| e.0).into()));
+            binds.push((13, post.residual.unwrap_or(n.gamma).into()));
             v.forward_act_entry()
         }
     };

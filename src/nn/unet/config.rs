@@ -155,6 +155,17 @@ impl UnetConfig {
         }
     }
 
+    /// Every residual block, in the order the forward pass runs them.
+    pub fn res_blocks(&self) -> Vec<Res> {
+        let n = self.levels();
+        let mut v: Vec<Res> = (0..n)
+            .flat_map(|i| [self.down_res(i, 0), self.down_res(i, 1)])
+            .collect();
+        v.extend([self.mid_res(0), self.mid_res(1)]);
+        v.extend((0..n - 1).flat_map(|j| [self.up_res(j, 0), self.up_res(j, 1)]));
+        v
+    }
+
     /// Every parameter (name, shape), in PyTorch registration order.
     pub fn param_shapes(&self) -> Vec<(String, Vec<usize>)> {
         let (dim, e) = (self.dim, self.embed_dim());

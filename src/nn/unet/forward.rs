@@ -3,7 +3,8 @@
 use super::names::{self, Block};
 use super::{GROUPS, Inputs, KERNEL, Res, Saved, TemporalUnet};
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
-use crate::nn::ops::{conv_transpose1d, conv1d, elementwise, embed, group_norm, linear, mish};
+use crate::nn::ops::group_norm::Epilogue;
+use crate::nn::ops::{conv_transpose1d, conv1d, embed, group_norm, linear, mish};
 use anyhow::{Result, bail};
 
 impl TemporalUnet {
@@ -67,15 +68,16 @@ impl TemporalUnet {
         Ok(y)
     }
 
-    /// mish(groupnorm(conv_k5(h))) (+ emb [B, cout] over the length), saving the block's
-    /// activations (`names::Block`); GroupNorm, Mish and the add are one dispatch.
+    /// mish(groupnorm(conv_k5(h))) plus `post` (an embedding over the length, or the residual
+    /// path), written to workspace tensor `out`, saving the block's activations
+    /// (`names::Block`); GroupNorm, Mish and the adds are one dispatch.
     fn block_fwd(
         &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
         blk: &Block,
-        (h, emb): (&Tensor, Option<&Tensor>),
-        cout: usize,
+        (h, post): (&Tensor, Epilogue),
+        (cout, out): (usize, &str),
     ) -> Result<Tensor> {
         let (b, l) = (h.shape[0], h.shape[2]);
         let pre = &blk.0;
@@ -95,7 +97,7 @@ impl TemporalUnet {
         let stats = self.buf(ctx, &blk.stats(), &group_norm::stats_shape(b, GROUPS))?;
         let gamma = self.p(&format!("{pre}.norm.weight"))?;
         let beta = self.p(&format!("{pre}.norm.bias"))?;
-        let out = self.buf(ctx, &blk.out(), &z.shape)?;
+        let out = self.buf(ctx, out, &z.shape)?;
         let norm = group_norm::Norm {
             x: &z,
             gamma: &gamma,
@@ -105,36 +107,120 @@ impl TemporalUnet {
             stats: &stats,
             variant: None,
         };
-        group_norm::forward_act(ctx, batch, &norm, &out, emb)?;
+        group_norm::forward_act(ctx, batch, &norm, &out, post)?;
         Ok(out)
     }
 
-    /// res(h, e) = block1(block0(h) + emb(mish(e))[:, :, None]) + residual(h); output `r.name`.
+    /// res(h, e) = block1(block0(h) + ep[row0..row0 + B][:, :, None]) + residual(h), output
+    /// `r.name`; ep = emb(mish(e)) is the table `record_embedding` wrote. The residual add is
+    /// block1's epilogue.
     fn res_fwd(
         &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
         r: &Res,
         h: &Tensor,
-        me: &Tensor,
+        row0: usize,
     ) -> Result<Tensor> {
-        let emb = format!("{}.emb", r.name);
-        let ep = self.linear_fwd(ctx, batch, &emb, me, &names::emb_out(&r.name))?;
+        let ep = self.saved(&names::emb_out(&r.name))?;
         let b0 = names::block(&r.name, 0);
-        let a = self.block_fwd(ctx, batch, &b0, (h, Some(&ep)), r.cout)?;
-        let b1 = names::block(&r.name, 1);
-        let m1 = self.block_fwd(ctx, batch, &b1, (&a, None), r.cout)?;
-        let out = self.buf(ctx, &r.name, &m1.shape)?;
-        if r.has_residual_conv() {
-            let rr = self.buf(ctx, &names::residual_out(&r.name), &m1.shape)?;
+        let post = Epilogue {
+            emb: Some((&ep, row0)),
+            residual: None,
+        };
+        let a = self.block_fwd(ctx, batch, &b0, (h, post), (r.cout, &b0.out()))?;
+        let skip = if r.has_residual_conv() {
+            let (b, l) = (h.shape[0], h.shape[2]);
+            let rr = self.buf(ctx, &names::residual_out(&r.name), &[b, r.cout, l])?;
             let w = self.p(&format!("{}.residual.weight", r.name))?;
             let bias = self.p(&format!("{}.residual.bias", r.name))?;
             conv1d::forward(ctx, batch, h, &w, Some(&bias), &rr, conv1d::Geom::new(1, 0))?;
-            elementwise::add(ctx, batch, &m1, &rr, &out)?;
+            rr
         } else {
-            elementwise::add(ctx, batch, &m1, h, &out)?;
+            h.clone()
+        };
+        let post = Epilogue {
+            emb: None,
+            residual: Some(&skip),
+        };
+        let b1 = names::block(&r.name, 1);
+        self.block_fwd(ctx, batch, &b1, (&a, post), (r.cout, &r.name))
+    }
+
+    /// Records the embedding half of the forward for `t` [N] (and returns / mask): the time
+    /// (and return) MLPs, e, mish(e), and every residual block's projection `<res>.ep` [N, cout].
+    /// Its rows are any N (a training batch, or a sampling call's every step at once).
+    pub fn record_embedding(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        t: &Tensor,
+        cond: Option<(&Tensor, Option<&Tensor>)>,
+    ) -> Result<()> {
+        let b = t.shape.first().copied().unwrap_or(0);
+        if t.dtype != DType::U32 || t.shape.len() != 1 || b == 0 {
+            bail!("U-Net: steps `{}` must be U32 [N], N > 0", t.name);
         }
-        Ok(out)
+        if cond.is_some() != self.cfg.returns_condition {
+            bail!(
+                "U-Net: a model with returns_condition = {} given {} returns",
+                self.cfg.returns_condition,
+                if cond.is_some() { "" } else { "no" }
+            );
+        }
+        let cfg = self.cfg.clone();
+        let (dim, e_dim) = (cfg.dim, cfg.embed_dim());
+        let s = self.buf(ctx, "temb_sin", &[b, dim])?;
+        let table = self.time_table.clone();
+        embed::sinusoidal(ctx, batch, t, &table, &s)?;
+        let h0 = self.linear_fwd(ctx, batch, "time_mlp.lin0", &s, "time_mlp.h0")?;
+        let m0 = self.mish_fwd(ctx, batch, &h0, "time_mlp.m0")?;
+        let e = match cond {
+            // without returns e is the time embedding itself: written in place, no copy
+            None => {
+                let e = self.linear_fwd(ctx, batch, "time_mlp.lin1", &m0, "emb")?;
+                self.ws.tensors.insert("temb".into(), e.clone());
+                e
+            }
+            Some((ret, mask)) => {
+                let temb = self.linear_fwd(ctx, batch, "time_mlp.lin1", &m0, "temb")?;
+                let e = self.buf(ctx, "emb", &[b, e_dim])?;
+                let col = |t: &Tensor| t.reshape(&[t.shape[0], t.shape[1], 1]);
+                embed::copy_channels(
+                    ctx,
+                    batch,
+                    (&col(&temb)?, 0),
+                    (&col(&e)?, 0),
+                    dim,
+                    None,
+                    false,
+                )?;
+                // the returns MLP's first weight gradient reads its input
+                self.ws.tensors.insert("returns".into(), ret.clone());
+                let r0 = self.linear_fwd(ctx, batch, "returns_mlp.lin0", ret, "returns_mlp.h0")?;
+                let r0m = self.mish_fwd(ctx, batch, &r0, "returns_mlp.m0")?;
+                let r1 = self.linear_fwd(ctx, batch, "returns_mlp.lin1", &r0m, "returns_mlp.h1")?;
+                let r1m = self.mish_fwd(ctx, batch, &r1, "returns_mlp.m1")?;
+                let r2 =
+                    self.linear_fwd(ctx, batch, "returns_mlp.lin2", &r1m, "returns_mlp.out")?;
+                embed::copy_channels(
+                    ctx,
+                    batch,
+                    (&col(&r2)?, 0),
+                    (&col(&e)?, dim),
+                    dim,
+                    mask,
+                    false,
+                )?;
+                e
+            }
+        };
+        let me = self.mish_fwd(ctx, batch, &e, "emb_mish")?;
+        for r in cfg.res_blocks() {
+            let emb = format!("{}.emb", r.name);
+            self.linear_fwd(ctx, batch, &emb, &me, &names::emb_out(&r.name))?;
+        }
+        Ok(())
     }
 
     /// Records the whole forward pass; returns the output tensor y [B, H, obs] (a workspace
@@ -146,52 +232,58 @@ impl TemporalUnet {
         inp: &Inputs,
     ) -> Result<Tensor> {
         let b = self.check_inputs(inp)?;
-        let cfg = self.cfg.clone();
-        let (dim, e_dim, n) = (cfg.dim, cfg.embed_dim(), cfg.levels());
-        // time embedding, then the return embedding times the mask, concatenated into e
-        let s = self.buf(ctx, "temb_sin", &[b, dim])?;
-        let table = self.time_table.clone();
-        embed::sinusoidal(ctx, batch, inp.t, &table, &s)?;
-        let h0 = self.linear_fwd(ctx, batch, "time_mlp.lin0", &s, "time_mlp.h0")?;
-        let m0 = self.mish_fwd(ctx, batch, &h0, "time_mlp.m0")?;
-        let temb = self.linear_fwd(ctx, batch, "time_mlp.lin1", &m0, "temb")?;
-        let e = self.buf(ctx, "emb", &[b, e_dim])?;
-        let col = |t: &Tensor| t.reshape(&[t.shape[0], t.shape[1], 1]);
-        embed::copy_channels(
-            ctx,
-            batch,
-            (&col(&temb)?, 0),
-            (&col(&e)?, 0),
-            dim,
-            None,
-            false,
-        )?;
-        if let Some(ret) = inp.returns {
-            // the returns MLP's first weight gradient reads its input
-            self.ws.tensors.insert("returns".into(), ret.clone());
-            let r0 = self.linear_fwd(ctx, batch, "returns_mlp.lin0", ret, "returns_mlp.h0")?;
-            let r0m = self.mish_fwd(ctx, batch, &r0, "returns_mlp.m0")?;
-            let r1 = self.linear_fwd(ctx, batch, "returns_mlp.lin1", &r0m, "returns_mlp.h1")?;
-            let r1m = self.mish_fwd(ctx, batch, &r1, "returns_mlp.m1")?;
-            let r2 = self.linear_fwd(ctx, batch, "returns_mlp.lin2", &r1m, "returns_mlp.out")?;
-            embed::copy_channels(
-                ctx,
-                batch,
-                (&col(&r2)?, 0),
-                (&col(&e)?, dim),
-                dim,
-                inp.mask,
-                false,
-            )?;
+        self.record_embedding(ctx, batch, inp.t, inp.returns.map(|r| (r, inp.mask)))?;
+        let y = self.record_trunk(ctx, batch, inp.x, 0)?;
+        self.saved = Some(Saved {
+            batch: b,
+            returns: inp.returns.cloned(),
+            mask: inp.mask.cloned(),
+        });
+        Ok(y)
+    }
+
+    /// The forward of x [B, H, obs] on embedding rows row0..row0 + B of the tables the last
+    /// `record_embedding` wrote (a sampling call records them once for all its steps). Not
+    /// for training: the backward needs the embedding of the same rows.
+    pub fn record_forward_from_table(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        x: &Tensor,
+        row0: usize,
+    ) -> Result<Tensor> {
+        let c = &self.cfg;
+        let b = x.shape.first().copied().unwrap_or(0);
+        x.expect_shape(&[b, c.horizon, c.obs_dim])?;
+        let rows = self.saved("emb_mish")?.shape[0];
+        if b == 0 || row0 + b > rows {
+            bail!(
+                "U-Net: `{}` needs embedding rows {row0}..{} of {rows}",
+                x.name,
+                row0 + b
+            );
         }
-        let me = self.mish_fwd(ctx, batch, &e, "emb_mish")?;
+        self.saved = None;
+        self.record_trunk(ctx, batch, x, row0)
+    }
+
+    /// Everything after the embedding: x [B, H, obs] -> y [B, H, obs].
+    fn record_trunk(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        x: &Tensor,
+        row0: usize,
+    ) -> Result<Tensor> {
+        let cfg = self.cfg.clone();
+        let (b, dim, n) = (x.shape[0], cfg.dim, cfg.levels());
         let xt = self.buf(ctx, "x_t", &[b, cfg.obs_dim, cfg.horizon])?;
-        embed::transpose(ctx, batch, inp.x, &xt)?;
+        embed::transpose(ctx, batch, x, &xt)?;
         let mut h = xt;
         let mut skips = Vec::new();
         for i in 0..n {
-            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 0), &h, &me)?;
-            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 1), &h, &me)?;
+            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 0), &h, row0)?;
+            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 1), &h, row0)?;
             skips.push(h.clone());
             if i + 1 < n {
                 let name = names::downsample(i);
@@ -204,8 +296,8 @@ impl TemporalUnet {
                 h = d;
             }
         }
-        h = self.res_fwd(ctx, batch, &cfg.mid_res(0), &h, &me)?;
-        h = self.res_fwd(ctx, batch, &cfg.mid_res(1), &h, &me)?;
+        h = self.res_fwd(ctx, batch, &cfg.mid_res(0), &h, row0)?;
+        h = self.res_fwd(ctx, batch, &cfg.mid_res(1), &h, row0)?;
         for j in 0..n - 1 {
             // the deepest unused skip first; the full-resolution skip is never popped
             let skip = skips
@@ -216,8 +308,8 @@ impl TemporalUnet {
             let cat = self.buf(ctx, &names::up_cat(j), &[b, 2 * co, l])?;
             embed::copy_channels(ctx, batch, (&h, 0), (&cat, 0), co, None, false)?;
             embed::copy_channels(ctx, batch, (&skip, 0), (&cat, co), co, None, false)?;
-            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 0), &cat, &me)?;
-            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 1), &h, &me)?;
+            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 0), &cat, row0)?;
+            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 1), &h, row0)?;
             let name = names::upsample(j);
             let u = self.buf(ctx, &name, &[b, ci, 2 * l])?;
             let (w, bias) = (
@@ -235,7 +327,9 @@ impl TemporalUnet {
             )?;
             h = u;
         }
-        let fb = self.block_fwd(ctx, batch, &names::final_block(), (&h, None), dim)?;
+        let fb = names::final_block();
+        let post = Epilogue::default();
+        let fb = self.block_fwd(ctx, batch, &fb, (&h, post), (dim, &fb.out()))?;
         let o = self.buf(ctx, "final.out", &[b, cfg.obs_dim, cfg.horizon])?;
         let (w, bias) = (self.p("final.out.weight")?, self.p("final.out.bias")?);
         conv1d::forward(
@@ -249,11 +343,6 @@ impl TemporalUnet {
         )?;
         let y = self.buf(ctx, "out", &[b, cfg.horizon, cfg.obs_dim])?;
         embed::transpose(ctx, batch, &o, &y)?;
-        self.saved = Some(Saved {
-            batch: b,
-            returns: inp.returns.cloned(),
-            mask: inp.mask.cloned(),
-        });
         Ok(y)
     }
 }
