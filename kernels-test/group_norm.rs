@@ -262,6 +262,8 @@ fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
                     poisoned("s1", &[b, G, 2]),
                     poisoned("a1", &x.shape),
                 );
+                // act written again into channels 2..2 + ch of a wider tensor (the skip concat)
+                let wide = poisoned("wide", &[b, ch + 3, l]);
                 run("fused vs unfused", |bt| {
                     group_norm::forward(c, bt, &norm(Some(v), &x, &gamma, &beta, &y0, &s0))
                         .unwrap();
@@ -276,6 +278,7 @@ fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
                     let post = Epilogue {
                         emb: with_emb.then_some((&emb_table, 2)),
                         residual: with_res.then_some(&res),
+                        copy: with_res.then_some((&wide, 2)),
                     };
                     group_norm::forward_act(c, bt, &n, &a1, post).unwrap();
                 });
@@ -285,6 +288,15 @@ fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
                 let (u, f) = (read(if with_res { &o0 } else { &a0 }), read(&a1));
                 assert!(u.iter().all(|v| v.is_finite()), "{what}: {u:?}");
                 assert_eq!(u, f, "{what}: act");
+                let w = read(&wide);
+                for (i, v) in w.iter().enumerate() {
+                    let (bi, c, li) = (i / ((ch + 3) * l), (i / l) % (ch + 3), i % l);
+                    if with_res && (2..2 + ch).contains(&c) {
+                        assert_eq!(*v, f[(bi * ch + c - 2) * l + li], "{what}: copy at {i}");
+                    } else {
+                        assert!(v.is_nan(), "{what}: wrote outside the copy at {i}");
+                    }
+                }
             }
         }
         // An embedding table too short for the batch is refused, naming the tensor.
@@ -296,10 +308,18 @@ fn fused_norm_mish_equals_the_unfused_kernels_bit_for_bit() {
         let mut bt = c.batch("short table");
         let post = Epilogue {
             emb: Some((&emb_table, 4)),
-            residual: None,
+            ..Default::default()
         };
         let n = norm(None, &x, &gamma, &beta, &y, &s);
         let err = group_norm::forward_act(c, &mut bt, &n, &a, post).unwrap_err();
         assert!(err.to_string().contains("emb_table"), "{err}");
+        // ... and so is a copy that overruns its destination's channels
+        let narrow = poisoned("narrow", &[b, ch + 1, l]);
+        let post = Epilogue {
+            copy: Some((&narrow, 2)),
+            ..Default::default()
+        };
+        let err = group_norm::forward_act(c, &mut bt, &n, &a, post).unwrap_err();
+        assert!(err.to_string().contains("narrow"), "{err}");
     }
 }

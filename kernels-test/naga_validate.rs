@@ -116,7 +116,7 @@ fn host_structs_match_wgsl_layout() {
         (
             "group_norm",
             size_of::<group_norm::Params>(),
-            host_members!(group_norm::Params; b, c, l, g, eps, flags, emb_row0),
+            host_members!(group_norm::Params; b, c, l, g, eps, flags, emb_row0, copy_c, copy_off),
         ),
         (
             "linear",

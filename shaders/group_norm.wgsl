@@ -17,7 +17,8 @@
 // when flags bit 2 is set) (+ res[b, c, l] when bit 3 is set): the U-Net block's GroupNorm ->
 // Mish (-> + time embedding) (-> + the residual path) in one pass; act holds exactly what
 // mish::forward, embed::add_over_len and elementwise::add would have written. emb_row0 lets a
-// sampling call read one table of every step's embeddings.
+// sampling call read one table of every step's embeddings. With bit 4, act also goes to
+// copy[b, copy_off + c, l] of a [B, copy_c, L] tensor (the U-Net's skip concat).
 
 struct Params {
     b: u32,
@@ -26,9 +27,12 @@ struct Params {
     g: u32,
     eps: f32,
     // bit 1: backward_affine adds into ggamma / gbeta; bit 2: the act entries add emb;
-    // bit 3: they add res
+    // bit 3: they add res; bit 4: they also write act into copy
     flags: u32,
     emb_row0: u32,
+    copy_c: u32,
+    copy_off: u32,
+    _pad1: u32,
     _pad2: u32,
 }
 
@@ -48,6 +52,7 @@ override WG: u32 = 64u;
 @group(0) @binding(11) var<storage, read_write> act: array<f32>;
 @group(0) @binding(12) var<storage, read> emb: array<f32>;
 @group(0) @binding(13) var<storage, read> res: array<f32>;
+@group(0) @binding(14) var<storage, read_write> copy: array<f32>;
 
 var<workgroup> red: array<vec2<f32>, WG>;
 
@@ -127,6 +132,9 @@ fn write_y_act(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, st
             a += res[base + i];
         }
         act[base + i] = a;
+        if (p.flags & 16u) != 0u {
+            copy[((grp / p.g) * p.copy_c + p.copy_off + ch) * p.l + i % p.l] = a;
+        }
     }
 }
 

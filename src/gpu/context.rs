@@ -55,6 +55,8 @@ pub struct GpuContext {
     pub(crate) loop_bounding: bool,
     /// Errors wgpu reported outside an error scope (kept, then raised at the next submit).
     pub(crate) uncaptured: Arc<Mutex<Vec<String>>>,
+    /// See `spare`.
+    spare: Mutex<Option<super::Tensor>>,
 }
 
 /// Features the framework uses whenever the adapter offers them.
@@ -176,7 +178,18 @@ impl GpuContext {
             pipelines: PipelineCache::default(),
             profiler: Mutex::new(profiler),
             uncaptured,
+            spare: Mutex::new(None),
         })
+    }
+
+    /// A small buffer that no kernel reads or writes: it fills a writable binding slot that a
+    /// dispatch's flags leave unused, where every other buffer of the dispatch is bound already.
+    pub fn spare(&self) -> Result<super::Tensor> {
+        let mut s = self.spare.lock().unwrap_or_else(|e| e.into_inner());
+        if s.is_none() {
+            *s = Some(self.zeros("spare", &[4], super::DType::F32)?);
+        }
+        Ok(s.clone().expect("made above"))
     }
 
     pub fn is_software(&self) -> bool {

@@ -72,7 +72,9 @@ pub struct Params {
     pub eps: f32,
     pub flags: u32,
     pub emb_row0: u32,
-    pub _pad: u32,
+    pub copy_c: u32,
+    pub copy_off: u32,
+    pub _pad: [u32; 2],
 }
 
 /// Shape of the saved statistics for x [B, C, L]: [B, G, 2] (mean, rstd).
@@ -113,7 +115,9 @@ fn params(x: &Tensor, gamma: &Tensor, groups: usize, others: &[&Tensor]) -> Resu
         eps: EPS,
         flags: 0,
         emb_row0: 0,
-        _pad: 0,
+        copy_c: 0,
+        copy_off: 0,
+        _pad: [0; 2],
     })
 }
 
@@ -147,6 +151,9 @@ pub struct Epilogue<'a> {
     pub emb: Option<(&'a Tensor, usize)>,
     /// A [B, C, L] tensor added elementwise (a residual block's skip path).
     pub residual: Option<&'a Tensor>,
+    /// (dst [B, C2, L], off): act written again into channels off..off + C of dst (the U-Net's
+    /// skip concat, filled by the block that makes the skip).
+    pub copy: Option<(&'a Tensor, usize)>,
 }
 
 /// The U-Net block's GroupNorm -> Mish (-> + embedding) (-> + residual) in one pass: the
@@ -202,10 +209,31 @@ fn record_forward(
             if post.residual.is_some() {
                 p.flags |= 8;
             }
-            // the shader never reads bindings 12 / 13 without their flag; gamma fills the slots
+            if let Some((dst, off)) = post.copy {
+                let (b, c, l) = (p.b as usize, p.c as usize, p.l as usize);
+                let fits = dst.shape.len() == 3
+                    && dst.shape[0] == b
+                    && dst.shape[2] == l
+                    && off + c <= dst.shape[1];
+                if !fits {
+                    bail!(
+                        "group_norm: channels {off}..{} of `{}` {:?} do not take act [{b}, {c}, {l}]",
+                        off + c,
+                        dst.name,
+                        dst.shape
+                    );
+                }
+                p.flags |= 16;
+                p.copy_c = dst.shape[1] as u32;
+                p.copy_off = off as u32;
+            }
+            // the shader never touches bindings 12..14 without their flag; gamma and the spare
+            // buffer fill the slots
+            let spare = ctx.spare()?;
             binds.push((11, act.into()));
             binds.push((12, post.emb.map_or(n.gamma, |e| e.0).into()));
             binds.push((13, post.residual.unwrap_or(n.gamma).into()));
+            binds.push((14, post.copy.map_or(&spare, |c| c.0).into()));
             v.forward_act_entry()
         }
     };

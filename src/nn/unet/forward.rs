@@ -113,20 +113,20 @@ impl TemporalUnet {
 
     /// res(h, e) = block1(block0(h) + ep[row0..row0 + B][:, :, None]) + residual(h), output
     /// `r.name`; ep = emb(mish(e)) is the table `record_embedding` wrote. The residual add is
-    /// block1's epilogue.
+    /// block1's epilogue, and so is a copy of the output into channels off.. of `copy`.
     fn res_fwd(
         &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
         r: &Res,
-        h: &Tensor,
-        row0: usize,
+        (h, row0): (&Tensor, usize),
+        copy: Option<(&Tensor, usize)>,
     ) -> Result<Tensor> {
         let ep = self.saved(&names::emb_out(&r.name))?;
         let b0 = names::block(&r.name, 0);
         let post = Epilogue {
             emb: Some((&ep, row0)),
-            residual: None,
+            ..Default::default()
         };
         let a = self.block_fwd(ctx, batch, &b0, (h, post), (r.cout, &b0.out()))?;
         let skip = if r.has_residual_conv() {
@@ -142,6 +142,7 @@ impl TemporalUnet {
         let post = Epilogue {
             emb: None,
             residual: Some(&skip),
+            copy,
         };
         let b1 = names::block(&r.name, 1);
         self.block_fwd(ctx, batch, &b1, (&a, post), (r.cout, &r.name))
@@ -280,11 +281,26 @@ impl TemporalUnet {
         let xt = self.buf(ctx, "x_t", &[b, cfg.obs_dim, cfg.horizon])?;
         embed::transpose(ctx, batch, x, &xt)?;
         let mut h = xt;
-        let mut skips = Vec::new();
+        // Up level j concatenates [current path; skip of down level n-1-j]: the skip's block
+        // (and mid.res1 for j = 0) writes its half of the concat as it writes its own output.
+        let cat_for = |j: usize| (j + 1 < n).then(|| names::up_cat(j));
         for i in 0..n {
-            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 0), &h, row0)?;
-            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 1), &h, row0)?;
-            skips.push(h.clone());
+            h = self.res_fwd(ctx, batch, &cfg.down_res(i, 0), (&h, row0), None)?;
+            let r1 = cfg.down_res(i, 1);
+            let copy = match (i > 0).then(|| cat_for(n - 1 - i)).flatten() {
+                Some(name) => Some((
+                    self.buf(ctx, &name, &[b, 2 * r1.cout, h.shape[2]])?,
+                    r1.cout,
+                )),
+                None => None,
+            };
+            h = self.res_fwd(
+                ctx,
+                batch,
+                &r1,
+                (&h, row0),
+                copy.as_ref().map(|(t, o)| (t, *o)),
+            )?;
             if i + 1 < n {
                 let name = names::downsample(i);
                 let d = self.buf(ctx, &name, &[b, h.shape[1], h.shape[2].div_ceil(2)])?;
@@ -296,20 +312,28 @@ impl TemporalUnet {
                 h = d;
             }
         }
-        h = self.res_fwd(ctx, batch, &cfg.mid_res(0), &h, row0)?;
-        h = self.res_fwd(ctx, batch, &cfg.mid_res(1), &h, row0)?;
+        h = self.res_fwd(ctx, batch, &cfg.mid_res(0), (&h, row0), None)?;
+        let cat0 = match cat_for(0) {
+            Some(name) => Some(self.saved(&name)?),
+            None => None,
+        };
+        h = self.res_fwd(
+            ctx,
+            batch,
+            &cfg.mid_res(1),
+            (&h, row0),
+            cat0.as_ref().map(|t| (t, 0)),
+        )?;
         for j in 0..n - 1 {
-            // the deepest unused skip first; the full-resolution skip is never popped
-            let skip = skips
-                .pop()
-                .ok_or_else(|| anyhow::anyhow!("U-Net: no skip left for up level {j}"))?;
             let (ci, co) = cfg.up_channels(j);
             let l = h.shape[2];
-            let cat = self.buf(ctx, &names::up_cat(j), &[b, 2 * co, l])?;
-            embed::copy_channels(ctx, batch, (&h, 0), (&cat, 0), co, None, false)?;
-            embed::copy_channels(ctx, batch, (&skip, 0), (&cat, co), co, None, false)?;
-            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 0), &cat, row0)?;
-            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 1), &h, row0)?;
+            let cat = self.saved(&names::up_cat(j))?;
+            cat.expect_shape(&[b, 2 * co, l])?;
+            if j > 0 {
+                embed::copy_channels(ctx, batch, (&h, 0), (&cat, 0), co, None, false)?;
+            }
+            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 0), (&cat, row0), None)?;
+            h = self.res_fwd(ctx, batch, &cfg.up_res(j, 1), (&h, row0), None)?;
             let name = names::upsample(j);
             let u = self.buf(ctx, &name, &[b, ci, 2 * l])?;
             let (w, bias) = (
@@ -330,19 +354,23 @@ impl TemporalUnet {
         let fb = names::final_block();
         let post = Epilogue::default();
         let fb = self.block_fwd(ctx, batch, &fb, (&h, post), (dim, &fb.out()))?;
-        let o = self.buf(ctx, "final.out", &[b, cfg.obs_dim, cfg.horizon])?;
+        // the 1x1 output conv and the transpose back to [B, H, obs] as one product:
+        // y[b][h][o] = sum_c fb[b, c, h] w[o, c] + bias[o]
         let (w, bias) = (self.p("final.out.weight")?, self.p("final.out.bias")?);
-        conv1d::forward(
-            ctx,
-            batch,
-            &fb,
-            &w,
-            Some(&bias),
-            &o,
-            conv1d::Geom::new(1, 0),
-        )?;
-        let y = self.buf(ctx, "out", &[b, cfg.horizon, cfg.obs_dim])?;
-        embed::transpose(ctx, batch, &o, &y)?;
+        let (hz, obs) = (cfg.horizon, cfg.obs_dim);
+        let y = self.buf(ctx, "out", &[b, hz, obs])?;
+        let g = linear::Gemm {
+            a: linear::Operand::new(&fb, dim * hz, 1, hz),
+            b: linear::Operand::new(&w, 0, 1, dim),
+            c: linear::Operand::new(&y, hz * obs, obs, 1),
+            bias: Some((&bias, 0)),
+            batch: b,
+            rows: hz,
+            cols: obs,
+            depth: dim,
+            accumulate: false,
+        };
+        linear::gemm(ctx, batch, &g)?;
         Ok(y)
     }
 }
