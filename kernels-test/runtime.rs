@@ -125,3 +125,25 @@ fn profiler_counts_each_dispatch() {
     assert!(scale.total_ns > 0.0, "{scale:?}");
     assert!(c.kernel_table().contains("elementwise::scale"));
 }
+
+/// Dispatches with the same kernel, parameters and buffers share one bind group (a sampling
+/// call's K steps); any difference in the three makes another, and every dispatch still runs
+/// in order: out = ((x + x) + x) + x ... as recorded.
+#[test]
+fn repeated_dispatches_share_bind_groups_and_all_run() {
+    let c = ctx();
+    let x = c.upload_f32("x", &[5], &[1.0, 2.0, 3.0, 4.0, 5.0]).unwrap();
+    let acc = c.upload_f32("acc", &[5], &[0.0; 5]).unwrap();
+    let other = c.upload_f32("other", &[5], &[0.0; 5]).unwrap();
+    let mut b = c.batch("shared bind groups");
+    for _ in 0..4 {
+        elementwise::axpy(c, &mut b, &acc, 1.0, &x).unwrap();
+    }
+    assert_eq!((b.len(), b.bind_group_count()), (4, 1));
+    elementwise::axpy(c, &mut b, &acc, 0.5, &x).unwrap(); // other parameters
+    elementwise::axpy(c, &mut b, &other, 1.0, &x).unwrap(); // another buffer
+    assert_eq!((b.len(), b.bind_group_count()), (6, 3));
+    b.run().unwrap();
+    assert_eq!(c.read_f32(&acc).unwrap(), vec![4.5, 9.0, 13.5, 18.0, 22.5]);
+    assert_eq!(c.read_f32(&other).unwrap(), vec![1.0, 2.0, 3.0, 4.0, 5.0]);
+}

@@ -507,4 +507,23 @@ fn a_prepared_embedding_table_samples_the_same_plans_bit_for_bit() {
     den.release();
     let afresh = count(&mut den, false);
     assert!(on_table + 10 < afresh, "{on_table} vs {afresh}");
+    // Three steps on one table share their bind groups but for each block's embedding row.
+    let net = &mut den.net;
+    let mut bt = c.batch("embed");
+    let t = c.upload_u32("t", &[6], &[5, 5, 4, 4, 3, 3]).unwrap();
+    net.record_embedding(c, &mut bt, &t, None).unwrap();
+    bt.run().unwrap();
+    let mut bt = c.batch("three steps");
+    for step in 0..3 {
+        net.record_forward_from_table(c, &mut bt, &x, 2 * step)
+            .unwrap();
+    }
+    let blocks = net.cfg.res_blocks().len();
+    assert_eq!(
+        bt.bind_group_count(),
+        on_table + 2 * blocks,
+        "{} dispatches",
+        bt.len()
+    );
+    bt.run().unwrap();
 }

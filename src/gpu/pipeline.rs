@@ -170,6 +170,7 @@ impl GpuContext {
             label: label.to_string(),
             cmds: Vec::new(),
             params: Vec::new(),
+            param_at: HashMap::new(),
         }
     }
 }
@@ -237,6 +238,37 @@ struct Cmd {
     family: Option<(&'static str, f64)>,
 }
 
+/// What makes two dispatches' bind groups the same: the kernel, the parameter block and every
+/// (binding, buffer, offset, size).
+type BindKey = (
+    usize,
+    Option<(u64, u64)>,
+    Vec<(u32, usize, u64, Option<u64>)>,
+);
+
+impl Cmd {
+    fn bind_key(&self) -> BindKey {
+        let binds = self
+            .binds
+            .iter()
+            .map(|(i, b)| (*i, Arc::as_ptr(&b.buffer) as usize, b.offset, b.size))
+            .collect();
+        (Arc::as_ptr(&self.kernel) as usize, self.params, binds)
+    }
+}
+
+/// A batch's bind groups, one per distinct `BindKey`, and which one each dispatch uses.
+struct Groups {
+    made: Vec<wgpu::BindGroup>,
+    of: Vec<usize>,
+}
+
+impl Groups {
+    fn of(&self, dispatch: usize) -> &wgpu::BindGroup {
+        &self.made[self.of[dispatch]]
+    }
+}
+
 /// Distinct kernel names an error message lists before "...".
 const KERNELS_NAMED: usize = 5;
 
@@ -282,6 +314,9 @@ pub struct Batch<'a> {
     label: String,
     cmds: Vec<Cmd>,
     params: Vec<u8>,
+    /// Where each distinct parameter block sits in `params`: the same op on the same shapes
+    /// (every step of a sampling call) shares one block, and so its bind group.
+    param_at: HashMap<Vec<u8>, (u64, u64)>,
 }
 
 impl Batch<'_> {
@@ -317,6 +352,9 @@ impl Batch<'_> {
             }
         }
         let params = params.map(|p| {
+            if let Some(&at) = self.param_at.get(p) {
+                return at;
+            }
             let align = self.ctx.limits.min_uniform_buffer_offset_alignment as usize;
             let off = self.params.len().next_multiple_of(align);
             self.params.resize(off, 0);
@@ -324,7 +362,9 @@ impl Batch<'_> {
             // Uniform blocks are sized in 16-byte units.
             let size = p.len().next_multiple_of(16);
             self.params.resize(off + size, 0);
-            (off as u64, size as u64)
+            let at = (off as u64, size as u64);
+            self.param_at.insert(p.to_vec(), at);
+            at
         });
         self.cmds.push(Cmd {
             kernel: kernel.clone(),
@@ -345,7 +385,27 @@ impl Batch<'_> {
         }
     }
 
-    fn bind_groups(&self) -> Result<Vec<wgpu::BindGroup>> {
+    /// Bind groups the batch will make: one per distinct (kernel, parameters, buffers), so
+    /// the K steps of a sampling call, which bind the same buffers each step, share theirs.
+    pub fn bind_group_count(&self) -> usize {
+        self.group_index().1
+    }
+
+    /// For each dispatch, the index of its bind group among the distinct ones; and how many.
+    fn group_index(&self) -> (Vec<usize>, usize) {
+        let mut seen: HashMap<BindKey, usize> = HashMap::new();
+        let of = self
+            .cmds
+            .iter()
+            .map(|c| {
+                let next = seen.len();
+                *seen.entry(c.bind_key()).or_insert(next)
+            })
+            .collect();
+        (of, seen.len())
+    }
+
+    fn bind_groups(&self) -> Result<Groups> {
         let ctx = self.ctx;
         let params_buf = (!self.params.is_empty()).then(|| {
             wgpu::util::DeviceExt::create_buffer_init(
@@ -368,10 +428,18 @@ impl Batch<'_> {
                 )
             },
             || {
-                self.cmds
+                let (of, n) = self.group_index();
+                let mut first = vec![usize::MAX; n];
+                for (i, &g) in of.iter().enumerate() {
+                    if first[g] == usize::MAX {
+                        first[g] = i;
+                    }
+                }
+                let made = first
                     .iter()
-                    .map(|c| bind_group(ctx, c, params_buf.as_ref()))
-                    .collect()
+                    .map(|&i| bind_group(ctx, &self.cmds[i], params_buf.as_ref()))
+                    .collect();
+                Groups { made, of }
             },
         )
     }
@@ -383,7 +451,7 @@ impl Batch<'_> {
         &self,
         enc: &mut wgpu::CommandEncoder,
         range: std::ops::Range<usize>,
-        groups: &[wgpu::BindGroup],
+        groups: &Groups,
         queries: Option<&wgpu::QuerySet>,
     ) {
         let Some(set) = queries else {
@@ -394,7 +462,7 @@ impl Batch<'_> {
             for i in range {
                 let c = &self.cmds[i];
                 pass.set_pipeline(&c.kernel.pipeline);
-                pass.set_bind_group(0, &groups[i], &[]);
+                pass.set_bind_group(0, groups.of(i), &[]);
                 pass.dispatch_workgroups(c.groups[0], c.groups[1], c.groups[2]);
             }
             return;
@@ -412,7 +480,7 @@ impl Batch<'_> {
                 }),
             });
             pass.set_pipeline(&c.kernel.pipeline);
-            pass.set_bind_group(0, &groups[i], &[]);
+            pass.set_bind_group(0, groups.of(i), &[]);
             pass.dispatch_workgroups(c.groups[0], c.groups[1], c.groups[2]);
         }
     }
@@ -448,7 +516,7 @@ impl Batch<'_> {
     fn send(
         &self,
         range: std::ops::Range<usize>,
-        groups: &[wgpu::BindGroup],
+        groups: &Groups,
         timed: Option<&super::timing::TimedSet>,
         what: &str,
     ) -> Result<(wgpu::SubmissionIndex, Option<wgpu::Buffer>)> {
