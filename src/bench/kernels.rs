@@ -295,7 +295,7 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         |what: &str, b: f64, c: f64| format!("| {what} | {b:.4} | {c:.4} | {:.2}x |\n", b / c);
     if let Some(base) = &base {
         out += &format!(
-            "\n## Against the first kernels, same run\n\nbaseline: the first conv kernels (direct), shaders with wgpu's loop counters; both sides share the rest (the fused GroupNorm -> Mish, one compute pass per batch); best of {ROUNDS} alternated rounds per side\n\n| seconds | baseline | now | speed-up |\n|---|---:|---:|---:|\n"
+            "\n## Against the first kernels, same run\n\nbaseline: the first conv kernels (direct), shaders with wgpu's loop counters; both sides share the rest (the GroupNorm epilogues, the embeddings once per sampling call, one compute pass per batch, shared bind groups); best of {ROUNDS} alternated rounds per side\n\n| seconds | baseline | now | speed-up |\n|---|---:|---:|---:|\n"
         );
         out += &row("training step, kernel time", base.train_s, chosen.train_s);
         out += &row(
