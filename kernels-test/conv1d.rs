@@ -151,8 +151,10 @@ fn conv1d_matches_cpu_on_awkward_shapes() {
 
 /// Awkward shapes of both kinds: a single position, odd channel counts, strides 2 and 3,
 /// column counts that leave partial blocks, channel counts past one block of 16, and stride-1
-/// shapes with lengths a multiple of 4 (where the window variants apply; pads 0 to 3).
-const VARIANT_SHAPES: [(Kind, [usize; 7]); 10] = [
+/// shapes with lengths a multiple of 4 (where the window variants apply; pads 0 to 3), and two
+/// past one 64 x 64 tile of the tiled forward in both channels and columns, with a partial
+/// chunk of input channels.
+const VARIANT_SHAPES: [(Kind, [usize; 7]); 12] = [
     (Kind::Conv, [3, 5, 7, 1, 5, 1, 2]),
     (Kind::Conv, [2, 9, 19, 13, 5, 1, 2]),
     (Kind::Conv, [1, 6, 5, 67, 3, 2, 1]),
@@ -163,6 +165,8 @@ const VARIANT_SHAPES: [(Kind, [usize; 7]); 10] = [
     (Kind::Conv, [1, 3, 4, 8, 7, 1, 3]),
     (Kind::Transposed, [2, 17, 3, 13, 4, 2, 1]),
     (Kind::Transposed, [2, 17, 3, 12, 5, 1, 2]),
+    (Kind::Conv, [3, 6, 70, 30, 5, 1, 2]),
+    (Kind::Conv, [2, 5, 66, 70, 3, 2, 1]),
 ];
 
 /// Every conv variant, forced in turn, against the CPU loop; the ones the tuner picks among

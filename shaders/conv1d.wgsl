@@ -480,3 +480,80 @@ fn weight_grad_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     }
 }
 
+
+// The tiled forward (`Variant::Tiled`, meant for GPUs): a workgroup of 16 x 16 invocations owns
+// TILE output channels x TILE columns. Each chunk of TCI input channels is staged in workgroup
+// memory, the weights as [TCI][KT][TILE channels] and the columns' inputs as an im2col window
+// [TCI][KT][TILE columns], loaded by all 256 invocations together (neighbouring invocations,
+// neighbouring addresses); then each invocation adds its 4 x 4 outputs (channels ty + 16 u,
+// columns tx + 16 v) from the tiles. The same sums in the same order with the same fused
+// multiply-adds as `forward_blocked` (channels outer, taps inner), so the two agree bit for bit.
+const TILE: u32 = 64u;
+const TCI: u32 = 4u;
+// taps a tile holds: KT <= TILE_K (conv1d.rs checks it)
+const TILE_K: u32 = 5u;
+var<workgroup> w_tile: array<f32, 1280>; // TCI * TILE_K * TILE
+var<workgroup> x_tile: array<f32, 1280>;
+
+@compute @workgroup_size(256)
+fn forward_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let tx = lid % 16u;
+    let ty = lid / 16u;
+    let col0 = wid.x * TILE;
+    let o0 = wid.y * TILE;
+    let ncol = p.b * p.ly;
+    let staged = TCI * KT * TILE;
+    var acc: array<vec4<f32>, 4>;
+    for (var c0 = 0u; c0 < p.cx; c0 += TCI) {
+        for (var e = lid; e < staged; e += 256u) {
+            let n = e % TILE;
+            let j = (e / TILE) % KT;
+            let i = c0 + e / (TILE * KT);
+            let o = o0 + n;
+            var wv = 0.0;
+            if i < p.cx && o < p.cy {
+                wv = w[(o * p.cx + i) * KT + j];
+            }
+            w_tile[e] = wv;
+            let col = col0 + n;
+            var xv = 0.0;
+            if i < p.cx && col < ncol {
+                let q = i32((col % p.ly) * p.stride + j) - i32(p.pad);
+                if q >= 0 && q < i32(p.lx) {
+                    xv = src[((col / p.ly) * p.cx + i) * p.lx + u32(q)];
+                }
+            }
+            x_tile[e] = xv;
+        }
+        workgroupBarrier();
+        let nci = min(TCI, p.cx - c0);
+        for (var ci = 0u; ci < nci; ci++) {
+            for (var j = 0u; j < KT; j++) {
+                let at = (ci * KT + j) * TILE;
+                let xv = vec4(x_tile[at + tx], x_tile[at + tx + 16u], x_tile[at + tx + 32u], x_tile[at + tx + 48u]);
+                for (var u = 0u; u < 4u; u++) {
+                    acc[u] = fma(vec4(w_tile[at + ty + 16u * u]), xv, acc[u]);
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var u = 0u; u < 4u; u++) {
+        let ch = o0 + ty + 16u * u;
+        for (var v = 0u; v < 4u; v++) {
+            let col = col0 + tx + 16u * v;
+            if col < ncol && ch < p.cy {
+                let at = ((col / p.ly) * p.cy + ch) * p.ly + col % p.ly;
+                var add = 0.0;
+                if (p.flags & 1u) != 0u {
+                    add = bias[ch];
+                }
+                var prev = 0.0;
+                if (p.flags & 2u) != 0u {
+                    prev = dst[at];
+                }
+                dst[at] = prev + acc[u][v] + add;
+            }
+        }
+    }
+}

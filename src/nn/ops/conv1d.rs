@@ -160,10 +160,18 @@ pub enum Variant {
     /// three aligned vec4s shared by every tap (`forward_window`, `transposed_window`; stride 1,
     /// lengths a multiple of 4, see [`Variant::applies`]).
     Window { br: u32, wg: u32 },
+    /// 64 output channels x 64 columns per workgroup of 256 invocations, each input-channel
+    /// chunk staged in workgroup memory (`forward_tiled`; the forward entry, k <= 5): the GPU
+    /// form. On a CPU adapter its barriers cost more than the reuse saves, which the tuner
+    /// measures.
+    Tiled,
 }
 
 /// Taps the blocked and window entries hold per invocation (the shader's MAX_K).
 const MAX_K: u32 = 8;
+/// Taps the tiled entry's workgroup tiles hold (the shader's TILE_K), and its tile edge.
+const TILE_K: u32 = 5;
+const TILE: u32 = 64;
 
 impl crate::gpu::tune::Variant for Variant {
     fn label(&self) -> String {
@@ -171,6 +179,7 @@ impl crate::gpu::tune::Variant for Variant {
             Variant::Direct => "direct".into(),
             Variant::Blocked { br, wg } => format!("blocked-br{br}-wg{wg}"),
             Variant::Window { br, wg } => format!("window-br{br}-wg{wg}"),
+            Variant::Tiled => "tiled".into(),
         }
     }
 
@@ -184,7 +193,7 @@ impl Variant {
     pub fn all() -> &'static [Variant] {
         static ALL: std::sync::OnceLock<Vec<Variant>> = std::sync::OnceLock::new();
         ALL.get_or_init(|| {
-            let mut v = vec![Variant::Direct];
+            let mut v = vec![Variant::Direct, Variant::Tiled];
             for br in [4, 8, 16] {
                 for wg in [8, 32, 64] {
                     v.push(Variant::Blocked { br, wg });
@@ -209,6 +218,7 @@ impl Variant {
                     && p.pad <= 4
                     && p.k <= p.pad + 5
             }
+            Variant::Tiled => e == Entry::Forward && p.k <= TILE_K,
         }
     }
 
@@ -229,6 +239,7 @@ impl Variant {
             (Variant::Window { .. }, Entry::Forward) => "forward_window",
             // not applicable (`applies`); never launched
             (Variant::Window { .. }, _) => "transposed_window",
+            (Variant::Tiled, _) => "forward_tiled",
         }
     }
 
@@ -266,6 +277,11 @@ impl Variant {
                 let mut c = vec![("WG", wg as f64), ("BR", br as f64), ("PT", p.pad as f64)];
                 taps(&mut c);
                 (c, wg * 4, br)
+            }
+            Variant::Tiled => {
+                let mut c = Vec::new();
+                taps(&mut c);
+                (c, TILE, TILE)
             }
         };
         let x = ncol.div_ceil(per_group as usize);
