@@ -59,6 +59,19 @@ fn column(wid: vec3<u32>, lid: u32, v: u32, ncol: u32) -> vec2<u32> {
     return vec2(min(col, ncol - 1u), u32(col < ncol));
 }
 
+// dst[at] = (dst[at] when accumulating) + sum (+ bias[ch]): every entry's output store.
+fn put(at: u32, ch: u32, sum: f32) {
+    var add = 0.0;
+    if (p.flags & 1u) != 0u {
+        add = bias[ch];
+    }
+    var prev = 0.0;
+    if (p.flags & 2u) != 0u {
+        prev = dst[at];
+    }
+    dst[at] = prev + sum + add;
+}
+
 // Writes the register block of a (b, l)-column entry into dst [B, C, L]: channels c0.. of
 // this workgroup, (+)= acc (+ bias[ch]).
 fn store_block(acc: ptr<function, array<f32, 64>>, wid: vec3<u32>, lid: u32, c0: u32, c: u32, l: u32) {
@@ -68,16 +81,7 @@ fn store_block(acc: ptr<function, array<f32, 64>>, wid: vec3<u32>, lid: u32, c0:
         for (var u = 0u; u < RB; u++) {
             let ch = c0 + u;
             if col.y == 1u && ch < c {
-                let at = ((col.x / l) * c + ch) * l + col.x % l;
-                var add = 0.0;
-                if (p.flags & 1u) != 0u {
-                    add = bias[ch];
-                }
-                var prev = 0.0;
-                if (p.flags & 2u) != 0u {
-                    prev = dst[at];
-                }
-                dst[at] = prev + (*acc)[u * MAX_LB + v] + add;
+                put(((col.x / l) * c + ch) * l + col.x % l, ch, (*acc)[u * MAX_LB + v]);
             }
         }
     }
@@ -281,16 +285,7 @@ fn store_blocked(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, 
         for (var u = 0u; u < BR; u++) {
             let ch = c0 + u;
             if col < ncol && ch < c {
-                let at = ((col / l) * c + ch) * l + col % l;
-                var add = 0.0;
-                if (p.flags & 1u) != 0u {
-                    add = bias[ch];
-                }
-                var prev = 0.0;
-                if (p.flags & 2u) != 0u {
-                    prev = dst[at];
-                }
-                dst[at] = prev + (*acc)[u][v] + add;
+                put(((col / l) * c + ch) * l + col % l, ch, (*acc)[u][v]);
             }
         }
     }
@@ -543,16 +538,7 @@ fn forward_tiled(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocatio
         for (var v = 0u; v < 4u; v++) {
             let col = col0 + tx + 16u * v;
             if col < ncol && ch < p.cy {
-                let at = ((col / p.ly) * p.cy + ch) * p.ly + col % p.ly;
-                var add = 0.0;
-                if (p.flags & 1u) != 0u {
-                    add = bias[ch];
-                }
-                var prev = 0.0;
-                if (p.flags & 2u) != 0u {
-                    prev = dst[at];
-                }
-                dst[at] = prev + acc[u][v] + add;
+                put(((col / p.ly) * p.cy + ch) * p.ly + col % p.ly, ch, acc[u][v]);
             }
         }
     }
