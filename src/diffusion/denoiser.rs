@@ -66,7 +66,7 @@ impl Denoiser for UnetDenoiser {
     }
 
     /// One embedding pass over every step's rows: t repeated n times per step, the condition
-    /// tiled, so each step's forward skips the time and return MLPs and the 12 projections.
+    /// tiled, so each step's forward skips the time and return MLPs and every block's projection.
     fn prepare(
         &mut self,
         ctx: &GpuContext,
