@@ -13,8 +13,8 @@ use crate::diffusion::denoiser::UnetDenoiser;
 use crate::diffusion::init::init_values;
 use crate::diffusion::sample::{SamplerKind, SamplerSpec, sample};
 use crate::diffusion::schedule::Schedule;
-use crate::gpu::GpuContext;
 use crate::gpu::tune;
+use crate::gpu::{GpuContext, Tensor};
 use crate::nn::ops::optim::Adam;
 use crate::nn::ops::{conv1d, linear};
 use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
@@ -32,17 +32,22 @@ pub struct KernelBench {
     pub baseline: bool,
 }
 
+/// Constant inputs of `rows` rows for the U-Net: x [rows, H, obs], t [rows], returns [rows, 1]
+/// and the keep-mask [rows].
+fn inputs(ctx: &GpuContext, c: &UnetConfig, rows: usize) -> Result<[Tensor; 4]> {
+    let n = rows * c.horizon * c.obs_dim;
+    Ok([
+        ctx.upload_f32("x", &[rows, c.horizon, c.obs_dim], &vec![0.1; n])?,
+        ctx.upload_u32("t", &[rows], &vec![3; rows])?,
+        ctx.upload_f32("r", &[rows, 1], &vec![0.5; rows])?,
+        ctx.upload_f32("m", &[rows], &vec![1.0; rows])?,
+    ])
+}
+
 /// One training step; returns how many dispatches its forward recorded.
 fn train_step(ctx: &GpuContext, net: &mut TemporalUnet, b: usize) -> Result<usize> {
     let c = net.cfg.clone();
-    let x = ctx.upload_f32(
-        "x",
-        &[b, c.horizon, c.obs_dim],
-        &vec![0.1; b * c.horizon * c.obs_dim],
-    )?;
-    let t = ctx.upload_u32("t", &[b], &vec![3; b])?;
-    let r = ctx.upload_f32("r", &[b, 1], &vec![0.5; b])?;
-    let m = ctx.upload_f32("m", &[b], &vec![1.0; b])?;
+    let [x, t, r, m] = inputs(ctx, &c, b)?;
     let gy = ctx.upload_f32(
         "gy",
         &[b, c.horizon, c.obs_dim],
@@ -73,10 +78,7 @@ fn sampling_forward_dispatches(
 ) -> Result<usize> {
     let c = net.cfg.clone();
     let rows = if c.returns_condition { 2 * b } else { b };
-    let x = ctx.zeros("x", &[rows, c.horizon, c.obs_dim], crate::gpu::DType::F32)?;
-    let t = ctx.upload_u32("t", &[rows], &vec![3; rows])?;
-    let r = ctx.upload_f32("r", &[rows, 1], &vec![0.5; rows])?;
-    let m = ctx.upload_f32("m", &[rows], &vec![1.0; rows])?;
+    let [x, t, r, m] = inputs(ctx, &c, rows)?;
     let mut batch = ctx.batch("bench kernels: sampling forward");
     let cond = c.returns_condition.then_some((&r, Some(&m)));
     net.record_embedding(ctx, &mut batch, &t, cond)?;

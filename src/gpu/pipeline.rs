@@ -388,21 +388,26 @@ impl Batch<'_> {
     /// Bind groups the batch will make: one per distinct (kernel, parameters, buffers), so
     /// the K steps of a sampling call, which bind the same buffers each step, share theirs.
     pub fn bind_group_count(&self) -> usize {
-        self.group_index().1
+        self.group_index().1.len()
     }
 
-    /// For each dispatch, the index of its bind group among the distinct ones; and how many.
-    fn group_index(&self) -> (Vec<usize>, usize) {
+    /// For each dispatch, the index of its bind group among the distinct ones; and the first
+    /// dispatch of each distinct one (whose bindings make it).
+    fn group_index(&self) -> (Vec<usize>, Vec<usize>) {
         let mut seen: HashMap<BindKey, usize> = HashMap::new();
+        let mut firsts = Vec::new();
         let of = self
             .cmds
             .iter()
-            .map(|c| {
-                let next = seen.len();
-                *seen.entry(c.bind_key()).or_insert(next)
+            .enumerate()
+            .map(|(i, c)| {
+                *seen.entry(c.bind_key()).or_insert_with(|| {
+                    firsts.push(i);
+                    firsts.len() - 1
+                })
             })
             .collect();
-        (of, seen.len())
+        (of, firsts)
     }
 
     fn bind_groups(&self) -> Result<Groups> {
@@ -428,14 +433,8 @@ impl Batch<'_> {
                 )
             },
             || {
-                let (of, n) = self.group_index();
-                let mut first = vec![usize::MAX; n];
-                for (i, &g) in of.iter().enumerate() {
-                    if first[g] == usize::MAX {
-                        first[g] = i;
-                    }
-                }
-                let made = first
+                let (of, firsts) = self.group_index();
+                let made = firsts
                     .iter()
                     .map(|&i| bind_group(ctx, &self.cmds[i], params_buf.as_ref()))
                     .collect();
