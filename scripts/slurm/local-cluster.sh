@@ -11,10 +11,21 @@ mkdir -p "$dir"
 dir=$(cd "$dir" && pwd)
 export SLURM_CONF=$dir/slurm.conf
 
+# waits for the daemons to exit: they still write their state as they go, and a caller that
+# removes the folder at once would race them
 stop() {
+  local pids="" p
   for p in slurmd slurmctld; do
-    [ -f "$dir/$p.pid" ] && kill "$(cat "$dir/$p.pid")" 2>/dev/null || true
+    [ -f "$dir/$p.pid" ] && pids="$pids $(cat "$dir/$p.pid")"
   done
+  for p in $pids; do kill "$p" 2>/dev/null || true; done
+  for _ in $(seq 50); do
+    local alive=""
+    for p in $pids; do kill -0 "$p" 2>/dev/null && alive=1; done
+    [ -z "$alive" ] && return 0
+    sleep 0.2
+  done
+  for p in $pids; do kill -9 "$p" 2>/dev/null || true; done
 }
 
 if [ "$cmd" = stop ]; then stop; return 0 2>/dev/null || exit 0; fi

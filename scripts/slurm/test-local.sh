@@ -6,7 +6,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 t=$(mktemp -d)
-cleanup() { bash scripts/slurm/local-cluster.sh stop "$t/cluster" || true; rm -rf "$t"; }
+# the test's verdict is already printed when this runs: a leftover temp file must not change it
+cleanup() {
+  local rc=$?
+  bash scripts/slurm/local-cluster.sh stop "$t/cluster" || true
+  rm -rf "$t" 2>/dev/null || { sleep 1; rm -rf "$t" 2>/dev/null || echo "slurm test: left $t" >&2; }
+  exit "$rc"
+}
 trap cleanup EXIT
 fail() { echo "slurm test: FAIL: $*" >&2; tail -n 20 "$t"/*.out "$t"/cluster/*.log >&2 2>/dev/null || true; exit 1; }
 source scripts/slurm/local-cluster.sh start "$t/cluster"
