@@ -71,11 +71,12 @@ fn cpu_chain(sched: &Schedule, spec: &SamplerSpec, s0: &[f32], req: &[u32]) -> V
     for (t, c, noisy) in steps(sched, spec) {
         for (i, v) in x.iter_mut().enumerate() {
             let (b, e) = (i / row, i % row);
-            // the guided model output: eps, or for an x0 model x0 itself
+            // the guided model output: eps, for an x0 model x0 itself, for a residual model x0 - s0
             let out = UNCOND * *v + w * (COND * *v - UNCOND * *v);
             let x0 = match spec.prediction {
                 Prediction::Eps => c.sqrt_recip_ac * *v - c.sqrt_recipm1_ac * out,
                 Prediction::X0 => out,
+                Prediction::Residual => out + s0[b * D + e % D],
             }
             .clamp(-1.0, 1.0);
             let mut out = c.c1 * x0 + c.c2 * *v;
@@ -89,14 +90,16 @@ fn cpu_chain(sched: &Schedule, spec: &SamplerSpec, s0: &[f32], req: &[u32]) -> V
 }
 
 #[test]
-fn ddpm_and_ddim_chains_match_cpu_replay_for_eps_and_x0_models() {
+fn ddpm_and_ddim_chains_match_cpu_replay_for_eps_x0_and_residual_models() {
     let c = ctx();
     let sched = Schedule::cosine(20);
     let req = [3u32, 11, 12];
     let s0 = data(req.len() * D, 8);
     let cases = [SamplerKind::Ddpm, SamplerKind::Ddim]
         .into_iter()
-        .flat_map(|k| [(k, Prediction::Eps), (k, Prediction::X0)]);
+        .flat_map(|k| {
+            [Prediction::Eps, Prediction::X0, Prediction::Residual].map(|p| (k, p))
+        });
     for (kind, prediction) in cases {
         let spec = SamplerSpec {
             kind,

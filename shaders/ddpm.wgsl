@@ -12,7 +12,7 @@ struct Params {
     step: u32,       // the noise counter's step (t for a reverse step, K for init)
     noise_mode: u32, // 0 none, 1 generated, 2 read from `z`
     cfg: u32,        // 1: eps holds 2B rows, conditional first, then unconditional
-    _pad0: u32,
+    x0_plus_s0: u32, // 1: the model's x0 is a change from s0 (x0 = out + s0 per plan step)
     sqrt_recip_ac: f32,
     sqrt_recipm1_ac: f32,
     c1: f32,
@@ -124,7 +124,8 @@ fn init(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
 }
 
-// One reverse step x_t -> x_{t-1}: guided eps, x0 clamped to [-1, 1], posterior mean, noise,
+// One reverse step x_t -> x_{t-1}: guided eps, x0 (plus s0 for a residual model) clamped to
+// [-1, 1], posterior mean, noise,
 // row 0 := s0. In place: each invocation reads and writes only its own element.
 @compute @workgroup_size(WG)
 fn step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
@@ -140,7 +141,11 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         ev = eu + p.guidance * (ev - eu);
     }
     let xt = x[i];
-    let x0v = clamp(p.sqrt_recip_ac * xt - p.sqrt_recipm1_ac * ev, -1.0, 1.0);
+    var x0v = p.sqrt_recip_ac * xt - p.sqrt_recipm1_ac * ev;
+    if p.x0_plus_s0 == 1u {
+        x0v = x0v + s0[b * p.dim + e % p.dim];
+    }
+    x0v = clamp(x0v, -1.0, 1.0);
     let mean = p.c1 * x0v + p.c2 * xt;
     var out = mean + p.noise_scale * noise_at(i, b, e);
     if e < p.dim {

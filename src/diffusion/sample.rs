@@ -15,7 +15,8 @@ pub trait Denoiser {
     /// Whether it takes a return condition (and so supports classifier-free guidance).
     fn conditional(&self) -> bool;
     /// Records out = model(x, t) for x [N, H, D] at diffusion index t (the same for all rows):
-    /// eps, or x0 for a model trained with `Prediction::X0` (the spec says which);
+    /// eps, x0, or x0 - s0 for a model trained with `Prediction::X0` / `Residual` (the spec
+    /// says which);
     /// `cond` = (returns [N, 1], keep-mask [N]) when conditional. Returns the tensor that will
     /// hold the output [N, H, D] (valid until the next call).
     fn encode_eps(
@@ -64,6 +65,10 @@ pub enum Prediction {
     /// The clean trajectory x0 directly (Diffuser's locomotion choice). Few-step chains need
     /// it: x0 recovered from eps at high noise divides eps's error by sqrt(a_t) ~ 0.
     X0,
+    /// The plan's change from the current state, x0 - s0 at every plan step (x0 = s0 + out).
+    /// A model that outputs zeros plans "nothing moves", so training starts from that guess
+    /// instead of having to carry s0 through the U-Net (docs/stages.md, "Diffusion planner").
+    Residual,
 }
 
 impl StepCoefs {
@@ -73,7 +78,7 @@ impl StepCoefs {
     pub fn for_prediction(self, p: Prediction) -> StepCoefs {
         match p {
             Prediction::Eps => self,
-            Prediction::X0 => StepCoefs {
+            Prediction::X0 | Prediction::Residual => StepCoefs {
                 sqrt_recip_ac: 0.0,
                 sqrt_recipm1_ac: -1.0,
                 ..self
@@ -218,6 +223,7 @@ pub fn sample(
             guidance: cfg,
             noise,
             noise_scale: spec.noise_scale,
+            x0_plus_s0: spec.prediction == Prediction::Residual,
         };
         ddpm::step(ctx, &mut batch, &x, &eps, &s0_t, &req, &st)?;
     }

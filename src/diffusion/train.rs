@@ -70,6 +70,8 @@ pub struct Trainer<'a> {
 /// Per-micro-batch device buffers.
 struct Io {
     x0: Tensor,
+    /// x0 - s0 per plan step: the target of a `Prediction::Residual` model.
+    change: Tensor,
     coef: Tensor,
     request: Tensor,
     t: Tensor,
@@ -139,6 +141,7 @@ impl<'a> Trainer<'a> {
         w[..d].iter_mut().for_each(|v| *v = 0.0);
         let io = Io {
             x0: z("train.x0", &[b, h, d])?,
+            change: z("train.change", &[b, h, d])?,
             coef: z("train.coef", &[b, 2])?,
             request: ctx.zeros("train.request", &[b], DType::U32)?,
             t: ctx.zeros("train.t", &[b], DType::U32)?,
@@ -225,6 +228,9 @@ impl<'a> Trainer<'a> {
         let ctx = self.ctx;
         let io = &self.io;
         ctx.write_f32(&io.x0, &x0)?;
+        if cfg.predict == Prediction::Residual {
+            ctx.write_f32(&io.change, &change_from_first_state(&x0, cfg.horizon, ds.obs_dim))?;
+        }
         ctx.write_f32(&io.coef, &coef)?;
         ctx.write_f32(&io.returns, &ret)?;
         ctx.write_f32(&io.mask, &mask)?;
@@ -264,6 +270,7 @@ impl<'a> Trainer<'a> {
             let target = match self.cfg.predict {
                 Prediction::Eps => &io.noise,
                 Prediction::X0 => &io.x0,
+                Prediction::Residual => &io.change,
             };
             loss::mse_forward(ctx, &mut batch, &y, target, &io.weights, &io.loss[micro])?;
             let share = 1.0 / accum as f32;
@@ -403,4 +410,24 @@ pub fn run(
         }
     }
     Ok(())
+}
+
+/// Windows [B, H, D] as their change from their first state: every state minus row 0 of its
+/// window (row 0 becomes zeros, which the loss weights 0 anyway).
+fn change_from_first_state(x0: &[f32], h: usize, d: usize) -> Vec<f32> {
+    x0.chunks_exact(h * d)
+        .flat_map(|w| w.iter().enumerate().map(move |(e, v)| v - w[e % d]))
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn change_from_first_state_subtracts_each_windows_row_0() {
+        // two windows of H 3, D 2
+        let x0 = [1.0, 2.0, 1.5, 2.5, 0.0, -1.0, -1.0, 0.5, -0.5, 0.5, 1.0, 1.0];
+        let got = super::change_from_first_state(&x0, 3, 2);
+        let want = [0.0, 0.0, 0.5, 0.5, -1.0, -3.0, 0.0, 0.0, 0.5, 0.0, 2.0, 0.5];
+        assert_eq!(got, want);
+    }
 }

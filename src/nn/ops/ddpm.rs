@@ -18,7 +18,7 @@ pub struct Params {
     pub step: u32,
     pub noise_mode: u32,
     pub cfg: u32,
-    pub _pad0: u32,
+    pub x0_plus_s0: u32,
     pub sqrt_recip_ac: f32,
     pub sqrt_recipm1_ac: f32,
     pub c1: f32,
@@ -151,6 +151,9 @@ pub struct Step<'a> {
     pub guidance: Option<f32>,
     pub noise: Noise<'a>,
     pub noise_scale: f32,
+    /// The model's x0 is a change from the current state: x0 = out + s0 at every plan step
+    /// (`Prediction::Residual`, with the x0 coefficients).
+    pub x0_plus_s0: bool,
 }
 
 /// One reverse step in place on x [B, H, D]; `eps` is [B, H, D], or [2B, H, D] with guidance.
@@ -168,6 +171,7 @@ pub fn step(
         guidance,
         noise,
         noise_scale,
+        x0_plus_s0,
     } = *st;
     check_rows(x, s0, request)?;
     let (b, h, d) = dims(x)?;
@@ -175,6 +179,7 @@ pub fn step(
     eps.expect_shape(&[rows, h, d])?;
     let mut p = base(x, noise, true)?;
     p.cfg = guidance.is_some() as u32;
+    p.x0_plus_s0 = x0_plus_s0 as u32;
     p.guidance = guidance.unwrap_or(1.0);
     p.sqrt_recip_ac = coefs.sqrt_recip_ac;
     p.sqrt_recipm1_ac = coefs.sqrt_recipm1_ac;
