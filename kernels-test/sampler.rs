@@ -97,9 +97,7 @@ fn ddpm_and_ddim_chains_match_cpu_replay_for_eps_x0_and_residual_models() {
     let s0 = data(req.len() * D, 8);
     let cases = [SamplerKind::Ddpm, SamplerKind::Ddim]
         .into_iter()
-        .flat_map(|k| {
-            [Prediction::Eps, Prediction::X0, Prediction::Residual].map(|p| (k, p))
-        });
+        .flat_map(|k| [Prediction::Eps, Prediction::X0, Prediction::Residual].map(|p| (k, p)));
     for (kind, prediction) in cases {
         let spec = SamplerSpec {
             kind,

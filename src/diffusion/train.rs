@@ -229,7 +229,10 @@ impl<'a> Trainer<'a> {
         let io = &self.io;
         ctx.write_f32(&io.x0, &x0)?;
         if cfg.predict == Prediction::Residual {
-            ctx.write_f32(&io.change, &change_from_first_state(&x0, cfg.horizon, ds.obs_dim))?;
+            ctx.write_f32(
+                &io.change,
+                &change_from_first_state(&x0, cfg.horizon, ds.obs_dim),
+            )?;
         }
         ctx.write_f32(&io.coef, &coef)?;
         ctx.write_f32(&io.returns, &ret)?;
@@ -425,7 +428,9 @@ mod tests {
     #[test]
     fn change_from_first_state_subtracts_each_windows_row_0() {
         // two windows of H 3, D 2
-        let x0 = [1.0, 2.0, 1.5, 2.5, 0.0, -1.0, -1.0, 0.5, -0.5, 0.5, 1.0, 1.0];
+        let x0 = [
+            1.0, 2.0, 1.5, 2.5, 0.0, -1.0, -1.0, 0.5, -0.5, 0.5, 1.0, 1.0,
+        ];
         let got = super::change_from_first_state(&x0, 3, 2);
         let want = [0.0, 0.0, 0.5, 0.5, -1.0, -3.0, 0.0, 0.0, 0.5, 0.0, 2.0, 0.5];
         assert_eq!(got, want);
