@@ -48,7 +48,7 @@ fn reverse_step_matches_fixture() {
                 guidance: Some(1.2),
                 noise,
                 noise_scale: 0.5,
-                x0_plus_s0: false,
+                prediction: adaplan::diffusion::sample::Prediction::Eps,
             };
             ddpm::step(c, &mut b, &x, &eps, &s, &req, &st).unwrap();
             b.run().unwrap();

@@ -219,11 +219,11 @@ pub fn sample(
             Noise::None
         };
         let st = ddpm::Step {
-            coefs: coefs.for_prediction(spec.prediction),
+            coefs,
             guidance: cfg,
             noise,
             noise_scale: spec.noise_scale,
-            x0_plus_s0: spec.prediction == Prediction::Residual,
+            prediction: spec.prediction,
         };
         ddpm::step(ctx, &mut batch, &x, &eps, &s0_t, &req, &st)?;
     }

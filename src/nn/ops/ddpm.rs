@@ -1,5 +1,6 @@
 //! Host side of `shaders/ddpm.wgsl`: the DDPM updates around each U-Net call.
 
+use crate::diffusion::sample::Prediction;
 use crate::diffusion::schedule::StepCoefs;
 use crate::gpu::{Batch, Bind, DType, GpuContext, Tensor};
 use anyhow::{Result, bail};
@@ -142,7 +143,8 @@ pub fn init(
     run(ctx, batch, "init", &p, &binds)
 }
 
-/// How one reverse step mixes and perturbs: the schedule's coefficients at t, the CFG weight
+/// How one reverse step mixes and perturbs: the schedule's (eps-form) coefficients at t and
+/// what the model predicts, the CFG weight
 /// (with one, eps holds [2B, H, D]: conditional rows then unconditional), the noise and its
 /// scale (the noise is multiplied by `noise_scale * std`).
 #[derive(Clone, Copy)]
@@ -151,9 +153,9 @@ pub struct Step<'a> {
     pub guidance: Option<f32>,
     pub noise: Noise<'a>,
     pub noise_scale: f32,
-    /// The model's x0 is a change from the current state: x0 = out + s0 at every plan step
-    /// (`Prediction::Residual`, with the x0 coefficients).
-    pub x0_plus_s0: bool,
+    /// What the model output is: the step turns it into x0 (eps through the schedule's
+    /// coefficients, x0 as is, a residual plus s0 at every plan step).
+    pub prediction: Prediction,
 }
 
 /// One reverse step in place on x [B, H, D]; `eps` is [B, H, D], or [2B, H, D] with guidance.
@@ -171,15 +173,16 @@ pub fn step(
         guidance,
         noise,
         noise_scale,
-        x0_plus_s0,
+        prediction,
     } = *st;
+    let coefs = coefs.for_prediction(prediction);
     check_rows(x, s0, request)?;
     let (b, h, d) = dims(x)?;
     let rows = if guidance.is_some() { 2 * b } else { b };
     eps.expect_shape(&[rows, h, d])?;
     let mut p = base(x, noise, true)?;
     p.cfg = guidance.is_some() as u32;
-    p.x0_plus_s0 = x0_plus_s0 as u32;
+    p.x0_plus_s0 = (prediction == Prediction::Residual) as u32;
     p.guidance = guidance.unwrap_or(1.0);
     p.sqrt_recip_ac = coefs.sqrt_recip_ac;
     p.sqrt_recipm1_ac = coefs.sqrt_recipm1_ac;

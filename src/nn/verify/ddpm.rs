@@ -35,7 +35,7 @@ impl Guided<'_> {
             guidance: Some(self.w),
             noise,
             noise_scale: self.scale,
-            x0_plus_s0: false,
+            prediction: crate::diffusion::sample::Prediction::Eps,
         };
         ddpm::step(ctx, bt, x, eps, s0, req, &st)
     }
