@@ -1,6 +1,6 @@
 //! The batched sampler's orchestration (init, CFG fan-out, K steps, counter noise, row-0
 //! overwrite) on the device against a CPU replay of the same chain, with a stand-in model
-//! whose eps is linear in x (a different slope for the conditional and unconditional halves).
+//! whose eps is linear in x (a different slope for rows whose return is kept or masked out).
 
 use crate::common::{assert_close, ctx, data};
 use adaplan::diffusion::noise;
@@ -35,9 +35,13 @@ impl Denoiser for Linear {
         let eps = &eps;
         let k = c.kernel("elementwise", "scale", &[])?;
         let rows = x.shape[0];
-        let half = if cond.is_some() { rows / 2 } else { rows };
-        for r in 0..rows {
-            let alpha = if r < half { COND } else { UNCOND };
+        // the mask was uploaded before this batch, so it can be read while recording
+        let mask = match cond {
+            Some((_, m)) => c.read_f32(m)?,
+            None => vec![0.0; rows],
+        };
+        for (r, &kept) in mask.iter().enumerate() {
+            let alpha = if kept > 0.5 { COND } else { UNCOND };
             let p = Params {
                 n: (H * D) as u32,
                 alpha,
@@ -67,7 +71,7 @@ fn cpu_chain(sched: &Schedule, spec: &SamplerSpec, s0: &[f32], req: &[u32]) -> V
             }
         })
         .collect();
-    let w = spec.guidance.unwrap();
+    let w = spec.guidance.unwrap_or(0.0);
     for (t, c, noisy) in steps(sched, spec) {
         for (i, v) in x.iter_mut().enumerate() {
             let (b, e) = (i / row, i % row);
@@ -149,4 +153,31 @@ fn a_plan_does_not_depend_on_its_batch_mates() {
     .unwrap();
     let (alone, _) = sample(c, &mut Linear, &sched, &spec, &s0[D..], &[6], Some(&[0.9])).unwrap();
     assert_eq!(alone, both[H * D..].to_vec());
+}
+
+#[test]
+fn guidance_zero_runs_the_masked_half_alone() {
+    let c = ctx();
+    let sched = Schedule::cosine(10);
+    let req = [2u32, 7];
+    let s0 = data(req.len() * D, 10);
+    for guidance in [Some(0.0), None] {
+        let spec = SamplerSpec {
+            kind: SamplerKind::Ddpm,
+            prediction: Prediction::Residual,
+            ddim_steps: 0,
+            guidance,
+            noise_scale: 0.5,
+            seed: 3,
+        };
+        let (got, stats) =
+            sample(c, &mut Linear, &sched, &spec, &s0, &req, Some(&[0.9, 0.9])).unwrap();
+        let want = cpu_chain(&sched, &spec, &s0, &req);
+        assert_close(&format!("w {guidance:?}"), &got, &want, 2e-5, 1e-4);
+        assert_eq!(
+            (stats.nfe, stats.passes),
+            (10, 10),
+            "w {guidance:?}: one pass a step"
+        );
+    }
 }

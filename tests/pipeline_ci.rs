@@ -1,5 +1,6 @@
 //! The whole pipeline on configs/ci.toml (toy sizes, software adapter): every stage's outputs
-//! exist, a second run skips every stage, a changed model is evaluated again, results holding
+//! exist, a second run skips every stage, a changed model is evaluated again, a changed
+//! sampling key re-evaluates without retraining, results holding
 //! another run's markers never make a run skip, and two runs with the same seed write
 //! byte-identical models, datasets and per-episode results.
 
@@ -119,6 +120,17 @@ fn ci_config_runs_end_to_end_deterministically() {
         mtime(&eval_marker),
         mtime(&a.join("stages/evaluation.json"))
     );
+    // A sampling-only key changed (w 0): the models stay, the evaluation is new.
+    let trained = mtime(&a.join("diffusion/train_state.safetensors"));
+    let rg = dir.path().join("results-w0");
+    let cfg = common::ci_config(&["diffusion.guidance=0"]);
+    pipeline::run(&cfg, &RunDir::new(&a, &rg), None).unwrap();
+    assert_eq!(
+        trained,
+        mtime(&a.join("diffusion/train_state.safetensors")),
+        "a sampling key retrained the planner"
+    );
+    assert!(rg.join("episodes.json").exists(), "w 0 was not evaluated");
     // Same seed, fresh run folder, results folder holding the earlier run's markers (as a
     // fresh clone holds committed results): everything runs, and writes the same bytes.
     copy_dir(&ra, &rb);

@@ -59,6 +59,15 @@ pub struct DiffusionConfig {
     pub noise_scale: f32,
 }
 
+/// `[diffusion]` keys only the sampler reads.
+pub const SAMPLING_KEYS: &[&str] = &[
+    "guidance",
+    "target_return",
+    "sampler",
+    "ddim_steps",
+    "noise_scale",
+];
+
 impl Default for DiffusionConfig {
     fn default() -> Self {
         Self {
@@ -111,6 +120,18 @@ impl DiffusionConfig {
             noise_scale: self.noise_scale,
             seed,
         }
+    }
+
+    /// The keys training reads, as the diffusion stage's key: the sampling-only keys are left
+    /// out, so a run that changes how plans are drawn keeps its trained model.
+    pub fn training_key(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).expect("a config serialises");
+        if let Some(m) = v.as_object_mut() {
+            for k in SAMPLING_KEYS {
+                m.remove(*k);
+            }
+        }
+        v
     }
 
     pub fn validate(&self) -> Result<()> {

@@ -95,7 +95,7 @@ pub struct SamplerSpec {
     pub prediction: Prediction,
     /// DDIM steps (ignored for DDPM).
     pub ddim_steps: usize,
-    /// Classifier-free guidance weight w; None runs the unconditional model only.
+    /// Classifier-free guidance weight w; None or 0 runs the unconditional model only.
     pub guidance: Option<f32>,
     /// Multiplies the initial and per-step noise (0.5 in the reference code).
     pub noise_scale: f32,
@@ -140,7 +140,7 @@ pub fn steps(schedule: &Schedule, spec: &SamplerSpec) -> Vec<(usize, StepCoefs, 
 }
 
 /// Draws one plan per row of `s0` ([B, D], normalised). `requests` [B] key each row's noise;
-/// `returns` [B] are the target returns when guidance is on. Returns [B, H, D].
+/// `returns` [B] are the target returns when guidance is on (w != 0). Returns [B, H, D].
 pub fn sample(
     ctx: &GpuContext,
     model: &mut dyn Denoiser,
@@ -158,32 +158,40 @@ pub fn sample(
             s0.len()
         );
     }
-    let cfg = spec.guidance.filter(|_| model.conditional());
-    if cfg.is_some() != returns.is_some() && model.conditional() {
+    // At w = 0 guidance keeps only the unconditional half (eu + 0 (ec - eu) = eu), so that half
+    // runs alone: b rows with the return masked out, the same plans at half the cost.
+    let conditional = model.conditional();
+    let cfg = spec.guidance.filter(|&w| conditional && w != 0.0);
+    if cfg.is_some() && returns.is_none() {
         bail!("sample: a conditional model with guidance needs one target return per request");
+    }
+    if let Some(r) = returns.filter(|r| r.len() != b) {
+        bail!("sample: {} returns for {b} requests", r.len());
     }
     let seed = crate::diffusion::noise::fold_seed(spec.seed);
     let x = ctx.zeros("plan", &[b, h, d], DType::F32)?;
     let s0_t = ctx.upload_f32("s0", &[b, d], s0)?;
     let req = ctx.upload_u32("requests", &[b], requests)?;
     // With guidance the model sees [x; x] with the return kept in the first half only.
+    // Without it a conditional model still takes returns, all masked.
     let cond_host = match (cfg, returns) {
         (Some(_), Some(r)) => {
-            if r.len() != b {
-                bail!("sample: {} returns for {b} requests", r.len());
-            }
             let mask: Vec<f32> = (0..2 * b).map(|i| (i < b) as u8 as f32).collect();
             Some(([r, r].concat(), mask))
         }
+        _ if conditional => Some((returns.map_or(vec![0.0; b], <[f32]>::to_vec), vec![0.0; b])),
         _ => None,
     };
-    let guided = match &cond_host {
-        Some((r2, mask)) => {
-            let x2 = ctx.zeros("plan2", &[2 * b, h, d], DType::F32)?;
-            let r2 = ctx.upload_f32("returns2", &[2 * b, 1], r2)?;
-            let m2 = ctx.upload_f32("cfg_mask", &[2 * b], mask)?;
-            Some((x2, r2, m2))
-        }
+    let rows = if cfg.is_some() { 2 * b } else { b };
+    let cond_t = match &cond_host {
+        Some((r, mask)) => Some((
+            ctx.upload_f32("returns.cfg", &[rows, 1], r)?,
+            ctx.upload_f32("cfg_mask", &[rows], mask)?,
+        )),
+        None => None,
+    };
+    let x2 = match cfg {
+        Some(_) => Some(ctx.zeros("plan2", &[2 * b, h, d], DType::F32)?),
         None => None,
     };
     let mut batch = ctx.batch("sample");
@@ -199,17 +207,18 @@ pub fn sample(
     )?;
     let plan = steps(schedule, spec);
     let ts: Vec<u32> = plan.iter().map(|s| s.0 as u32).collect();
-    let rows = if guided.is_some() { 2 * b } else { b };
     let cond = cond_host.as_ref().map(|(r, m)| (&r[..], &m[..]));
     model.prepare(ctx, &mut batch, &ts, rows, cond)?;
     for &(t, coefs, noisy) in &plan {
-        let eps = match &guided {
-            Some((x2, r2, m2)) => {
+        let input = match &x2 {
+            Some(x2) => {
                 ddpm::fan_out(ctx, &mut batch, &x, x2)?;
-                model.encode_eps(ctx, &mut batch, x2, t as u32, Some((r2, m2)))?
+                x2
             }
-            None => model.encode_eps(ctx, &mut batch, &x, t as u32, None)?,
+            None => &x,
         };
+        let cond = cond_t.as_ref().map(|(r, m)| (r, m));
+        let eps = model.encode_eps(ctx, &mut batch, input, t as u32, cond)?;
         let noise = if noisy {
             Noise::Counter {
                 seed,

@@ -64,7 +64,8 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
             id: "diffusion",
             name: "diffusion training",
             output: run.diffusion().dir,
-            key: json!({"config": {"data": k_data, "diffusion": cfg.diffusion}, "data": data}),
+            key: json!({"config": {"data": k_data, "diffusion": cfg.diffusion.training_key()},
+                        "data": data}),
         },
         || diffusion::train(gpu.get()?, cfg, run, true),
     )?;
