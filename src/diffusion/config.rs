@@ -214,3 +214,24 @@ impl DiffusionConfig {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_training_key_drops_exactly_the_sampling_keys() {
+        let c = DiffusionConfig::default();
+        let all = serde_json::to_value(&c).unwrap();
+        let all = all.as_object().unwrap();
+        for k in SAMPLING_KEYS {
+            assert!(all.contains_key(*k), "`{k}` is not a [diffusion] key");
+        }
+        let kept = c.training_key();
+        assert_eq!(
+            kept.as_object().unwrap().len(),
+            all.len() - SAMPLING_KEYS.len()
+        );
+        assert!(kept.get("guidance").is_none() && kept.get("steps").is_some());
+    }
+}

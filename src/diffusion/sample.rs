@@ -183,13 +183,14 @@ pub fn sample(
         _ => None,
     };
     let rows = if cfg.is_some() { 2 * b } else { b };
-    let cond_t = match &cond_host {
+    let cond_up = match &cond_host {
         Some((r, mask)) => Some((
             ctx.upload_f32("returns.cfg", &[rows, 1], r)?,
             ctx.upload_f32("cfg_mask", &[rows], mask)?,
         )),
         None => None,
     };
+    let cond_t = cond_up.as_ref().map(|(r, m)| (r, m));
     let x2 = match cfg {
         Some(_) => Some(ctx.zeros("plan2", &[2 * b, h, d], DType::F32)?),
         None => None,
@@ -217,8 +218,7 @@ pub fn sample(
             }
             None => &x,
         };
-        let cond = cond_t.as_ref().map(|(r, m)| (r, m));
-        let eps = model.encode_eps(ctx, &mut batch, input, t as u32, cond)?;
+        let eps = model.encode_eps(ctx, &mut batch, input, t as u32, cond_t)?;
         let noise = if noisy {
             Noise::Counter {
                 seed,
