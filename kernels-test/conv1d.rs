@@ -380,3 +380,69 @@ fn conv_bench() {
         );
     }
 }
+
+/// Convs too big for one 64 KiB uniform window: the uniform variant cuts them into chunks (the
+/// batch rows, the output channels, and the summed channels and rows that it resumes) and still
+/// agrees bit for bit with the blocked variant, and both with the CPU loop. Both kinds, with
+/// biases on both sides of the cut sums.
+#[test]
+fn uniform_windows_cut_big_convs_and_agree_bit_for_bit() {
+    use adaplan::gpu::tune;
+    let shapes = [
+        (Kind::Conv, [40, 48, 80, 16, 5, 1, 2]),
+        (Kind::Transposed, [24, 70, 48, 16, 4, 2, 1]),
+    ];
+    for (kind, [b, ci, co, l, k, s, p]) in shapes {
+        let c = Conv {
+            b,
+            ci,
+            co,
+            l,
+            k,
+            s,
+            p,
+        };
+        let blocked = {
+            let _f = tune::force(conv1d::FAMILY, "blocked-br8-wg32".into());
+            against_cpu(kind, c)
+        };
+        let _f = tune::force(conv1d::FAMILY, "uniform-br8-wg8".into());
+        assert!(
+            against_cpu(kind, c) == blocked,
+            "{c:?}: uniform differs from blocked"
+        );
+    }
+    // the first shape's forward: 2 batch chunks x 2 output-channel chunks (a fallback would be 1)
+    let _f = tune::force(conv1d::FAMILY, "uniform-br8-wg8".into());
+    let cx = ctx();
+    let z = |n: &str, s: &[usize]| cx.zeros(n, s, adaplan::gpu::DType::F32).unwrap();
+    let (x, w, y) = (
+        z("x", &[40, 48, 16]),
+        z("w", &[80, 48, 5]),
+        z("y", &[40, 80, 16]),
+    );
+    let mut bt = cx.batch("uniform chunks");
+    conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2)).unwrap();
+    assert_eq!(bt.len(), 4);
+}
+
+/// Where an input gradient accumulates and its sum would be cut, the uniform variant does not
+/// apply (a resumed chain cannot keep the earlier value apart) and the default runs: one dispatch.
+#[test]
+fn uniform_windows_refuse_a_cut_sum_that_accumulates() {
+    let _f = adaplan::gpu::tune::force(conv1d::FAMILY, "uniform-br8-wg8".into());
+    let cx = ctx();
+    let z = |n: &str, s: &[usize]| cx.zeros(n, s, adaplan::gpu::DType::F32).unwrap();
+    let (gy, w, gx) = (
+        z("gy", &[40, 80, 16]),
+        z("w", &[80, 48, 5]),
+        z("gx", &[40, 48, 16]),
+    );
+    let g = conv1d::Geom::new(1, 2);
+    let mut bt = cx.batch("uniform refused");
+    conv1d::input_grad(cx, &mut bt, &gy, &w, &gx, g, false).unwrap();
+    assert!(bt.len() > 1, "the plain input gradient is cut");
+    let n = bt.len();
+    conv1d::input_grad(cx, &mut bt, &gy, &w, &gx, g, true).unwrap();
+    assert_eq!(bt.len(), n + 1);
+}

@@ -91,7 +91,7 @@ fn host_structs_match_wgsl_layout() {
         (
             "conv1d",
             size_of::<conv1d::Params>(),
-            host_members!(conv1d::Params; b, cx, lx, cy, ly, k, stride, pad, flags),
+            host_members!(conv1d::Params; b, cx, lx, cy, ly, k, stride, pad, flags, b0, c0, c1),
         ),
         (
             "ddpm",

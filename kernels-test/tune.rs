@@ -43,13 +43,13 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
     let ran = conv_once(&tuned_ctx(dir.path()));
     assert_eq!(ran.len(), 1, "tuning runs stay out of the profile: {ran:?}");
     let v = read(&file);
-    assert_eq!(v["format"], 1);
+    assert_eq!(v["format"], 2);
     let adapters = v["adapters"].as_object().unwrap();
     assert_eq!(adapters.len(), 1);
     let (adapter, choices) = adapters.iter().next().unwrap();
     let (key, label) = choices.as_object().unwrap().iter().next().unwrap();
     assert!(
-        key.starts_with("conv1d:Forward b2 cx3 lx6 cy4 ly6 k5"),
+        key.starts_with("conv1d[") && key.contains("]:Forward b2 cx3 lx6 cy4 ly6 k5"),
         "{key}"
     );
     let labels: Vec<String> = conv1d::Variant::all()
@@ -86,10 +86,18 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
         "blocked-br16-wg64"
     );
 
+    // a choice made among another candidate set (a build with other variants): not used
+    let stale = format!("conv1d[00000000]{}", &key[key.find(']').unwrap() + 1..]);
+    let other_set =
+        serde_json::json!({"format": 2, "adapters": {adapter.clone(): {stale: "direct"}}});
+    std::fs::write(&file, other_set.to_string()).unwrap();
+    let ran = conv_once(&tuned_ctx(dir.path()));
+    assert!(!ran[0].starts_with("conv1d::forward["), "{ran:?}");
+
     // another format: ignored whole
     std::fs::write(&file, r#"{"format": 99, "adapters": {}}"#).unwrap();
     conv_once(&tuned_ctx(dir.path()));
-    assert_eq!(read(&file)["format"], 1);
+    assert_eq!(read(&file)["format"], 2);
 }
 
 #[test]

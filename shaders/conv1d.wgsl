@@ -28,13 +28,18 @@ struct Params {
     k: u32,
     stride: u32,
     pad: u32,
-    // bit 0: add bias; bit 1: accumulate into the output instead of overwriting it
+    // bit 0: add bias; bit 1: accumulate into the output instead of overwriting it; bits 2
+    // and 3: RESUME and PARTIAL (the uniform-window entries' chunks, below)
     flags: u32,
-    _pad0: u32,
-    _pad1: u32,
-    _pad2: u32,
+    // The uniform-window entries' chunk: its first batch row (`b` is the chunk's row count) and
+    // its channel range [c0, c1) (output channels of `forward`, the summed ones of `transposed`).
+    b0: u32,
+    c0: u32,
+    c1: u32,
 }
 
+const RESUME: u32 = 4u;
+const PARTIAL: u32 = 8u;
 const MAX_RB: u32 = 16u;
 const MAX_LB: u32 = 4u;
 override WG: u32 = 64u;
@@ -59,8 +64,13 @@ fn column(wid: vec3<u32>, lid: u32, v: u32, ncol: u32) -> vec2<u32> {
     return vec2(min(col, ncol - 1u), u32(col < ncol));
 }
 
-// dst[at] = (dst[at] when accumulating) + sum (+ bias[ch]): every entry's output store.
+// dst[at] = (dst[at] when accumulating) + sum (+ bias[ch]): every entry's output store; a
+// uniform-window chunk that a later one resumes (flag PARTIAL) writes its running sum alone.
 fn put(at: u32, ch: u32, sum: f32) {
+    if (p.flags & PARTIAL) != 0u {
+        dst[at] = sum;
+        return;
+    }
     var add = 0.0;
     if (p.flags & 1u) != 0u {
         add = bias[ch];
@@ -277,15 +287,17 @@ fn gather4(at: vec4<u32>, inside: vec4<bool>) -> vec4<f32> {
     return select(vec4(0.0), vec4(src[at.x], src[at.y], src[at.z], src[at.w]), inside);
 }
 
-// dst [B, C, L] (+)= acc (+ bias) for (b, l) columns `cols`, channels c0.. of this workgroup.
-fn store_blocked(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, c0: u32, c: u32, l: u32) {
+// dst [B, C, L] (+)= acc (+ bias) for (b, l) columns `first + cols`, channels c0.. (below
+// `end`) of this workgroup.
+fn store_blocked(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, first: u32, c0: u32, end: u32, c: u32, l: u32) {
     let ncol = p.b * l;
     for (var v = 0u; v < 4u; v++) {
         let col = cols[v];
+        let at = first + col;
         for (var u = 0u; u < BR; u++) {
             let ch = c0 + u;
-            if col < ncol && ch < c {
-                put(((col / l) * c + ch) * l + col % l, ch, (*acc)[u][v]);
+            if col < ncol && ch < end {
+                put(((at / l) * c + ch) * l + at % l, ch, (*acc)[u][v]);
             }
         }
     }
@@ -334,32 +346,61 @@ fn window12(w: Window, row: u32) -> array<f32, 12> {
     return array<f32, 12>(lo.x, lo.y, lo.z, lo.w, mid.x, mid.y, mid.z, mid.w, hi.x, hi.y, hi.z, hi.w);
 }
 
+// Where each tap of an invocation's 4 columns reads: the source offset (clamped inside its
+// row) and whether the position lies inside the row (zero padding otherwise).
+struct Taps {
+    pos: array<vec4<u32>, MAX_K>,
+    inside: array<vec4<bool>, MAX_K>,
+}
+
+// `forward`'s taps of (b, l) columns over p.b * p.ly, in the x side [B, CX, LX].
+fn forward_taps(cols: vec4<u32>) -> Taps {
+    let c = min(cols, vec4(p.b * p.ly - 1u));
+    let lcol = c % p.ly;
+    let xbase = (c / p.ly) * (p.cx * p.lx);
+    let last = vec4(i32(p.lx) - 1);
+    var t: Taps;
+    for (var j = 0u; j < KT; j++) {
+        let q = vec4<i32>(lcol * p.stride + j) - i32(p.pad);
+        t.inside[j] = q >= vec4(0) & q <= last;
+        t.pos[j] = xbase + vec4<u32>(clamp(q, vec4(0), last));
+    }
+    return t;
+}
+
+// `transposed`'s taps of (b, m) columns over p.b * p.lx, in the y side [B, CY, LY].
+fn transposed_taps(cols: vec4<u32>) -> Taps {
+    let c = min(cols, vec4(p.b * p.lx - 1u));
+    let mcol = c % p.lx;
+    let gbase = (c / p.lx) * (p.cy * p.ly);
+    var t: Taps;
+    for (var j = 0u; j < KT; j++) {
+        // m = l*STRIDE + j - PAD  <=>  l = (m + PAD - j) / STRIDE when it divides
+        let num = vec4<i32>(mcol + p.pad) - i32(j);
+        let un = vec4<u32>(max(num, vec4(0)));
+        let l = un / p.stride;
+        t.inside[j] = num >= vec4(0) & un % p.stride == vec4(0u) & l < vec4(p.ly);
+        t.pos[j] = gbase + min(l, vec4(p.ly - 1u));
+    }
+    return t;
+}
+
 @compute @workgroup_size(WG)
 fn forward_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let o0 = wid.y * BR;
     let cols = columns4(wid, lid);
-    let c = min(cols, vec4(p.b * p.ly - 1u));
-    let lcol = c % p.ly;
-    let xbase = (c / p.ly) * (p.cx * p.lx);
+    let t = forward_taps(cols);
     let wrow = rows(o0, p.cy, p.cx * KT);
-    var pos: array<vec4<u32>, MAX_K>;
-    var inside: array<vec4<bool>, MAX_K>;
-    let last = vec4(i32(p.lx) - 1);
-    for (var j = 0u; j < KT; j++) {
-        let q = vec4<i32>(lcol * p.stride + j) - i32(p.pad);
-        inside[j] = q >= vec4(0) & q <= last;
-        pos[j] = xbase + vec4<u32>(clamp(q, vec4(0), last));
-    }
     var acc: array<vec4<f32>, MAX_BR>;
     for (var i = 0u; i < p.cx; i++) {
         for (var j = 0u; j < KT; j++) {
-            let xv = gather4(pos[j] + i * p.lx, inside[j]);
+            let xv = gather4(t.pos[j] + i * p.lx, t.inside[j]);
             for (var u = 0u; u < BR; u++) {
                 acc[u] = fma(vec4(w[wrow[u] + i * KT + j]), xv, acc[u]);
             }
         }
     }
-    store_blocked(&acc, cols, o0, p.cy, p.ly);
+    store_blocked(&acc, cols, 0u, o0, p.cy, p.cy, p.ly);
 }
 
 @compute @workgroup_size(WG)
@@ -380,38 +421,26 @@ fn forward_window(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
             }
         }
     }
-    store_blocked(&acc, win.cols, o0, p.cy, p.ly);
+    store_blocked(&acc, win.cols, 0u, o0, p.cy, p.cy, p.ly);
 }
 
 @compute @workgroup_size(WG)
 fn transposed_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i0 = wid.y * BR;
     let cols = columns4(wid, lid);
-    let c = min(cols, vec4(p.b * p.lx - 1u));
-    let mcol = c % p.lx;
-    let gbase = (c / p.lx) * (p.cy * p.ly);
+    let t = transposed_taps(cols);
     let wcol = rows(i0, p.cx, KT);
-    var pos: array<vec4<u32>, MAX_K>;
-    var inside: array<vec4<bool>, MAX_K>;
-    for (var j = 0u; j < KT; j++) {
-        // m = l*STRIDE + j - PAD  <=>  l = (m + PAD - j) / STRIDE when it divides
-        let num = vec4<i32>(mcol + p.pad) - i32(j);
-        let un = vec4<u32>(max(num, vec4(0)));
-        let l = un / p.stride;
-        inside[j] = num >= vec4(0) & un % p.stride == vec4(0u) & l < vec4(p.ly);
-        pos[j] = gbase + min(l, vec4(p.ly - 1u));
-    }
     var acc: array<vec4<f32>, MAX_BR>;
     for (var o = 0u; o < p.cy; o++) {
         for (var j = 0u; j < KT; j++) {
-            let gv = gather4(pos[j] + o * p.ly, inside[j]);
+            let gv = gather4(t.pos[j] + o * p.ly, t.inside[j]);
             let wo = o * p.cx * KT + j;
             for (var u = 0u; u < BR; u++) {
                 acc[u] = fma(vec4(w[wo + wcol[u]]), gv, acc[u]);
             }
         }
     }
-    store_blocked(&acc, cols, i0, p.cx, p.lx);
+    store_blocked(&acc, cols, 0u, i0, p.cx, p.cx, p.lx);
 }
 
 @compute @workgroup_size(WG)
@@ -433,7 +462,7 @@ fn transposed_window(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
             }
         }
     }
-    store_blocked(&acc, win.cols, i0, p.cx, p.lx);
+    store_blocked(&acc, win.cols, 0u, i0, p.cx, p.cx, p.lx);
 }
 
 @compute @workgroup_size(WG)
@@ -460,6 +489,12 @@ fn weight_grad_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
             }
         }
     }
+    store_weight_grad(&acc, cols, o0);
+}
+
+// gw [CY, CX * K] (+)= acc for (i, j) columns `cols`, channels o0.. of this workgroup.
+fn store_weight_grad(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, o0: u32) {
+    let ncol = p.cx * p.k;
     for (var v = 0u; v < 4u; v++) {
         for (var u = 0u; u < BR; u++) {
             let o = o0 + u;
@@ -469,10 +504,130 @@ fn weight_grad_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
                 if (p.flags & 2u) != 0u {
                     prev = dst[at];
                 }
-                dst[at] = prev + acc[u][v];
+                if (p.flags & PARTIAL) != 0u {
+                    dst[at] = (*acc)[u][v];
+                } else {
+                    dst[at] = prev + (*acc)[u][v];
+                }
             }
         }
     }
+}
+
+
+// ---- Uniform-window variants (`*_uniform`, `Variant::Uniform`): the blocked entries' work
+// split and summation order, with both operands read through uniform bindings of one 64 KiB
+// window each. On a CPU adapter (lavapipe) a storage-buffer load runs lane by lane while a
+// uniform one is a vector gather (docs/kernels.md has the measurement), so these entries load
+// cheaply what the blocked ones load dearly. The host cuts a dispatch into chunks whose
+// operands fit the windows (conv1d.rs): batch rows [b0, b0 + b) and channels [c0, c1); the
+// windows start at the chunk's first row (and, for weights, its first channel). Where the sum
+// itself is cut (summed channels of `transposed`, batch rows of `weight_grad`), every chunk
+// but the last writes its running sums raw (PARTIAL) and every chunk but the first starts
+// from them (RESUME): one chain of fused multiply-adds in the blocked entries' order, so the
+// results agree with them bit for bit.
+const WINDOW: u32 = 4096u;
+@group(0) @binding(7) var<uniform> su: array<vec4<f32>, WINDOW>;
+@group(0) @binding(8) var<uniform> wu: array<vec4<f32>, WINDOW>;
+
+fn su_at(i: u32) -> f32 {
+    return su[i >> 2u][i & 3u];
+}
+
+fn wu_at(i: u32) -> f32 {
+    return wu[i >> 2u][i & 3u];
+}
+
+// acc = what the previous chunk wrote at the outputs of store_blocked(acc, cols, first, ...).
+fn resume_blocked(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, first: u32, c0: u32, c: u32, l: u32) {
+    for (var v = 0u; v < 4u; v++) {
+        let at = first + min(cols[v], p.b * l - 1u);
+        for (var u = 0u; u < BR; u++) {
+            (*acc)[u][v] = dst[((at / l) * c + min(c0 + u, c - 1u)) * l + at % l];
+        }
+    }
+}
+
+fn su_gather(at: vec4<u32>, inside: vec4<bool>) -> vec4<f32> {
+    return select(vec4(0.0), vec4(su_at(at.x), su_at(at.y), su_at(at.z), su_at(at.w)), inside);
+}
+
+// su = the chunk's x rows, wu = the weight rows of output channels c0..c1.
+@compute @workgroup_size(WG)
+fn forward_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = p.c0 + wid.y * BR;
+    let cols = columns4(wid, lid);
+    let t = forward_taps(cols);
+    let wrow = rows(o0 - p.c0, p.c1 - p.c0, p.cx * KT);
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var i = 0u; i < p.cx; i++) {
+        for (var j = 0u; j < KT; j++) {
+            let xv = su_gather(t.pos[j] + i * p.lx, t.inside[j]);
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(wu_at(wrow[u] + i * KT + j)), xv, acc[u]);
+            }
+        }
+    }
+    store_blocked(&acc, cols, p.b0 * p.ly, o0, p.c1, p.cy, p.ly);
+}
+
+// su = the chunk's y rows, wu = the weight rows of summed channels c0..c1.
+@compute @workgroup_size(WG)
+fn transposed_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i0 = wid.y * BR;
+    let cols = columns4(wid, lid);
+    let t = transposed_taps(cols);
+    let wcol = rows(i0, p.cx, KT);
+    var acc: array<vec4<f32>, MAX_BR>;
+    if (p.flags & RESUME) != 0u {
+        resume_blocked(&acc, cols, p.b0 * p.lx, i0, p.cx, p.lx);
+    }
+    for (var o = p.c0; o < p.c1; o++) {
+        let wo = (o - p.c0) * p.cx * KT;
+        for (var j = 0u; j < KT; j++) {
+            let gv = su_gather(t.pos[j] + o * p.ly, t.inside[j]);
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(wu_at(wo + wcol[u] + j)), gv, acc[u]);
+            }
+        }
+    }
+    store_blocked(&acc, cols, p.b0 * p.lx, i0, p.cx, p.cx, p.lx);
+}
+
+// su = the chunk's y rows (gradient), wu = its x rows; columns (i, j) as weight_grad_blocked.
+@compute @workgroup_size(WG)
+fn weight_grad_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * BR;
+    let cols = columns4(wid, lid);
+    let c = min(cols, vec4(p.cx * p.k - 1u));
+    let tap = c % p.k;
+    let xrow = (c / p.k) * p.lx;
+    let grow = rows(o0, p.cy, p.ly);
+    let last = vec4(i32(p.lx) - 1);
+    var acc: array<vec4<f32>, MAX_BR>;
+    if (p.flags & RESUME) != 0u {
+        // what the previous chunk wrote at these outputs (clamped like store_weight_grad's)
+        let ncol = p.cx * p.k;
+        for (var u = 0u; u < BR; u++) {
+            let o = min(o0 + u, p.cy - 1u);
+            for (var v = 0u; v < 4u; v++) {
+                acc[u][v] = dst[o * ncol + c[v]];
+            }
+        }
+    }
+    for (var b = 0u; b < p.b; b++) {
+        let xb = b * p.cx * p.lx + xrow;
+        let gb = b * p.cy * p.ly;
+        for (var l = 0u; l < p.ly; l++) {
+            let q = vec4<i32>(l * p.stride + tap) - i32(p.pad);
+            let at = xb + vec4<u32>(clamp(q, vec4(0), last));
+            let xv = select(vec4(0.0), vec4(wu_at(at.x), wu_at(at.y), wu_at(at.z), wu_at(at.w)), q >= vec4(0) & q <= last);
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(su_at(gb + grow[u] + l)), xv, acc[u]);
+            }
+        }
+    }
+    store_weight_grad(&acc, cols, o0);
 }
 
 

@@ -89,15 +89,17 @@ fn sampling_forward_dispatches(
     Ok(n)
 }
 
-/// The adapter's ceiling: GFLOP/s of `linear::gemm` (its vec4 `gemm_kdot` variant) on an
-/// n x n x n product, best of two after a warm-up.
+/// The adapter's ceiling: GFLOP/s of `linear::gemm` on an n x n x n product, the best of its
+/// three vec4 layouts (`gemm_kdot`, `gemm_outer`, `gemm_kvec`), each best of two after a warm-up.
 pub fn peak_gemm(ctx: &GpuContext, n: usize) -> Result<f64> {
     let t = |name: &str| ctx.zeros(name, &[n, n], crate::gpu::DType::F32);
     let (a, b, c) = (t("peak a")?, t("peak b")?, t("peak c")?);
-    let once = || -> Result<f64> {
+    let once = |lay: usize| -> Result<f64> {
+        // (A's row and k strides, B's k and column strides) of y = x W^T, dW = dy^T x, dx = dy W
+        let (ao, ai, bo, bi) = [(n, 1, 1, n), (1, n, n, 1), (n, 1, n, 1)][lay];
         let g = linear::Gemm {
-            a: linear::Operand::new(&a, 0, n, 1),
-            b: linear::Operand::new(&b, 0, 1, n),
+            a: linear::Operand::new(&a, 0, ao, ai),
+            b: linear::Operand::new(&b, 0, bo, bi),
             c: linear::Operand::new(&c, 0, n, 1),
             bias: None,
             batch: 1,
@@ -113,8 +115,12 @@ pub fn peak_gemm(ctx: &GpuContext, n: usize) -> Result<f64> {
         })?;
         Ok(2.0 * (n as f64).powi(3) / s / 1e9)
     };
-    once()?;
-    Ok(once()?.max(once()?))
+    let mut best = 0.0f64;
+    for lay in 0..3 {
+        once(lay)?;
+        best = best.max(once(lay)?).max(once(lay)?);
+    }
+    Ok(best)
 }
 
 /// One configuration's measurements (chosen variants or the baseline).
@@ -290,7 +296,7 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         }
     );
     out += &format!(
-        "\n## Ceiling\n\nlinear::gemm (gemm_kdot) on {n} x {n} x {n}: {peak:.2} GFLOP/s\n",
+        "\n## Ceiling\n\nlinear::gemm (best of its vec4 layouts) on {n} x {n} x {n}: {peak:.2} GFLOP/s\n",
         n = kb.peak_n
     );
     let row =

@@ -205,7 +205,25 @@ impl Bind {
     }
 }
 
+/// Bytes of a uniform window (the `*_uniform` conv entries' binding), which `GpuContext::zeros`
+/// leaves spare at the end of every tensor's buffer so a window may start at any row.
+pub const UNIFORM_WINDOW: u64 = 65536;
+
 impl Bind {
+    /// A uniform binding of [`UNIFORM_WINDOW`] bytes from element `start` of this one; None
+    /// unless its offset meets the adapter's uniform alignment and its buffer holds it.
+    pub fn uniform_window(&self, start: usize, ctx: &super::GpuContext) -> Option<Bind> {
+        let offset = self.offset + 4 * start as u64;
+        let aligned = offset.is_multiple_of(ctx.limits.min_uniform_buffer_offset_alignment as u64);
+        let usable = self.buffer.usage().contains(wgpu::BufferUsages::UNIFORM);
+        (aligned && usable && offset + UNIFORM_WINDOW <= self.buffer.size()).then(|| Bind {
+            buffer: self.buffer.clone(),
+            buffer_label: self.buffer_label.clone(),
+            offset,
+            size: Some(UNIFORM_WINDOW),
+        })
+    }
+
     /// Bytes the binding spans (to the buffer's end when it has no size).
     pub fn byte_len(&self) -> u64 {
         self.size

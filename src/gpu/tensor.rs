@@ -36,6 +36,7 @@ pub fn numel(shape: &[usize]) -> usize {
 }
 
 const USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
+    .union(wgpu::BufferUsages::UNIFORM)
     .union(wgpu::BufferUsages::COPY_SRC)
     .union(wgpu::BufferUsages::COPY_DST);
 
@@ -67,7 +68,8 @@ impl GpuContext {
         let bytes = self.check_size(name, shape, dtype)?;
         let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(name),
-            size: bytes.next_multiple_of(4),
+            // spare room for a uniform window starting at any row (pipeline::UNIFORM_WINDOW)
+            size: bytes.next_multiple_of(16) + super::pipeline::UNIFORM_WINDOW,
             usage: USAGE,
             mapped_at_creation: false,
         });

@@ -14,8 +14,10 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Mutex;
 
-/// Bumped when the meaning of a key or a label changes; other formats are ignored.
-const FORMAT: u32 = 1;
+/// Bumped when the meaning of a key or a label changes; other formats are ignored. 2: keys
+/// name the candidate set, so a cache made before a family gained variants is not trusted to
+/// have timed them.
+const FORMAT: u32 = 2;
 /// Timed repetitions per candidate (the minimum is kept: noise only adds time).
 const REPS: usize = 3;
 
@@ -182,7 +184,7 @@ pub fn choose<V: Variant>(
     if !t.enabled {
         return Ok(default);
     }
-    let key = format!("{family}:{}", shape());
+    let key = format!("{family}[{}]:{}", fingerprint(&labels(all)), shape());
     {
         let mut s = t.state.lock().unwrap();
         if let Some(&i) = s.resolved.get(&key) {
@@ -229,6 +231,14 @@ pub fn choose<V: Variant>(
         s.resolved.insert(key, i);
     }
     Ok(best)
+}
+
+/// FNV-1a of a family's candidate labels: short, and stable across builds and platforms.
+fn fingerprint(labels: &str) -> String {
+    let h = labels.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
+    });
+    format!("{:08x}", h as u32)
 }
 
 fn labels<V: Variant>(c: &[V]) -> String {

@@ -1,7 +1,7 @@
 //! Host side of `shaders/conv1d.wgsl`: Conv1d forward and its gradients. ConvTranspose1d
 //! (`conv_transpose1d.rs`) runs on the same kernels with the roles of the two sides swapped.
 
-use crate::gpu::tune;
+use crate::gpu::tune::{self, Variant as _};
 use crate::gpu::{Batch, Bind, DType, GpuContext, Kernel, Tensor};
 use anyhow::{Result, bail};
 use std::sync::Arc;
@@ -15,6 +15,10 @@ const RB: u32 = 4;
 const LB: u32 = 4;
 const FLAG_BIAS: u32 = 1;
 const FLAG_ACCUMULATE: u32 = 2;
+/// A uniform-window chunk starts from the running sums the previous one wrote ...
+const FLAG_RESUME: u32 = 4;
+/// ... and writes its own raw for the next (`*_uniform` in shaders/conv1d.wgsl).
+const FLAG_PARTIAL: u32 = 8;
 
 /// Mirrors `Params` in the shader (checked by a layout test).
 #[repr(C)]
@@ -29,7 +33,11 @@ pub struct Params {
     pub stride: u32,
     pub pad: u32,
     pub flags: u32,
-    pub _pad: [u32; 3],
+    /// The uniform-window variant's chunk: first batch row (`b` is then the chunk's rows) and
+    /// channel range [c0, c1) (see [`Variant::Uniform`]).
+    pub b0: u32,
+    pub c0: u32,
+    pub c1: u32,
 }
 
 /// Stride and padding of one convolution.
@@ -104,7 +112,9 @@ pub(crate) fn geometry(xs: &Tensor, w: &Tensor, ys: &Tensor, g: Geom) -> Result<
         stride: u(stride),
         pad: u(pad),
         flags: 0,
-        _pad: [0; 3],
+        b0: 0,
+        c0: 0,
+        c1: 0,
     })
 }
 
@@ -160,6 +170,12 @@ pub enum Variant {
     /// three aligned vec4s shared by every tap (`forward_window`, `transposed_window`; stride 1,
     /// lengths a multiple of 4, see [`Variant::applies`]).
     Window { br: u32, wg: u32 },
+    /// `Blocked`'s work split and summation order with both operands read through 64 KiB
+    /// uniform windows (the `*_uniform` entries), one dispatch per chunk of batch rows and
+    /// channels that fits them ([`uniform_chunks`]). On lavapipe a storage load runs lane by
+    /// lane and a uniform one as a vector gather (docs/kernels.md). One chunk agrees with
+    /// `Blocked` bit for bit; a later chunk of summed channels or batch rows adds its partial sum.
+    Uniform { br: u32, wg: u32 },
     /// 64 output channels x 64 columns per workgroup of 256 invocations, each input-channel
     /// chunk staged in workgroup memory (`forward_tiled`; the forward entry, k <= 5): the GPU
     /// form. On a CPU adapter its barriers cost more than the reuse saves, which the tuner
@@ -179,6 +195,7 @@ impl crate::gpu::tune::Variant for Variant {
             Variant::Direct => "direct".into(),
             Variant::Blocked { br, wg } => format!("blocked-br{br}-wg{wg}"),
             Variant::Window { br, wg } => format!("window-br{br}-wg{wg}"),
+            Variant::Uniform { br, wg } => format!("uniform-br{br}-wg{wg}"),
             Variant::Tiled => "tiled".into(),
         }
     }
@@ -198,6 +215,7 @@ impl Variant {
                 for wg in [8, 32, 64] {
                     v.push(Variant::Blocked { br, wg });
                     v.push(Variant::Window { br, wg });
+                    v.push(Variant::Uniform { br, wg });
                 }
             }
             v
@@ -208,7 +226,9 @@ impl Variant {
     pub fn applies(self, e: Entry, p: &Params) -> bool {
         match self {
             Variant::Direct => true,
-            Variant::Blocked { .. } => e == Entry::WeightGrad || p.k <= MAX_K,
+            Variant::Blocked { .. } | Variant::Uniform { .. } => {
+                e == Entry::WeightGrad || p.k <= MAX_K
+            }
             // the taps of 4 neighbouring positions stay inside the 12 values around them
             Variant::Window { .. } => {
                 e != Entry::WeightGrad
@@ -237,6 +257,9 @@ impl Variant {
             (Variant::Blocked { .. }, Entry::Transposed) => "transposed_blocked",
             (Variant::Blocked { .. }, Entry::WeightGrad) => "weight_grad_blocked",
             (Variant::Window { .. }, Entry::Forward) => "forward_window",
+            (Variant::Uniform { .. }, Entry::Forward) => "forward_uniform",
+            (Variant::Uniform { .. }, Entry::Transposed) => "transposed_uniform",
+            (Variant::Uniform { .. }, Entry::WeightGrad) => "weight_grad_uniform",
             // not applicable (`applies`); never launched
             (Variant::Window { .. }, _) => "transposed_window",
             (Variant::Tiled, _) => "forward_tiled",
@@ -256,7 +279,10 @@ impl Variant {
         if !self.applies(e, p) {
             bail!("conv1d: variant {self:?} does not apply to {e:?} on {p:?}");
         }
-        let (channels, ncol) = e.extent(p);
+        let (mut channels, ncol) = e.extent(p);
+        if let (Variant::Uniform { .. }, Entry::Forward) = (self, e) {
+            channels = p.c1 - p.c0;
+        }
         let taps = |c: &mut Vec<(&'static str, f64)>| {
             if e != Entry::WeightGrad {
                 c.push(("KT", p.k as f64));
@@ -268,7 +294,7 @@ impl Variant {
                 let c = vec![("WG", wg as f64), ("RB", RB as f64), ("LB", lb as f64)];
                 (c, wg * lb, RB)
             }
-            Variant::Blocked { br, wg } => {
+            Variant::Blocked { br, wg } | Variant::Uniform { br, wg } => {
                 let mut c = vec![("WG", wg as f64), ("BR", br as f64)];
                 taps(&mut c);
                 (c, wg * 4, br)
@@ -308,6 +334,188 @@ impl Variant {
     }
 }
 
+/// One dispatch of a variant: its pipeline, parameters, bindings and grid.
+struct Launch {
+    kernel: Arc<Kernel>,
+    params: Params,
+    binds: Vec<(u32, Bind)>,
+    groups: [u32; 3],
+}
+
+impl Variant {
+    /// The dispatches that run entry `e` on geometry `p` with `binds`: one, or for `Uniform`
+    /// one per chunk; None where `Uniform`'s windows cannot hold the operands.
+    fn plan(
+        self,
+        ctx: &GpuContext,
+        e: Entry,
+        p: &Params,
+        binds: &[(u32, Bind)],
+    ) -> Result<Option<Vec<Launch>>> {
+        let one = |params: Params, binds: Vec<(u32, Bind)>| -> Result<Launch> {
+            let (kernel, groups) = self.launch(ctx, e, &params)?;
+            Ok(Launch {
+                kernel,
+                params,
+                binds,
+                groups,
+            })
+        };
+        if !matches!(self, Variant::Uniform { .. }) {
+            return Ok(Some(vec![one(*p, self.bindings(binds))?]));
+        }
+        let Some(windows) = uniform_windows(ctx, e, p, binds)? else {
+            return Ok(None);
+        };
+        let mut out = Vec::with_capacity(windows.len());
+        for (ch, sw, ow) in windows {
+            let mut q = *p;
+            q.b = ch.rows as u32;
+            (q.b0, q.c0, q.c1) = (ch.b0 as u32, ch.c0 as u32, ch.c1 as u32);
+            if ch.resumes {
+                q.flags |= FLAG_RESUME;
+            }
+            if ch.partial {
+                q.flags = (q.flags & FLAG_RESUME) | FLAG_PARTIAL;
+            }
+            let mut b: Vec<(u32, Bind)> = binds
+                .iter()
+                .filter(|(i, _)| *i == 3 || *i == 4)
+                .cloned()
+                .collect();
+            b.extend([(7, sw), (8, ow)]);
+            out.push(one(q, b)?);
+        }
+        Ok(Some(out))
+    }
+}
+
+/// `Uniform`'s chunks of entry `e` with their two windows (binding 7: the source side's
+/// rows; binding 8: the weight rows, or for `weight_grad` the x side's rows); None where the
+/// operands do not fit or a window would leave its buffer or the offset alignment.
+fn uniform_windows(
+    ctx: &GpuContext,
+    e: Entry,
+    p: &Params,
+    binds: &[(u32, Bind)],
+) -> Result<Option<Vec<(Chunk, Bind, Bind)>>> {
+    let align = (ctx.limits.min_uniform_buffer_offset_alignment / 4) as usize;
+    if (ctx.limits.max_uniform_buffer_binding_size as usize) < 4 * WINDOW_FLOATS {
+        return Ok(None);
+    }
+    let Some(chunks) = uniform_chunks(e, p, align) else {
+        return Ok(None);
+    };
+    let bind = |i: u32| binds.iter().find(|(j, _)| *j == i).map(|(_, b)| b);
+    let (side, other) = match e {
+        Entry::WeightGrad => (bind(1), bind(5)),
+        _ => (bind(1), bind(2)),
+    };
+    let (Some(side), Some(other)) = (side, other) else {
+        bail!("conv1d: {e:?} dispatched without its source bindings");
+    };
+    let u = |v: u32| v as usize;
+    let side_row = match e {
+        Entry::Forward => u(p.cx * p.lx),
+        _ => u(p.cy * p.ly),
+    };
+    let mut out = Vec::with_capacity(chunks.len());
+    for ch in chunks {
+        let other_at = match e {
+            Entry::WeightGrad => ch.b0 * u(p.cx * p.lx),
+            _ => ch.c0 * u(p.cx * p.k),
+        };
+        let sw = side.uniform_window(ch.b0 * side_row, ctx);
+        match sw.zip(other.uniform_window(other_at, ctx)) {
+            Some((sw, ow)) => out.push((ch, sw, ow)),
+            None => return Ok(None),
+        }
+    }
+    Ok(Some(out))
+}
+
+/// Floats one uniform window holds: 64 KiB, WebGPU's guaranteed
+/// `max_uniform_buffer_binding_size` and the `*_uniform` entries' array size.
+pub const WINDOW_FLOATS: usize = 16384;
+
+/// One chunk of a `Uniform` dispatch: batch rows b0 .. b0 + rows and channels c0 .. c1 (the
+/// forward's output channels, the transposed entry's summed ones; all for `weight_grad`).
+/// Where the sum is cut, a chunk `resumes` the running sums an earlier one wrote and, unless it
+/// is the last, leaves its own `partial` for the next.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Chunk {
+    pub b0: usize,
+    pub rows: usize,
+    pub c0: usize,
+    pub c1: usize,
+    pub resumes: bool,
+    pub partial: bool,
+}
+
+/// The most of `n` items of `sizes` floats each (one size per window) that fit every window,
+/// where a run of them spans a whole number of `align` floats (so each chunk's window starts
+/// on the adapter's uniform offset alignment); None if not even one fits.
+fn per_window(n: usize, sizes: &[usize], align: usize) -> Option<usize> {
+    let fit = sizes.iter().map(|s| WINDOW_FLOATS / s.max(&1)).min()?;
+    if fit >= n {
+        return Some(n);
+    }
+    (1..=fit)
+        .rev()
+        .find(|m| sizes.iter().all(|s| (m * s).is_multiple_of(align)))
+}
+
+/// How a `Uniform` dispatch of entry `e` on geometry `p` is cut so that each chunk's operands
+/// fit one 64 KiB window each, with window offsets a multiple of `align` floats. None where
+/// they cannot be, or where the sum is cut and the output accumulates (a resumed chain cannot
+/// keep the earlier value apart, so the bits would differ from the other variants').
+pub fn uniform_chunks(e: Entry, p: &Params, align: usize) -> Option<Vec<Chunk>> {
+    let u = |v: u32| v as usize;
+    let weight_row = u(p.cx * p.k);
+    // (batch rows' sizes in each window, channels, per-channel weight floats or 0)
+    let (rows, channels, per_channel) = match e {
+        Entry::Forward => (vec![u(p.cx * p.lx)], u(p.cy), weight_row),
+        Entry::Transposed => (vec![u(p.cy * p.ly)], u(p.cy), weight_row),
+        Entry::WeightGrad => (vec![u(p.cy * p.ly), u(p.cx * p.lx)], u(p.cy), 0),
+    };
+    let nb = per_window(u(p.b), &rows, align)?;
+    let nc = if per_channel == 0 {
+        channels
+    } else {
+        per_window(channels, &[per_channel], align)?
+    };
+    let cuts_sum = match e {
+        Entry::Forward => false,
+        Entry::Transposed => nc < channels,
+        Entry::WeightGrad => nb < u(p.b),
+    };
+    if cuts_sum && (p.flags & FLAG_ACCUMULATE) != 0 {
+        return None;
+    }
+    let mut out = Vec::new();
+    for c0 in (0..channels).step_by(nc) {
+        for b0 in (0..u(p.b)).step_by(nb) {
+            let c1 = (c0 + nc).min(channels);
+            let rows = nb.min(u(p.b) - b0);
+            // the position along the cut sum: (first?, last?)
+            let (first, last) = match e {
+                Entry::Forward => (true, true),
+                Entry::Transposed => (c0 == 0, c1 == channels),
+                Entry::WeightGrad => (b0 == 0, b0 + rows == u(p.b)),
+            };
+            out.push(Chunk {
+                b0,
+                rows,
+                c0,
+                c1,
+                resumes: !first,
+                partial: !last,
+            });
+        }
+    }
+    Some(out)
+}
+
 /// The Direct variant's workgroup width and columns per invocation: LB columns unless that
 /// leaves fewer invocations than one SIMD vector of a CPU adapter (8) or a GPU warp (32); then
 /// a workgroup just wide enough, up to WG.
@@ -340,23 +548,27 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
     let vec4_source = binds
         .iter()
         .any(|(i, b)| *i == 1 && b.byte_len().is_multiple_of(16));
-    let applies =
-        |v: Variant| v.applies(e, p) && (vec4_source || !matches!(v, Variant::Window { .. }));
+    // Uniform's windows must fit the operands and lie inside their buffers
+    let windows = matches!(uniform_windows(ctx, e, p, binds), Ok(Some(_)));
+    let applies = |v: Variant| {
+        v.applies(e, p)
+            && (vec4_source || !matches!(v, Variant::Window { .. }))
+            && (windows || !matches!(v, Variant::Uniform { .. }))
+    };
     let default = Variant::default_for(e, p);
     tune::choose(ctx, FAMILY, shape, Variant::all(), applies, default, |v| {
         if scratch.is_none() {
             scratch = Some(ctx.zeros("conv1d tuning output", &[out_len as usize], DType::F32)?);
         }
         let out = scratch.as_ref().expect("made above");
-        let mut b = v.bindings(binds);
+        let mut b = binds.to_vec();
         for (i, bind) in b.iter_mut() {
             if *i == 4 {
                 *bind = out.into();
             }
         }
-        let (k, groups) = v.launch(ctx, e, p)?;
         let mut batch = ctx.batch("conv1d tuning");
-        batch.dispatch(&k, Some(bytemuck::bytes_of(p)), &b, groups)?;
+        record(&mut batch, v, e, &v.plan(ctx, e, p, &b)?)?;
         let t0 = std::time::Instant::now();
         batch.run()?;
         Ok(t0.elapsed().as_secs_f64())
@@ -372,10 +584,28 @@ fn dispatch(
     binds: &[(u32, Bind)],
 ) -> Result<()> {
     let v = variant(ctx, e, p, binds)?;
-    let (k, groups) = v.launch(ctx, e, p)?;
-    batch.dispatch(&k, Some(bytemuck::bytes_of(p)), &v.bindings(binds), groups)?;
-    let macs = p.b as f64 * p.cy as f64 * p.ly as f64 * p.cx as f64 * p.k as f64;
-    batch.count(e.family(), 2.0 * macs);
+    record(batch, v, e, &v.plan(ctx, e, p, binds)?)
+}
+
+/// Records a variant's planned dispatches, each counted under the entry's family with its
+/// share of the multiply-adds.
+fn record(batch: &mut Batch, v: Variant, e: Entry, plan: &Option<Vec<Launch>>) -> Result<()> {
+    let Some(plan) = plan else {
+        bail!(
+            "conv1d: variant {} cannot hold {e:?}'s operands in its windows",
+            v.label()
+        );
+    };
+    for l in plan {
+        let q = &l.params;
+        let summed = match (v, e) {
+            (Variant::Uniform { .. }, Entry::Forward | Entry::Transposed) => q.c1 - q.c0,
+            _ => q.cy,
+        };
+        batch.dispatch(&l.kernel, Some(bytemuck::bytes_of(q)), &l.binds, l.groups)?;
+        let macs = q.b as f64 * summed as f64 * q.ly as f64 * q.cx as f64 * q.k as f64;
+        batch.count(e.family(), 2.0 * macs);
+    }
     Ok(())
 }
 
@@ -525,4 +755,82 @@ pub fn weight_grad(
 ) -> Result<()> {
     let p = geometry(x, gw, gy, g)?;
     dispatch_weight_grad(ctx, batch, p, gy, x, gw, accumulate)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn params(b: u32, cx: u32, lx: u32, cy: u32, k: u32) -> Params {
+        Params {
+            b,
+            cx,
+            lx,
+            cy,
+            ly: lx,
+            k,
+            stride: 1,
+            pad: k / 2,
+            flags: 0,
+            b0: 0,
+            c0: 0,
+            c1: 0,
+        }
+    }
+
+    #[test]
+    fn uniform_chunks_fit_the_windows_and_cover_every_row_and_channel() {
+        // x rows of 48 x 16 = 768 floats: 21 a window; weight rows of 240: 68 a window
+        let p = params(40, 48, 16, 80, 5);
+        let f = uniform_chunks(Entry::Forward, &p, 8).unwrap();
+        let spans: Vec<_> = f.iter().map(|c| (c.b0, c.rows, c.c0, c.c1)).collect();
+        assert_eq!(
+            spans,
+            [
+                (0, 21, 0, 68),
+                (21, 19, 0, 68),
+                (0, 21, 68, 80),
+                (21, 19, 68, 80)
+            ]
+        );
+        assert!(f.iter().all(|c| !c.resumes && !c.partial));
+        // weight_grad: y rows of 80 x 16 = 1280 floats, 12 a window; the sum over rows is cut
+        let g = uniform_chunks(Entry::WeightGrad, &p, 8).unwrap();
+        let flags: Vec<_> = g
+            .iter()
+            .map(|c| (c.b0, c.rows, c.resumes, c.partial))
+            .collect();
+        assert_eq!(
+            flags,
+            [
+                (0, 12, false, true),
+                (12, 12, true, true),
+                (24, 12, true, true),
+                (36, 4, true, false)
+            ]
+        );
+        // an alignment of 256 floats allows runs of rows only where they span whole units
+        let a = uniform_chunks(Entry::Forward, &params(40, 25, 16, 8, 5), 256).unwrap();
+        assert!(a.iter().all(|c| (c.b0 * 25 * 16) % 256 == 0));
+        assert_eq!(a.iter().map(|c| c.rows).sum::<usize>(), 40);
+        // one that fits whole is one chunk
+        assert_eq!(
+            uniform_chunks(Entry::Forward, &params(4, 8, 16, 8, 5), 8)
+                .unwrap()
+                .len(),
+            1
+        );
+    }
+
+    #[test]
+    fn uniform_chunks_refuse_what_cannot_fit_or_resume() {
+        // one x row of 2048 x 16 floats is over a window
+        assert!(uniform_chunks(Entry::Forward, &params(1, 2048, 16, 8, 5), 8).is_none());
+        // a cut sum into an accumulating output
+        let mut p = params(40, 48, 16, 80, 5);
+        p.flags = FLAG_ACCUMULATE;
+        assert!(uniform_chunks(Entry::Transposed, &p, 8).is_none());
+        assert!(uniform_chunks(Entry::WeightGrad, &p, 8).is_none());
+        assert!(uniform_chunks(Entry::Forward, &p, 8).is_some());
+    }
 }
