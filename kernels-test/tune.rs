@@ -49,7 +49,7 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
     let (adapter, choices) = adapters.iter().next().unwrap();
     let (key, label) = choices.as_object().unwrap().iter().next().unwrap();
     assert!(
-        key.starts_with("conv1d[") && key.contains("]:Forward b2 cx3 lx6 cy4 ly6 k5"),
+        key.starts_with("conv1d[") && key.contains("]:Forward b2 cx3 lx6 cy4 ly6 k5 s1 p2 f0"),
         "{key}"
     );
     let labels: Vec<String> = conv1d::Variant::all()
@@ -114,4 +114,52 @@ fn tuning_off_runs_the_default_and_writes_nothing() {
         "{ran:?}"
     );
     assert!(!dir.path().join("autotune.json").exists());
+}
+
+/// One shape met twice under tuning, once writing its output and once accumulating into it:
+/// the uniform variant applies only to the first (its cut sum cannot keep an earlier value),
+/// so the two are tuned apart and both run; each result checked against the other.
+#[test]
+fn a_tuned_shape_that_accumulates_is_its_own_choice() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = tuned_ctx(dir.path());
+    let up = |n: &str, s: &[usize], seed: u32| {
+        let len: usize = s.iter().product();
+        let d: Vec<f32> = (0..len)
+            .map(|i| ((i as u32 * 7 + seed) % 13) as f32 * 0.1 - 0.6)
+            .collect();
+        ctx.upload_f32(n, s, &d).unwrap()
+    };
+    let (gy, w) = (up("gy", &[40, 80, 16], 1), up("w", &[80, 48, 5], 2));
+    let (once, twice) = (
+        up("gx once", &[40, 48, 16], 0),
+        up("gx twice", &[40, 48, 16], 0),
+    );
+    let g = conv1d::Geom::new(1, 2);
+    let mut bt = ctx.batch("written then accumulated");
+    conv1d::input_grad(&ctx, &mut bt, &gy, &w, &once, g, false).unwrap();
+    conv1d::input_grad(&ctx, &mut bt, &gy, &w, &twice, g, false).unwrap();
+    conv1d::input_grad(&ctx, &mut bt, &gy, &w, &twice, g, true).unwrap();
+    bt.run().unwrap();
+    let (a, b) = (ctx.read_f32(&once).unwrap(), ctx.read_f32(&twice).unwrap());
+    for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert!(
+            (2.0 * x - y).abs() <= 1e-4 * (1.0 + x.abs()),
+            "gx[{i}]: twice {y}, once {x}"
+        );
+    }
+    let keys = read(&dir.path().join("autotune.json"))["adapters"].clone();
+    let keys = keys
+        .as_object()
+        .unwrap()
+        .values()
+        .next()
+        .unwrap()
+        .as_object()
+        .unwrap()
+        .clone();
+    assert!(
+        keys.keys().any(|k| k.ends_with(" f0")) && keys.keys().any(|k| k.ends_with(" f2")),
+        "{keys:?}"
+    );
 }

@@ -188,7 +188,8 @@ pub fn choose<V: Variant>(
     {
         let mut s = t.state.lock().unwrap();
         if let Some(&i) = s.resolved.get(&key) {
-            return Ok(all[i]);
+            // a key must name all that decides where a variant applies; if not, the default
+            return Ok(if applies(all[i]) { all[i] } else { default });
         }
         t.load(&mut s);
         let cached = s.file.adapters.get(&t.adapter).and_then(|m| m.get(&key));

@@ -532,10 +532,11 @@ fn direct_shape(ctx: &GpuContext, ncol: usize) -> (u32, u32) {
 /// The variant for entry `e` on geometry `p`: forced, cached, measured on scratch outputs of
 /// the same shape, or the default.
 fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Result<Variant> {
+    // the flags too: whether the output accumulates decides where `Uniform` applies
     let shape = || {
         format!(
-            "{e:?} b{} cx{} lx{} cy{} ly{} k{} s{} p{}",
-            p.b, p.cx, p.lx, p.cy, p.ly, p.k, p.stride, p.pad
+            "{e:?} b{} cx{} lx{} cy{} ly{} k{} s{} p{} f{}",
+            p.b, p.cx, p.lx, p.cy, p.ly, p.k, p.stride, p.pad, p.flags
         )
     };
     let out_len = match e {
