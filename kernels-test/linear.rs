@@ -333,10 +333,13 @@ fn shape_errors_name_the_tensor() {
 }
 
 /// Each gemm entry point (vec4 along the shared dimension, vec4 along B's columns, scalar),
-/// with offsets, batch strides, bias and accumulation, against a strided f64 loop.
+/// with offsets, batch strides, bias and accumulation, against a strided f64 loop; each in both
+/// memory paths (`linear::Mode`), which agree bit for bit. The last case's operands need one
+/// uniform window per batch entry (three dispatches).
 #[test]
 fn every_gemm_variant_matches_a_strided_loop() {
-    use linear::{Gemm, Operand};
+    use adaplan::gpu::tune::{self, Variant as _};
+    use linear::{Gemm, Mode, Operand};
     let c = ctx();
     // (variant, rows, cols, depth, a = [outer, inner], b = [outer, inner], offset)
     let cases = [
@@ -347,6 +350,7 @@ fn every_gemm_variant_matches_a_strided_loop() {
         ("gemm_outer", 8, 8, 5, [1, 8], [8, 1], 4),
         ("gemm", 5, 7, 12, [1, 5], [7, 1], 3),
         ("gemm", 1, 1, 1, [1, 1], [1, 1], 1),
+        ("gemm_kdot", 64, 12, 100, [100, 1], [1, 100], 4),
     ];
     for (want_variant, rows, cols, depth, sa, sb, off) in cases {
         let nb = 3;
@@ -374,9 +378,26 @@ fn every_gemm_variant_matches_a_strided_loop() {
         };
         let v = linear::Variant::for_gemm(&g);
         assert_eq!(v.entry_point(), want_variant, "{rows}x{cols}x{depth}");
-        let mut batch = c.batch("gemm variants");
-        linear::gemm(c, &mut batch, &g).unwrap();
-        batch.run().unwrap();
+        let per_entry = rows * depth * nb > 16384;
+        let mut got = Vec::new();
+        for mode in [Mode::Storage, Mode::Uniform] {
+            let _f = tune::force(linear::FAMILY, mode.label());
+            c.write_f32(&tc, &c0).unwrap();
+            let mut batch = c.batch("gemm variants");
+            linear::gemm(c, &mut batch, &g).unwrap();
+            let dispatches = if mode == Mode::Uniform && per_entry {
+                nb
+            } else {
+                1
+            };
+            assert_eq!(batch.len(), dispatches, "{want_variant} {mode:?}");
+            batch.run().unwrap();
+            got.push(read(&tc));
+        }
+        assert!(
+            got[0] == got[1],
+            "{want_variant}: the uniform path differs in some bit"
+        );
         let mut want = vec![0.0f64; c0.len()];
         for z in 0..nb {
             for r in 0..rows {
@@ -390,7 +411,7 @@ fn every_gemm_variant_matches_a_strided_loop() {
                 }
             }
         }
-        assert_rel(want_variant, &read(&tc), &want, 1e-6, 1e-3);
+        assert_rel(want_variant, &got[1], &want, 1e-6, 1e-3);
     }
     // Reaching past a tensor is an error naming it, not a silent clamp.
     let t = up("small", &[10], &[0.0; 10]);

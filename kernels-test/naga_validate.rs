@@ -121,7 +121,7 @@ fn host_structs_match_wgsl_layout() {
         (
             "linear",
             size_of::<linear::Params>(),
-            host_members!(linear::Params; rows, cols, depth, flags, a_batch, a_row, a_k, bias_batch, b_batch, b_k, b_col, c_batch, c_row, a_off, b_off, c_off),
+            host_members!(linear::Params; rows, cols, depth, flags, a_batch, a_row, a_k, bias_batch, b_batch, b_k, b_col, c_batch, c_row, a_off, b_off, c_off, z0),
         ),
         (
             "loss",

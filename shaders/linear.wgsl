@@ -22,10 +22,16 @@ struct Params {
     b_col: u32,
     c_batch: u32,
     c_row: u32,
-    // Element offsets of the first entry of a, b and c.
+    // Element offsets of the first entry of a, b and c (in UNIFORM mode a's and b's count from
+    // their windows' first elements).
     a_off: u32,
     b_off: u32,
     c_off: u32,
+    // UNIFORM mode: the first batch entry of this dispatch (the bias and c index by it).
+    z0: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 override WGX: u32 = 8u;
@@ -43,6 +49,43 @@ const BIAS: u32 = 2u;
 // The same buffers as a and b, read four elements at a time by gemm_kdot and gemm_bvec.
 @group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
+
+// Whether every entry reads A and B through the 64 KiB uniform windows au and bu instead of
+// storage: on lavapipe a storage load runs lane by lane and a uniform one as a vector gather
+// (docs/kernels.md, "Uniform windows"). An override, so the other path compiles away and each
+// entry sums in the same order either way; the host binds both (a window or the whole tensor
+// stands in for the path not taken) and cuts the batch where one window cannot hold every entry.
+override UNIFORM: bool = false;
+@group(0) @binding(7) var<uniform> au: array<vec4<f32>, 4096>;
+@group(0) @binding(8) var<uniform> bu: array<vec4<f32>, 4096>;
+
+fn a_at(i: u32) -> f32 {
+    if UNIFORM {
+        return au[i >> 2u][i & 3u];
+    }
+    return a[i];
+}
+
+fn b_at(i: u32) -> f32 {
+    if UNIFORM {
+        return bu[i >> 2u][i & 3u];
+    }
+    return b[i];
+}
+
+fn a_vec(i: u32) -> vec4<f32> {
+    if UNIFORM {
+        return au[i];
+    }
+    return a4[i];
+}
+
+fn b_vec(i: u32) -> vec4<f32> {
+    if UNIFORM {
+        return bu[i];
+    }
+    return b4[i];
+}
 
 fn store(z: u32, r: u32, col: u32, v: f32) {
     var out = v;
@@ -115,10 +158,10 @@ fn gemm(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var k = 0u; k < p.depth; k++) {
         let ak = ar + k * p.a_k;
         let bk = bc + k * p.b_k;
-        let av = vec4<f32>(a[ak.x], a[ak.y], a[ak.z], a[ak.w]);
-        rank1(&acc, av, vec4<f32>(b[bk.x], b[bk.y], b[bk.z], b[bk.w]));
+        let av = vec4<f32>(a_at(ak.x), a_at(ak.y), a_at(ak.z), a_at(ak.w));
+        rank1(&acc, av, vec4<f32>(b_at(bk.x), b_at(bk.y), b_at(bk.z), b_at(bk.w)));
     }
-    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
+    store_block(gid.z + p.z0, gid.y * TM, gid.x * TN, acc);
 }
 
 // Both operands contiguous along the shared dimension (y = x W^T): a_k and b_k are 1, and
@@ -133,16 +176,16 @@ fn gemm_kdot(@builtin(global_invocation_id) gid: vec3<u32>) {
     let bc = b_cols(gid) / 4u;
     var acc = array<vec4<f32>, 4>();
     for (var k = 0u; k < p.depth / 4u; k++) {
-        let b0 = b4[bc.x + k];
-        let b1 = b4[bc.y + k];
-        let b2 = b4[bc.z + k];
-        let b3 = b4[bc.w + k];
+        let b0 = b_vec(bc.x + k);
+        let b1 = b_vec(bc.y + k);
+        let b2 = b_vec(bc.z + k);
+        let b3 = b_vec(bc.w + k);
         for (var i = 0u; i < TM; i++) {
-            let av = a4[ar[i] + k];
+            let av = a_vec(ar[i] + k);
             acc[i] += vec4<f32>(dot(av, b0), dot(av, b1), dot(av, b2), dot(av, b3));
         }
     }
-    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
+    store_block(gid.z + p.z0, gid.y * TM, gid.x * TN, acc);
 }
 
 // B contiguous along its columns (dx = dy W, dW = dy^T x): b_col is 1 and cols, B's offset
@@ -159,9 +202,9 @@ fn gemm_bvec(@builtin(global_invocation_id) gid: vec3<u32>) {
     var acc = array<vec4<f32>, 4>();
     for (var k = 0u; k < p.depth; k++) {
         let ak = ar + k * p.a_k;
-        rank1(&acc, vec4<f32>(a[ak.x], a[ak.y], a[ak.z], a[ak.w]), b4[bc + k * bk]);
+        rank1(&acc, vec4<f32>(a_at(ak.x), a_at(ak.y), a_at(ak.z), a_at(ak.w)), b_vec(bc + k * bk));
     }
-    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
+    store_block(gid.z + p.z0, gid.y * TM, gid.x * TN, acc);
 }
 
 // Also A contiguous along its rows (dW = dy^T x): a_row is 1 and rows, A's offset and other
@@ -177,9 +220,9 @@ fn gemm_outer(@builtin(global_invocation_id) gid: vec3<u32>) {
     let bk = p.b_k / 4u;
     var acc = array<vec4<f32>, 4>();
     for (var k = 0u; k < p.depth; k++) {
-        rank1(&acc, a4[ar + k * ak], b4[bc + k * bk]);
+        rank1(&acc, a_vec(ar + k * ak), b_vec(bc + k * bk));
     }
-    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
+    store_block(gid.z + p.z0, gid.y * TM, gid.x * TN, acc);
 }
 
 // A contiguous along the shared dimension and B along its columns (dx = dy W): a_k and b_col
@@ -195,19 +238,19 @@ fn gemm_kvec(@builtin(global_invocation_id) gid: vec3<u32>) {
     let bk = p.b_k / 4u;
     var acc = array<vec4<f32>, 4>();
     for (var k = 0u; k < p.depth / 4u; k++) {
-        let b0 = b4[bc + (4u * k) * bk];
-        let b1 = b4[bc + (4u * k + 1u) * bk];
-        let b2 = b4[bc + (4u * k + 2u) * bk];
-        let b3 = b4[bc + (4u * k + 3u) * bk];
+        let b0 = b_vec(bc + (4u * k) * bk);
+        let b1 = b_vec(bc + (4u * k + 1u) * bk);
+        let b2 = b_vec(bc + (4u * k + 2u) * bk);
+        let b3 = b_vec(bc + (4u * k + 3u) * bk);
         for (var i = 0u; i < TM; i++) {
-            let av = a4[ar[i] + k];
+            let av = a_vec(ar[i] + k);
             acc[i] = fma(vec4<f32>(av.x), b0, acc[i]);
             acc[i] = fma(vec4<f32>(av.y), b1, acc[i]);
             acc[i] = fma(vec4<f32>(av.z), b2, acc[i]);
             acc[i] = fma(vec4<f32>(av.w), b3, acc[i]);
         }
     }
-    store_block(gid.z, gid.y * TM, gid.x * TN, acc);
+    store_block(gid.z + p.z0, gid.y * TM, gid.x * TN, acc);
 }
 
 // c[z, col] (+)= sum over r of a[z * a_batch + r * a_row + col], rows in order: bias gradients.

@@ -10,8 +10,11 @@
 //!
 //! Every output element is a sum in a fixed order, so results repeat bit for bit.
 
-use crate::gpu::{Batch, Bind, GpuContext, Tensor};
+use crate::gpu::pipeline::UNIFORM_WINDOW;
+use crate::gpu::tune;
+use crate::gpu::{Batch, Bind, DType, GpuContext, Kernel, Tensor};
 use anyhow::{Result, bail};
+use std::sync::Arc;
 
 const SHADER: &str = "linear";
 /// Outputs per invocation along rows and columns (constants in the shader).
@@ -41,6 +44,9 @@ pub struct Params {
     pub a_off: u32,
     pub b_off: u32,
     pub c_off: u32,
+    /// The uniform mode's first batch entry of a dispatch (see [`Mode`]).
+    pub z0: u32,
+    pub _pad: [u32; 3],
 }
 
 /// A matrix read (or written) through element strides inside a tensor's buffer.
@@ -161,40 +167,192 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
         a_off: u32_of("a offset", g.a.offset)?,
         b_off: u32_of("b offset", g.b.offset)?,
         c_off: u32_of("c offset", g.c.offset)?,
+        ..Params::default()
     };
-    let (wgx, wgy) = tiling(ctx);
     let v = Variant::for_gemm(g);
-    let k = ctx.kernel(
-        SHADER,
-        v.entry_point(),
-        &[("WGX", wgx as f64), ("WGY", wgy as f64)],
-    )?;
-    let groups = check_groups(
-        ctx,
-        [
-            g.cols.div_ceil(TN * wgx),
-            g.rows.div_ceil(TM * wgy),
-            g.batch,
-        ],
-        &format!("product into `{}`", g.c.t.name),
-    )?;
+    let mode = mode(ctx, g, &p, v)?;
+    for l in plan(ctx, g, &p, v, mode, g.c.t)? {
+        batch.dispatch(
+            &l.kernel,
+            Some(bytemuck::bytes_of(&l.params)),
+            &l.binds,
+            l.groups,
+        )?;
+        let macs = l.entries as f64 * g.rows as f64 * g.cols as f64 * g.depth as f64;
+        batch.count("linear::gemm", 2.0 * macs);
+    }
+    Ok(())
+}
+
+/// The tuner's name for the product's memory path.
+pub const FAMILY: &str = "linear";
+
+/// Where `gemm` reads A and B from: storage, or 64 KiB uniform windows (the shader's `UNIFORM`
+/// override: the same entry and the same sums in the same order, so the two agree bit for bit;
+/// on lavapipe a storage load runs lane by lane, docs/kernels.md). Measured per product shape
+/// (`gpu::tune`); storage with tuning off, and where a window cannot hold one batch entry's
+/// operands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    Storage,
+    Uniform,
+}
+
+impl tune::Variant for Mode {
+    fn label(&self) -> String {
+        match self {
+            Mode::Storage => "storage".into(),
+            Mode::Uniform => "uniform".into(),
+        }
+    }
+}
+
+const MODES: [Mode; 2] = [Mode::Storage, Mode::Uniform];
+
+/// One dispatch of a product: pipeline, parameters, bindings, grid, and batch entries covered.
+struct Launch {
+    kernel: Arc<Kernel>,
+    params: Params,
+    binds: Vec<(u32, Bind)>,
+    groups: [u32; 3],
+    entries: usize,
+}
+
+/// The uniform mode's dispatches as (first entry, entries, A's window start, B's window start)
+/// in elements: every entry at once where one window holds each operand's every entry, else
+/// one dispatch per entry; None where a window cannot hold one entry's A or B.
+pub fn uniform_plan(g: &Gemm, align: usize) -> Option<Vec<(usize, usize, usize, usize)>> {
+    let floats = (UNIFORM_WINDOW / 4) as usize;
+    // window starts are whole vec4s too: the vec4 entries index A and B by offset / 4
+    let align = align.max(4);
+    let window = |o: &Operand, z0: usize, n: usize, outer_n: usize, inner_n: usize| {
+        let first = o.offset + z0 * o.batch;
+        let last = first + (n - 1) * o.batch + (outer_n - 1) * o.outer + (inner_n - 1) * o.inner;
+        let start = first / align * align;
+        (last - start < floats).then_some(start)
+    };
+    let both = |z0: usize, n: usize| {
+        let a = window(&g.a, z0, n, g.rows, g.depth)?;
+        Some((z0, n, a, window(&g.b, z0, n, g.depth, g.cols)?))
+    };
+    match both(0, g.batch) {
+        Some(all) => Some(vec![all]),
+        None => (0..g.batch).map(|z| both(z, 1)).collect(),
+    }
+}
+
+/// The dispatches of `g` (parameters `p`, entry `v`) in `mode`, writing into `c`.
+fn plan(
+    ctx: &GpuContext,
+    g: &Gemm,
+    p: &Params,
+    v: Variant,
+    mode: Mode,
+    c: &Tensor,
+) -> Result<Vec<Launch>> {
+    let (wgx, wgy) = tiling(ctx);
+    let mut consts = vec![("WGX", wgx as f64), ("WGY", wgy as f64)];
+    if mode == Mode::Uniform {
+        consts.push(("UNIFORM", 1.0));
+    }
+    let kernel = ctx.kernel(SHADER, v.entry_point(), &consts)?;
+    let grid = |entries: usize| {
+        check_groups(
+            ctx,
+            [
+                g.cols.div_ceil(TN * wgx),
+                g.rows.div_ceil(TM * wgy),
+                entries,
+            ],
+            &format!("product into `{}`", g.c.t.name),
+        )
+    };
     // Without a bias the shader never reads binding 3; `a` stands in (read-only aliasing is fine).
     let bias = g.bias.map_or(g.a.t, |b| b.0);
     let (ia, ib) = v.operand_bindings();
-    batch.dispatch(
-        &k,
-        Some(bytemuck::bytes_of(&p)),
-        &[
+    let window = |t: &Tensor, at: usize| {
+        Bind::from(t).uniform_window(at, ctx).ok_or_else(|| {
+            anyhow::anyhow!("tensor `{}`: no uniform window at element {at}", t.name)
+        })
+    };
+    let binds = |wa: Bind, wb: Bind| -> Vec<(u32, Bind)> {
+        vec![
             (ia, g.a.t.into()),
             (ib, g.b.t.into()),
             (3, bias.into()),
-            (4, g.c.t.into()),
-        ],
-        groups,
-    )?;
-    let macs = g.batch as f64 * g.rows as f64 * g.cols as f64 * g.depth as f64;
-    batch.count("linear::gemm", 2.0 * macs);
-    Ok(())
+            (4, c.into()),
+            (7, wa),
+            (8, wb),
+        ]
+    };
+    if mode == Mode::Storage {
+        // the windows stand in for the path the shader compiles away
+        return Ok(vec![Launch {
+            kernel,
+            params: *p,
+            binds: binds(window(g.a.t, 0)?, window(g.b.t, 0)?),
+            groups: grid(g.batch)?,
+            entries: g.batch,
+        }]);
+    }
+    let align = (ctx.limits.min_uniform_buffer_offset_alignment / 4) as usize;
+    let Some(chunks) = uniform_plan(g, align) else {
+        bail!(
+            "product into `{}`: its operands do not fit uniform windows",
+            g.c.t.name
+        );
+    };
+    chunks
+        .into_iter()
+        .map(|(z0, n, wa, wb)| {
+            let mut q = *p;
+            q.z0 = z0 as u32;
+            q.a_off = (g.a.offset + z0 * g.a.batch - wa) as u32;
+            q.b_off = (g.b.offset + z0 * g.b.batch - wb) as u32;
+            Ok(Launch {
+                kernel: kernel.clone(),
+                params: q,
+                binds: binds(window(g.a.t, wa)?, window(g.b.t, wb)?),
+                groups: grid(n)?,
+                entries: n,
+            })
+        })
+        .collect()
+}
+
+/// The memory path for `g`: forced, cached, measured on a scratch output, or storage.
+fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
+    let align = (ctx.limits.min_uniform_buffer_offset_alignment / 4) as usize;
+    let windows = ctx.limits.max_uniform_buffer_binding_size >= UNIFORM_WINDOW
+        && uniform_plan(g, align).is_some();
+    let shape = || format!("{v:?} z{} {p:?}", g.batch);
+    let mut scratch = None;
+    tune::choose(
+        ctx,
+        FAMILY,
+        shape,
+        &MODES,
+        |m| m == Mode::Storage || windows,
+        Mode::Storage,
+        |m| {
+            if scratch.is_none() {
+                scratch = Some(ctx.zeros("linear tuning output", &g.c.t.shape, DType::F32)?);
+            }
+            let out = scratch.as_ref().expect("made above");
+            let mut batch = ctx.batch("linear tuning");
+            for l in plan(ctx, g, p, v, m, out)? {
+                batch.dispatch(
+                    &l.kernel,
+                    Some(bytemuck::bytes_of(&l.params)),
+                    &l.binds,
+                    l.groups,
+                )?;
+            }
+            let t0 = std::time::Instant::now();
+            batch.run()?;
+            Ok(t0.elapsed().as_secs_f64())
+        },
+    )
 }
 
 /// The shader entry [`gemm`] runs, by which operand runs contiguously where, each only when
