@@ -171,7 +171,12 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     };
     let v = Variant::for_gemm(g);
     let mode = mode(ctx, g, &p, v)?;
-    for l in plan(ctx, g, &p, v, mode, g.c.t)? {
+    record(batch, g, plan(ctx, g, &p, v, mode, g.c.t)?)
+}
+
+/// Records a product's dispatches, each counted with its batch entries' multiply-adds.
+fn record(batch: &mut Batch, g: &Gemm, plan: Vec<Launch>) -> Result<()> {
+    for l in plan {
         batch.dispatch(
             &l.kernel,
             Some(bytemuck::bytes_of(&l.params)),
@@ -340,14 +345,7 @@ fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
             }
             let out = scratch.as_ref().expect("made above");
             let mut batch = ctx.batch("linear tuning");
-            for l in plan(ctx, g, p, v, m, out)? {
-                batch.dispatch(
-                    &l.kernel,
-                    Some(bytemuck::bytes_of(&l.params)),
-                    &l.binds,
-                    l.groups,
-                )?;
-            }
+            record(&mut batch, g, plan(ctx, g, p, v, m, out)?)?;
             let t0 = std::time::Instant::now();
             batch.run()?;
             Ok(t0.elapsed().as_secs_f64())
