@@ -388,8 +388,11 @@ fn conv_bench() {
 #[test]
 fn uniform_windows_cut_big_convs_and_agree_bit_for_bit() {
     use adaplan::gpu::tune;
+    // the second: ConvTranspose1d, whose forward is the transposed entry with its bias, summing
+    // 80 input channels of 48 x 5 weights (19200 floats: a cut sum, resumed, bias on the last)
     let shapes = [
         (Kind::Conv, [40, 48, 80, 16, 5, 1, 2]),
+        (Kind::Transposed, [24, 80, 48, 16, 5, 1, 2]),
         (Kind::Transposed, [24, 70, 48, 16, 4, 2, 1]),
     ];
     for (kind, [b, ci, co, l, k, s, p]) in shapes {
@@ -423,6 +426,18 @@ fn uniform_windows_cut_big_convs_and_agree_bit_for_bit() {
     );
     let mut bt = cx.batch("uniform chunks");
     conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2)).unwrap();
+    assert_eq!(bt.len(), 4);
+    // the second's forward: 2 chunks of batch rows (12 of 80 x 16 floats a window) x 2 of
+    // its sum over 80 channels (68 weight rows of 240 floats a window)
+    let (xt, wt, bt_, yt) = (
+        z("x", &[24, 80, 16]),
+        z("w", &[80, 48, 5]),
+        z("b", &[48]),
+        z("y", &[24, 48, 16]),
+    );
+    let mut bt = cx.batch("uniform transposed chunks");
+    let g = conv1d::Geom::new(1, 2);
+    conv_transpose1d::forward(cx, &mut bt, &xt, &wt, Some(&bt_), &yt, g).unwrap();
     assert_eq!(bt.len(), 4);
 }
 

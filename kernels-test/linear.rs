@@ -334,8 +334,9 @@ fn shape_errors_name_the_tensor() {
 
 /// Each gemm entry point (vec4 along the shared dimension, vec4 along B's columns, scalar),
 /// with offsets, batch strides, bias and accumulation, against a strided f64 loop; each in both
-/// memory paths (`linear::Mode`), which agree bit for bit. The last case's operands need one
-/// uniform window per batch entry (three dispatches).
+/// memory paths (`linear::Mode`), which agree bit for bit. The last two cases' operands do not
+/// fit one uniform window: the first's three entries take two dispatches (two entries, then
+/// one), the second's entries are each cut along their rows (160 + 40: six dispatches).
 #[test]
 fn every_gemm_variant_matches_a_strided_loop() {
     use adaplan::gpu::tune::{self, Variant as _};
@@ -351,6 +352,7 @@ fn every_gemm_variant_matches_a_strided_loop() {
         ("gemm", 5, 7, 12, [1, 5], [7, 1], 3),
         ("gemm", 1, 1, 1, [1, 1], [1, 1], 1),
         ("gemm_kdot", 64, 12, 100, [100, 1], [1, 100], 4),
+        ("gemm_kdot", 200, 12, 100, [100, 1], [1, 100], 4),
     ];
     for (want_variant, rows, cols, depth, sa, sb, off) in cases {
         let nb = 3;
@@ -378,15 +380,19 @@ fn every_gemm_variant_matches_a_strided_loop() {
         };
         let v = linear::Variant::for_gemm(&g);
         assert_eq!(v.entry_point(), want_variant, "{rows}x{cols}x{depth}");
-        let per_entry = rows * depth * nb > 16384;
+        let uniform_dispatches = match rows {
+            64 => 2,
+            200 => 6,
+            _ => 1,
+        };
         let mut got = Vec::new();
         for mode in [Mode::Storage, Mode::Uniform] {
             let _f = tune::force(linear::FAMILY, mode.label());
             c.write_f32(&tc, &c0).unwrap();
             let mut batch = c.batch("gemm variants");
             linear::gemm(c, &mut batch, &g).unwrap();
-            let dispatches = if mode == Mode::Uniform && per_entry {
-                nb
+            let dispatches = if mode == Mode::Uniform {
+                uniform_dispatches
             } else {
                 1
             };

@@ -36,6 +36,12 @@ fn every_shader_validates() {
         seen += 1;
     }
     assert_eq!(seen, adaplan::gpu::shaders::SHADERS.len());
+    // the modules assembled from those files with other declarations ahead of them
+    for (name, src) in adaplan::gpu::shaders::DERIVED {
+        if let Err(e) = validate(name, src) {
+            panic!("{e}");
+        }
+    }
 }
 
 #[test]

@@ -53,11 +53,11 @@ const BIAS: u32 = 2u;
 // Whether every entry reads A and B through the 64 KiB uniform windows au and bu instead of
 // storage: on lavapipe a storage load runs lane by lane and a uniform one as a vector gather
 // (docs/kernels.md, "Uniform windows"). An override, so the other path compiles away and each
-// entry sums in the same order either way; the host binds both (a window or the whole tensor
-// stands in for the path not taken) and cuts the batch where one window cannot hold every entry.
+// entry sums in the same order either way. au and bu are declared ahead of this file: uniform
+// bindings 7 and 8 in the `linear_uniform` module (shaders/include/linear_windows.wgsl, the
+// host cuts a product into dispatches whose operands fit them), private stand-ins of one vec4
+// in `linear` (shaders/include/linear_no_windows.wgsl), which so binds nothing more than storage.
 override UNIFORM: bool = false;
-@group(0) @binding(7) var<uniform> au: array<vec4<f32>, 4096>;
-@group(0) @binding(8) var<uniform> bu: array<vec4<f32>, 4096>;
 
 fn a_at(i: u32) -> f32 {
     if UNIFORM {

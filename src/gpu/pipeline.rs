@@ -237,12 +237,13 @@ impl Bind {
 }
 
 impl From<&Tensor> for Bind {
+    /// The tensor's elements, not its buffer's spare room (`GpuContext::zeros`).
     fn from(t: &Tensor) -> Bind {
         Bind {
             buffer: t.buffer.clone(),
             buffer_label: t.name.clone(),
             offset: 0,
-            size: None,
+            size: Some((t.numel() * t.dtype.size()).max(4) as u64),
         }
     }
 }

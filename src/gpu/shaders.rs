@@ -10,7 +10,13 @@ pub const SHADERS: &[(&str, &str)] = &[
         "elementwise",
         include_str!("../../shaders/elementwise.wgsl"),
     ),
-    ("linear", include_str!("../../shaders/linear.wgsl")),
+    (
+        "linear",
+        concat!(
+            include_str!("../../shaders/include/linear_no_windows.wgsl"),
+            include_str!("../../shaders/linear.wgsl")
+        ),
+    ),
     ("activation", include_str!("../../shaders/activation.wgsl")),
     ("optim", include_str!("../../shaders/optim.wgsl")),
     ("softmax_ce", include_str!("../../shaders/softmax_ce.wgsl")),
@@ -33,6 +39,20 @@ pub const SHADERS: &[(&str, &str)] = &[
     ),
 ];
 
+/// Modules assembled from a file of `SHADERS` with other declarations ahead of it: `linear`
+/// with its operands' uniform windows bound (`linear::Mode::Uniform`).
+pub const DERIVED: &[(&str, &str)] = &[(
+    "linear_uniform",
+    concat!(
+        include_str!("../../shaders/include/linear_windows.wgsl"),
+        include_str!("../../shaders/linear.wgsl")
+    ),
+)];
+
 pub fn source(name: &str) -> Option<&'static str> {
-    SHADERS.iter().find(|(n, _)| *n == name).map(|(_, s)| *s)
+    SHADERS
+        .iter()
+        .chain(DERIVED)
+        .find(|(n, _)| *n == name)
+        .map(|(_, s)| *s)
 }

@@ -50,9 +50,11 @@ impl GpuContext {
             .ok_or_else(|| anyhow!("tensor `{name}` {shape:?}: the byte size overflows 64 bits"))?;
         let max_buf = self.limits.max_buffer_size;
         let max_bind = self.limits.max_storage_buffer_binding_size;
-        if bytes > max_buf {
+        // the buffer holds a uniform window's spare room too (`zeros`)
+        let padded = bytes.saturating_add(15) / 16 * 16 + super::pipeline::UNIFORM_WINDOW;
+        if padded > max_buf {
             bail!(
-                "tensor `{name}` {shape:?} needs {bytes} bytes, over the adapter's max_buffer_size of {max_buf}"
+                "tensor `{name}` {shape:?} needs {bytes} bytes (its buffer {padded}, with the spare room of a uniform window), over the adapter's max_buffer_size of {max_buf}"
             );
         }
         if bytes > max_bind {

@@ -471,6 +471,9 @@ fn per_window(n: usize, sizes: &[usize], align: usize) -> Option<usize> {
 /// keep the earlier value apart, so the bits would differ from the other variants').
 pub fn uniform_chunks(e: Entry, p: &Params, align: usize) -> Option<Vec<Chunk>> {
     let u = |v: u32| v as usize;
+    if [p.b, p.cx, p.lx, p.cy, p.ly, p.k].contains(&0) {
+        return None;
+    }
     let weight_row = u(p.cx * p.k);
     // (batch rows' sizes in each window, channels, per-channel weight floats or 0)
     let (rows, channels, per_channel) = match e {
@@ -810,10 +813,13 @@ mod tests {
                 (36, 4, true, false)
             ]
         );
-        // an alignment of 256 floats allows runs of rows only where they span whole units
-        let a = uniform_chunks(Entry::Forward, &params(40, 25, 16, 8, 5), 256).unwrap();
-        assert!(a.iter().all(|c| (c.b0 * 25 * 16) % 256 == 0));
-        assert_eq!(a.iter().map(|c| c.rows).sum::<usize>(), 40);
+        // rows of 400 floats: 40 a window, but at an alignment of 256 floats a run must span
+        // whole units, so 32 (12800 floats)
+        let a = uniform_chunks(Entry::Forward, &params(80, 25, 16, 8, 5), 256).unwrap();
+        let rows: Vec<_> = a.iter().map(|c| (c.b0, c.rows)).collect();
+        assert_eq!(rows, [(0, 32), (32, 32), (64, 16)]);
+        // an empty batch has no chunks (and no division by a zero step)
+        assert!(uniform_chunks(Entry::Forward, &params(0, 8, 16, 8, 5), 8).is_none());
         // one that fits whole is one chunk
         assert_eq!(
             uniform_chunks(Entry::Forward, &params(4, 8, 16, 8, 5), 8)

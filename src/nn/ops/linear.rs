@@ -171,11 +171,11 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     };
     let v = Variant::for_gemm(g);
     let mode = mode(ctx, g, &p, v)?;
-    record(batch, g, plan(ctx, g, &p, v, mode, g.c.t)?)
+    record(batch, plan(ctx, g, &p, v, mode, g.c.t)?)
 }
 
-/// Records a product's dispatches, each counted with its batch entries' multiply-adds.
-fn record(batch: &mut Batch, g: &Gemm, plan: Vec<Launch>) -> Result<()> {
+/// Records a product's dispatches, each counted with its multiply-adds.
+fn record(batch: &mut Batch, plan: Vec<Launch>) -> Result<()> {
     for l in plan {
         batch.dispatch(
             &l.kernel,
@@ -183,8 +183,7 @@ fn record(batch: &mut Batch, g: &Gemm, plan: Vec<Launch>) -> Result<()> {
             &l.binds,
             l.groups,
         )?;
-        let macs = l.entries as f64 * g.rows as f64 * g.cols as f64 * g.depth as f64;
-        batch.count("linear::gemm", 2.0 * macs);
+        batch.count("linear::gemm", 2.0 * l.macs);
     }
     Ok(())
 }
@@ -214,36 +213,91 @@ impl tune::Variant for Mode {
 
 const MODES: [Mode; 2] = [Mode::Storage, Mode::Uniform];
 
-/// One dispatch of a product: pipeline, parameters, bindings, grid, and batch entries covered.
+/// One dispatch of a product: pipeline, parameters, bindings and grid.
 struct Launch {
     kernel: Arc<Kernel>,
     params: Params,
     binds: Vec<(u32, Bind)>,
     groups: [u32; 3],
-    entries: usize,
+    /// Multiply-adds it does, for the profile.
+    macs: f64,
 }
 
-/// The uniform mode's dispatches as (first entry, entries, A's window start, B's window start)
-/// in elements: every entry at once where one window holds each operand's every entry, else
-/// one dispatch per entry; None where a window cannot hold one entry's A or B.
-pub fn uniform_plan(g: &Gemm, align: usize) -> Option<Vec<(usize, usize, usize, usize)>> {
+/// One dispatch of the uniform mode: batch entries z0 .. z0 + nz and rows r0 .. r0 + nr, with A
+/// and B read through windows starting at elements `a` and `b`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Chunk {
+    pub z0: usize,
+    pub nz: usize,
+    pub r0: usize,
+    pub nr: usize,
+    pub a: usize,
+    pub b: usize,
+}
+
+/// The largest of `n`, or of the multiples of `step` below it, for which `fits` holds (`fits`
+/// holds for every smaller count where it holds for one); None if not even `step` fits.
+fn most(n: usize, step: usize, fits: impl Fn(usize) -> bool) -> Option<usize> {
+    if fits(n) {
+        return Some(n);
+    }
+    let (mut lo, mut hi) = (0, (n - 1) / step);
+    while lo < hi {
+        let mid = (lo + hi).div_ceil(2);
+        if fits(mid * step) {
+            lo = mid
+        } else {
+            hi = mid - 1
+        }
+    }
+    (lo > 0).then_some(lo * step)
+}
+
+/// The uniform mode's dispatches: as many batch entries a dispatch as both windows hold, and
+/// an entry too big for one cut along its rows (whole blocks of TM rows, so the vec4 entries
+/// stay aligned); None where a window cannot hold B for one entry or A for TM rows.
+pub fn uniform_plan(g: &Gemm, align: usize) -> Option<Vec<Chunk>> {
+    if [g.batch, g.rows, g.cols, g.depth].contains(&0) {
+        return None;
+    }
     let floats = (UNIFORM_WINDOW / 4) as usize;
     // window starts are whole vec4s too: the vec4 entries index A and B by offset / 4
     let align = align.max(4);
-    let window = |o: &Operand, z0: usize, n: usize, outer_n: usize, inner_n: usize| {
-        let first = o.offset + z0 * o.batch;
+    let window = |o: &Operand, first: usize, n: usize, outer_n: usize, inner_n: usize| {
         let last = first + (n - 1) * o.batch + (outer_n - 1) * o.outer + (inner_n - 1) * o.inner;
         let start = first / align * align;
         (last - start < floats).then_some(start)
     };
-    let both = |z0: usize, n: usize| {
-        let a = window(&g.a, z0, n, g.rows, g.depth)?;
-        Some((z0, n, a, window(&g.b, z0, n, g.depth, g.cols)?))
+    let chunk = |z0: usize, nz: usize, r0: usize, nr: usize| {
+        let a_first = g.a.offset + z0 * g.a.batch + r0 * g.a.outer;
+        let a = window(&g.a, a_first, nz, nr, g.depth)?;
+        let b = window(&g.b, g.b.offset + z0 * g.b.batch, nz, g.depth, g.cols)?;
+        Some(Chunk {
+            z0,
+            nz,
+            r0,
+            nr,
+            a,
+            b,
+        })
     };
-    match both(0, g.batch) {
-        Some(all) => Some(vec![all]),
-        None => (0..g.batch).map(|z| both(z, 1)).collect(),
+    let mut out = Vec::new();
+    let mut z0 = 0;
+    while z0 < g.batch {
+        if let Some(nz) = most(g.batch - z0, 1, |n| chunk(z0, n, 0, g.rows).is_some()) {
+            out.push(chunk(z0, nz, 0, g.rows)?);
+            z0 += nz;
+            continue;
+        }
+        let mut r0 = 0;
+        while r0 < g.rows {
+            let nr = most(g.rows - r0, TM, |n| chunk(z0, 1, r0, n).is_some())?;
+            out.push(chunk(z0, 1, r0, nr)?);
+            r0 += nr;
+        }
+        z0 += 1;
     }
+    Some(out)
 }
 
 /// The dispatches of `g` (parameters `p`, entry `v`) in `mode`, writing into `c`.
@@ -257,21 +311,22 @@ fn plan(
 ) -> Result<Vec<Launch>> {
     let (wgx, wgy) = tiling(ctx);
     let mut consts = vec![("WGX", wgx as f64), ("WGY", wgy as f64)];
-    if mode == Mode::Uniform {
-        consts.push(("UNIFORM", 1.0));
-    }
-    let kernel = ctx.kernel(SHADER, v.entry_point(), &consts)?;
-    let grid = |entries: usize| {
+    let shader = match mode {
+        Mode::Storage => SHADER,
+        Mode::Uniform => {
+            consts.push(("UNIFORM", 1.0));
+            "linear_uniform"
+        }
+    };
+    let kernel = ctx.kernel(shader, v.entry_point(), &consts)?;
+    let grid = |rows: usize, entries: usize| {
         check_groups(
             ctx,
-            [
-                g.cols.div_ceil(TN * wgx),
-                g.rows.div_ceil(TM * wgy),
-                entries,
-            ],
+            [g.cols.div_ceil(TN * wgx), rows.div_ceil(TM * wgy), entries],
             &format!("product into `{}`", g.c.t.name),
         )
     };
+    let macs = |rows: usize, entries: usize| (entries * rows * g.cols * g.depth) as f64;
     // Without a bias the shader never reads binding 3; `a` stands in (read-only aliasing is fine).
     let bias = g.bias.map_or(g.a.t, |b| b.0);
     let (ia, ib) = v.operand_bindings();
@@ -280,24 +335,25 @@ fn plan(
             anyhow::anyhow!("tensor `{}`: no uniform window at element {at}", t.name)
         })
     };
+    let storage: Vec<(u32, Bind)> = vec![
+        (ia, g.a.t.into()),
+        (ib, g.b.t.into()),
+        (3, bias.into()),
+        (4, c.into()),
+    ];
     let binds = |wa: Bind, wb: Bind| -> Vec<(u32, Bind)> {
-        vec![
-            (ia, g.a.t.into()),
-            (ib, g.b.t.into()),
-            (3, bias.into()),
-            (4, c.into()),
-            (7, wa),
-            (8, wb),
-        ]
+        // the storage bindings stay: the path the override compiles away still names them
+        let mut b = storage.clone();
+        b.extend([(7, wa), (8, wb)]);
+        b
     };
     if mode == Mode::Storage {
-        // the windows stand in for the path the shader compiles away
         return Ok(vec![Launch {
             kernel,
             params: *p,
-            binds: binds(window(g.a.t, 0)?, window(g.b.t, 0)?),
-            groups: grid(g.batch)?,
-            entries: g.batch,
+            binds: storage.clone(),
+            groups: grid(g.rows, g.batch)?,
+            macs: macs(g.rows, g.batch),
         }]);
     }
     let align = (ctx.limits.min_uniform_buffer_offset_alignment / 4) as usize;
@@ -309,17 +365,19 @@ fn plan(
     };
     chunks
         .into_iter()
-        .map(|(z0, n, wa, wb)| {
+        .map(|ch| {
             let mut q = *p;
-            q.z0 = z0 as u32;
-            q.a_off = (g.a.offset + z0 * g.a.batch - wa) as u32;
-            q.b_off = (g.b.offset + z0 * g.b.batch - wb) as u32;
+            q.z0 = ch.z0 as u32;
+            q.rows = ch.nr as u32;
+            q.a_off = (g.a.offset + ch.z0 * g.a.batch + ch.r0 * g.a.outer - ch.a) as u32;
+            q.b_off = (g.b.offset + ch.z0 * g.b.batch - ch.b) as u32;
+            q.c_off = (g.c.offset + ch.r0 * g.c.outer) as u32;
             Ok(Launch {
                 kernel: kernel.clone(),
                 params: q,
-                binds: binds(window(g.a.t, wa)?, window(g.b.t, wb)?),
-                groups: grid(n)?,
-                entries: n,
+                binds: binds(window(g.a.t, ch.a)?, window(g.b.t, ch.b)?),
+                groups: grid(ch.nr, ch.nz)?,
+                macs: macs(ch.nr, ch.nz),
             })
         })
         .collect()
@@ -345,7 +403,7 @@ fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
             }
             let out = scratch.as_ref().expect("made above");
             let mut batch = ctx.batch("linear tuning");
-            record(&mut batch, g, plan(ctx, g, p, v, m, out)?)?;
+            record(&mut batch, plan(ctx, g, p, v, m, out)?)?;
             let t0 = std::time::Instant::now();
             batch.run()?;
             Ok(t0.elapsed().as_secs_f64())
@@ -642,4 +700,21 @@ pub fn backward(
         )?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::most;
+
+    #[test]
+    fn most_finds_the_largest_count_that_fits() {
+        assert_eq!(most(10, 1, |n| n <= 10), Some(10));
+        assert_eq!(most(10, 1, |n| n <= 7), Some(7));
+        // whole steps of 4 below n, or n itself
+        assert_eq!(most(10, 4, |n| n <= 7), Some(4));
+        assert_eq!(most(10, 4, |n| n <= 9), Some(8));
+        assert_eq!(most(10, 4, |n| n <= 3), None);
+        assert_eq!(most(1, 4, |n| n <= 1), Some(1));
+        assert_eq!(most(1, 1, |_| false), None);
+    }
 }
