@@ -418,11 +418,10 @@ fn uniform_windows_cut_big_convs_and_agree_bit_for_bit() {
     // the first shape's forward: 2 batch chunks x 2 output-channel chunks (a fallback would be 1)
     let _f = tune::force(conv1d::FAMILY, "uniform-br8-wg8".into());
     let cx = ctx();
-    let z = |n: &str, s: &[usize]| cx.zeros(n, s, adaplan::gpu::DType::F32).unwrap();
     let (x, w, y) = (
-        z("x", &[40, 48, 16]),
-        z("w", &[80, 48, 5]),
-        z("y", &[40, 80, 16]),
+        poisoned("x", &[40, 48, 16]),
+        poisoned("w", &[80, 48, 5]),
+        poisoned("y", &[40, 80, 16]),
     );
     let mut bt = cx.batch("uniform chunks");
     conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2)).unwrap();
@@ -430,10 +429,10 @@ fn uniform_windows_cut_big_convs_and_agree_bit_for_bit() {
     // the second's forward: 2 chunks of batch rows (12 of 80 x 16 floats a window) x 2 of
     // its sum over 80 channels (68 weight rows of 240 floats a window)
     let (xt, wt, bt_, yt) = (
-        z("x", &[24, 80, 16]),
-        z("w", &[80, 48, 5]),
-        z("b", &[48]),
-        z("y", &[24, 48, 16]),
+        poisoned("x", &[24, 80, 16]),
+        poisoned("w", &[80, 48, 5]),
+        poisoned("b", &[48]),
+        poisoned("y", &[24, 48, 16]),
     );
     let mut bt = cx.batch("uniform transposed chunks");
     let g = conv1d::Geom::new(1, 2);
@@ -447,11 +446,10 @@ fn uniform_windows_cut_big_convs_and_agree_bit_for_bit() {
 fn uniform_windows_refuse_a_cut_sum_that_accumulates() {
     let _f = adaplan::gpu::tune::force(conv1d::FAMILY, "uniform-br8-wg8".into());
     let cx = ctx();
-    let z = |n: &str, s: &[usize]| cx.zeros(n, s, adaplan::gpu::DType::F32).unwrap();
     let (gy, w, gx) = (
-        z("gy", &[40, 80, 16]),
-        z("w", &[80, 48, 5]),
-        z("gx", &[40, 48, 16]),
+        poisoned("gy", &[40, 80, 16]),
+        poisoned("w", &[80, 48, 5]),
+        poisoned("gx", &[40, 48, 16]),
     );
     let g = conv1d::Geom::new(1, 2);
     let mut bt = cx.batch("uniform refused");

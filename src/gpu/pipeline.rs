@@ -208,11 +208,17 @@ impl Bind {
 /// Bytes of a uniform window (the `*_uniform` conv entries' binding), which `GpuContext::zeros`
 /// leaves spare at the end of every tensor's buffer so a window may start at any row.
 pub const UNIFORM_WINDOW: u64 = 65536;
+/// The floats one uniform window holds (the shaders' `array<vec4<f32>, 4096>`).
+pub const UNIFORM_WINDOW_FLOATS: usize = (UNIFORM_WINDOW / 4) as usize;
 
 impl Bind {
     /// A uniform binding of [`UNIFORM_WINDOW`] bytes from element `start` of this one; None
-    /// unless its offset meets the adapter's uniform alignment and its buffer holds it.
+    /// unless the adapter binds uniform buffers that large, the offset meets its uniform
+    /// alignment and the buffer holds the window.
     pub fn uniform_window(&self, start: usize, ctx: &super::GpuContext) -> Option<Bind> {
+        if ctx.limits.max_uniform_buffer_binding_size < UNIFORM_WINDOW {
+            return None;
+        }
         let offset = self.offset + 4 * start as u64;
         let aligned = offset.is_multiple_of(ctx.limits.min_uniform_buffer_offset_alignment as u64);
         let usable = self.buffer.usage().contains(wgpu::BufferUsages::UNIFORM);

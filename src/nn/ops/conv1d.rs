@@ -1,6 +1,7 @@
 //! Host side of `shaders/conv1d.wgsl`: Conv1d forward and its gradients. ConvTranspose1d
 //! (`conv_transpose1d.rs`) runs on the same kernels with the roles of the two sides swapped.
 
+use crate::gpu::pipeline::UNIFORM_WINDOW_FLOATS;
 use crate::gpu::tune::{self, Variant as _};
 use crate::gpu::{Batch, Bind, DType, GpuContext, Kernel, Tensor};
 use anyhow::{Result, bail};
@@ -400,9 +401,6 @@ fn uniform_windows(
     binds: &[(u32, Bind)],
 ) -> Result<Option<Vec<(Chunk, Bind, Bind)>>> {
     let align = (ctx.limits.min_uniform_buffer_offset_alignment / 4) as usize;
-    if (ctx.limits.max_uniform_buffer_binding_size as usize) < 4 * WINDOW_FLOATS {
-        return Ok(None);
-    }
     let Some(chunks) = uniform_chunks(e, p, align) else {
         return Ok(None);
     };
@@ -434,10 +432,6 @@ fn uniform_windows(
     Ok(Some(out))
 }
 
-/// Floats one uniform window holds: 64 KiB, WebGPU's guaranteed
-/// `max_uniform_buffer_binding_size` and the `*_uniform` entries' array size.
-pub const WINDOW_FLOATS: usize = 16384;
-
 /// One chunk of a `Uniform` dispatch: batch rows b0 .. b0 + rows and channels c0 .. c1 (the
 /// forward's output channels, the transposed entry's summed ones; all for `weight_grad`).
 /// Where the sum is cut, a chunk `resumes` the running sums an earlier one wrote and, unless it
@@ -456,7 +450,10 @@ pub struct Chunk {
 /// where a run of them spans a whole number of `align` floats (so each chunk's window starts
 /// on the adapter's uniform offset alignment); None if not even one fits.
 fn per_window(n: usize, sizes: &[usize], align: usize) -> Option<usize> {
-    let fit = sizes.iter().map(|s| WINDOW_FLOATS / s.max(&1)).min()?;
+    let fit = sizes
+        .iter()
+        .map(|s| UNIFORM_WINDOW_FLOATS / s.max(&1))
+        .min()?;
     if fit >= n {
         return Some(n);
     }
@@ -552,12 +549,15 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
     let vec4_source = binds
         .iter()
         .any(|(i, b)| *i == 1 && b.byte_len().is_multiple_of(16));
-    // Uniform's windows must fit the operands and lie inside their buffers
-    let windows = matches!(uniform_windows(ctx, e, p, binds), Ok(Some(_)));
+    // Uniform's windows must fit the operands and lie inside their buffers; planned only if
+    // asked (a resolved shape whose choice is not Uniform never plans them)
+    let windows = std::cell::OnceCell::new();
     let applies = |v: Variant| {
         v.applies(e, p)
             && (vec4_source || !matches!(v, Variant::Window { .. }))
-            && (windows || !matches!(v, Variant::Uniform { .. }))
+            && (!matches!(v, Variant::Uniform { .. })
+                || *windows
+                    .get_or_init(|| matches!(uniform_windows(ctx, e, p, binds), Ok(Some(_)))))
     };
     let default = Variant::default_for(e, p);
     tune::choose(ctx, FAMILY, shape, Variant::all(), applies, default, |v| {

@@ -10,7 +10,7 @@
 //!
 //! Every output element is a sum in a fixed order, so results repeat bit for bit.
 
-use crate::gpu::pipeline::UNIFORM_WINDOW;
+use crate::gpu::pipeline::UNIFORM_WINDOW_FLOATS;
 use crate::gpu::tune;
 use crate::gpu::{Batch, Bind, DType, GpuContext, Kernel, Tensor};
 use anyhow::{Result, bail};
@@ -260,13 +260,12 @@ pub fn uniform_plan(g: &Gemm, align: usize) -> Option<Vec<Chunk>> {
     if [g.batch, g.rows, g.cols, g.depth].contains(&0) {
         return None;
     }
-    let floats = (UNIFORM_WINDOW / 4) as usize;
     // window starts are whole vec4s too: the vec4 entries index A and B by offset / 4
     let align = align.max(4);
     let window = |o: &Operand, first: usize, n: usize, outer_n: usize, inner_n: usize| {
         let last = first + (n - 1) * o.batch + (outer_n - 1) * o.outer + (inner_n - 1) * o.inner;
         let start = first / align * align;
-        (last - start < floats).then_some(start)
+        (last - start < UNIFORM_WINDOW_FLOATS).then_some(start)
     };
     let chunk = |z0: usize, nz: usize, r0: usize, nr: usize| {
         let a_first = g.a.offset + z0 * g.a.batch + r0 * g.a.outer;
@@ -383,11 +382,22 @@ fn plan(
         .collect()
 }
 
+/// Whether the uniform mode can run `g` here: it plans, and every planned window can be bound
+/// (`Bind::uniform_window`: the adapter's limits, the alignment, the buffer's spare room).
+fn usable_windows(ctx: &GpuContext, g: &Gemm, align: usize) -> bool {
+    let (a, b) = (Bind::from(g.a.t), Bind::from(g.b.t));
+    uniform_plan(g, align).is_some_and(|chunks| {
+        chunks
+            .iter()
+            .all(|c| a.uniform_window(c.a, ctx).is_some() && b.uniform_window(c.b, ctx).is_some())
+    })
+}
+
 /// The memory path for `g`: forced, cached, measured on a scratch output, or storage.
 fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
     let align = (ctx.limits.min_uniform_buffer_offset_alignment / 4) as usize;
-    let windows = ctx.limits.max_uniform_buffer_binding_size >= UNIFORM_WINDOW
-        && uniform_plan(g, align).is_some();
+    // planned only if asked (a resolved storage choice never plans the windows)
+    let windows = std::cell::OnceCell::new();
     let shape = || format!("{v:?} z{} {p:?}", g.batch);
     let mut scratch = None;
     tune::choose(
@@ -395,7 +405,7 @@ fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
         FAMILY,
         shape,
         &MODES,
-        |m| m == Mode::Storage || windows,
+        |m| m == Mode::Storage || *windows.get_or_init(|| usable_windows(ctx, g, align)),
         Mode::Storage,
         |m| {
             if scratch.is_none() {
