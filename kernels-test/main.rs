@@ -5,6 +5,7 @@
 mod activation;
 mod common;
 mod conv1d;
+mod conv_norm;
 mod conv_transpose1d;
 mod cpu_ref;
 mod ddpm;

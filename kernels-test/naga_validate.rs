@@ -97,7 +97,12 @@ fn host_structs_match_wgsl_layout() {
         (
             "conv1d",
             size_of::<conv1d::Params>(),
-            host_members!(conv1d::Params; b, cx, lx, cy, ly, k, stride, pad, flags, b0, c0, c1),
+            host_members!(conv1d::Params; b, cx, lx, cy, ly, k, stride, pad, flags, b0, c0, c1, g, gpw, nflags, eps, emb_row0, copy_c, copy_off),
+        ),
+        (
+            "conv_norm",
+            size_of::<conv1d::Params>(),
+            host_members!(conv1d::Params; b, cx, lx, cy, ly, k, stride, pad, flags, b0, c0, c1, g, gpw, nflags, eps, emb_row0, copy_c, copy_off),
         ),
         (
             "ddpm",

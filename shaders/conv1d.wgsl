@@ -36,6 +36,17 @@ struct Params {
     b0: u32,
     c0: u32,
     c1: u32,
+    // Read by the conv_norm entries only (shaders/conv_norm.wgsl, assembled after this file):
+    // the output's groups, groups per workgroup, the epilogue flags (group_norm.wgsl's bits 2,
+    // 3, 4: add emb, add res, copy), GroupNorm's eps and the epilogue's placement.
+    g: u32,
+    gpw: u32,
+    nflags: u32,
+    eps: f32,
+    emb_row0: u32,
+    copy_c: u32,
+    copy_off: u32,
+    _pad: u32,
 }
 
 const RESUME: u32 = 4u;

@@ -41,7 +41,8 @@ fn kernel_bench_reports_every_family() {
     for k in [
         "conv1d::forward",
         "conv1d::weight_grad",
-        "group_norm::forward",
+        "conv_norm::forward_norm",
+        "group_norm::backward_x",
         "mish::backward",
         "optim::adam",
         "ddpm::step",
@@ -93,8 +94,9 @@ fn kernel_bench_reports_every_family() {
     );
 }
 
-/// A K = 100 CFG sampling call is ~14,000 dispatches in one batch, past the 4096 timestamps one
-/// query set holds: profiling it must time every dispatch, in chunks.
+/// A K = 100 CFG sampling call of the toy U-Net is ~2,600 dispatches in one batch, past the
+/// 2048 dispatches (4096 timestamps) one query set holds: profiling it must time every
+/// dispatch, in chunks.
 #[test]
 fn k100_sampling_call_is_profiled_past_one_query_set() {
     let md = toy_bench(100);
@@ -112,7 +114,7 @@ fn k100_sampling_call_is_profiled_past_one_query_set() {
         .map(|l| l.split('|').nth(2).unwrap().trim().parse::<u64>().unwrap())
         .sum();
     assert!(
-        dispatches > 2 * adaplan::gpu::TIMED_DISPATCHES_PER_SET as u64,
+        dispatches > adaplan::gpu::TIMED_DISPATCHES_PER_SET as u64,
         "{dispatches} dispatches"
     );
 }

@@ -1,11 +1,20 @@
 //! Every WGSL file in `shaders/`, embedded at build time, with the shared functions of
-//! `shaders/include/` it calls prepended (WGSL has no includes). A test checks that each file
+//! `shaders/include/` it calls prepended (WGSL has no includes; `conv_norm` also comes after
+//! `conv1d.wgsl`, whose bindings and helpers it shares). A test checks that each file
 //! on disk is listed here and validates each assembled source with naga.
 
 /// (name, source) for each shader; the name is the file stem.
 pub const SHADERS: &[(&str, &str)] = &[
     ("ddpm", include_str!("../../shaders/ddpm.wgsl")),
     ("conv1d", include_str!("../../shaders/conv1d.wgsl")),
+    (
+        "conv_norm",
+        concat!(
+            include_str!("../../shaders/include/mish_parts.wgsl"),
+            include_str!("../../shaders/conv1d.wgsl"),
+            include_str!("../../shaders/conv_norm.wgsl")
+        ),
+    ),
     (
         "elementwise",
         include_str!("../../shaders/elementwise.wgsl"),

@@ -39,6 +39,16 @@ pub struct Params {
     pub b0: u32,
     pub c0: u32,
     pub c1: u32,
+    /// Read by the fused block entries only (`conv_norm.rs`): output groups, groups per
+    /// workgroup, epilogue flags, GroupNorm's eps and the epilogue's placement.
+    pub g: u32,
+    pub gpw: u32,
+    pub nflags: u32,
+    pub eps: f32,
+    pub emb_row0: u32,
+    pub copy_c: u32,
+    pub copy_off: u32,
+    pub _pad: u32,
 }
 
 /// Stride and padding of one convolution.
@@ -112,10 +122,7 @@ pub(crate) fn geometry(xs: &Tensor, w: &Tensor, ys: &Tensor, g: Geom) -> Result<
         k: u(k),
         stride: u(stride),
         pad: u(pad),
-        flags: 0,
-        b0: 0,
-        c0: 0,
-        c1: 0,
+        ..bytemuck::Zeroable::zeroed()
     })
 }
 
@@ -449,7 +456,7 @@ pub struct Chunk {
 /// The most of `n` items of `sizes` floats each (one size per window) that fit every window,
 /// where a run of them spans a whole number of `align` floats (so each chunk's window starts
 /// on the adapter's uniform offset alignment); None if not even one fits.
-fn per_window(n: usize, sizes: &[usize], align: usize) -> Option<usize> {
+pub(crate) fn per_window(n: usize, sizes: &[usize], align: usize) -> Option<usize> {
     let fit = sizes
         .iter()
         .map(|s| UNIFORM_WINDOW_FLOATS / s.max(&1))
@@ -775,10 +782,7 @@ mod tests {
             k,
             stride: 1,
             pad: k / 2,
-            flags: 0,
-            b0: 0,
-            c0: 0,
-            c1: 0,
+            ..bytemuck::Zeroable::zeroed()
         }
     }
 

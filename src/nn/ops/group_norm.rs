@@ -82,7 +82,12 @@ pub fn stats_shape(b: usize, groups: usize) -> [usize; 3] {
     [b, groups, 2]
 }
 
-fn params(x: &Tensor, gamma: &Tensor, groups: usize, others: &[&Tensor]) -> Result<Params> {
+pub(crate) fn params(
+    x: &Tensor,
+    gamma: &Tensor,
+    groups: usize,
+    others: &[&Tensor],
+) -> Result<Params> {
     let [b, c, l] = match x.shape[..] {
         [b, c, l] => [b, c, l],
         _ => bail!(
@@ -127,6 +132,7 @@ fn auto(p: &Params) -> Variant {
 
 /// The tensors of one GroupNorm forward: y = groupnorm(x) * gamma + beta over `groups`
 /// groups, with the per-group (mean, rstd) saved to `stats` [B, G, 2].
+#[derive(Clone, Copy)]
 pub struct Norm<'a> {
     pub x: &'a Tensor,
     pub gamma: &'a Tensor,
@@ -154,6 +160,73 @@ pub struct Epilogue<'a> {
     /// (dst [B, C2, L], off): act written again into channels off..off + C of dst (the U-Net's
     /// skip concat, filled by the block that makes the skip).
     pub copy: Option<(&'a Tensor, usize)>,
+}
+
+/// Where an epilogue writes and what it adds, as the act entries' Params carry it.
+pub(crate) struct EpilogueFields {
+    /// group_norm.wgsl's bits: 4 add emb, 8 add res, 16 copy.
+    pub flags: u32,
+    pub emb_row0: u32,
+    pub copy_c: u32,
+    pub copy_off: u32,
+}
+
+impl Epilogue<'_> {
+    /// The fields for act [b, c, l], checking that the embedding has the rows and the copy's
+    /// destination the channels.
+    pub(crate) fn fields(&self, b: usize, c: usize, l: usize) -> Result<EpilogueFields> {
+        let mut f = EpilogueFields {
+            flags: 0,
+            emb_row0: 0,
+            copy_c: 0,
+            copy_off: 0,
+        };
+        if let Some((e, row0)) = self.emb {
+            if e.shape.len() != 2 || e.shape[1] != c || e.shape[0] < row0 + b {
+                bail!(
+                    "group_norm: embedding `{}` {:?} has no rows {row0}..{} of {c} channels",
+                    e.name,
+                    e.shape,
+                    row0 + b
+                );
+            }
+            f.flags |= 4;
+            f.emb_row0 = row0 as u32;
+        }
+        if let Some(r) = self.residual {
+            r.expect_shape(&[b, c, l])?;
+            f.flags |= 8;
+        }
+        if let Some((dst, off)) = self.copy {
+            let fits = dst.shape.len() == 3
+                && dst.shape[0] == b
+                && dst.shape[2] == l
+                && off + c <= dst.shape[1];
+            if !fits {
+                bail!(
+                    "group_norm: channels {off}..{} of `{}` {:?} do not take act [{b}, {c}, {l}]",
+                    off + c,
+                    dst.name,
+                    dst.shape
+                );
+            }
+            f.flags |= 16;
+            f.copy_c = dst.shape[1] as u32;
+            f.copy_off = off as u32;
+        }
+        Ok(f)
+    }
+
+    /// The emb, res and copy bindings; a shader never touches one without its flag, so
+    /// `filler` (any read-only tensor) and the spare buffer fill the absent ones' slots.
+    pub(crate) fn binds(&self, ctx: &GpuContext, filler: &Tensor) -> Result<[Bind; 3]> {
+        let spare = ctx.spare()?;
+        Ok([
+            self.emb.map_or(filler, |e| e.0).into(),
+            self.residual.unwrap_or(filler).into(),
+            self.copy.map_or(&spare, |c| c.0).into(),
+        ])
+    }
 }
 
 /// The U-Net block's GroupNorm -> Mish (-> + embedding) (-> + residual) in one pass: the
@@ -193,47 +266,12 @@ fn record_forward(
     let entry = match act {
         None => v.forward_entry(),
         Some((act, post)) => {
-            if let Some((e, row0)) = post.emb {
-                let (b, c) = (p.b as usize, p.c as usize);
-                if e.shape.len() != 2 || e.shape[1] != c || e.shape[0] < row0 + b {
-                    bail!(
-                        "group_norm: embedding `{}` {:?} has no rows {row0}..{} of {c} channels",
-                        e.name,
-                        e.shape,
-                        row0 + b
-                    );
-                }
-                p.flags |= 4;
-                p.emb_row0 = row0 as u32;
-            }
-            if post.residual.is_some() {
-                p.flags |= 8;
-            }
-            if let Some((dst, off)) = post.copy {
-                let (b, c, l) = (p.b as usize, p.c as usize, p.l as usize);
-                let fits = dst.shape.len() == 3
-                    && dst.shape[0] == b
-                    && dst.shape[2] == l
-                    && off + c <= dst.shape[1];
-                if !fits {
-                    bail!(
-                        "group_norm: channels {off}..{} of `{}` {:?} do not take act [{b}, {c}, {l}]",
-                        off + c,
-                        dst.name,
-                        dst.shape
-                    );
-                }
-                p.flags |= 16;
-                p.copy_c = dst.shape[1] as u32;
-                p.copy_off = off as u32;
-            }
-            // the shader never touches bindings 12..14 without their flag; gamma and the spare
-            // buffer fill the slots
-            let spare = ctx.spare()?;
+            let f = post.fields(p.b as usize, p.c as usize, p.l as usize)?;
+            p.flags |= f.flags;
+            (p.emb_row0, p.copy_c, p.copy_off) = (f.emb_row0, f.copy_c, f.copy_off);
             binds.push((11, act.into()));
-            binds.push((12, post.emb.map_or(n.gamma, |e| e.0).into()));
-            binds.push((13, post.residual.unwrap_or(n.gamma).into()));
-            binds.push((14, post.copy.map_or(&spare, |c| c.0).into()));
+            let [emb, res, copy] = post.binds(ctx, n.gamma)?;
+            binds.extend([(12, emb), (13, res), (14, copy)]);
             v.forward_act_entry()
         }
     };

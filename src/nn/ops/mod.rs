@@ -2,6 +2,7 @@
 
 pub mod activation;
 pub mod conv1d;
+pub mod conv_norm;
 pub mod conv_transpose1d;
 pub mod ddpm;
 pub mod elementwise;

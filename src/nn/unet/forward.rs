@@ -1,10 +1,10 @@
 //! TemporalUnet forward (docs/kernels.md, "the temporal U-Net"), recorded into one batch.
 
 use super::names::{self, Block};
-use super::{GROUPS, Inputs, KERNEL, Res, Saved, TemporalUnet};
+use super::{GROUPS, Inputs, Res, Saved, TemporalUnet};
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
 use crate::nn::ops::group_norm::Epilogue;
-use crate::nn::ops::{conv_transpose1d, conv1d, embed, group_norm, linear, mish};
+use crate::nn::ops::{conv_norm, conv_transpose1d, conv1d, embed, group_norm, linear, mish};
 use anyhow::{Result, bail};
 
 impl TemporalUnet {
@@ -70,7 +70,7 @@ impl TemporalUnet {
 
     /// mish(groupnorm(conv_k5(h))) plus `post` (an embedding over the length, or the residual
     /// path), written to workspace tensor `out`, saving the block's activations
-    /// (`names::Block`); GroupNorm, Mish and the adds are one dispatch.
+    /// (`names::Block`); one dispatch where `conv_norm`'s fused kernel runs.
     fn block_fwd(
         &mut self,
         ctx: &GpuContext,
@@ -84,15 +84,6 @@ impl TemporalUnet {
         let z = self.buf(ctx, &blk.conv_out(), &[b, cout, l])?;
         let w = self.p(&format!("{pre}.conv.weight"))?;
         let bias = self.p(&format!("{pre}.conv.bias"))?;
-        conv1d::forward(
-            ctx,
-            batch,
-            h,
-            &w,
-            Some(&bias),
-            &z,
-            conv1d::Geom::new(1, KERNEL / 2),
-        )?;
         let n = self.buf(ctx, &blk.norm_out(), &z.shape)?;
         let stats = self.buf(ctx, &blk.stats(), &group_norm::stats_shape(b, GROUPS))?;
         let gamma = self.p(&format!("{pre}.norm.weight"))?;
@@ -107,7 +98,15 @@ impl TemporalUnet {
             stats: &stats,
             variant: None,
         };
-        group_norm::forward_act(ctx, batch, &norm, &out, post)?;
+        let block = conv_norm::Block {
+            x: h,
+            w: &w,
+            bias: &bias,
+            norm,
+            act: &out,
+            post,
+        };
+        conv_norm::forward(ctx, batch, &block)?;
         Ok(out)
     }
 

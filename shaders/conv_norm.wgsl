@@ -1,0 +1,157 @@
+// The U-Net block in one dispatch: Conv1d (stride 1, same length) -> GroupNorm -> Mish
+// (-> + embedding over the length) (-> + residual) (-> copy into a wider tensor). Assembled
+// after include/mish_parts.wgsl and conv1d.wgsl (src/gpu/shaders.rs): their Params (binding 0),
+// bindings 1-8 and helpers.
+//
+// A workgroup owns one batch row and `gpw` whole groups of output channels; each invocation
+// BR of those channels x 4 neighbouring positions (one such task per invocation: the host
+// picks gpw so the tasks fit WG). Three phases:
+//   1. the conv, summed as forward_blocked sums it (input channels outer, taps inner, the same
+//      fused multiply-adds) and stored by the same store_blocked / put() (z = 0 + sum + bias),
+//      into dst (the backward reads it);
+//   2. per group, one invocation: the mean and biased variance of z read back from dst, in
+//      group_norm.wgsl's serial order (shifted by the group's first value), saved to nstats;
+//   3. the workgroup's outputs, WG apart: normalised, Mish and the epilogue, in
+//      forward_serial_act's expressions.
+// So the outputs equal conv1d's forward followed by group_norm's forward_serial_act bit for
+// bit (kernels-test/conv_norm.rs), which is what lets the host pick either (conv_norm.rs).
+// `forward_norm` reads x and w from storage; `forward_norm_uniform` through the 64 KiB
+// uniform windows su / wu (conv1d.wgsl's uniform entries explain why), one dispatch per chunk
+// of batch rows [b0, b0 + b) and whole groups of channels [c0, c1).
+
+@group(0) @binding(9) var<storage, read> gamma: array<f32>;
+@group(0) @binding(10) var<storage, read> beta: array<f32>;
+@group(0) @binding(11) var<storage, read_write> ny: array<f32>;
+@group(0) @binding(12) var<storage, read_write> nstats: array<f32>;
+@group(0) @binding(13) var<storage, read_write> act: array<f32>;
+@group(0) @binding(14) var<storage, read> emb: array<f32>;
+@group(0) @binding(15) var<storage, read> res: array<f32>;
+@group(0) @binding(16) var<storage, read_write> copy: array<f32>;
+
+// groups per workgroup at most (the host keeps gpw <= WG too: one invocation per group's sums)
+const MAX_GPW: u32 = 64u;
+var<workgroup> group_stats: array<vec2<f32>, MAX_GPW>;
+
+// One invocation's share: BR channels from ch0, positions l0 .. l0 + 3 of batch row `row` of
+// the chunk, in a workgroup whose groups are g_first .. g_first + ngroups (channels up to
+// ch_end). `live` is false for invocations past the tasks (they still reach the barriers).
+struct Task {
+    row: u32,
+    ch0: u32,
+    l0: u32,
+    g_first: u32,
+    ngroups: u32,
+    ch_end: u32,
+    live: bool,
+}
+
+fn task(wid: vec3<u32>, lid: u32) -> Task {
+    let cpg = p.cy / p.g;
+    var t: Task;
+    t.row = wid.y;
+    t.g_first = p.c0 / cpg + wid.x * p.gpw;
+    t.ngroups = min(p.gpw, p.c1 / cpg - t.g_first);
+    t.ch_end = (t.g_first + t.ngroups) * cpg;
+    let nl = (p.ly + 3u) / 4u;
+    let tasks = (t.ngroups * cpg + BR - 1u) / BR * nl;
+    t.live = lid < tasks;
+    let k = min(lid, tasks - 1u);
+    t.ch0 = t.g_first * cpg + (k / nl) * BR;
+    t.l0 = (k % nl) * 4u;
+    return t;
+}
+
+// The task's (b, l) columns over the chunk's rows, positions past the row's end clamped to
+// its last (computed, never stored).
+fn task_columns(t: Task) -> vec4<u32> {
+    return t.row * p.ly + min(vec4(t.l0) + vec4(0u, 1u, 2u, 3u), vec4(p.ly - 1u));
+}
+
+@compute @workgroup_size(WG)
+fn forward_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let t = task(wid, lid);
+    let taps = forward_taps(task_columns(t));
+    let wrow = rows(t.ch0, p.cy, p.cx * KT);
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var i = 0u; i < p.cx; i++) {
+        for (var j = 0u; j < KT; j++) {
+            let xv = gather4(taps.pos[j] + i * p.lx, taps.inside[j]);
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(w[wrow[u] + i * KT + j]), xv, acc[u]);
+            }
+        }
+    }
+    norm_block(t, lid, &acc);
+}
+
+// su = the chunk's x rows, wu = the weight rows of its channels c0..c1.
+@compute @workgroup_size(WG)
+fn forward_norm_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let t = task(wid, lid);
+    let taps = forward_taps(task_columns(t));
+    let wrow = rows(t.ch0 - p.c0, p.c1 - p.c0, p.cx * KT);
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var i = 0u; i < p.cx; i++) {
+        for (var j = 0u; j < KT; j++) {
+            let xv = su_gather(taps.pos[j] + i * p.lx, taps.inside[j]);
+            for (var u = 0u; u < BR; u++) {
+                acc[u] = fma(vec4(wu_at(wrow[u] + i * KT + j)), xv, acc[u]);
+            }
+        }
+    }
+    norm_block(t, lid, &acc);
+}
+
+// The conv's store, then phases 2 and 3, for an invocation holding its sums in acc. Only the
+// store indexes acc (with constant indices once unrolled, as in the conv entries); phase 3
+// reads z back, element by element like group_norm.wgsl, so acc never has to leave registers.
+fn norm_block(t: Task, lid: u32, acc: ptr<function, array<vec4<f32>, MAX_BR>>) {
+    // idle invocations store nothing (their clamped task repeats the last live one)
+    store_blocked(acc, task_columns(t), p.b0 * p.ly, t.ch0, select(0u, t.ch_end, t.live), p.cy, p.ly);
+    storageBarrier();
+    let b = p.b0 + t.row;
+    let cpg = p.cy / p.g;
+    if lid < t.ngroups {
+        let grp = t.g_first + lid;
+        let n = cpg * p.ly;
+        let base = (b * p.cy + grp * cpg) * p.ly;
+        let shift = dst[base];
+        var s = 0.0;
+        for (var i = 0u; i < n; i++) {
+            s += dst[base + i] - shift;
+        }
+        let mean = shift + s / f32(n);
+        var q = 0.0;
+        for (var i = 0u; i < n; i++) {
+            let d = dst[base + i] - mean;
+            q += d * d;
+        }
+        let rstd = 1.0 / sqrt(q / f32(n) + p.eps);
+        let at = 2u * (b * p.g + grp);
+        nstats[at] = mean;
+        nstats[at + 1u] = rstd;
+        group_stats[lid] = vec2(mean, rstd);
+    }
+    workgroupBarrier();
+    let ch_first = t.g_first * cpg;
+    let base = (b * p.cy + ch_first) * p.ly;
+    let erow = (p.emb_row0 + b) * p.cy;
+    for (var e = lid; e < (t.ch_end - ch_first) * p.ly; e += WG) {
+        let ch = ch_first + e / p.ly;
+        let l = e % p.ly;
+        let ms = group_stats[ch / cpg - t.g_first];
+        let v = (dst[base + e] - ms.x) * ms.y * gamma[ch] + beta[ch];
+        ny[base + e] = v;
+        var a = v * mish_parts(v).x;
+        if (p.nflags & 4u) != 0u {
+            a += emb[erow + ch];
+        }
+        if (p.nflags & 8u) != 0u {
+            a += res[base + e];
+        }
+        act[base + e] = a;
+        if (p.nflags & 16u) != 0u {
+            copy[(b * p.copy_c + p.copy_off + ch) * p.ly + l] = a;
+        }
+    }
+}
