@@ -318,4 +318,3 @@ fn bad_blocks_are_named_errors() {
         bt.len()
     );
 }
-

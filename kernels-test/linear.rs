@@ -377,6 +377,7 @@ fn every_gemm_variant_matches_a_strided_loop() {
             cols,
             depth,
             accumulate: true,
+            act: None,
         };
         let v = linear::Variant::for_gemm(&g);
         assert_eq!(v.entry_point(), want_variant, "{rows}x{cols}x{depth}");
@@ -432,9 +433,50 @@ fn every_gemm_variant_matches_a_strided_loop() {
         cols: 2,
         depth: 4,
         accumulate: false,
+        act: None,
     };
     let e = linear::gemm(c, &mut c.batch("bad"), &g)
         .unwrap_err()
         .to_string();
     assert!(e.contains("small"), "{e}");
+}
+
+/// The Mish epilogue: `forward_act` writes y bit for bit as `forward` does and act as
+/// mish::forward of y would, in both memory paths, on a batched shape with ragged edges (and
+/// large values past Mish's threshold through the bias); a mis-shaped act is refused by name.
+#[test]
+fn mish_epilogue_writes_what_the_mish_kernel_would() {
+    use adaplan::gpu::tune::{self, Variant as _};
+    use adaplan::nn::ops::mish;
+    let c = ctx();
+    let (m, n, i, o) = (3, 7, 12, 9);
+    let x = up("x", &[m, n, i], &data(m * n * i, 31));
+    let w = up("w", &[m, o, i], &data(m * o * i, 32));
+    let bias: Vec<f32> = (data(m * o, 33).into_iter().enumerate())
+        .map(|(k, v)| if k % 4 == 1 { 30.0 } else { v })
+        .collect();
+    let b = up("b", &[m, o], &bias);
+    for mode in [linear::Mode::Storage, linear::Mode::Uniform] {
+        let _forced = tune::force(linear::FAMILY, mode.label());
+        let (y0, a0, y1, a1) = (
+            poisoned("y0", &[m, n, o]),
+            poisoned("a0", &[m, n, o]),
+            poisoned("y1", &[m, n, o]),
+            poisoned("a1", &[m, n, o]),
+        );
+        let mut batch = c.batch("mish epilogue");
+        linear::forward(c, &mut batch, &x, &w, Some(&b), &y0).unwrap();
+        mish::forward(c, &mut batch, &y0, &a0).unwrap();
+        linear::forward_act(c, &mut batch, (&x, &w, Some(&b)), &y1, Some(&a1)).unwrap();
+        batch.run().unwrap();
+        let (a0, a1) = (read(&a0), read(&a1));
+        assert!(a0.iter().all(|v| v.is_finite()), "{mode:?}");
+        assert_eq!(read(&y0), read(&y1), "{mode:?}: y");
+        assert_eq!(a0, a1, "{mode:?}: act");
+    }
+    let short = poisoned("short_act", &[m, n, o - 1]);
+    let y = poisoned("y", &[m, n, o]);
+    let mut batch = c.batch("bad act");
+    let e = linear::forward_act(c, &mut batch, (&x, &w, Some(&b)), &y, Some(&short)).unwrap_err();
+    assert!(e.to_string().contains("short_act"), "{e}");
 }

@@ -17,7 +17,8 @@
 // bit (kernels-test/conv_norm.rs), which is what lets the host pick either (conv_norm.rs).
 // `forward_norm` reads x and w from storage; `forward_norm_uniform` through the 64 KiB
 // uniform windows su / wu (conv1d.wgsl's uniform entries explain why), one dispatch per chunk
-// of batch rows [b0, b0 + b) and whole groups of channels [c0, c1).
+// of batch rows [b0, b0 + b) and whole groups of channels [c0, c1); `forward_norm_serial`
+// (at the end) the same windows with one invocation per group and no barriers.
 
 @group(0) @binding(9) var<storage, read> gamma: array<f32>;
 @group(0) @binding(10) var<storage, read> beta: array<f32>;
@@ -112,46 +113,92 @@ fn norm_block(t: Task, lid: u32, acc: ptr<function, array<vec4<f32>, MAX_BR>>) {
     let b = p.b0 + t.row;
     let cpg = p.cy / p.g;
     if lid < t.ngroups {
-        let grp = t.g_first + lid;
-        let n = cpg * p.ly;
-        let base = (b * p.cy + grp * cpg) * p.ly;
-        let shift = dst[base];
-        var s = 0.0;
-        for (var i = 0u; i < n; i++) {
-            s += dst[base + i] - shift;
-        }
-        let mean = shift + s / f32(n);
-        var q = 0.0;
-        for (var i = 0u; i < n; i++) {
-            let d = dst[base + i] - mean;
-            q += d * d;
-        }
-        let rstd = 1.0 / sqrt(q / f32(n) + p.eps);
-        let at = 2u * (b * p.g + grp);
-        nstats[at] = mean;
-        nstats[at + 1u] = rstd;
-        group_stats[lid] = vec2(mean, rstd);
+        group_stats[lid] = group_moments(b, t.g_first + lid);
     }
     workgroupBarrier();
     let ch_first = t.g_first * cpg;
-    let base = (b * p.cy + ch_first) * p.ly;
-    let erow = (p.emb_row0 + b) * p.cy;
     for (var e = lid; e < (t.ch_end - ch_first) * p.ly; e += WG) {
         let ch = ch_first + e / p.ly;
-        let l = e % p.ly;
-        let ms = group_stats[ch / cpg - t.g_first];
-        let v = (dst[base + e] - ms.x) * ms.y * gamma[ch] + beta[ch];
-        ny[base + e] = v;
-        var a = v * mish_parts(v).x;
-        if (p.nflags & 4u) != 0u {
-            a += emb[erow + ch];
+        norm_act_at(b, ch, e % p.ly, group_stats[ch / cpg - t.g_first]);
+    }
+}
+
+// Phase 2 for group grp of batch row b: (mean, rstd) of its z in dst, summed as
+// group_norm.wgsl's serial_stats sums them, also saved to nstats.
+fn group_moments(b: u32, grp: u32) -> vec2<f32> {
+    let n = (p.cy / p.g) * p.ly;
+    let base = (b * p.cy + grp * (p.cy / p.g)) * p.ly;
+    let shift = dst[base];
+    var s = 0.0;
+    for (var i = 0u; i < n; i++) {
+        s += dst[base + i] - shift;
+    }
+    let mean = shift + s / f32(n);
+    var q = 0.0;
+    for (var i = 0u; i < n; i++) {
+        let d = dst[base + i] - mean;
+        q += d * d;
+    }
+    let rstd = 1.0 / sqrt(q / f32(n) + p.eps);
+    let at = 2u * (b * p.g + grp);
+    nstats[at] = mean;
+    nstats[at + 1u] = rstd;
+    return vec2(mean, rstd);
+}
+
+// Phase 3 for output (b, ch, l) of a group with moments ms, in write_y_act's expressions.
+fn norm_act_at(b: u32, ch: u32, l: u32, ms: vec2<f32>) {
+    let at = (b * p.cy + ch) * p.ly + l;
+    let v = (dst[at] - ms.x) * ms.y * gamma[ch] + beta[ch];
+    ny[at] = v;
+    var a = v * mish_parts(v).x;
+    if (p.nflags & 4u) != 0u {
+        a += emb[(p.emb_row0 + b) * p.cy + ch];
+    }
+    if (p.nflags & 8u) != 0u {
+        a += res[at];
+    }
+    act[at] = a;
+    if (p.nflags & 16u) != 0u {
+        copy[(b * p.copy_c + p.copy_off + ch) * p.ly + l] = a;
+    }
+}
+
+// `FusedSerial` (for CPU adapters): one invocation per (batch row, group) of the chunk does
+// the whole block for its group: the conv in blocks of BR channels x 4 positions (forward_
+// blocked's sums through the windows, stored by store_blocked), then the group's moments and
+// outputs from its own stores. No barriers: on lavapipe a barrier suspends and resumes every
+// invocation of the workgroup, which costs more than this block's sums at small sizes.
+@compute @workgroup_size(WG)
+fn forward_norm_serial(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let cpg = p.cy / p.g;
+    let ng = (p.c1 - p.c0) / cpg;
+    if gid.x >= p.b * ng {
+        return;
+    }
+    let row = gid.x / ng;
+    let grp = p.c0 / cpg + gid.x % ng;
+    let end = (grp + 1u) * cpg;
+    for (var c = grp * cpg; c < end; c += BR) {
+        let wrow = rows(c - p.c0, p.c1 - p.c0, p.cx * KT);
+        for (var l0 = 0u; l0 < p.ly; l0 += 4u) {
+            let cols = row * p.ly + min(vec4(l0) + vec4(0u, 1u, 2u, 3u), vec4(p.ly - 1u));
+            let taps = forward_taps(cols);
+            var acc: array<vec4<f32>, MAX_BR>;
+            for (var i = 0u; i < p.cx; i++) {
+                for (var j = 0u; j < KT; j++) {
+                    let xv = su_gather(taps.pos[j] + i * p.lx, taps.inside[j]);
+                    for (var u = 0u; u < BR; u++) {
+                        acc[u] = fma(vec4(wu_at(wrow[u] + i * KT + j)), xv, acc[u]);
+                    }
+                }
+            }
+            store_blocked(&acc, cols, p.b0 * p.ly, c, end, p.cy, p.ly);
         }
-        if (p.nflags & 8u) != 0u {
-            a += res[base + e];
-        }
-        act[base + e] = a;
-        if (p.nflags & 16u) != 0u {
-            copy[(b * p.copy_c + p.copy_off + ch) * p.ly + l] = a;
-        }
+    }
+    let b = p.b0 + row;
+    let ms = group_moments(b, grp);
+    for (var i = 0u; i < cpg * p.ly; i++) {
+        norm_act_at(b, grp * cpg + i / p.ly, i % p.ly, ms);
     }
 }

@@ -11,7 +11,8 @@ struct Params {
     rows: u32,
     cols: u32,
     depth: u32,
-    // bit 0: add into C instead of overwriting it; bit 1: add bias[z * bias_batch + col].
+    // bit 0: add into C instead of overwriting it; bit 1: add bias[z * bias_batch + col];
+    // bit 2: also write mish(C) into act (same layout), as mish.wgsl would from C.
     flags: u32,
     a_batch: u32,
     a_row: u32,
@@ -40,6 +41,7 @@ const TM: u32 = 4u;
 const TN: u32 = 4u;
 const ACCUMULATE: u32 = 1u;
 const BIAS: u32 = 2u;
+const MISH: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<f32>;
@@ -49,6 +51,8 @@ const BIAS: u32 = 2u;
 // The same buffers as a and b, read four elements at a time by gemm_kdot and gemm_bvec.
 @group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
+// The MISH epilogue's output (every GEMM entry binds it; the host fills the slot when unused).
+@group(0) @binding(9) var<storage, read_write> act: array<f32>;
 
 // Whether every entry reads A and B through the 64 KiB uniform windows au and bu instead of
 // storage: on lavapipe a storage load runs lane by lane and a uniform one as a vector gather
@@ -97,6 +101,9 @@ fn store(z: u32, r: u32, col: u32, v: f32) {
         out += c[i];
     }
     c[i] = out;
+    if (p.flags & MISH) != 0u {
+        act[i] = out * mish_parts(out).x;
+    }
 }
 
 // Indices start + 0..3 clamped to count - 1: rows and columns past the edge are loaded again

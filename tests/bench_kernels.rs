@@ -80,14 +80,14 @@ fn kernel_bench_reports_every_family() {
         json["dispatches_per_forward"].as_u64().unwrap() > 20,
         "{json}"
     );
-    // a sampling step skips the embedding: the time MLP (sinusoidal, linear, mish, linear), the
-    // copy into e, the returns MLP (5) and its masked copy, mish(e), and the 4 * levels blocks'
-    // projections (2 levels here)
+    // a sampling step skips the embedding: the time MLP (sinusoidal, linear with its Mish,
+    // linear), the copy into e, the returns MLP (3: two of its linears write their Mish) and
+    // its masked copy, mish(e), and the 4 * levels blocks' projections (2 levels here)
     let (train, sampling) = (
         json["dispatches_per_forward"].as_u64().unwrap(),
         json["sampling_dispatches_per_forward"].as_u64().unwrap(),
     );
-    assert_eq!(train - sampling, 4 + 1 + 5 + 1 + 1 + 4 * 2, "{json}");
+    assert_eq!(train - sampling, 3 + 1 + 3 + 1 + 1 + 4 * 2, "{json}");
     assert!(
         md.contains(", 3 NFE)"),
         "one NFE per step, CFG's halves in one forward: {md}"

@@ -107,6 +107,7 @@ pub fn peak_gemm(ctx: &GpuContext, n: usize) -> Result<f64> {
             cols: n,
             depth: n,
             accumulate: false,
+            act: None,
         };
         let ((), s) = ctx.profiled(|| {
             let mut bt = ctx.batch("bench kernels: peak gemm");

@@ -22,6 +22,7 @@ pub const SHADERS: &[(&str, &str)] = &[
     (
         "linear",
         concat!(
+            include_str!("../../shaders/include/mish_parts.wgsl"),
             include_str!("../../shaders/include/linear_no_windows.wgsl"),
             include_str!("../../shaders/linear.wgsl")
         ),
@@ -53,6 +54,7 @@ pub const SHADERS: &[(&str, &str)] = &[
 pub const DERIVED: &[(&str, &str)] = &[(
     "linear_uniform",
     concat!(
+        include_str!("../../shaders/include/mish_parts.wgsl"),
         include_str!("../../shaders/include/linear_windows.wgsl"),
         include_str!("../../shaders/linear.wgsl")
     ),

@@ -14,8 +14,9 @@ const SHADER: &str = "conv_norm";
 pub const FAMILY: &str = "conv_norm::forward";
 /// Groups a workgroup holds at most (the shader's MAX_GPW).
 const MAX_GPW: usize = 64;
-/// Taps an invocation holds (conv1d.wgsl's MAX_K).
+/// Taps and channels an invocation holds (conv1d.wgsl's MAX_K, MAX_BR).
 const MAX_K: u32 = 8;
+const MAX_BR: u32 = 16;
 /// Storage buffers the storage entry binds (the window entry binds two fewer).
 const STORAGE_BUFFERS: u32 = 12;
 const FLAG_BIAS: u32 = 1;
@@ -32,6 +33,10 @@ pub enum Variant {
     /// `forward_norm_uniform`: x and w through 64 KiB uniform windows, one dispatch per chunk
     /// of batch rows and whole groups that fits them.
     FusedUniform { br: u32, wg: u32 },
+    /// `forward_norm_serial` (meant for CPU adapters): `FusedUniform`'s windows and chunks, one
+    /// invocation per (batch row, group) doing its whole block, no barriers; its register block
+    /// is the group's channels (up to 16), so no row of it is wasted.
+    FusedSerial { wg: u32 },
 }
 
 impl tune::Variant for Variant {
@@ -40,6 +45,7 @@ impl tune::Variant for Variant {
             Variant::Split => "split".into(),
             Variant::Fused { br, wg } => format!("fused-br{br}-wg{wg}"),
             Variant::FusedUniform { br, wg } => format!("fused-uniform-br{br}-wg{wg}"),
+            Variant::FusedSerial { wg } => format!("fused-serial-wg{wg}"),
         }
     }
 }
@@ -55,14 +61,19 @@ impl Variant {
                     v.push(Variant::FusedUniform { br, wg });
                 }
             }
+            for wg in [8, 32] {
+                v.push(Variant::FusedSerial { wg });
+            }
             v
         })
     }
 
-    fn shape(self) -> Option<(u32, u32)> {
+    /// (channels per invocation, invocations per workgroup) on geometry `p`; None for Split.
+    fn shape(self, p: &Params) -> Option<(u32, u32)> {
         match self {
             Variant::Split => None,
             Variant::Fused { br, wg } | Variant::FusedUniform { br, wg } => Some((br, wg)),
+            Variant::FusedSerial { wg } => Some(((p.cy / p.g).min(MAX_BR), wg)),
         }
     }
 }
@@ -166,14 +177,20 @@ struct Launch {
 
 /// The fused variant's dispatches (None where it does not apply to this block).
 fn plan(ctx: &GpuContext, v: Variant, p: &Params, blk: &Block) -> Result<Option<Vec<Launch>>> {
-    let Some((br, wg)) = v.shape() else {
+    let Some((br, wg)) = v.shape(p) else {
         return Ok(None);
     };
     // GroupNorm's own choice for this group size must be the serial sums the kernel repeats
     let serial = group_norm::Variant::for_shape(p.cy as usize, p.ly as usize, p.g as usize)
         == group_norm::Variant::Serial;
     let buffers = ctx.limits.max_storage_buffers_per_shader_stage;
-    let gpw = groups_per_workgroup(p, br, wg);
+    let serial_entry = matches!(v, Variant::FusedSerial { .. });
+    // the serial entry's invocations each take a whole group: no workgroup to fill
+    let gpw = if serial_entry {
+        1
+    } else {
+        groups_per_workgroup(p, br, wg)
+    };
     let fits = p.k <= MAX_K && buffers >= STORAGE_BUFFERS && gpw > 0;
     if !serial || !fits || blk.norm.variant == Some(group_norm::Variant::Workgroup) {
         return Ok(None);
@@ -194,15 +211,19 @@ fn plan(ctx: &GpuContext, v: Variant, p: &Params, blk: &Block) -> Result<Option<
     ];
     let max = ctx.limits.max_compute_workgroups_per_dimension;
     let grid = |q: &Params| -> Result<[u32; 3]> {
-        let cpg = q.cy / q.g;
-        let x = ((q.c1 - q.c0) / cpg).div_ceil(gpw);
-        if q.b > max {
+        let groups = (q.c1 - q.c0) / (q.cy / q.g);
+        let g = if serial_entry {
+            [(q.b * groups).div_ceil(wg), 1, 1]
+        } else {
+            [groups.div_ceil(gpw), q.b, 1]
+        };
+        if g.iter().any(|&n| n > max) {
             bail!(
-                "conv_norm: {} batch rows need more than {max} workgroups",
+                "conv_norm: {} batch rows x {groups} groups need more than {max} workgroups per dimension",
                 q.b
             );
         }
-        Ok([x, q.b, 1])
+        Ok(g)
     };
     let mut q = *p;
     q.gpw = gpw;
@@ -214,7 +235,8 @@ fn plan(ctx: &GpuContext, v: Variant, p: &Params, blk: &Block) -> Result<Option<
             groups: grid(&q)?,
         }]));
     }
-    // FusedUniform: chunks of batch rows x whole groups, each window on the uniform alignment
+    // the window entries: chunks of batch rows x whole groups, each window on the uniform
+    // alignment
     let u = |v: u32| v as usize;
     let align = (ctx.limits.min_uniform_buffer_offset_alignment / 4) as usize;
     let cpg = u(p.cy / p.g);
@@ -252,11 +274,13 @@ fn plan(ctx: &GpuContext, v: Variant, p: &Params, blk: &Block) -> Result<Option<
 }
 
 fn kernel(ctx: &GpuContext, v: Variant, p: &Params) -> Result<Arc<Kernel>> {
-    let (entry, (br, wg)) = match v {
-        Variant::Fused { br, wg } => ("forward_norm", (br, wg)),
-        Variant::FusedUniform { br, wg } => ("forward_norm_uniform", (br, wg)),
+    let entry = match v {
+        Variant::Fused { .. } => "forward_norm",
+        Variant::FusedUniform { .. } => "forward_norm_uniform",
+        Variant::FusedSerial { .. } => "forward_norm_serial",
         Variant::Split => bail!("conv_norm: the split variant has no kernel of its own"),
     };
+    let (br, wg) = v.shape(p).expect("a fused variant");
     let consts = [("WG", wg as f64), ("BR", br as f64), ("KT", p.k as f64)];
     ctx.kernel(SHADER, entry, &consts)
 }

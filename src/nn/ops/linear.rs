@@ -23,6 +23,7 @@ const TN: usize = 4;
 const COLSUM_WG: usize = 64;
 const ACCUMULATE: u32 = 1;
 const BIAS: u32 = 2;
+const MISH: u32 = 4;
 
 /// Mirrors `Params` in the shader (checked by a layout test).
 #[repr(C)]
@@ -113,6 +114,8 @@ pub struct Gemm<'a> {
     pub depth: usize,
     /// Add into `c` instead of overwriting it.
     pub accumulate: bool,
+    /// Also write mish(c) here, laid out as `c` (an MLP's activation, without a second pass).
+    pub act: Option<&'a Tensor>,
 }
 
 fn u32_of(what: &str, v: usize) -> Result<u32> {
@@ -150,6 +153,10 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     if g.bias.is_some() {
         flags |= BIAS;
     }
+    if let Some(act) = g.act {
+        Operand { t: act, ..g.c }.check(g.batch, g.rows, g.cols)?;
+        flags |= MISH;
+    }
     let p = Params {
         rows: u32_of("rows", g.rows)?,
         cols: u32_of("cols", g.cols)?,
@@ -171,7 +178,7 @@ pub fn gemm(ctx: &GpuContext, batch: &mut Batch, g: &Gemm) -> Result<()> {
     };
     let v = Variant::for_gemm(g);
     let mode = mode(ctx, g, &p, v)?;
-    record(batch, plan(ctx, g, &p, v, mode, g.c.t)?)
+    record(batch, plan(ctx, g, &p, v, mode, (g.c.t, g.act))?)
 }
 
 /// Records a product's dispatches, each counted with its multiply-adds.
@@ -299,14 +306,15 @@ pub fn uniform_plan(g: &Gemm, align: usize) -> Option<Vec<Chunk>> {
     Some(out)
 }
 
-/// The dispatches of `g` (parameters `p`, entry `v`) in `mode`, writing into `c`.
+/// The dispatches of `g` (parameters `p`, entry `v`) in `mode`, writing into `c` (and mish(c)
+/// into `act`).
 fn plan(
     ctx: &GpuContext,
     g: &Gemm,
     p: &Params,
     v: Variant,
     mode: Mode,
-    c: &Tensor,
+    (c, act): (&Tensor, Option<&Tensor>),
 ) -> Result<Vec<Launch>> {
     let (wgx, wgy) = tiling(ctx);
     let mut consts = vec![("WGX", wgx as f64), ("WGY", wgy as f64)];
@@ -334,11 +342,14 @@ fn plan(
             anyhow::anyhow!("tensor `{}`: no uniform window at element {at}", t.name)
         })
     };
+    // without the epilogue the shader never writes binding 9: the spare buffer fills it
+    let spare = ctx.spare()?;
     let storage: Vec<(u32, Bind)> = vec![
         (ia, g.a.t.into()),
         (ib, g.b.t.into()),
         (3, bias.into()),
         (4, c.into()),
+        (9, act.unwrap_or(&spare).into()),
     ];
     let binds = |wa: Bind, wb: Bind| -> Vec<(u32, Bind)> {
         // the storage bindings stay: the path the override compiles away still names them
@@ -413,7 +424,12 @@ fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
             }
             let out = scratch.as_ref().expect("made above");
             let mut batch = ctx.batch("linear tuning");
-            record(&mut batch, plan(ctx, g, p, v, m, out)?)?;
+            // timed without the Mish epilogue: both modes write it alike
+            let q = Params {
+                flags: p.flags & !MISH,
+                ..*p
+            };
+            record(&mut batch, plan(ctx, g, &q, v, m, (out, None))?)?;
             let t0 = std::time::Instant::now();
             batch.run()?;
             Ok(t0.elapsed().as_secs_f64())
@@ -600,7 +616,22 @@ pub fn forward(
     b: Option<&Tensor>,
     y: &Tensor,
 ) -> Result<()> {
+    forward_act(ctx, batch, (x, w, b), y, None)
+}
+
+/// `forward`, and where `act` is given mish(y) into it in the same dispatch (the values
+/// `mish::forward` of y would write).
+pub fn forward_act(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    (x, w, b): (&Tensor, &Tensor, Option<&Tensor>),
+    y: &Tensor,
+    act: Option<&Tensor>,
+) -> Result<()> {
     let d = dims(x, w, b, y)?;
+    if let Some(a) = act {
+        a.expect_shape(&y.shape)?;
+    }
     let bias_batch = |b: &Tensor| if b.shape.len() == 2 { d.out } else { 0 };
     gemm(
         ctx,
@@ -615,6 +646,7 @@ pub fn forward(
             cols: d.out,
             depth: d.inp,
             accumulate: false,
+            act,
         },
     )
 }
@@ -663,6 +695,7 @@ pub fn backward(
                     cols: d.inp,
                     depth: d.out,
                     accumulate: grads.accumulate || z > 0,
+                    act: None,
                 },
             )?;
         }
@@ -690,6 +723,7 @@ pub fn backward(
                 cols: d.inp,
                 depth: rows,
                 accumulate: grads.accumulate,
+                act: None,
             },
         )?;
     }

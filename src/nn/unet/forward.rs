@@ -56,6 +56,23 @@ impl TemporalUnet {
         Ok(y)
     }
 
+    /// Linear(`name`) of `h` into workspace tensor `out` and its Mish into `act`, one dispatch;
+    /// returns the Mish.
+    fn linear_mish_fwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        (name, h): (&str, &Tensor),
+        (out, act): (&str, &str),
+    ) -> Result<Tensor> {
+        let w = self.p(&format!("{name}.weight"))?;
+        let bias = self.p(&format!("{name}.bias"))?;
+        let shape = [h.shape[0], w.shape[0]];
+        let (y, m) = (self.buf(ctx, out, &shape)?, self.buf(ctx, act, &shape)?);
+        linear::forward_act(ctx, batch, (h, &w, Some(&bias)), &y, Some(&m))?;
+        Ok(m)
+    }
+
     fn mish_fwd(
         &mut self,
         ctx: &GpuContext,
@@ -173,14 +190,21 @@ impl TemporalUnet {
         let s = self.buf(ctx, "temb_sin", &[b, dim])?;
         let table = self.time_table.clone();
         embed::sinusoidal(ctx, batch, t, &table, &s)?;
-        let h0 = self.linear_fwd(ctx, batch, "time_mlp.lin0", &s, "time_mlp.h0")?;
-        let m0 = self.mish_fwd(ctx, batch, &h0, "time_mlp.m0")?;
-        let e = match cond {
-            // without returns e is the time embedding itself: written in place, no copy
+        let m0 = self.linear_mish_fwd(
+            ctx,
+            batch,
+            ("time_mlp.lin0", &s),
+            ("time_mlp.h0", "time_mlp.m0"),
+        )?;
+        let me = match cond {
+            // without returns e is the time embedding itself: written in place, no copy, and
+            // its Mish by the same dispatch
             None => {
-                let e = self.linear_fwd(ctx, batch, "time_mlp.lin1", &m0, "emb")?;
-                self.ws.tensors.insert("temb".into(), e.clone());
-                e
+                let me =
+                    self.linear_mish_fwd(ctx, batch, ("time_mlp.lin1", &m0), ("emb", "emb_mish"))?;
+                let e = self.saved("emb")?;
+                self.ws.tensors.insert("temb".into(), e);
+                me
             }
             Some((ret, mask)) => {
                 let temb = self.linear_fwd(ctx, batch, "time_mlp.lin1", &m0, "temb")?;
@@ -197,10 +221,18 @@ impl TemporalUnet {
                 )?;
                 // the returns MLP's first weight gradient reads its input
                 self.ws.tensors.insert("returns".into(), ret.clone());
-                let r0 = self.linear_fwd(ctx, batch, "returns_mlp.lin0", ret, "returns_mlp.h0")?;
-                let r0m = self.mish_fwd(ctx, batch, &r0, "returns_mlp.m0")?;
-                let r1 = self.linear_fwd(ctx, batch, "returns_mlp.lin1", &r0m, "returns_mlp.h1")?;
-                let r1m = self.mish_fwd(ctx, batch, &r1, "returns_mlp.m1")?;
+                let r0m = self.linear_mish_fwd(
+                    ctx,
+                    batch,
+                    ("returns_mlp.lin0", ret),
+                    ("returns_mlp.h0", "returns_mlp.m0"),
+                )?;
+                let r1m = self.linear_mish_fwd(
+                    ctx,
+                    batch,
+                    ("returns_mlp.lin1", &r0m),
+                    ("returns_mlp.h1", "returns_mlp.m1"),
+                )?;
                 let r2 =
                     self.linear_fwd(ctx, batch, "returns_mlp.lin2", &r1m, "returns_mlp.out")?;
                 embed::copy_channels(
@@ -212,10 +244,9 @@ impl TemporalUnet {
                     mask,
                     false,
                 )?;
-                e
+                self.mish_fwd(ctx, batch, &e, "emb_mish")?
             }
         };
-        let me = self.mish_fwd(ctx, batch, &e, "emb_mish")?;
         for r in cfg.res_blocks() {
             let emb = format!("{}.emb", r.name);
             self.linear_fwd(ctx, batch, &emb, &me, &names::emb_out(&r.name))?;
@@ -368,6 +399,7 @@ impl TemporalUnet {
             cols: obs,
             depth: dim,
             accumulate: false,
+            act: None,
         };
         linear::gemm(ctx, batch, &g)?;
         Ok(y)
