@@ -77,22 +77,28 @@ impl Outputs {
 /// Epilogues: (add the embedding, add the residual and copy).
 const POSTS: [(bool, bool); 3] = [(false, false), (true, false), (true, true)];
 
+/// The GroupNorm half of a block: z, y and stats of `out`.
+fn norm<'a>(s: Shape, inp: &'a Inputs, out: &'a Outputs) -> Norm<'a> {
+    let [z, y, stats, ..] = &out.0;
+    Norm {
+        x: z,
+        gamma: &inp.gamma,
+        beta: &inp.beta,
+        groups: s.g,
+        y,
+        stats,
+        variant: None,
+    }
+}
+
 /// Records the block with `post` into `bt` (variant as forced by the caller).
 fn record(bt: &mut Batch, s: Shape, inp: &Inputs, out: &Outputs, (emb, res): (bool, bool)) {
-    let [z, y, stats, act, wide] = &out.0;
+    let [.., act, wide] = &out.0;
     let block = Block {
         x: &inp.x,
         w: &inp.w,
         bias: &inp.bias,
-        norm: Norm {
-            x: z,
-            gamma: &inp.gamma,
-            beta: &inp.beta,
-            groups: s.g,
-            y,
-            stats,
-            variant: None,
-        },
+        norm: norm(s, inp, out),
         act,
         post: Epilogue {
             emb: emb.then_some((&inp.emb, 2)),
@@ -284,18 +290,10 @@ fn bad_blocks_are_named_errors() {
     let s = SHAPES[1];
     let inp = Inputs::new(s, 90);
     let out = Outputs::new(s);
-    let [z, y, stats, act, _] = &out.0;
+    let act = &out.0[3];
     let even = up("even_w", &[s.cy, s.cx, 4], &data(s.cy * s.cx * 4, 1));
     let short = up("short_emb", &[1, s.cy], &data(s.cy, 2));
-    let norm = Norm {
-        x: z,
-        gamma: &inp.gamma,
-        beta: &inp.beta,
-        groups: s.g,
-        y,
-        stats,
-        variant: None,
-    };
+    let norm = norm(s, &inp, &out);
     let block = |w, emb| Block {
         x: &inp.x,
         w,

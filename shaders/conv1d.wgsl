@@ -396,12 +396,10 @@ fn transposed_taps(cols: vec4<u32>) -> Taps {
     return t;
 }
 
-@compute @workgroup_size(WG)
-fn forward_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let o0 = wid.y * BR;
-    let cols = columns4(wid, lid);
-    let t = forward_taps(cols);
-    let wrow = rows(o0, p.cy, p.cx * KT);
+// The forward's sums of BR channels (weight rows at `wrow`) x 4 columns (taps `t`): input
+// channels outer, taps inner, one fused multiply-add each; x and w from storage. Shared by
+// forward_blocked and conv_norm.wgsl's storage entry, so the two sum alike.
+fn forward_sums(t: Taps, wrow: array<u32, MAX_BR>) -> array<vec4<f32>, MAX_BR> {
     var acc: array<vec4<f32>, MAX_BR>;
     for (var i = 0u; i < p.cx; i++) {
         for (var j = 0u; j < KT; j++) {
@@ -411,6 +409,14 @@ fn forward_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
             }
         }
     }
+    return acc;
+}
+
+@compute @workgroup_size(WG)
+fn forward_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * BR;
+    let cols = columns4(wid, lid);
+    var acc = forward_sums(forward_taps(cols), rows(o0, p.cy, p.cx * KT));
     store_blocked(&acc, cols, 0u, o0, p.cy, p.cy, p.ly);
 }
 
@@ -563,13 +569,8 @@ fn su_gather(at: vec4<u32>, inside: vec4<bool>) -> vec4<f32> {
     return select(vec4(0.0), vec4(su_at(at.x), su_at(at.y), su_at(at.z), su_at(at.w)), inside);
 }
 
-// su = the chunk's x rows, wu = the weight rows of output channels c0..c1.
-@compute @workgroup_size(WG)
-fn forward_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let o0 = p.c0 + wid.y * BR;
-    let cols = columns4(wid, lid);
-    let t = forward_taps(cols);
-    let wrow = rows(o0 - p.c0, p.c1 - p.c0, p.cx * KT);
+// forward_sums through the windows: su = the chunk's x rows, wu = its weight rows.
+fn forward_sums_uniform(t: Taps, wrow: array<u32, MAX_BR>) -> array<vec4<f32>, MAX_BR> {
     var acc: array<vec4<f32>, MAX_BR>;
     for (var i = 0u; i < p.cx; i++) {
         for (var j = 0u; j < KT; j++) {
@@ -579,6 +580,15 @@ fn forward_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
             }
         }
     }
+    return acc;
+}
+
+// su = the chunk's x rows, wu = the weight rows of output channels c0..c1.
+@compute @workgroup_size(WG)
+fn forward_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = p.c0 + wid.y * BR;
+    let cols = columns4(wid, lid);
+    var acc = forward_sums_uniform(forward_taps(cols), rows(o0 - p.c0, p.c1 - p.c0, p.cx * KT));
     store_blocked(&acc, cols, p.b0 * p.ly, o0, p.c1, p.cy, p.ly);
 }
 

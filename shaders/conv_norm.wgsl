@@ -6,9 +6,9 @@
 // A workgroup owns one batch row and `gpw` whole groups of output channels; each invocation
 // BR of those channels x 4 neighbouring positions (one such task per invocation: the host
 // picks gpw so the tasks fit WG). Three phases:
-//   1. the conv, summed as forward_blocked sums it (input channels outer, taps inner, the same
-//      fused multiply-adds) and stored by the same store_blocked / put() (z = 0 + sum + bias),
-//      into dst (the backward reads it);
+//   1. the conv, summed by conv1d.wgsl's forward_sums (or its window twin) as forward_blocked
+//      sums it and stored by the same store_blocked / put() (z = 0 + sum + bias), into dst
+//      (the backward reads it);
 //   2. per group, one invocation: the mean and biased variance of z read back from dst, in
 //      group_norm.wgsl's serial order (shifted by the group's first value), saved to nstats;
 //   3. the workgroup's outputs, WG apart: normalised, Mish and the epilogue, in
@@ -71,17 +71,7 @@ fn task_columns(t: Task) -> vec4<u32> {
 @compute @workgroup_size(WG)
 fn forward_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let t = task(wid, lid);
-    let taps = forward_taps(task_columns(t));
-    let wrow = rows(t.ch0, p.cy, p.cx * KT);
-    var acc: array<vec4<f32>, MAX_BR>;
-    for (var i = 0u; i < p.cx; i++) {
-        for (var j = 0u; j < KT; j++) {
-            let xv = gather4(taps.pos[j] + i * p.lx, taps.inside[j]);
-            for (var u = 0u; u < BR; u++) {
-                acc[u] = fma(vec4(w[wrow[u] + i * KT + j]), xv, acc[u]);
-            }
-        }
-    }
+    var acc = forward_sums(forward_taps(task_columns(t)), rows(t.ch0, p.cy, p.cx * KT));
     norm_block(t, lid, &acc);
 }
 
@@ -89,17 +79,8 @@ fn forward_norm(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
 @compute @workgroup_size(WG)
 fn forward_norm_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let t = task(wid, lid);
-    let taps = forward_taps(task_columns(t));
     let wrow = rows(t.ch0 - p.c0, p.c1 - p.c0, p.cx * KT);
-    var acc: array<vec4<f32>, MAX_BR>;
-    for (var i = 0u; i < p.cx; i++) {
-        for (var j = 0u; j < KT; j++) {
-            let xv = su_gather(taps.pos[j] + i * p.lx, taps.inside[j]);
-            for (var u = 0u; u < BR; u++) {
-                acc[u] = fma(vec4(wu_at(wrow[u] + i * KT + j)), xv, acc[u]);
-            }
-        }
-    }
+    var acc = forward_sums_uniform(forward_taps(task_columns(t)), wrow);
     norm_block(t, lid, &acc);
 }
 
@@ -183,16 +164,7 @@ fn forward_norm_serial(@builtin(global_invocation_id) gid: vec3<u32>) {
         let wrow = rows(c - p.c0, p.c1 - p.c0, p.cx * KT);
         for (var l0 = 0u; l0 < p.ly; l0 += 4u) {
             let cols = row * p.ly + min(vec4(l0) + vec4(0u, 1u, 2u, 3u), vec4(p.ly - 1u));
-            let taps = forward_taps(cols);
-            var acc: array<vec4<f32>, MAX_BR>;
-            for (var i = 0u; i < p.cx; i++) {
-                for (var j = 0u; j < KT; j++) {
-                    let xv = su_gather(taps.pos[j] + i * p.lx, taps.inside[j]);
-                    for (var u = 0u; u < BR; u++) {
-                        acc[u] = fma(vec4(wu_at(wrow[u] + i * KT + j)), xv, acc[u]);
-                    }
-                }
-            }
+            var acc = forward_sums_uniform(forward_taps(cols), wrow);
             store_blocked(&acc, cols, p.b0 * p.ly, c, end, p.cy, p.ly);
         }
     }
