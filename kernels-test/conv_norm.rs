@@ -125,7 +125,7 @@ fn same_bits(a: &[f32], b: &[f32]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
 }
 
-const SHAPES: [Shape; 4] = [
+const SHAPES: [Shape; 5] = [
     // two channels a group, a length that is not a multiple of 4
     Shape {
         b: 3,
@@ -151,6 +151,15 @@ const SHAPES: [Shape; 4] = [
         cy: 8,
         l: 1,
         k: 3,
+        g: 8,
+    },
+    // 24 channels a group (the serial entry's blocks of 16 and 8), n = 192
+    Shape {
+        b: 2,
+        cx: 5,
+        cy: 192,
+        l: 8,
+        k: 5,
         g: 8,
     },
     // 4 groups of 6 channels, length 12
@@ -204,13 +213,14 @@ fn uniform_chunks_cut_rows_and_groups_and_agree_bit_for_bit() {
     let (want, _) = run_variant(Variant::Split, s, &inp, post);
     for v in [
         Variant::FusedUniform { br: 8, wg: 64 },
+        Variant::FusedSerial { wg: 8 },
         Variant::Fused { br: 4, wg: 16 },
     ] {
         let (got, n) = run_variant(v, s, &inp, post);
-        let chunks = if matches!(v, Variant::FusedUniform { .. }) {
-            8
-        } else {
+        let chunks = if matches!(v, Variant::Fused { .. }) {
             1
+        } else {
+            8
         };
         assert_eq!(n, chunks, "{}: dispatches", v.label());
         for i in 0..5 {

@@ -442,41 +442,40 @@ fn every_gemm_variant_matches_a_strided_loop() {
 }
 
 /// The Mish epilogue: `forward_act` writes y bit for bit as `forward` does and act as
-/// mish::forward of y would, in both memory paths, on a batched shape with ragged edges (and
-/// large values past Mish's threshold through the bias); a mis-shaped act is refused by name.
+/// mish::forward of y would, in both memory paths (the uniform one cut into two dispatches, so
+/// the forced mode is the one that ran), on a batched shape with ragged edges and values past
+/// Mish's threshold through the bias; a mis-shaped act is refused by name.
 #[test]
 fn mish_epilogue_writes_what_the_mish_kernel_would() {
     use adaplan::gpu::tune::{self, Variant as _};
     use adaplan::nn::ops::mish;
     let c = ctx();
-    let (m, n, i, o) = (3, 7, 12, 9);
+    // A: 3 entries of 600 x 12 floats, 21600 in all: more than one 16384-float window holds
+    let (m, n, i, o) = (3, 600, 12, 9);
     let x = up("x", &[m, n, i], &data(m * n * i, 31));
     let w = up("w", &[m, o, i], &data(m * o * i, 32));
     let bias: Vec<f32> = (data(m * o, 33).into_iter().enumerate())
         .map(|(k, v)| if k % 4 == 1 { 30.0 } else { v })
         .collect();
     let b = up("b", &[m, o], &bias);
-    for mode in [linear::Mode::Storage, linear::Mode::Uniform] {
+    let bits = |t: &adaplan::gpu::Tensor| read(t).iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    for (mode, dispatches) in [(linear::Mode::Storage, 1), (linear::Mode::Uniform, 2)] {
         let _forced = tune::force(linear::FAMILY, mode.label());
-        let (y0, a0, y1, a1) = (
-            poisoned("y0", &[m, n, o]),
-            poisoned("a0", &[m, n, o]),
-            poisoned("y1", &[m, n, o]),
-            poisoned("a1", &[m, n, o]),
-        );
+        let [y0, a0, y1, a1] = ["y0", "a0", "y1", "a1"].map(|s| poisoned(s, &[m, n, o]));
         let mut batch = c.batch("mish epilogue");
         linear::forward(c, &mut batch, &x, &w, Some(&b), &y0).unwrap();
         mish::forward(c, &mut batch, &y0, &a0).unwrap();
-        linear::forward_act(c, &mut batch, (&x, &w, Some(&b)), &y1, Some(&a1)).unwrap();
+        let before = batch.len();
+        linear::forward_act(c, &mut batch, &x, &w, Some(&b), &y1, &a1).unwrap();
+        assert_eq!(batch.len() - before, dispatches, "{mode:?}: dispatches");
         batch.run().unwrap();
-        let (a0, a1) = (read(&a0), read(&a1));
-        assert!(a0.iter().all(|v| v.is_finite()), "{mode:?}");
-        assert_eq!(read(&y0), read(&y1), "{mode:?}: y");
-        assert_eq!(a0, a1, "{mode:?}: act");
+        assert!(read(&a0).iter().all(|v| v.is_finite()), "{mode:?}");
+        assert_eq!(bits(&y0), bits(&y1), "{mode:?}: y");
+        assert_eq!(bits(&a0), bits(&a1), "{mode:?}: act");
     }
     let short = poisoned("short_act", &[m, n, o - 1]);
     let y = poisoned("y", &[m, n, o]);
     let mut batch = c.batch("bad act");
-    let e = linear::forward_act(c, &mut batch, (&x, &w, Some(&b)), &y, Some(&short)).unwrap_err();
+    let e = linear::forward_act(c, &mut batch, &x, &w, Some(&b), &y, &short).unwrap_err();
     assert!(e.to_string().contains("short_act"), "{e}");
 }

@@ -62,10 +62,15 @@ fn task(wid: vec3<u32>, lid: u32) -> Task {
     return t;
 }
 
-// The task's (b, l) columns over the chunk's rows, positions past the row's end clamped to
-// its last (computed, never stored).
+// The (b, l) columns of positions l0 .. l0 + 3 of chunk row `row`, those past the row's end
+// clamped to its last: computed again and stored again by the same invocation with the same
+// value (the blocks' stores never accumulate), so no branch is needed.
+fn row_columns(row: u32, l0: u32) -> vec4<u32> {
+    return row * p.ly + min(vec4(l0) + vec4(0u, 1u, 2u, 3u), vec4(p.ly - 1u));
+}
+
 fn task_columns(t: Task) -> vec4<u32> {
-    return t.row * p.ly + min(vec4(t.l0) + vec4(0u, 1u, 2u, 3u), vec4(p.ly - 1u));
+    return row_columns(t.row, t.l0);
 }
 
 @compute @workgroup_size(WG)
@@ -163,7 +168,7 @@ fn forward_norm_serial(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var c = grp * cpg; c < end; c += BR) {
         let wrow = rows(c - p.c0, p.c1 - p.c0, p.cx * KT);
         for (var l0 = 0u; l0 < p.ly; l0 += 4u) {
-            let cols = row * p.ly + min(vec4(l0) + vec4(0u, 1u, 2u, 3u), vec4(p.ly - 1u));
+            let cols = row_columns(row, l0);
             var acc = forward_sums_uniform(forward_taps(cols), wrow);
             store_blocked(&acc, cols, p.b0 * p.ly, c, end, p.cy, p.ly);
         }

@@ -51,8 +51,9 @@ const MISH: u32 = 4u;
 // The same buffers as a and b, read four elements at a time by gemm_kdot and gemm_bvec.
 @group(0) @binding(5) var<storage, read> a4: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> b4: array<vec4<f32>>;
-// The MISH epilogue's output (every GEMM entry binds it; the host fills the slot when unused).
-@group(0) @binding(9) var<storage, read_write> act: array<f32>;
+// The MISH epilogue's output `act` is declared ahead of this file too: a storage binding 9 in
+// the `linear_act` and `linear_uniform_act` modules (shaders/include/linear_act.wgsl), a private
+// stand-in in the others (linear_no_act.wgsl).
 
 // Whether every entry reads A and B through the 64 KiB uniform windows au and bu instead of
 // storage: on lavapipe a storage load runs lane by lane and a uniform one as a vector gather

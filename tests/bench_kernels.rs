@@ -38,6 +38,7 @@ fn toy_bench(k: usize) -> String {
 fn kernel_bench_reports_every_family() {
     let md = toy_bench(3);
     let tables = md.split("## One training step").nth(1).unwrap();
+    // each a prefix of kernel rows: `conv_norm::forward_norm` stands for any fused block entry
     for k in [
         "conv1d::forward",
         "conv1d::weight_grad",

@@ -5,7 +5,7 @@
 //! clock, best of a few). Both phases run for two sides, alternated, best of two rounds each:
 //! with the conv kernels the tuner (or the default) chooses, and a baseline on a second device
 //! whose shaders carry wgpu's loop counters, with the first conv kernels
-//! (`conv1d::Variant::Direct`). The ceiling is the best linear GEMM variant on a square
+//! (`conv1d::Variant::Direct`) and the U-Net blocks split (`conv_norm::Variant::Split`). The ceiling is the best linear GEMM variant on a square
 //! product.
 
 use super::flops;
@@ -16,7 +16,7 @@ use crate::diffusion::schedule::Schedule;
 use crate::gpu::tune;
 use crate::gpu::{GpuContext, Tensor};
 use crate::nn::ops::optim::Adam;
-use crate::nn::ops::{conv1d, linear};
+use crate::nn::ops::{conv_norm, conv1d, linear};
 use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
 use anyhow::Result;
 use std::time::Instant;
@@ -230,8 +230,10 @@ fn measure(ctx: &GpuContext, kb: &KernelBench) -> Result<Side> {
     let mut sample_families = Vec::new();
     add_families(&mut sample_families);
     for (name, g) in sample_families {
-        if name == "conv1d::forward" {
-            families.push(("sample:conv1d::forward", g));
+        match name {
+            "conv1d::forward" => families.push(("sample:conv1d::forward", g)),
+            conv_norm::FAMILY => families.push(("sample:conv_norm::forward", g)),
+            _ => {}
         }
     }
     let sample_wall_s = best_wall(2, || call().map(|_| ()))?;
@@ -261,6 +263,8 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
     let baseline = || {
         use crate::gpu::tune::Variant as _;
         let _forced = tune::force(conv1d::FAMILY, conv1d::Variant::Direct.label());
+        // the blocks as they ran before the fused kernel: Direct conv, then GroupNorm's act
+        let _split = tune::force(conv_norm::FAMILY, conv_norm::Variant::Split.label());
         measure(&old, kb)
     };
     let mut chosen = measure(ctx, kb)?;
@@ -304,7 +308,7 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         |what: &str, b: f64, c: f64| format!("| {what} | {b:.4} | {c:.4} | {:.2}x |\n", b / c);
     if let Some(base) = &base {
         out += &format!(
-            "\n## Against the first kernels, same run\n\nbaseline: the first conv kernels (direct), shaders with wgpu's loop counters; both sides share the rest (the GroupNorm epilogues, the embeddings once per sampling call, one compute pass per batch, shared bind groups); best of {ROUNDS} alternated rounds per side\n\n| seconds | baseline | now | speed-up |\n|---|---:|---:|---:|\n"
+            "\n## Against the first kernels, same run\n\nbaseline: the first conv kernels (direct) with each block's conv and GroupNorm -> Mish as two dispatches, shaders with wgpu's loop counters; both sides share the rest (the GroupNorm epilogues, the Linear -> Mish GEMMs, the embeddings once per sampling call, one compute pass per batch, shared bind groups); best of {ROUNDS} alternated rounds per side\n\n| seconds | baseline | now | speed-up |\n|---|---:|---:|---:|\n"
         );
         out += &row("training step, kernel time", base.train_s, chosen.train_s);
         out += &row(

@@ -24,6 +24,7 @@ pub const SHADERS: &[(&str, &str)] = &[
         concat!(
             include_str!("../../shaders/include/mish_parts.wgsl"),
             include_str!("../../shaders/include/linear_no_windows.wgsl"),
+            include_str!("../../shaders/include/linear_no_act.wgsl"),
             include_str!("../../shaders/linear.wgsl")
         ),
     ),
@@ -50,15 +51,37 @@ pub const SHADERS: &[(&str, &str)] = &[
 ];
 
 /// Modules assembled from a file of `SHADERS` with other declarations ahead of it: `linear`
-/// with its operands' uniform windows bound (`linear::Mode::Uniform`).
-pub const DERIVED: &[(&str, &str)] = &[(
-    "linear_uniform",
-    concat!(
-        include_str!("../../shaders/include/mish_parts.wgsl"),
-        include_str!("../../shaders/include/linear_windows.wgsl"),
-        include_str!("../../shaders/linear.wgsl")
+/// with its operands' uniform windows bound (`linear::Mode::Uniform`), with its Mish
+/// epilogue's output bound (`linear::forward_act`), or both.
+pub const DERIVED: &[(&str, &str)] = &[
+    (
+        "linear_uniform",
+        concat!(
+            include_str!("../../shaders/include/mish_parts.wgsl"),
+            include_str!("../../shaders/include/linear_windows.wgsl"),
+            include_str!("../../shaders/include/linear_no_act.wgsl"),
+            include_str!("../../shaders/linear.wgsl")
+        ),
     ),
-)];
+    (
+        "linear_act",
+        concat!(
+            include_str!("../../shaders/include/mish_parts.wgsl"),
+            include_str!("../../shaders/include/linear_no_windows.wgsl"),
+            include_str!("../../shaders/include/linear_act.wgsl"),
+            include_str!("../../shaders/linear.wgsl")
+        ),
+    ),
+    (
+        "linear_uniform_act",
+        concat!(
+            include_str!("../../shaders/include/mish_parts.wgsl"),
+            include_str!("../../shaders/include/linear_windows.wgsl"),
+            include_str!("../../shaders/include/linear_act.wgsl"),
+            include_str!("../../shaders/linear.wgsl")
+        ),
+    ),
+];
 
 pub fn source(name: &str) -> Option<&'static str> {
     SHADERS

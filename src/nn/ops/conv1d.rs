@@ -192,7 +192,7 @@ pub enum Variant {
 }
 
 /// Taps the blocked and window entries hold per invocation (the shader's MAX_K).
-const MAX_K: u32 = 8;
+pub(crate) const MAX_K: u32 = 8;
 /// Taps the tiled entry's workgroup tiles hold (the shader's TILE_K), and its tile edge.
 const TILE_K: u32 = 5;
 const TILE: u32 = 64;

@@ -14,10 +14,10 @@ const SHADER: &str = "conv_norm";
 pub const FAMILY: &str = "conv_norm::forward";
 /// Groups a workgroup holds at most (the shader's MAX_GPW).
 const MAX_GPW: usize = 64;
-/// Taps and channels an invocation holds (conv1d.wgsl's MAX_K, MAX_BR).
-const MAX_K: u32 = 8;
+/// Channels an invocation holds (conv1d.wgsl's MAX_BR).
 const MAX_BR: u32 = 16;
-/// Storage buffers the storage entry binds (the window entry binds two fewer).
+/// Storage buffers the storage entry binds (the window entries bind two fewer: x and w come
+/// through uniform windows).
 const STORAGE_BUFFERS: u32 = 12;
 const FLAG_BIAS: u32 = 1;
 
@@ -35,7 +35,8 @@ pub enum Variant {
     FusedUniform { br: u32, wg: u32 },
     /// `forward_norm_serial` (meant for CPU adapters): `FusedUniform`'s windows and chunks, one
     /// invocation per (batch row, group) doing its whole block, no barriers; its register block
-    /// is the group's channels (up to 16), so no row of it is wasted.
+    /// is the group's channels (in blocks of up to 16), so at up to 16 channels a group no row
+    /// of it is wasted.
     FusedSerial { wg: u32 },
 }
 
@@ -134,16 +135,19 @@ impl Outputs {
 
 /// Checks the block and returns the conv's geometry with the fused entries' fields filled.
 fn params(blk: &Block) -> Result<Params> {
-    let k = blk.w.shape.get(2).copied().unwrap_or(0);
-    if k % 2 == 0 {
-        bail!(
-            "conv_norm: weight `{}` {:?} needs an odd kernel (same-length conv)",
+    let n = &blk.norm;
+    let k = match blk.w.shape[..] {
+        [_, _, k] if k % 2 == 1 => k,
+        _ => bail!(
+            "conv_norm: weight `{}` {:?} must be [C_out, C_in, k] with k odd (a same-length conv)",
             blk.w.name,
             blk.w.shape
-        );
-    }
-    let n = &blk.norm;
+        ),
+    };
     let mut p = conv1d::geometry(blk.x, blk.w, n.x, Geom::new(1, k / 2))?;
+    if [p.b, p.cx, p.lx, p.cy].contains(&0) {
+        bail!("conv_norm: `{}` {:?} is empty", blk.x.name, blk.x.shape);
+    }
     blk.bias.expect_shape(&[p.cy as usize])?;
     let g = group_norm::params(n.x, n.gamma, n.groups, &[n.beta, n.y, n.stats, blk.act])?;
     n.stats
@@ -180,10 +184,14 @@ fn plan(ctx: &GpuContext, v: Variant, p: &Params, blk: &Block) -> Result<Option<
     let Some((br, wg)) = v.shape(p) else {
         return Ok(None);
     };
-    // GroupNorm's own choice for this group size must be the serial sums the kernel repeats
-    let serial = group_norm::Variant::for_shape(p.cy as usize, p.ly as usize, p.g as usize)
-        == group_norm::Variant::Serial;
+    // the GroupNorm the split pair would run must be the serial sums the kernel repeats
+    let by_size = || group_norm::Variant::for_shape(p.cy as usize, p.ly as usize, p.g as usize);
+    let serial = blk.norm.variant.unwrap_or_else(by_size) == group_norm::Variant::Serial;
     let buffers = ctx.limits.max_storage_buffers_per_shader_stage;
+    let needs = match v {
+        Variant::Fused { .. } => STORAGE_BUFFERS,
+        _ => STORAGE_BUFFERS - 2,
+    };
     let serial_entry = matches!(v, Variant::FusedSerial { .. });
     // the serial entry's invocations each take a whole group: no workgroup to fill
     let gpw = if serial_entry {
@@ -191,8 +199,8 @@ fn plan(ctx: &GpuContext, v: Variant, p: &Params, blk: &Block) -> Result<Option<
     } else {
         groups_per_workgroup(p, br, wg)
     };
-    let fits = p.k <= MAX_K && buffers >= STORAGE_BUFFERS && gpw > 0;
-    if !serial || !fits || blk.norm.variant == Some(group_norm::Variant::Workgroup) {
+    let fits = p.k <= conv1d::MAX_K && buffers >= needs && gpw > 0;
+    if !serial || !fits {
         return Ok(None);
     }
     let n = &blk.norm;
@@ -297,7 +305,8 @@ fn record(
         if v != Variant::Split {
             bail!("conv_norm: variant {} does not apply here", v.label());
         }
-        let g = Geom::new(1, blk.w.shape[2] / 2);
+        let p = params(blk)?;
+        let g = Geom::new(1, p.pad as usize);
         conv1d::forward(ctx, batch, blk.x, blk.w, Some(blk.bias), blk.norm.x, g)?;
         return group_norm::forward_act(ctx, batch, &blk.norm, blk.act, blk.post);
     };

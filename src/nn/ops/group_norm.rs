@@ -184,7 +184,7 @@ impl Epilogue<'_> {
         if let Some((e, row0)) = self.emb {
             if e.shape.len() != 2 || e.shape[1] != c || e.shape[0] < row0 + b {
                 bail!(
-                    "group_norm: embedding `{}` {:?} has no rows {row0}..{} of {c} channels",
+                    "epilogue: embedding `{}` {:?} has no rows {row0}..{} of {c} channels",
                     e.name,
                     e.shape,
                     row0 + b
@@ -204,7 +204,7 @@ impl Epilogue<'_> {
                 && off + c <= dst.shape[1];
             if !fits {
                 bail!(
-                    "group_norm: channels {off}..{} of `{}` {:?} do not take act [{b}, {c}, {l}]",
+                    "epilogue: channels {off}..{} of `{}` {:?} do not take act [{b}, {c}, {l}]",
                     off + c,
                     dst.name,
                     dst.shape

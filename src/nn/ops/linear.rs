@@ -318,12 +318,14 @@ fn plan(
 ) -> Result<Vec<Launch>> {
     let (wgx, wgy) = tiling(ctx);
     let mut consts = vec![("WGX", wgx as f64), ("WGY", wgy as f64)];
-    let shader = match mode {
-        Mode::Storage => SHADER,
-        Mode::Uniform => {
-            consts.push(("UNIFORM", 1.0));
-            "linear_uniform"
-        }
+    if mode == Mode::Uniform {
+        consts.push(("UNIFORM", 1.0));
+    }
+    let shader = match (mode, act.is_some()) {
+        (Mode::Storage, false) => SHADER,
+        (Mode::Uniform, false) => "linear_uniform",
+        (Mode::Storage, true) => "linear_act",
+        (Mode::Uniform, true) => "linear_uniform_act",
     };
     let kernel = ctx.kernel(shader, v.entry_point(), &consts)?;
     let grid = |rows: usize, entries: usize| {
@@ -342,15 +344,13 @@ fn plan(
             anyhow::anyhow!("tensor `{}`: no uniform window at element {at}", t.name)
         })
     };
-    // without the epilogue the shader never writes binding 9: the spare buffer fills it
-    let spare = ctx.spare()?;
-    let storage: Vec<(u32, Bind)> = vec![
+    let mut storage: Vec<(u32, Bind)> = vec![
         (ia, g.a.t.into()),
         (ib, g.b.t.into()),
         (3, bias.into()),
         (4, c.into()),
-        (9, act.unwrap_or(&spare).into()),
     ];
+    storage.extend(act.map(|t| (9, t.into())));
     let binds = |wa: Bind, wb: Bind| -> Vec<(u32, Bind)> {
         // the storage bindings stay: the path the override compiles away still names them
         let mut b = storage.clone();
@@ -409,7 +409,12 @@ fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
     let align = (ctx.limits.min_uniform_buffer_offset_alignment / 4) as usize;
     // planned only if asked (a resolved storage choice never plans the windows)
     let windows = std::cell::OnceCell::new();
-    let shape = || format!("{v:?} z{} {p:?}", g.batch);
+    // the key leaves the epilogue out: it is timed without it (below), both modes write it alike
+    let q = Params {
+        flags: p.flags & !MISH,
+        ..*p
+    };
+    let shape = || format!("{v:?} z{} {q:?}", g.batch);
     let mut scratch = None;
     tune::choose(
         ctx,
@@ -424,11 +429,6 @@ fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
             }
             let out = scratch.as_ref().expect("made above");
             let mut batch = ctx.batch("linear tuning");
-            // timed without the Mish epilogue: both modes write it alike
-            let q = Params {
-                flags: p.flags & !MISH,
-                ..*p
-            };
             record(&mut batch, plan(ctx, g, &q, v, m, (out, None))?)?;
             let t0 = std::time::Instant::now();
             batch.run()?;
@@ -616,12 +616,26 @@ pub fn forward(
     b: Option<&Tensor>,
     y: &Tensor,
 ) -> Result<()> {
-    forward_act(ctx, batch, (x, w, b), y, None)
+    record_forward(ctx, batch, (x, w, b), y, None)
 }
 
-/// `forward`, and where `act` is given mish(y) into it in the same dispatch (the values
-/// `mish::forward` of y would write).
+/// `forward`, and mish(y) into `act` in the same dispatch (the values `mish::forward` of y
+/// would write).
 pub fn forward_act(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    y: &Tensor,
+    act: &Tensor,
+) -> Result<()> {
+    act.expect_shape(&y.shape)?;
+    record_forward(ctx, batch, (x, w, b), y, Some(act))
+}
+
+/// `y = x W^T + b` (and its Mish into `act`) as one product.
+fn record_forward(
     ctx: &GpuContext,
     batch: &mut Batch,
     (x, w, b): (&Tensor, &Tensor, Option<&Tensor>),
@@ -629,9 +643,6 @@ pub fn forward_act(
     act: Option<&Tensor>,
 ) -> Result<()> {
     let d = dims(x, w, b, y)?;
-    if let Some(a) = act {
-        a.expect_shape(&y.shape)?;
-    }
     let bias_batch = |b: &Tensor| if b.shape.len() == 2 { d.out } else { 0 };
     gemm(
         ctx,

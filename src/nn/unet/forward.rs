@@ -40,6 +40,14 @@ impl TemporalUnet {
         Ok(b)
     }
 
+    /// Linear(`name`)'s weight and bias.
+    fn layer(&self, name: &str) -> Result<(Tensor, Tensor)> {
+        Ok((
+            self.p(&format!("{name}.weight"))?,
+            self.p(&format!("{name}.bias"))?,
+        ))
+    }
+
     /// `h` through Linear(`name`) into workspace tensor `out` [B, out].
     fn linear_fwd(
         &mut self,
@@ -49,28 +57,26 @@ impl TemporalUnet {
         h: &Tensor,
         out: &str,
     ) -> Result<Tensor> {
-        let w = self.p(&format!("{name}.weight"))?;
-        let bias = self.p(&format!("{name}.bias"))?;
+        let (w, bias) = self.layer(name)?;
         let y = self.buf(ctx, out, &[h.shape[0], w.shape[0]])?;
         linear::forward(ctx, batch, h, &w, Some(&bias), &y)?;
         Ok(y)
     }
 
-    /// Linear(`name`) of `h` into workspace tensor `out` and its Mish into `act`, one dispatch;
-    /// returns the Mish.
+    /// Linear(`name`) of `h` into workspace tensor `out` and its Mish into `act`, one
+    /// dispatch; returns both.
     fn linear_mish_fwd(
         &mut self,
         ctx: &GpuContext,
         batch: &mut Batch,
         (name, h): (&str, &Tensor),
         (out, act): (&str, &str),
-    ) -> Result<Tensor> {
-        let w = self.p(&format!("{name}.weight"))?;
-        let bias = self.p(&format!("{name}.bias"))?;
+    ) -> Result<(Tensor, Tensor)> {
+        let (w, bias) = self.layer(name)?;
         let shape = [h.shape[0], w.shape[0]];
         let (y, m) = (self.buf(ctx, out, &shape)?, self.buf(ctx, act, &shape)?);
-        linear::forward_act(ctx, batch, (h, &w, Some(&bias)), &y, Some(&m))?;
-        Ok(m)
+        linear::forward_act(ctx, batch, h, &w, Some(&bias), &y, &m)?;
+        Ok((y, m))
     }
 
     fn mish_fwd(
@@ -190,7 +196,7 @@ impl TemporalUnet {
         let s = self.buf(ctx, "temb_sin", &[b, dim])?;
         let table = self.time_table.clone();
         embed::sinusoidal(ctx, batch, t, &table, &s)?;
-        let m0 = self.linear_mish_fwd(
+        let (_, m0) = self.linear_mish_fwd(
             ctx,
             batch,
             ("time_mlp.lin0", &s),
@@ -200,9 +206,8 @@ impl TemporalUnet {
             // without returns e is the time embedding itself: written in place, no copy, and
             // its Mish by the same dispatch
             None => {
-                let me =
+                let (e, me) =
                     self.linear_mish_fwd(ctx, batch, ("time_mlp.lin1", &m0), ("emb", "emb_mish"))?;
-                let e = self.saved("emb")?;
                 self.ws.tensors.insert("temb".into(), e);
                 me
             }
@@ -221,13 +226,13 @@ impl TemporalUnet {
                 )?;
                 // the returns MLP's first weight gradient reads its input
                 self.ws.tensors.insert("returns".into(), ret.clone());
-                let r0m = self.linear_mish_fwd(
+                let (_, r0m) = self.linear_mish_fwd(
                     ctx,
                     batch,
                     ("returns_mlp.lin0", ret),
                     ("returns_mlp.h0", "returns_mlp.m0"),
                 )?;
-                let r1m = self.linear_mish_fwd(
+                let (_, r1m) = self.linear_mish_fwd(
                     ctx,
                     batch,
                     ("returns_mlp.lin1", &r0m),
