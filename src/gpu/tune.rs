@@ -20,6 +20,8 @@ use std::sync::Mutex;
 const FORMAT: u32 = 2;
 /// Timed repetitions per candidate (the minimum is kept: noise only adds time).
 const REPS: usize = 3;
+/// ... unless its first is this many times the fastest candidate's so far.
+const SLOW: f64 = 2.0;
 
 /// A variant of one kernel family: a label for the cache and the reports.
 pub trait Variant: Copy + PartialEq {
@@ -207,13 +209,23 @@ pub fn choose<V: Variant>(
     // Measure with profiling off: tuning runs are not part of what a profile reports.
     let profiling = ctx.profiler.lock().unwrap().enabled;
     ctx.set_profiling(false);
+    // A candidate whose first timed run is over SLOW x the best so far is not timed again:
+    // noise only adds time, so it cannot be the fastest, and its repetitions are most of what
+    // tuning a family of slow candidates costs.
+    let mut fastest = f64::INFINITY;
     let timed: Result<Vec<(V, f64)>> = all
         .iter()
         .filter(|v| v.tuned() && applies(**v))
         .map(|&v| {
             time(v)?; // warm-up: first-use costs
-            let best = (0..REPS).map(|_| time(v)).collect::<Result<Vec<f64>>>()?;
-            Ok((v, best.into_iter().fold(f64::INFINITY, f64::min)))
+            let mut best = time(v)?;
+            if best <= SLOW * fastest {
+                for _ in 1..REPS {
+                    best = best.min(time(v)?);
+                }
+            }
+            fastest = fastest.min(best);
+            Ok((v, best))
         })
         .collect();
     ctx.set_profiling(profiling);

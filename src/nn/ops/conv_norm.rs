@@ -324,12 +324,9 @@ fn record(
 /// for its shape (or the default, `Fused { br: 8, wg: 64 }` where it applies).
 pub fn forward(ctx: &GpuContext, batch: &mut Batch, blk: &Block) -> Result<()> {
     let p = params(blk)?;
-    let shape = || {
-        format!(
-            "b{} cx{} l{} cy{} k{} g{} f{}",
-            p.b, p.cx, p.lx, p.cy, p.k, p.g, p.nflags
-        )
-    };
+    // the epilogue's flags are left out: they decide no variant's applicability, and blocks
+    // that differ only in them share one timing
+    let shape = || format!("b{} cx{} l{} cy{} k{} g{}", p.b, p.cx, p.lx, p.cy, p.k, p.g);
     let applies = |v: Variant| v == Variant::Split || matches!(plan(ctx, v, &p, blk), Ok(Some(_)));
     let fused = Variant::Fused { br: 8, wg: 64 };
     let default = if applies(fused) {
