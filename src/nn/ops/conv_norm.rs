@@ -298,14 +298,13 @@ fn record(
     ctx: &GpuContext,
     batch: &mut Batch,
     v: Variant,
-    blk: &Block,
+    (blk, p): (&Block, &Params),
     planned: Option<Vec<Launch>>,
 ) -> Result<()> {
     let Some(launches) = planned else {
         if v != Variant::Split {
             bail!("conv_norm: variant {} does not apply here", v.label());
         }
-        let p = params(blk)?;
         let g = Geom::new(1, p.pad as usize);
         conv1d::forward(ctx, batch, blk.x, blk.w, Some(blk.bias), blk.norm.x, g)?;
         return group_norm::forward_act(ctx, batch, &blk.norm, blk.act, blk.post);
@@ -327,7 +326,21 @@ pub fn forward(ctx: &GpuContext, batch: &mut Batch, blk: &Block) -> Result<()> {
     // the epilogue's flags are left out: they decide no variant's applicability, and blocks
     // that differ only in them share one timing
     let shape = || format!("b{} cx{} l{} cy{} k{} g{}", p.b, p.cx, p.lx, p.cy, p.k, p.g);
-    let applies = |v: Variant| v == Variant::Split || matches!(plan(ctx, v, &p, blk), Ok(Some(_)));
+    // each variant's plan made once: asking whether it applies plans it, and the chosen one's
+    // plan is then recorded as it is (this runs for every block of every sampling step)
+    let plans = std::cell::RefCell::new(Vec::<(Variant, Option<Vec<Launch>>)>::new());
+    let applies = |v: Variant| {
+        if v == Variant::Split {
+            return true;
+        }
+        if let Some((_, l)) = plans.borrow().iter().find(|(u, _)| *u == v) {
+            return l.is_some();
+        }
+        let l = plan(ctx, v, &p, blk).ok().flatten();
+        let ok = l.is_some();
+        plans.borrow_mut().push((v, l));
+        ok
+    };
     let fused = Variant::Fused { br: 8, wg: 64 };
     let default = if applies(fused) {
         fused
@@ -342,12 +355,21 @@ pub fn forward(ctx: &GpuContext, batch: &mut Batch, blk: &Block) -> Result<()> {
         let out = scratch.as_ref().expect("made above");
         let b = blk.with_outputs(out);
         let mut tb = ctx.batch("conv_norm tuning");
-        record(ctx, &mut tb, v, &b, plan(ctx, v, &p, &b)?)?;
+        record(ctx, &mut tb, v, (&b, &p), plan(ctx, v, &p, &b)?)?;
         let t0 = std::time::Instant::now();
         tb.run()?;
         Ok(t0.elapsed().as_secs_f64())
     })?;
-    record(ctx, batch, v, blk, plan(ctx, v, &p, blk)?)
+    let planned = plans
+        .borrow_mut()
+        .iter_mut()
+        .find(|(u, _)| *u == v)
+        .map(|(_, l)| l.take());
+    let planned = match planned {
+        Some(l) => l,
+        None => plan(ctx, v, &p, blk)?,
+    };
+    record(ctx, batch, v, (blk, &p), planned)
 }
 
 #[cfg(test)]

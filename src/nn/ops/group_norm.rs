@@ -252,7 +252,6 @@ fn record_forward(
 ) -> Result<()> {
     let mut checked = vec![n.beta, n.y, n.stats];
     checked.extend(act.map(|a| a.0));
-    checked.extend(act.and_then(|a| a.1.residual));
     let mut p = params(n.x, n.gamma, n.groups, &checked)?;
     n.stats.expect_shape(&stats_shape(p.b as usize, n.groups))?;
     let v = n.variant.unwrap_or_else(|| auto(&p));
