@@ -67,8 +67,8 @@ pub fn fixture_path(name: &str) -> std::path::PathBuf {
         .join(format!("{name}.safetensors"))
 }
 
-pub fn fixture(name: &str) -> adaplan::util::st::StFile {
-    adaplan::util::st::StFile::open(&fixture_path(name)).unwrap()
+pub fn fixture(name: &str) -> adaplan::util::safetensors::StFile {
+    adaplan::util::safetensors::StFile::open(&fixture_path(name)).unwrap()
 }
 
 /// Fails unless max |got - want| <= rel * max(max |want|, floor), the fixtures' acceptance
@@ -99,7 +99,7 @@ pub fn poisoned(name: &str, shape: &[usize]) -> adaplan::gpu::Tensor {
 }
 
 /// An integer label tensor of a fixture as the u32 class indices the kernels take.
-pub fn fixture_labels(f: &adaplan::util::st::StFile, name: &str) -> Vec<u32> {
+pub fn fixture_labels(f: &adaplan::util::safetensors::StFile, name: &str) -> Vec<u32> {
     let v = f.i64(name).unwrap().data;
     v.iter().map(|l| u32::try_from(*l).unwrap()).collect()
 }

@@ -3,7 +3,7 @@
 
 use crate::common::ctx;
 use adaplan::gpu::{Batch, Tensor};
-use adaplan::util::st::StFile;
+use adaplan::util::safetensors::StFile;
 
 /// max |got - want| over the tensor, and max |want|.
 pub fn max_err(got: &[f32], want: &[f64]) -> (f64, f64) {

@@ -112,7 +112,7 @@ fn save_load_round_trip_and_named_errors() {
     let again = MlpEnsemble::new(c, shape, 9).unwrap();
     assert_eq!(c.read_f32(&again.params[0]).unwrap(), w);
     // A checkpoint with a wrong bias shape names the tensor.
-    let f = adaplan::util::st::StFile::open(&p).unwrap();
+    let f = adaplan::util::safetensors::StFile::open(&p).unwrap();
     let mut outs = vec![];
     let vals: Vec<_> = shape
         .params()
@@ -131,9 +131,9 @@ fn save_load_round_trip_and_named_errors() {
     let bad = dir.path().join("bad.safetensors");
     let o: Vec<_> = outs
         .iter()
-        .map(|(n, d, v)| adaplan::util::st::Out::F32(n, d.clone(), v))
+        .map(|(n, d, v)| adaplan::util::safetensors::Out::F32(n, d.clone(), v))
         .collect();
-    adaplan::util::st::write(&bad, &o, Default::default()).unwrap();
+    adaplan::util::safetensors::write(&bad, &o, Default::default()).unwrap();
     let e = format!("{:#}", MlpEnsemble::load(c, &bad).err().unwrap());
     assert!(
         e.contains("lin1.bias") && e.contains("bad.safetensors"),

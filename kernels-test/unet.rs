@@ -125,9 +125,9 @@ fn check_command_passes_unet_c_and_names_unsupported_kinds() {
     let dir = tempfile::tempdir().unwrap();
     let odd = dir.path().join("mystery.safetensors");
     let meta = std::collections::HashMap::from([("kind".to_string(), "mystery".to_string())]);
-    adaplan::util::st::write(
+    adaplan::util::safetensors::write(
         &odd,
-        &[adaplan::util::st::Out::F32("x", vec![1], &[0.0])],
+        &[adaplan::util::safetensors::Out::F32("x", vec![1], &[0.0])],
         meta,
     )
     .unwrap();

@@ -167,12 +167,38 @@ impl Config {
         self.ensemble.validate()?;
         self.diffusion.validate()?;
         self.plan.validate()?;
+        self.check_warm_starts()?;
         self.eval.validate()?;
         if self.name.is_empty() || self.name.contains(['/', '\\']) {
             bail!(
                 "key `name`: must be a non-empty file name, got {:?}",
                 self.name
             );
+        }
+        Ok(())
+    }
+
+    /// Warm replans take 1 to K of the DDPM sampler's steps.
+    fn check_warm_starts(&self) -> Result<()> {
+        let mut warm: Vec<usize> = self
+            .plan
+            .kinds()?
+            .iter()
+            .map(|s| s.warm_start_steps)
+            .collect();
+        warm.extend(&self.plan.sweep_warm);
+        warm.push(self.plan.warm_start_steps);
+        let Some(&most) = warm.iter().max().filter(|&&w| w > 0) else {
+            return Ok(());
+        };
+        let k = self.diffusion.k;
+        if most > k {
+            bail!(
+                "key `plan.warm_start_steps` (or a planner's warm=, or `plan.sweep_warm`): {most} steps, but a chain has K = diffusion.k = {k}"
+            );
+        }
+        if self.diffusion.sampler != crate::diffusion::sample::SamplerKind::Ddpm {
+            bail!("key `plan.warm_start_steps`: warm replans need diffusion.sampler = \"ddpm\"");
         }
         Ok(())
     }

@@ -13,7 +13,7 @@ use adaplan::gpu::{DType, GpuContext, GpuOptions};
 use adaplan::nn::mlp_ensemble::{MlpEnsemble, Shape};
 use adaplan::nn::unet::TemporalUnet;
 use adaplan::sim::trace::Trace;
-use adaplan::util::st::{self, StFile};
+use adaplan::util::safetensors::{self, StFile};
 use std::path::Path;
 
 mod common;
@@ -300,7 +300,7 @@ fn sampling_a_model_as_the_other_prediction_is_named() {
 /// [1, n].
 fn rewrite(path: &Path, drop: Option<&str>, reshape: Option<&str>) {
     let f = StFile::open(path).unwrap();
-    let kept: Vec<(String, st::Loaded<f32>)> = f
+    let kept: Vec<(String, safetensors::Loaded<f32>)> = f
         .names()
         .into_iter()
         .filter(|n| Some(n.as_str()) != drop)
@@ -312,11 +312,11 @@ fn rewrite(path: &Path, drop: Option<&str>, reshape: Option<&str>) {
             (n, t)
         })
         .collect();
-    let outs: Vec<st::Out> = kept
+    let outs: Vec<safetensors::Out> = kept
         .iter()
-        .map(|(n, t)| st::Out::F32(n, t.shape.clone(), &t.data))
+        .map(|(n, t)| safetensors::Out::F32(n, t.shape.clone(), &t.data))
         .collect();
-    st::write(path, &outs, Default::default()).unwrap();
+    safetensors::write(path, &outs, Default::default()).unwrap();
 }
 
 #[test]
@@ -408,9 +408,13 @@ fn corrupt_or_truncated_files_are_named() {
     );
 
     let st_path = dir.path().join("weights.safetensors");
-    st::write(
+    safetensors::write(
         &st_path,
-        &[st::Out::F32("w", vec![2, 2], &[1.0, 2.0, 3.0, 4.0])],
+        &[safetensors::Out::F32(
+            "w",
+            vec![2, 2],
+            &[1.0, 2.0, 3.0, 4.0],
+        )],
         Default::default(),
     )
     .unwrap();

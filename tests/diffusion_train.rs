@@ -13,7 +13,7 @@ use adaplan::diffusion::schedule::Schedule;
 use adaplan::diffusion::train::{DiffusionPaths, INTERRUPTED, Trainer, run};
 use adaplan::gpu::GpuContext;
 use adaplan::nn::unet::TemporalUnet;
-use adaplan::util::st::StFile;
+use adaplan::util::safetensors::StFile;
 
 /// Straight-line trajectories in 3 dims with random slopes.
 fn lines(episodes: usize, len: usize) -> Dataset {

@@ -13,7 +13,7 @@ use adaplan::data::normalizer::{NormKind, Normalizer};
 use adaplan::expert::policy::Policy;
 use adaplan::sim::trace::Trace;
 use adaplan::util::rng::Stream;
-use adaplan::util::st::StFile;
+use adaplan::util::safetensors::StFile;
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

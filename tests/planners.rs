@@ -11,7 +11,7 @@ use adaplan::eval::suite::Stack;
 use adaplan::pipeline::RunDir;
 use adaplan::pipeline::render::{RenderRequest, planner};
 use adaplan::plan::gate::Uncertainty;
-use adaplan::plan::planner::PlannerKind;
+use adaplan::plan::planner::{PlannerKind, PlannerSpec};
 use std::path::Path;
 
 /// The ci stages trained once per test binary, in cargo's scratch folder for integration tests.
@@ -33,13 +33,24 @@ fn run_dir(models: &Path) -> RunDir {
 fn episodes(
     stack: &mut Stack,
     cfg: &Config,
-    kind: PlannerKind,
+    kind: impl Into<PlannerSpec>,
     n_envs: usize,
 ) -> Vec<EpisodeRecord> {
+    evaluated(stack, cfg, kind, n_envs).episodes
+}
+
+fn evaluated(
+    stack: &mut Stack,
+    cfg: &Config,
+    kind: impl Into<PlannerSpec>,
+    n_envs: usize,
+) -> adaplan::eval::episodes::EvalRun {
     let mut c = cfg.clone();
     c.eval.n_envs = n_envs;
-    let out = stack.evaluate(&c, &[kind], 0..5, false, |_, _| {}).unwrap();
-    out.into_iter().next().unwrap().0.episodes
+    let out = stack
+        .evaluate(&c, &[kind.into()], 0..5, false, |_, _| {})
+        .unwrap();
+    out.into_iter().next().unwrap().0
 }
 
 #[test]
@@ -113,4 +124,44 @@ fn rendered_episode_is_the_evaluated_one() {
     assert_eq!(svg.matches(r#"class="panel""#).count(), 3);
     let png = std::fs::read(out.path().join("adaptive-eps-0.1-episode-4.png")).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+}
+
+#[test]
+fn warm_replans_of_k_steps_are_cold_ones_and_fewer_steps_cost_fewer_nfe() {
+    let cfg = common::ci_config(&[]);
+    let mut stack = Stack::load(common::gpu(), &cfg, trained()).unwrap();
+    let k = cfg.diffusion.k;
+    let cold = evaluated(&mut stack, &cfg, PlannerKind::Continuous, 2);
+    // k_w = K starts each warm chain from the noise alone: the cold episodes, bit for bit,
+    // through the warm path (its calls are counted as warm).
+    let full = evaluated(
+        &mut stack,
+        &cfg,
+        PlannerSpec::warm(PlannerKind::Continuous, k),
+        3,
+    );
+    assert_eq!(full.episodes, cold.episodes);
+    assert_eq!(full.planner, format!("continuous(warm={k})"));
+    let a = &full.acct;
+    assert_eq!(a.warm_plans, a.plans - full.episodes.len() as u64);
+    // k_w = 1: every replan but each episode's first costs one U-Net forward.
+    let one = evaluated(
+        &mut stack,
+        &cfg,
+        PlannerSpec::warm(PlannerKind::Continuous, 1),
+        2,
+    );
+    let a = &one.acct;
+    let steps = a.env_steps as f64;
+    let episodes = one.episodes.len() as u64;
+    assert_eq!(a.warm_plans, a.plans - episodes);
+    let m = adaplan::eval::metrics::Metrics::from_run(&one, 0);
+    let want = ((episodes * k as u64 + a.warm_plans) as f64) / steps;
+    assert!(
+        (m.nfe_per_step - want).abs() < 1e-12,
+        "{} vs {want}",
+        m.nfe_per_step
+    );
+    let saved = 100.0 * (1.0 - want / k as f64);
+    assert!((m.saved_nfe_pct - saved).abs() < 1e-9);
 }

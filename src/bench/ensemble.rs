@@ -10,7 +10,7 @@ use super::report::Row;
 use super::{flops, unet::compare};
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::{MlpEnsemble, Shape};
-use crate::util::st;
+use crate::util::safetensors;
 use anyhow::Result;
 use serde_json::json;
 use std::collections::HashMap;
@@ -36,9 +36,9 @@ pub fn rows(
     ens.save(ctx, &weights)?;
     let xs = crate::bench::unet::uniform(n * 2 * obs, seed ^ 0xe5, 1.0);
     let inputs = work.join("ensemble_inputs.safetensors");
-    st::write(
+    safetensors::write(
         &inputs,
-        &[st::Out::F32("x", vec![n, 2 * obs], &xs)],
+        &[safetensors::Out::F32("x", vec![n, 2 * obs], &xs)],
         HashMap::new(),
     )?;
     let x = ctx.upload_f32("bench.pairs", &[n, 2 * obs], &xs)?;

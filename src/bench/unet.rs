@@ -14,7 +14,7 @@ use crate::gpu::{DType, GpuContext, Tensor};
 use crate::nn::ops::loss;
 use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
-use crate::util::st::{self, StFile};
+use crate::util::safetensors::{self, StFile};
 use anyhow::{Result, bail};
 use rand::RngExt;
 use serde_json::json;
@@ -112,15 +112,15 @@ impl HostInputs {
         let t: Vec<f32> = self.t.iter().map(|&v| v as f32).collect();
         let xs = vec![b, cfg.horizon, cfg.obs_dim];
         let mut outs = vec![
-            st::Out::F32("x", xs.clone(), &self.x),
-            st::Out::F32("t", vec![b], &t),
-            st::Out::F32("target", xs, &self.target),
+            safetensors::Out::F32("x", xs.clone(), &self.x),
+            safetensors::Out::F32("t", vec![b], &t),
+            safetensors::Out::F32("target", xs, &self.target),
         ];
         if cfg.returns_condition {
-            outs.push(st::Out::F32("returns", vec![b, 1], &self.returns));
-            outs.push(st::Out::F32("mask", vec![b], &self.mask));
+            outs.push(safetensors::Out::F32("returns", vec![b, 1], &self.returns));
+            outs.push(safetensors::Out::F32("mask", vec![b], &self.mask));
         }
-        st::write(path, &outs, HashMap::new())
+        safetensors::write(path, &outs, HashMap::new())
     }
 }
 

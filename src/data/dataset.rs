@@ -11,7 +11,7 @@
 //! Metadata: `format` = "adaplan-dataset-v1", `obs_dim`, `n_actions`, and `source` (JSON: how it
 //! was made).
 
-use crate::util::st::{Out, StFile, write};
+use crate::util::safetensors::{Out, StFile, write};
 use anyhow::{Result, bail};
 use std::collections::HashMap;
 use std::path::Path;

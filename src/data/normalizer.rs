@@ -6,7 +6,7 @@
 //! `minmax`: an affine map of [min, max] to [-1, 1]. The CDF spreads the mass of skewed
 //! dimensions (presence flags, saturated ego x) evenly; min-max keeps distances linear.
 
-use crate::util::st::{Out, StFile};
+use crate::util::safetensors::{Out, StFile};
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -165,7 +165,7 @@ impl Normalizer {
             .iter()
             .map(|(n, v)| Out::F32(n, vec![v.len()], v))
             .collect();
-        crate::util::st::write(path, &outs, meta)
+        crate::util::safetensors::write(path, &outs, meta)
     }
 
     pub fn from_file(f: &StFile) -> Result<Normalizer> {

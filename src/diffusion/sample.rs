@@ -139,6 +139,28 @@ pub fn steps(schedule: &Schedule, spec: &SamplerSpec) -> Vec<(usize, StepCoefs, 
     }
 }
 
+/// A chain that starts from given plans instead of noise: `plans` [B, H, D] (normalised)
+/// noised to diffusion step `steps` (x = sqrt(a) plan + sqrt(1 - a) scale z with a the
+/// cumulative alpha of index `steps` - 1, z the counter noise of step K), then denoised
+/// through the last `steps` reverse steps. `steps` = K starts from scale z alone, the cold
+/// chain's start, so it draws the cold plan bit for bit.
+#[derive(Clone, Copy, Debug)]
+pub struct WarmStart<'a> {
+    pub plans: &'a [f32],
+    pub steps: usize,
+}
+
+impl WarmStart<'_> {
+    /// The (plan, noise) coefficients of the re-noising, noise scale included.
+    pub fn coefs(&self, schedule: &Schedule, noise_scale: f32) -> (f32, f32) {
+        if self.steps >= schedule.k {
+            return (0.0, noise_scale);
+        }
+        let a = schedule.alphas_cumprod[self.steps - 1];
+        (a.sqrt() as f32, noise_scale * (1.0 - a).sqrt() as f32)
+    }
+}
+
 /// Draws one plan per row of `s0` ([B, D], normalised). `requests` [B] key each row's noise;
 /// `returns` [B] are the target returns when guidance is on (w != 0). Returns [B, H, D].
 pub fn sample(
@@ -150,6 +172,19 @@ pub fn sample(
     requests: &[u32],
     returns: Option<&[f32]>,
 ) -> Result<(Vec<f32>, SampleStats)> {
+    sample_from(ctx, model, (schedule, spec), s0, requests, returns, None)
+}
+
+/// `sample`, or with `warm` a chain that starts from the given plans (`WarmStart`).
+pub fn sample_from(
+    ctx: &GpuContext,
+    model: &mut dyn Denoiser,
+    (schedule, spec): (&Schedule, &SamplerSpec),
+    s0: &[f32],
+    requests: &[u32],
+    returns: Option<&[f32]>,
+    warm: Option<WarmStart>,
+) -> Result<(Vec<f32>, SampleStats)> {
     let (h, d) = model.shape();
     let b = requests.len();
     if b == 0 || s0.len() != b * d {
@@ -157,6 +192,24 @@ pub fn sample(
             "sample: {} state values for {b} requests of dimension {d}",
             s0.len()
         );
+    }
+    if let Some(w) = &warm {
+        if spec.kind != SamplerKind::Ddpm {
+            bail!("sample: warm starts need the DDPM sampler (diffusion.sampler = \"ddpm\")");
+        }
+        if w.steps == 0 || w.steps > schedule.k {
+            bail!(
+                "sample: a warm start of {} steps, expected 1 to K = {}",
+                w.steps,
+                schedule.k
+            );
+        }
+        if w.plans.len() != b * h * d {
+            bail!(
+                "sample: warm-start plans hold {} values, expected [{b}, {h}, {d}]",
+                w.plans.len()
+            );
+        }
     }
     // At w = 0 guidance keeps only the unconditional half (eu + 0 (ec - eu) = eu), so that half
     // runs alone: b rows with the return masked out, the same plans at half the cost.
@@ -197,16 +250,38 @@ pub fn sample(
     };
     let mut batch = ctx.batch("sample");
     let k = schedule.k as u32;
-    ddpm::init(
-        ctx,
-        &mut batch,
-        &x,
-        &s0_t,
-        &req,
-        Noise::Counter { seed, step: k },
-        spec.noise_scale,
-    )?;
-    let plan = steps(schedule, spec);
+    let init_noise = Noise::Counter { seed, step: k };
+    // Held until the batch has run.
+    let mut warm_tensors = Vec::new();
+    match &warm {
+        None => ddpm::init(
+            ctx,
+            &mut batch,
+            &x,
+            &s0_t,
+            &req,
+            init_noise,
+            spec.noise_scale,
+        )?,
+        Some(w) => {
+            // Row 0 of every plan is the state it starts from.
+            let mut start = w.plans.to_vec();
+            for (row, s) in start.chunks_mut(h * d).zip(s0.chunks(d)) {
+                row[..d].copy_from_slice(s);
+            }
+            let (ca, cz) = w.coefs(schedule, spec.noise_scale);
+            let coef: Vec<f32> = (0..b).flat_map(|_| [ca, cz]).collect();
+            let x0 = ctx.upload_f32("warm.start", &[b, h, d], &start)?;
+            let coef = ctx.upload_f32("warm.coef", &[b, 2], &coef)?;
+            let z = ctx.zeros("warm.noise", &[b, h, d], DType::F32)?;
+            ddpm::q_sample(ctx, &mut batch, &x0, &coef, &req, init_noise, (&z, &x))?;
+            warm_tensors.extend([x0, coef, z]);
+        }
+    }
+    let mut plan = steps(schedule, spec);
+    if let Some(w) = &warm {
+        plan.retain(|&(t, _, _)| t < w.steps);
+    }
     let ts: Vec<u32> = plan.iter().map(|s| s.0 as u32).collect();
     let cond = cond_host.as_ref().map(|(r, m)| (&r[..], &m[..]));
     model.prepare(ctx, &mut batch, &ts, rows, cond)?;
@@ -239,6 +314,7 @@ pub fn sample(
     let ran = batch.run();
     model.release();
     ran?;
+    drop(warm_tensors);
     let out = ctx.read_f32(&x)?;
     let passes = if cfg.is_some() { 2 } else { 1 };
     Ok((

@@ -19,7 +19,7 @@ use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::nn::ops::{ddpm, loss};
 use crate::nn::unet::{Inputs, PARAM_PREFIX, TemporalUnet};
 use crate::util::rng::Stream;
-use crate::util::st::{Out, StFile};
+use crate::util::safetensors::{Out, StFile};
 use anyhow::{Context, Result, bail};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -349,7 +349,7 @@ impl<'a> Trainer<'a> {
         }
         let mut meta = meta_common(self);
         meta.insert("kind".into(), "diffusion_train_state".into());
-        crate::util::st::write(&paths.state(), &outs, meta)?;
+        crate::util::safetensors::write(&paths.state(), &outs, meta)?;
         let model: Vec<Out> = specs
             .iter()
             .enumerate()
@@ -357,7 +357,7 @@ impl<'a> Trainer<'a> {
             .collect();
         let mut meta = meta_common(self);
         meta.insert("kind".into(), "temporal_unet".into());
-        crate::util::st::write(&paths.model(), &model, meta)?;
+        crate::util::safetensors::write(&paths.model(), &model, meta)?;
         norm.save(&paths.normalizer())
     }
 }

@@ -20,7 +20,7 @@ pub fn read_episodes(dir: &Path) -> Result<Vec<EvalRun>> {
         .map(|(planner, episodes)| EvalRun {
             planner,
             // only the episodes are compared; the kind is not recorded in episodes.json
-            kind: PlannerKind::Continuous,
+            kind: PlannerKind::Continuous.into(),
             episodes,
             acct: Accounting::default(),
             nfe_per_plan: 0,

@@ -1,7 +1,7 @@
 //! `[plan]` and `[eval]`: which planners run, on how many episodes, and the sweep grids.
 
 use crate::plan::gate::Uncertainty;
-use crate::plan::planner::PlannerKind;
+use crate::plan::planner::{PlannerKind, PlannerSpec};
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
@@ -15,6 +15,13 @@ pub struct PlanConfig {
     pub epsilon: f32,
     /// Steps between plans of the fixed-interval planner. Default 8.
     pub fixed_k: usize,
+    /// k_w: every replan but an episode's first starts from the last plan, shifted to now and
+    /// re-noised to diffusion step k_w, and denoises k_w steps (DDPM only). 0: cold replans,
+    /// K steps from noise. Applies to the planners named without a `warm=` label. Default 0.
+    pub warm_start_steps: usize,
+    /// Warm-start steps `adaplan sweep` tries for continuous and adaptive (eps `plan.epsilon`)
+    /// beside their cold runs. Default [] (none).
+    pub sweep_warm: Vec<usize>,
 }
 
 impl Default for PlanConfig {
@@ -31,12 +38,19 @@ impl Default for PlanConfig {
             .to_vec(),
             epsilon: 0.1,
             fixed_k: 8,
+            warm_start_steps: 0,
+            sweep_warm: Vec::new(),
         }
     }
 }
 
 impl PlanConfig {
-    pub fn kind(&self, name: &str) -> Result<PlannerKind> {
+    /// A planner by its `plan.planners` name, replanning warm as `plan.warm_start_steps` says.
+    pub fn kind(&self, name: &str) -> Result<PlannerSpec> {
+        Ok(PlannerSpec::warm(self.rule(name)?, self.warm_start_steps))
+    }
+
+    fn rule(&self, name: &str) -> Result<PlannerKind> {
         let k = match name {
             "continuous" => PlannerKind::Continuous,
             "no-replan" => PlannerKind::NoReplan,
@@ -59,8 +73,24 @@ impl PlanConfig {
     }
 
     /// A planner by its `plan.planners` name (`adaptive` uses `plan.epsilon`) or by its
-    /// table label: `adaptive(eps=0.3)`, `epistemic(eps=0.3)`, `fixed(k=4)`.
-    pub fn named(&self, name: &str) -> Result<PlannerKind> {
+    /// table label: `adaptive(eps=0.3)`, `epistemic(eps=0.3)`, `fixed(k=4)`, and any of them
+    /// with warm replans, `continuous(warm=3)`, `adaptive(eps=0.3, warm=3)`.
+    pub fn named(&self, label: &str) -> Result<PlannerSpec> {
+        let (name, warm) = split_warm(label).ok_or_else(|| {
+            anyhow::anyhow!(
+                "planner {label:?}: warm is not a whole number, as in continuous(warm=3)"
+            )
+        })?;
+        match warm {
+            None => Ok(PlannerSpec::warm(
+                self.named_kind(&name)?,
+                self.warm_start_steps,
+            )),
+            Some(w) => Ok(PlannerSpec::warm(self.named_kind(&name)?, w)),
+        }
+    }
+
+    fn named_kind(&self, name: &str) -> Result<PlannerKind> {
         let arg = |prefix: &str| {
             name.strip_prefix(prefix)
                 .and_then(|r| r.strip_suffix(')'))
@@ -89,7 +119,7 @@ impl PlanConfig {
         } else if name == "fixed" {
             PlannerKind::FixedInterval { k: self.fixed_k }
         } else {
-            return self.kind(name).map_err(|_| bad("unknown name"));
+            return self.rule(name).map_err(|_| bad("unknown name"));
         };
         k.validate().map_err(|e| bad(&e.to_string()))?;
         Ok(k)
@@ -106,12 +136,41 @@ impl PlanConfig {
         if self.fixed_k == 0 {
             bail!("key `plan.fixed_k`: must be at least 1");
         }
+        if self.sweep_warm.contains(&0) {
+            bail!(
+                "key `plan.sweep_warm`: warm starts take at least 1 step (the cold runs are in the sweep already)"
+            );
+        }
         self.kinds().map(|_| ())
     }
 
-    pub fn kinds(&self) -> Result<Vec<PlannerKind>> {
-        self.planners.iter().map(|p| self.kind(p)).collect()
+    /// The planners of `plan.planners`, by name or label.
+    pub fn kinds(&self) -> Result<Vec<PlannerSpec>> {
+        self.planners
+            .iter()
+            .map(|p| {
+                self.named(p)
+                    .map_err(|e| anyhow::anyhow!("key `plan.planners`: {e}"))
+            })
+            .collect()
     }
+}
+
+/// A label without its `warm=` argument, and that argument: `adaptive(eps=0.1, warm=3)` ->
+/// (`adaptive(eps=0.1)`, Some(3)), `continuous(warm=2)` -> (`continuous`, Some(2)). None
+/// when the argument is not a whole number.
+fn split_warm(label: &str) -> Option<(String, Option<usize>)> {
+    let Some(at) = label.find("warm=") else {
+        return Some((label.to_string(), None));
+    };
+    let rest = &label[at + "warm=".len()..];
+    let w = rest.strip_suffix(')')?.trim().parse().ok()?;
+    let head = label[..at].trim_end();
+    let name = match head.strip_suffix(',') {
+        Some(args) => format!("{})", args.trim_end()),
+        None => head.strip_suffix('(')?.to_string(),
+    };
+    Some((name, Some(w)))
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -207,22 +266,53 @@ mod tests {
             adaptive(1.5, Uncertainty::Epistemic),
             PlannerKind::FixedInterval { k: 4 },
         ] {
-            assert_eq!(plan.named(&k.label()).unwrap(), k, "{}", k.label());
+            assert_eq!(plan.named(&k.label()).unwrap(), k.into(), "{}", k.label());
         }
         // Short names take the config's settings.
         assert_eq!(
             plan.named("adaptive").unwrap(),
-            adaptive(0.25, Uncertainty::Total)
+            adaptive(0.25, Uncertainty::Total).into()
         );
         assert_eq!(
             plan.named("fixed").unwrap(),
-            PlannerKind::FixedInterval { k: 5 }
+            PlannerKind::FixedInterval { k: 5 }.into()
         );
         assert_eq!(
             plan.named("fixed-interval").unwrap(),
-            PlannerKind::FixedInterval { k: 5 }
+            PlannerKind::FixedInterval { k: 5 }.into()
         );
-        for bad in ["adaptive(eps=x)", "fixed(k=0)", "fixed(k=-1)", "greedy", ""] {
+        // Warm labels name their planner back, and plan.warm_start_steps warms short names.
+        let warm = |k: PlannerKind, w| PlannerSpec::warm(k, w);
+        for s in [
+            warm(PlannerKind::Continuous, 3),
+            warm(adaptive(0.1, Uncertainty::Total), 2),
+            warm(adaptive(1.5, Uncertainty::Epistemic), 1),
+            warm(PlannerKind::FixedInterval { k: 4 }, 5),
+            warm(PlannerKind::NoReplan, 1),
+        ] {
+            assert_eq!(plan.named(&s.label()).unwrap(), s, "{}", s.label());
+        }
+        let warmed = PlanConfig {
+            warm_start_steps: 4,
+            ..plan.clone()
+        };
+        assert_eq!(
+            warmed.named("continuous").unwrap(),
+            warm(PlannerKind::Continuous, 4)
+        );
+        assert_eq!(
+            warmed.named("continuous(warm=0)").unwrap(),
+            warm(PlannerKind::Continuous, 0)
+        );
+        for bad in [
+            "adaptive(eps=x)",
+            "fixed(k=0)",
+            "fixed(k=-1)",
+            "greedy",
+            "",
+            "continuous(warm=x)",
+            "continuous(warm=3",
+        ] {
             let e = plan.named(bad).unwrap_err().to_string();
             assert!(e.contains(&format!("{bad:?}")), "{e}");
         }

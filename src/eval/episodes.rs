@@ -5,7 +5,7 @@ use crate::data::normalizer::Normalizer;
 use crate::expert::env::Env;
 use crate::expert::runner::Runner;
 use crate::plan::decision::Decision;
-use crate::plan::planner::{Accounting, ActionSource, PlanSource, Planner, PlannerKind};
+use crate::plan::planner::{Accounting, ActionSource, PlanSource, Planner, PlannerSpec};
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
@@ -26,10 +26,10 @@ pub struct EpisodeRecord {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalRun {
     pub planner: String,
-    pub kind: PlannerKind,
+    pub kind: PlannerSpec,
     pub episodes: Vec<EpisodeRecord>,
     pub acct: Accounting,
-    /// U-Net forwards per sampling call (K, or the DDIM step count).
+    /// U-Net forwards per cold sampling call (K, or the DDIM step count).
     pub nfe_per_plan: usize,
     pub wall_s: f64,
     /// Perfetto trace JSON of the first steps, when asked for.
@@ -60,7 +60,7 @@ pub struct Models<'a> {
 pub fn run_planner<E: Env>(
     envs: Vec<E>,
     (seed, episodes): (u64, std::ops::Range<u64>),
-    kind: PlannerKind,
+    kind: impl Into<PlannerSpec>,
     models: Models,
     trace_spans: usize,
     mut progress: impl FnMut(usize),
@@ -75,9 +75,10 @@ pub fn run_planner<E: Env>(
     let n = envs.len();
     let mut runner = Runner::starting_at(envs, seed, episodes.start, Some(episodes.end));
     let d = runner.obs_dim();
+    let kind = kind.into();
     let mut planner = Planner::new(kind, n, d)?;
     if trace_spans > 0 {
-        planner.tracer = Some(crate::report::trace::Tracer::new(trace_spans));
+        planner.tracer = Some(crate::report::perfetto::Tracer::new(trace_spans));
     }
     let mut records = Vec::with_capacity(episodes.clone().count());
     let mut decisions = Vec::new();
@@ -173,6 +174,7 @@ mod tests {
             };
             run_planner(envs, (4, 0..7), kind, models, 100, |_| {}, None).unwrap()
         };
+        use crate::plan::planner::PlannerKind;
         let cont = go(PlannerKind::Continuous);
         let long = go(PlannerKind::NoReplan);
         assert_eq!(cont.episodes.len(), 7);

@@ -123,7 +123,7 @@ mod tests {
     fn run(name: &str, lens: &[(u64, usize)]) -> EvalRun {
         EvalRun {
             planner: name.into(),
-            kind: PlannerKind::Continuous,
+            kind: PlannerKind::Continuous.into(),
             episodes: lens
                 .iter()
                 .map(|&(index, len)| EpisodeRecord {

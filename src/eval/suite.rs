@@ -13,7 +13,7 @@ use crate::expert::env::highway_envs;
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::MlpEnsemble;
 use crate::nn::unet::{TemporalUnet, UnetConfig};
-use crate::plan::planner::PlannerKind;
+use crate::plan::planner::PlannerSpec;
 use crate::plan::sources::{DiffusionSource, EnsembleSource};
 use anyhow::{Result, bail};
 use std::path::Path;
@@ -26,7 +26,7 @@ pub fn eval_seed(cfg: &Config) -> u64 {
 /// Checks a saved U-Net against the model the config describes: the first parameter whose
 /// shape differs is named with both shapes, so a config edit after training is caught before
 /// anything is uploaded.
-fn check_model_matches(f: &crate::util::st::StFile, want: &UnetConfig) -> Result<()> {
+fn check_model_matches(f: &crate::util::safetensors::StFile, want: &UnetConfig) -> Result<()> {
     let p = f.path.display();
     let fix = "retrain or fix the config";
     let specs = want.param_shapes();
@@ -47,7 +47,7 @@ fn check_model_matches(f: &crate::util::st::StFile, want: &UnetConfig) -> Result
 /// What the saved model was trained to output (models from before the key existed: eps).
 /// Sampling an eps model as an x0 model (or back) gives plans of noise, so a mismatch with
 /// the config is an error.
-fn check_prediction_matches(f: &crate::util::st::StFile, want: Prediction) -> Result<()> {
+fn check_prediction_matches(f: &crate::util::safetensors::StFile, want: Prediction) -> Result<()> {
     let saved = match f.meta("diffusion").is_ok() {
         true => f.meta_json("diffusion")?,
         false => serde_json::Value::Null,
@@ -77,7 +77,7 @@ pub struct Stack<'a> {
 impl<'a> Stack<'a> {
     pub fn load(ctx: &'a GpuContext, cfg: &Config, run_dir: &Path) -> Result<Stack<'a>> {
         let dp = DiffusionPaths::new(run_dir);
-        let f = crate::util::st::StFile::open(&dp.model())?;
+        let f = crate::util::safetensors::StFile::open(&dp.model())?;
         let obs_dim = crate::data::env_obs_dim(cfg)?;
         check_model_matches(&f, &cfg.diffusion.unet(obs_dim))?;
         check_prediction_matches(&f, cfg.diffusion.predict)?;
@@ -119,7 +119,7 @@ impl<'a> Stack<'a> {
     pub fn evaluate(
         &mut self,
         cfg: &Config,
-        kinds: &[PlannerKind],
+        kinds: &[PlannerSpec],
         episodes: std::ops::Range<u64>,
         trace_first: bool,
         mut progress: impl FnMut(&str, usize),
@@ -158,7 +158,7 @@ impl<'a> Stack<'a> {
     pub fn watch(
         &mut self,
         cfg: &Config,
-        kind: PlannerKind,
+        kind: impl Into<PlannerSpec>,
         index: u64,
     ) -> Result<super::watch::Watched> {
         let env = crate::sim::HighwayEnv::new(&cfg.env)?;

@@ -12,7 +12,7 @@ use crate::data::normalizer::Normalizer;
 use crate::expert::env::Env;
 use crate::plan::decision::{Decision, Replan};
 use crate::plan::gate::Uncertainty;
-use crate::plan::planner::PlannerKind;
+use crate::plan::planner::{PlannerKind, PlannerSpec};
 use crate::sim::observe::Observer;
 use crate::sim::vehicle::Vehicle;
 use crate::sim::{EnvConfig, HighwayEnv};
@@ -120,7 +120,7 @@ pub struct Crash {
 /// A recorded episode.
 #[derive(Clone, Debug)]
 pub struct Watched {
-    pub kind: PlannerKind,
+    pub kind: PlannerSpec,
     /// What the evaluation reports for this episode.
     pub record: EpisodeRecord,
     pub steps: Vec<WatchedStep>,
@@ -145,7 +145,7 @@ impl Watched {
 
     /// The threshold and the uncertainty it applies to, for planners with a gate.
     pub fn gate(&self) -> Option<(f32, Uncertainty)> {
-        match self.kind {
+        match self.kind.kind {
             PlannerKind::Adaptive {
                 epsilon,
                 uncertainty,
@@ -182,7 +182,7 @@ pub fn watch_episode<E: Env + Scene>(
     env: E,
     seed: u64,
     index: u64,
-    kind: PlannerKind,
+    kind: impl Into<PlannerSpec>,
     models: Models,
     view: &EnvView,
 ) -> Result<Watched> {
@@ -196,7 +196,7 @@ pub fn watch_episode<E: Env + Scene>(
     let run = run_planner(
         vec![env],
         (seed, index..index + 1),
-        kind,
+        kind.into(),
         models,
         0,
         |_| {},
@@ -206,7 +206,7 @@ pub fn watch_episode<E: Env + Scene>(
         bail!("episode {index} was not played");
     };
     Ok(Watched {
-        kind,
+        kind: run.kind,
         record,
         steps: rec.steps,
         plans: rec.plans,

@@ -3,7 +3,7 @@
 
 use super::mlp::{Dense, Mlp};
 use crate::util::rng::Stream;
-use crate::util::st::{Out, StFile, write};
+use crate::util::safetensors::{Out, StFile, write};
 use anyhow::{Result, bail};
 use std::collections::HashMap;
 use std::path::Path;

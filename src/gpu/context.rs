@@ -8,7 +8,7 @@
 //! say so (`software: yes`), not to GL under a GPU's name. GL is used only when no other
 //! backend has an adapter. `adaplan info` lists every adapter found.
 
-use super::pipeline::PipelineCache;
+use super::pipeline_cache::PipelineCache;
 use super::timing::Profiler;
 use anyhow::{Context as _, Result, anyhow, bail};
 use std::sync::{Arc, Mutex};

@@ -51,7 +51,7 @@ impl GpuContext {
         let max_buf = self.limits.max_buffer_size;
         let max_bind = self.limits.max_storage_buffer_binding_size;
         // the buffer holds a uniform window's spare room too (`zeros`)
-        let padded = bytes.saturating_add(15) / 16 * 16 + super::pipeline::UNIFORM_WINDOW;
+        let padded = bytes.saturating_add(15) / 16 * 16 + super::pipeline_cache::UNIFORM_WINDOW;
         if padded > max_buf {
             bail!(
                 "tensor `{name}` {shape:?} needs {bytes} bytes (its buffer {padded}, with the spare room of a uniform window), over the adapter's max_buffer_size of {max_buf}"
@@ -70,8 +70,8 @@ impl GpuContext {
         let bytes = self.check_size(name, shape, dtype)?;
         let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(name),
-            // spare room for a uniform window starting at any row (pipeline::UNIFORM_WINDOW)
-            size: bytes.next_multiple_of(16) + super::pipeline::UNIFORM_WINDOW,
+            // spare room for a uniform window starting at any row (pipeline_cache::UNIFORM_WINDOW)
+            size: bytes.next_multiple_of(16) + super::pipeline_cache::UNIFORM_WINDOW,
             usage: USAGE,
             mapped_at_creation: false,
         });

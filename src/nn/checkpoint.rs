@@ -2,7 +2,7 @@
 //! `<prefix><name>` F32 tensors plus string metadata, written atomically.
 
 use crate::gpu::{GpuContext, Tensor};
-use crate::util::st::{self, StFile};
+use crate::util::safetensors::{self, StFile};
 use anyhow::{Result, anyhow};
 use std::collections::HashMap;
 use std::path::Path;
@@ -109,10 +109,10 @@ pub fn save(
     metadata: HashMap<String, String>,
 ) -> Result<()> {
     let keys: Vec<String> = specs.iter().map(|(n, _)| format!("{prefix}{n}")).collect();
-    let outs: Vec<st::Out> = keys
+    let outs: Vec<safetensors::Out> = keys
         .iter()
         .zip(specs.iter().zip(values))
-        .map(|(k, ((_, shape), v))| st::Out::F32(k, shape.clone(), v))
+        .map(|(k, ((_, shape), v))| safetensors::Out::F32(k, shape.clone(), v))
         .collect();
-    st::write(path, &outs, metadata)
+    safetensors::write(path, &outs, metadata)
 }

@@ -11,7 +11,7 @@ use crate::nn::ops::ensemble::{self, GateRow, Stats};
 use crate::nn::ops::linear::{self, Grads};
 use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::nn::ops::{activation, softmax_ce};
-use crate::util::st::{self, StFile};
+use crate::util::safetensors::{self, StFile};
 use anyhow::{Context, Result, bail};
 use rand::RngExt;
 use std::collections::HashMap;
@@ -250,10 +250,10 @@ impl MlpEnsemble {
             .iter()
             .map(|p| ctx.read_f32(p))
             .collect::<Result<Vec<_>>>()?;
-        let outs: Vec<st::Out> = specs
+        let outs: Vec<safetensors::Out> = specs
             .iter()
             .zip(&values)
-            .map(|((name, dims), v)| st::Out::F32(name, dims.clone(), v))
+            .map(|((name, dims), v)| safetensors::Out::F32(name, dims.clone(), v))
             .collect();
         let s = &self.shape;
         let meta = HashMap::from([
@@ -264,7 +264,7 @@ impl MlpEnsemble {
             ("n_out".to_string(), s.classes.to_string()),
             ("adam_steps".to_string(), self.step.to_string()),
         ]);
-        st::write(path, &outs, meta)
+        safetensors::write(path, &outs, meta)
     }
 
     /// The workspace for `n` rows, allocated when the batch size changes.

@@ -17,7 +17,7 @@ use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::checkpoint::{self, ParamSet};
 use crate::nn::ops::embed;
 use crate::nn::ops::optim::{self, Adam, Moments};
-use crate::util::st::StFile;
+use crate::util::safetensors::StFile;
 use anyhow::{Result, anyhow};
 use std::collections::{HashMap, HashSet};
 use std::path::Path;

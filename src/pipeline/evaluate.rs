@@ -10,7 +10,7 @@ use crate::eval::shard::{PARTIAL_FORMAT, Partial, Shard};
 use crate::eval::suite::Stack;
 use crate::gpu::GpuContext;
 use crate::plan::gate::Uncertainty;
-use crate::plan::planner::PlannerKind;
+use crate::plan::planner::{PlannerKind, PlannerSpec};
 use crate::report::write::{git_revision, write_eval, write_kernels, write_sweep};
 use anyhow::Result;
 use std::path::{Path, PathBuf};
@@ -182,29 +182,39 @@ pub fn evaluate(
     Ok(())
 }
 
-/// The sweep's planners: the epsilon grid (adaptive, total entropy), then the interval grid.
-fn sweep_kinds(cfg: &Config) -> (Vec<PlannerKind>, Vec<PlannerKind>) {
-    let e = &cfg.eval;
-    let adaptive = e
+/// The sweep's planners: the epsilon grid (adaptive, total entropy), the interval grid, and
+/// with `plan.sweep_warm` the warm-start grid: continuous and adaptive (eps `plan.epsilon`)
+/// cold, then both at each k_w. The grids replan as `plan.warm_start_steps` says.
+fn sweep_kinds(cfg: &Config) -> Vec<PlannerSpec> {
+    let (e, plan) = (&cfg.eval, &cfg.plan);
+    let grid = |kind| PlannerSpec::warm(kind, plan.warm_start_steps);
+    let adaptive = |epsilon| PlannerKind::Adaptive {
+        epsilon,
+        uncertainty: Uncertainty::Total,
+    };
+    let mut kinds: Vec<PlannerSpec> = e
         .sweep_epsilons
         .iter()
-        .map(|&epsilon| PlannerKind::Adaptive {
-            epsilon,
-            uncertainty: Uncertainty::Total,
-        })
+        .map(|&x| grid(adaptive(x)))
         .collect();
-    let fixed = e
-        .sweep_intervals
-        .iter()
-        .map(|&k| PlannerKind::FixedInterval { k })
-        .collect();
-    (adaptive, fixed)
+    kinds.extend(
+        e.sweep_intervals
+            .iter()
+            .map(|&k| grid(PlannerKind::FixedInterval { k })),
+    );
+    if !plan.sweep_warm.is_empty() {
+        for w in std::iter::once(0).chain(plan.sweep_warm.iter().copied()) {
+            kinds.push(PlannerSpec::warm(PlannerKind::Continuous, w));
+            kinds.push(PlannerSpec::warm(adaptive(plan.epsilon), w));
+        }
+    }
+    kinds
 }
 
-/// Writes sweep.md, sweep.json and the figures from the grid's runs (adaptive first).
+/// Writes sweep.md, sweep.json and the figures from the grids' runs in `sweep_kinds` order.
 fn write_sweep_report(
     results: &Path,
-    head: &str,
+    (head, seed): (&str, u64),
     epsilons: &[f32],
     runs: Vec<(
         crate::eval::episodes::EvalRun,
@@ -212,17 +222,49 @@ fn write_sweep_report(
     )>,
 ) -> Result<()> {
     std::fs::create_dir_all(results)?;
-    let n_adaptive = epsilons.len();
-    let mut m: Vec<_> = runs.into_iter().map(|(_, m)| m).collect();
-    let fm = m.split_off(n_adaptive.min(m.len()));
-    write_sweep(results, epsilons, &m, &fm)?;
-    let body = std::fs::read_to_string(results.join("sweep.md"))?;
+    let n_adaptive = epsilons.len().min(runs.len());
+    let is_fixed = |r: &crate::eval::episodes::EvalRun| {
+        matches!(r.kind.kind, PlannerKind::FixedInterval { .. })
+    };
+    let n_fixed = runs[n_adaptive..]
+        .iter()
+        .take_while(|(r, _)| is_fixed(r))
+        .count();
+    let m: Vec<_> = runs.iter().map(|(_, m)| m.clone()).collect();
+    let (am, rest) = m.split_at(n_adaptive);
+    let (fm, wm) = rest.split_at(n_fixed);
+    write_sweep(results, epsilons, (am, fm), wm)?;
+    let mut body = std::fs::read_to_string(results.join("sweep.md"))?;
+    if !wm.is_empty() {
+        let warm: Vec<&crate::eval::episodes::EvalRun> = runs[n_adaptive + n_fixed..]
+            .iter()
+            .map(|(r, _)| r)
+            .collect();
+        body += &warm_pairs_markdown(&warm, seed);
+    }
     crate::util::fsx::write_atomic(
         &results.join("sweep.md"),
         format!("{head}\n\n{body}").as_bytes(),
     )?;
     print!("{head}\n\n{body}");
     Ok(())
+}
+
+/// Each warm run paired against the cold run of its kind (the grid's first two runs).
+fn warm_pairs_markdown(warm: &[&crate::eval::episodes::EvalRun], seed: u64) -> String {
+    let mut pairs = Vec::new();
+    for r in warm.iter().filter(|r| r.kind.warm_start_steps > 0) {
+        let cold = warm
+            .iter()
+            .find(|c| c.kind.warm_start_steps == 0 && c.kind.kind == r.kind.kind);
+        if let Some(c) = cold {
+            pairs.extend(crate::eval::paired::pair(r, c, seed));
+        }
+    }
+    format!(
+        "\n## Warm starts against cold replans\n\n{}",
+        crate::eval::paired::markdown(&pairs)
+    )
 }
 
 /// The epsilon grid (adaptive, total entropy) and the interval grid (fixed) over `episodes`
@@ -236,14 +278,11 @@ pub fn sweep(
 ) -> Result<()> {
     let results = &run.results;
     let mut stack = Stack::load(ctx, cfg, &run.models)?;
-    let (adaptive, fixed) = sweep_kinds(cfg);
+    let kinds = sweep_kinds(cfg);
     let range = shard.unwrap_or(Shard::ALL).episodes(episodes);
-    let total = range.clone().count() * (adaptive.len() + fixed.len());
+    let total = range.clone().count() * kinds.len();
     let mut ticks = PlannerTicks::new(total, "sweep");
-    let mut runs = stack.evaluate(cfg, &adaptive, range.clone(), false, |l, k| {
-        ticks.tick(l, k)
-    })?;
-    runs.extend(stack.evaluate(cfg, &fixed, range, false, |l, k| ticks.tick(l, k))?);
+    let runs = stack.evaluate(cfg, &kinds, range, false, |l, k| ticks.tick(l, k))?;
     ticks.bar.finish_and_clear();
     let head = header(cfg, ctx, episodes, "Sweep");
     if let Some(shard) = shard {
@@ -251,7 +290,7 @@ pub fn sweep(
         let p = partial("sweep", (cfg, run), shard, episodes, head, runs)?;
         return save_partial(&p, results);
     }
-    write_sweep_report(results, &head, &cfg.eval.sweep_epsilons, runs)
+    write_sweep_report(results, (&head, cfg.seed), &cfg.eval.sweep_epsilons, runs)
 }
 
 /// The shards' partials found under `dirs` into the report one unsharded run writes to
@@ -298,7 +337,7 @@ pub fn merge(dirs: &[PathBuf], results: &Path) -> Result<()> {
             }
             print!("{}", std::fs::read_to_string(results.join("table.md"))?);
         } else {
-            write_sweep_report(results, &s0.header, &s0.epsilons, runs)?;
+            write_sweep_report(results, (&s0.header, s0.seed), &s0.epsilons, runs)?;
         }
         merged += 1;
     }

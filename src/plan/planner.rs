@@ -66,12 +66,78 @@ impl PlannerKind {
     }
 }
 
+/// A planner: when it replans (`kind`) and where a replan starts. With `warm_start_steps`
+/// k_w > 0 every replan but an episode's first starts from the env's last plan, shifted to
+/// now and re-noised to diffusion step k_w, and runs k_w denoising steps instead of K.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct PlannerSpec {
+    #[serde(flatten)]
+    pub kind: PlannerKind,
+    #[serde(default)]
+    pub warm_start_steps: usize,
+}
+
+impl From<PlannerKind> for PlannerSpec {
+    fn from(kind: PlannerKind) -> PlannerSpec {
+        PlannerSpec {
+            kind,
+            warm_start_steps: 0,
+        }
+    }
+}
+
+impl PlannerSpec {
+    pub fn warm(kind: PlannerKind, warm_start_steps: usize) -> PlannerSpec {
+        PlannerSpec {
+            kind,
+            warm_start_steps,
+        }
+    }
+
+    /// The kind's label, with `warm=k_w` among its arguments when replans start warm:
+    /// `continuous(warm=3)`, `adaptive(eps=0.1, warm=3)`.
+    pub fn label(&self) -> String {
+        let base = self.kind.label();
+        match self.warm_start_steps {
+            0 => base,
+            w => match base.strip_suffix(')') {
+                Some(open) => format!("{open}, warm={w})"),
+                None => format!("{base}(warm={w})"),
+            },
+        }
+    }
+}
+
 /// Draws plans: [B, H, D] for B normalised states; `requests` key each plan's noise.
 pub trait PlanSource {
     fn horizon(&self) -> usize;
     fn plan(&mut self, s0: &[f32], requests: &[u32]) -> Result<Vec<f32>>;
     /// U-Net forwards per sampling call.
     fn nfe_per_call(&self) -> usize;
+    /// Plans that start from `start` [B, H, D] (each row's first state is its `s0`) re-noised
+    /// to diffusion step `steps`, denoised in `steps` steps. Sources without it refuse.
+    fn plan_warm(
+        &mut self,
+        _s0: &[f32],
+        _requests: &[u32],
+        _start: &[f32],
+        steps: usize,
+    ) -> Result<Vec<f32>> {
+        bail!("this plan source cannot start a plan warm (warm_start_steps = {steps})")
+    }
+}
+
+/// Env `plan` ([H, D]) as it stands `shift` steps after it was made, padded with its last
+/// state, with `now` as its first state: a warm replan's starting point.
+pub fn shifted_plan(plan: &[f32], dim: usize, shift: usize, now: &[f32]) -> Vec<f32> {
+    let h = plan.len() / dim;
+    let mut out = Vec::with_capacity(plan.len());
+    out.extend_from_slice(now);
+    for j in 1..h {
+        let from = (j + shift).min(h - 1);
+        out.extend_from_slice(&plan[from * dim..(from + 1) * dim]);
+    }
+    out
 }
 
 /// Predicts actions: one `Prediction` per (s_t, s_t+1) pair, pairs given as [N, 2D].
@@ -99,6 +165,9 @@ pub struct Accounting {
     pub ensemble_evals: u64,
     pub replans_by_gate: u64,
     pub replans_by_exhaustion: u64,
+    /// Plans started from the env's last plan (`warm_start_steps` NFE each, not K).
+    #[serde(default)]
+    pub warm_plans: u64,
     pub sim_s: f64,
     pub ensemble_s: f64,
     pub sampling_s: f64,
@@ -114,17 +183,26 @@ impl Accounting {
         self.ensemble_evals += o.ensemble_evals;
         self.replans_by_gate += o.replans_by_gate;
         self.replans_by_exhaustion += o.replans_by_exhaustion;
+        self.warm_plans += o.warm_plans;
         self.sim_s += o.sim_s;
         self.ensemble_s += o.ensemble_s;
         self.sampling_s += o.sampling_s;
     }
 
-    /// The paper's Saved NFE (%): 100 (1 - plans / steps).
-    pub fn saved_nfe_pct(&self) -> f64 {
-        if self.env_steps == 0 {
+    /// U-Net forwards per plan summed over plans: K for a cold plan, k_w for a warm one.
+    pub fn plan_nfe(&self, k: usize, warm_start_steps: usize) -> u64 {
+        let warm = self.warm_plans.min(self.plans);
+        (self.plans - warm) * k as u64 + warm * warm_start_steps as u64
+    }
+
+    /// The paper's Saved NFE (%) against cold replanning at every step (K NFE a step):
+    /// 100 (1 - plan NFE / (K steps)), i.e. 100 (1 - plans / steps) when every plan is cold.
+    pub fn saved_nfe_pct(&self, k: usize, warm_start_steps: usize) -> f64 {
+        if self.env_steps == 0 || k == 0 {
             0.0
         } else {
-            100.0 * (1.0 - self.plans as f64 / self.env_steps as f64)
+            let full = (k as u64 * self.env_steps) as f64;
+            100.0 * (1.0 - self.plan_nfe(k, warm_start_steps) as f64 / full)
         }
     }
 }
@@ -156,11 +234,13 @@ impl StepLog {
 /// The planner state of every environment.
 pub struct Planner {
     pub kind: PlannerKind,
+    /// k_w: denoising steps of a warm replan (0: every replan cold).
+    pub warm_start_steps: usize,
     pub dim: usize,
     envs: Vec<EnvPlan>,
     pub acct: Accounting,
     /// Spans of gate and sampling calls, when a trace is wanted.
-    pub tracer: Option<crate::report::trace::Tracer>,
+    pub tracer: Option<crate::report::perfetto::Tracer>,
 }
 
 /// A 32-bit noise key for plan `p` of episode `e`.
@@ -171,10 +251,15 @@ pub fn request_id(episode: u64, plan: u32) -> u32 {
 }
 
 impl Planner {
-    pub fn new(kind: PlannerKind, n_envs: usize, dim: usize) -> Result<Planner> {
+    pub fn new(spec: impl Into<PlannerSpec>, n_envs: usize, dim: usize) -> Result<Planner> {
+        let PlannerSpec {
+            kind,
+            warm_start_steps,
+        } = spec.into();
         kind.validate()?;
         Ok(Planner {
             kind,
+            warm_start_steps,
             dim,
             envs: vec![EnvPlan::default(); n_envs],
             acct: Accounting::default(),
@@ -217,7 +302,6 @@ impl Planner {
         decisions: Option<&mut Vec<Option<Decision>>>,
     ) -> Result<Vec<usize>> {
         let n = self.envs.len();
-        let d = self.dim;
         let h = plans.horizon();
         let mut out = vec![0usize; n];
         let mut replan: Vec<usize> = Vec::new();
@@ -278,32 +362,15 @@ impl Planner {
         }
         if !replan.is_empty() {
             replan.sort_unstable();
-            let s0: Vec<f32> = replan
+            // An episode's first plan is cold; with warm starts on, every later one is warm.
+            let (warm, cold): (Vec<usize>, Vec<usize>) = replan
                 .iter()
-                .flat_map(|&i| obs[i * d..(i + 1) * d].iter().copied())
-                .collect();
-            let reqs: Vec<u32> = replan
-                .iter()
-                .map(|&i| request_id(episode[i], self.envs[i].plans_this_episode))
-                .collect();
-            let t0 = std::time::Instant::now();
-            let new = plans.plan(&s0, &reqs)?;
-            self.timed("sampling", t0, |a, s| a.sampling_s += s);
-            if new.len() != replan.len() * h * d {
-                bail!(
-                    "plan source returned {} values for {} plans of [{h}, {d}]",
-                    new.len(),
-                    replan.len()
-                );
-            }
-            self.acct.plans += replan.len() as u64;
-            self.acct.sample_calls += 1;
-            self.acct.nfe += plans.nfe_per_call() as u64;
-            for (j, &i) in replan.iter().enumerate() {
-                let e = &mut self.envs[i];
-                e.plan = new[j * h * d..(j + 1) * h * d].to_vec();
-                e.index = 0;
-                e.plans_this_episode += 1;
+                .copied()
+                .partition(|&i| self.warm_start_steps > 0 && !self.envs[i].plan.is_empty());
+            for (group, is_warm) in [(cold, false), (warm, true)] {
+                if !group.is_empty() {
+                    self.sample_group(&group, is_warm, obs, episode, plans, h)?;
+                }
             }
             // The first action of a fresh plan, f(s_t, ŝ_1), is executed unconditionally.
             let pairs = self.pairs(&replan, obs, |_| 1);
@@ -333,6 +400,63 @@ impl Planner {
             }));
         }
         Ok(out)
+    }
+
+    /// One sampling call for the listed envs (sorted), cold from noise or warm from each
+    /// env's last plan; installs the new plans.
+    fn sample_group(
+        &mut self,
+        group: &[usize],
+        warm: bool,
+        obs: &[f32],
+        episode: &[u64],
+        plans: &mut dyn PlanSource,
+        h: usize,
+    ) -> Result<()> {
+        let d = self.dim;
+        let s0: Vec<f32> = group
+            .iter()
+            .flat_map(|&i| obs[i * d..(i + 1) * d].iter().copied())
+            .collect();
+        let reqs: Vec<u32> = group
+            .iter()
+            .map(|&i| request_id(episode[i], self.envs[i].plans_this_episode))
+            .collect();
+        let t0 = std::time::Instant::now();
+        let (new, nfe) = if warm {
+            let start: Vec<f32> = group
+                .iter()
+                .flat_map(|&i| {
+                    let e = &self.envs[i];
+                    shifted_plan(&e.plan, d, e.index, &obs[i * d..(i + 1) * d])
+                })
+                .collect();
+            let k_w = self.warm_start_steps;
+            (plans.plan_warm(&s0, &reqs, &start, k_w)?, k_w)
+        } else {
+            (plans.plan(&s0, &reqs)?, plans.nfe_per_call())
+        };
+        self.timed("sampling", t0, |a, s| a.sampling_s += s);
+        if new.len() != group.len() * h * d {
+            bail!(
+                "plan source returned {} values for {} plans of [{h}, {d}]",
+                new.len(),
+                group.len()
+            );
+        }
+        self.acct.plans += group.len() as u64;
+        if warm {
+            self.acct.warm_plans += group.len() as u64;
+        }
+        self.acct.sample_calls += 1;
+        self.acct.nfe += nfe as u64;
+        for (j, &i) in group.iter().enumerate() {
+            let e = &mut self.envs[i];
+            e.plan = new[j * h * d..(j + 1) * h * d].to_vec();
+            e.index = 0;
+            e.plans_this_episode += 1;
+        }
+        Ok(())
     }
 
     /// Adds the time since `t0` to a counter and, when tracing, records the span.
@@ -366,10 +490,11 @@ impl Planner {
 mod tests {
     use super::*;
 
-    /// Plans a straight line: ŝ_j = s0 + j (every dimension).
+    /// Plans a straight line: ŝ_j = s0 + j (every dimension); warm calls are recorded.
     struct Line {
         h: usize,
         calls: Vec<usize>,
+        warm: Vec<(Vec<f32>, usize)>,
     }
     impl PlanSource for Line {
         fn horizon(&self) -> usize {
@@ -385,6 +510,19 @@ mod tests {
         }
         fn nfe_per_call(&self) -> usize {
             10
+        }
+        fn plan_warm(
+            &mut self,
+            s0: &[f32],
+            requests: &[u32],
+            start: &[f32],
+            steps: usize,
+        ) -> Result<Vec<f32>> {
+            self.warm.push((start.to_vec(), steps));
+            let cold_calls = self.calls.len();
+            let plans = self.plan(s0, requests);
+            self.calls.truncate(cold_calls);
+            plans
         }
     }
 
@@ -413,6 +551,7 @@ mod tests {
         let mut src = Line {
             h: 6,
             calls: vec![],
+            warm: vec![],
         };
         let mut s = 0.0f32;
         for t in 0..steps {
@@ -432,7 +571,7 @@ mod tests {
         assert_eq!(a.replans_by_exhaustion, 1);
         let (a, _) = run(PlannerKind::FixedInterval { k: 2 }, 10, 99);
         assert_eq!(a.plans, 5);
-        assert!((a.saved_nfe_pct() - 50.0).abs() < 1e-9);
+        assert!((a.saved_nfe_pct(10, 0) - 50.0).abs() < 1e-9);
     }
 
     #[test]
@@ -456,6 +595,7 @@ mod tests {
         let mut src = Line {
             h: 4,
             calls: vec![],
+            warm: vec![],
         };
         let active = [true, false, true, true];
         let a = p
@@ -464,6 +604,71 @@ mod tests {
         assert_eq!(src.calls, vec![3]);
         assert_eq!(a, vec![1, 0, 1, 1]);
         assert_eq!(p.acct.env_steps, 3);
+    }
+
+    #[test]
+    fn a_shifted_plan_moves_up_pads_with_its_last_state_and_starts_now() {
+        // H 4, D 2: rows (j, 10 j).
+        let plan: Vec<f32> = (0..4).flat_map(|j| [j as f32, 10.0 * j as f32]).collect();
+        let now = [9.0, 9.0];
+        let got = |shift| shifted_plan(&plan, 2, shift, &now);
+        assert_eq!(got(0), [9., 9., 1., 10., 2., 20., 3., 30.]);
+        assert_eq!(got(1), [9., 9., 2., 20., 3., 30., 3., 30.]);
+        assert_eq!(got(2), [9., 9., 3., 30., 3., 30., 3., 30.]);
+        assert_eq!(got(7), [9., 9., 3., 30., 3., 30., 3., 30.]);
+    }
+
+    #[test]
+    fn warm_replans_start_from_the_shifted_plan_and_count_k_w_each() {
+        let spec = PlannerSpec::warm(PlannerKind::Continuous, 2);
+        assert_eq!(spec.label(), "continuous(warm=2)");
+        let mut p = Planner::new(spec, 1, 1).unwrap();
+        let mut src = Line {
+            h: 6,
+            calls: vec![],
+            warm: vec![],
+        };
+        for t in 0..5 {
+            let s = [t as f32];
+            p.act(&s, &[true], &[0], &mut src, &mut Checker).unwrap();
+        }
+        // The first plan is cold, the four after it warm, one call each.
+        assert_eq!(src.calls, vec![1]);
+        assert_eq!(src.warm.len(), 4);
+        assert!(src.warm.iter().all(|(_, k)| *k == 2));
+        // At step 1 the plan made at 0 (0, 1, ..., 5) is shifted by one, with the state now
+        // (1) first and its last state repeated.
+        assert_eq!(src.warm[0].0, [1., 2., 3., 4., 5., 5.]);
+        let a = &p.acct;
+        assert_eq!(
+            (a.plans, a.warm_plans, a.nfe, a.sample_calls),
+            (5, 4, 18, 5)
+        );
+        assert_eq!(a.plan_nfe(10, 2), 18);
+        assert!((a.saved_nfe_pct(10, 2) - 64.0).abs() < 1e-9);
+        // Cold, the same run would save nothing.
+        let (cold, _) = run(PlannerKind::Continuous, 5, 99);
+        assert_eq!((cold.warm_plans, cold.saved_nfe_pct(10, 0)), (0, 0.0));
+        // A new episode starts cold again.
+        p.reset_env(0);
+        p.act(&[0.0], &[true], &[1], &mut src, &mut Checker)
+            .unwrap();
+        assert_eq!((src.calls.len(), src.warm.len()), (2, 4));
+    }
+
+    #[test]
+    fn labels_carry_the_warm_start() {
+        let adaptive = PlannerKind::Adaptive {
+            epsilon: 0.1,
+            uncertainty: Uncertainty::Total,
+        };
+        assert_eq!(
+            PlannerSpec::warm(adaptive, 3).label(),
+            "adaptive(eps=0.1, warm=3)"
+        );
+        assert_eq!(PlannerSpec::warm(adaptive, 0).label(), "adaptive(eps=0.1)");
+        let fixed = PlannerKind::FixedInterval { k: 4 };
+        assert_eq!(PlannerSpec::warm(fixed, 1).label(), "fixed(k=4, warm=1)");
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! sampling call per step for every env that asked), the ensemble predicts actions.
 
 use crate::diffusion::denoiser::UnetDenoiser;
-use crate::diffusion::sample::{SampleStats, SamplerSpec, sample, steps};
+use crate::diffusion::sample::{SampleStats, SamplerSpec, WarmStart, sample_from, steps};
 use crate::diffusion::schedule::Schedule;
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::MlpEnsemble;
@@ -26,23 +26,43 @@ impl PlanSource for DiffusionSource<'_> {
     }
 
     fn plan(&mut self, s0: &[f32], requests: &[u32]) -> Result<Vec<f32>> {
-        let returns = vec![self.target_return; requests.len()];
-        let cond = self.model.net.cfg.returns_condition.then_some(&returns[..]);
-        let (plans, stats) = sample(
-            self.ctx,
-            &mut self.model,
-            &self.schedule,
-            &self.spec,
-            s0,
-            requests,
-            cond,
-        )?;
-        self.last = stats;
-        Ok(plans)
+        self.draw(s0, requests, None)
     }
 
     fn nfe_per_call(&self) -> usize {
         steps(&self.schedule, &self.spec).len()
+    }
+
+    fn plan_warm(
+        &mut self,
+        s0: &[f32],
+        requests: &[u32],
+        start: &[f32],
+        steps: usize,
+    ) -> Result<Vec<f32>> {
+        let warm = WarmStart {
+            plans: start,
+            steps,
+        };
+        self.draw(s0, requests, Some(warm))
+    }
+}
+
+impl DiffusionSource<'_> {
+    fn draw(&mut self, s0: &[f32], requests: &[u32], warm: Option<WarmStart>) -> Result<Vec<f32>> {
+        let returns = vec![self.target_return; requests.len()];
+        let cond = self.model.net.cfg.returns_condition.then_some(&returns[..]);
+        let (plans, stats) = sample_from(
+            self.ctx,
+            &mut self.model,
+            (&self.schedule, &self.spec),
+            s0,
+            requests,
+            cond,
+            warm,
+        )?;
+        self.last = stats;
+        Ok(plans)
     }
 }
 

@@ -2,8 +2,8 @@
 
 pub mod episode_html;
 pub mod episode_strip;
+pub mod perfetto;
 pub mod plot;
 pub mod step_chart;
 pub mod table;
-pub mod trace;
 pub mod write;

@@ -131,8 +131,14 @@ fn with_ci(
 }
 
 /// Figure 3 (length, reward, collision rate against epsilon), the collision-vs-NFE Pareto plot
-/// of adaptive against fixed-interval, and NFE against wall-clock.
-pub fn write_sweep(dir: &Path, eps: &[f32], adaptive: &[Metrics], fixed: &[Metrics]) -> Result<()> {
+/// of adaptive against fixed-interval (and the warm-start grid's runs, when there are any),
+/// and NFE against wall-clock.
+pub fn write_sweep(
+    dir: &Path,
+    eps: &[f32],
+    (adaptive, fixed): (&[Metrics], &[Metrics]),
+    warm: &[Metrics],
+) -> Result<()> {
     let e = |i: usize| eps[i] as f64;
     let idx: Vec<usize> = (0..adaptive.len().min(eps.len())).collect();
     let by_eps = |name: &str, f: &dyn Fn(&Metrics) -> &Spread| Series {
@@ -164,20 +170,23 @@ pub fn write_sweep(dir: &Path, eps: &[f32], adaptive: &[Metrics], fixed: &[Metri
         &[by_eps("adaptive", &|m| &m.collision_rate)],
         false,
     )?;
-    let pareto = [
-        with_ci(
-            "adaptive (epsilon grid)",
-            adaptive,
-            |m| m.nfe_per_step,
-            |m| &m.collision_rate,
-        ),
-        with_ci(
-            "fixed interval (k grid)",
-            fixed,
-            |m| m.nfe_per_step,
-            |m| &m.collision_rate,
-        ),
+    let by_nfe = |name: &str, runs: &[Metrics]| {
+        with_ci(name, runs, |m| m.nfe_per_step, |m| &m.collision_rate)
+    };
+    let mut pareto = vec![
+        by_nfe("adaptive (epsilon grid)", adaptive),
+        by_nfe("fixed interval (k grid)", fixed),
     ];
+    // The warm grid alternates continuous and adaptive, cold first, then by k_w.
+    for (name, first) in [
+        ("continuous (cold, then k_w grid)", 0),
+        ("adaptive (cold, then k_w grid)", 1),
+    ] {
+        let runs: Vec<Metrics> = warm.iter().skip(first).step_by(2).cloned().collect();
+        if !runs.is_empty() {
+            pareto.push(by_nfe(name, &runs));
+        }
+    }
     lines(
         &dir.join("pareto_collision_nfe.svg"),
         "Collision rate vs NFE per step",
@@ -186,7 +195,7 @@ pub fn write_sweep(dir: &Path, eps: &[f32], adaptive: &[Metrics], fixed: &[Metri
         &pareto,
         false,
     )?;
-    let all: Vec<Metrics> = adaptive.iter().chain(fixed).cloned().collect();
+    let all: Vec<Metrics> = adaptive.iter().chain(fixed).chain(warm).cloned().collect();
     lines(
         &dir.join("nfe_wallclock.svg"),
         "NFE vs wall-clock",
@@ -204,8 +213,13 @@ pub fn write_sweep(dir: &Path, eps: &[f32], adaptive: &[Metrics], fixed: &[Metri
     md += &table1(adaptive);
     md += "\n## Fixed-interval sweep\n\n";
     md += &table1(fixed);
+    if !warm.is_empty() {
+        md += "\n## Warm-start sweep (continuous and adaptive, cold then by k_w)\n\n";
+        md += &table1(warm);
+    }
     write_atomic(&dir.join("sweep.md"), md.as_bytes())?;
-    let json = serde_json::json!({"epsilons": eps, "adaptive": adaptive, "fixed": fixed});
+    let json =
+        serde_json::json!({"epsilons": eps, "adaptive": adaptive, "fixed": fixed, "warm": warm});
     write_atomic(
         &dir.join("sweep.json"),
         serde_json::to_string_pretty(&json)?.as_bytes(),

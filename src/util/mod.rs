@@ -4,4 +4,4 @@ pub mod digest;
 pub mod fsx;
 pub mod progress;
 pub mod rng;
-pub mod st;
+pub mod safetensors;

@@ -1,7 +1,7 @@
 //! Host side of `shaders/conv1d.wgsl`: Conv1d forward and its gradients. ConvTranspose1d
 //! (`conv_transpose1d.rs`) runs on the same kernels with the roles of the two sides swapped.
 
-use crate::gpu::pipeline::UNIFORM_WINDOW_FLOATS;
+use crate::gpu::pipeline_cache::UNIFORM_WINDOW_FLOATS;
 use crate::gpu::tune::{self, Variant as _};
 use crate::gpu::{Batch, Bind, DType, GpuContext, Kernel, Tensor};
 use anyhow::{Result, bail};
@@ -639,6 +639,38 @@ pub(crate) struct Apply<'a> {
     pub accumulate: bool,
 }
 
+impl<'a> Apply<'a> {
+    pub fn new(dir: Dir, src: &'a Tensor, w: &'a Tensor, dst: &'a Tensor) -> Apply<'a> {
+        Apply {
+            dir,
+            src,
+            w,
+            bias: None,
+            dst,
+            accumulate: false,
+        }
+    }
+
+    pub fn with_bias(self, bias: Option<&'a Tensor>) -> Apply<'a> {
+        Apply { bias, ..self }
+    }
+
+    pub fn accumulating(self, accumulate: bool) -> Apply<'a> {
+        Apply { accumulate, ..self }
+    }
+
+    /// Checks the shapes and dispatches. The geometry is always Conv1d's (long input side,
+    /// weight, output side): the source is the input side going forward, the output side
+    /// going transposed.
+    pub fn run(&self, ctx: &GpuContext, batch: &mut Batch, g: Geom) -> Result<()> {
+        let p = match self.dir {
+            Dir::Forward => geometry(self.src, self.w, self.dst, g)?,
+            Dir::Transposed => geometry(self.dst, self.w, self.src, g)?,
+        };
+        dispatch_apply(ctx, batch, p, self)
+    }
+}
+
 pub(crate) fn dispatch_apply(
     ctx: &GpuContext,
     batch: &mut Batch,
@@ -720,16 +752,9 @@ pub fn forward(
     y: &Tensor,
     g: Geom,
 ) -> Result<()> {
-    let p = geometry(x, w, y, g)?;
-    let a = Apply {
-        dir: Dir::Forward,
-        src: x,
-        w,
-        bias,
-        dst: y,
-        accumulate: false,
-    };
-    dispatch_apply(ctx, batch, p, &a)
+    Apply::new(Dir::Forward, x, w, y)
+        .with_bias(bias)
+        .run(ctx, batch, g)
 }
 
 /// gx (+)= dL/dx from gy [B, C_out, L_out]; `accumulate` adds into gx instead of overwriting.
@@ -742,16 +767,9 @@ pub fn input_grad(
     g: Geom,
     accumulate: bool,
 ) -> Result<()> {
-    let p = geometry(gx, w, gy, g)?;
-    let a = Apply {
-        dir: Dir::Transposed,
-        src: gy,
-        w,
-        bias: None,
-        dst: gx,
-        accumulate,
-    };
-    dispatch_apply(ctx, batch, p, &a)
+    Apply::new(Dir::Transposed, gy, w, gx)
+        .accumulating(accumulate)
+        .run(ctx, batch, g)
 }
 
 /// gw (+)= dL/dw [C_out, C_in, k] from gy and the forward input x.

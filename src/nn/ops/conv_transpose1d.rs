@@ -4,7 +4,7 @@
 //!
 //! y[b,o,l*stride + j - pad] += x[b,i,l] * w[i,o,j]; output length (L-1)*stride - 2 pad + k.
 
-use super::conv1d::{Apply, Dir, Geom, dispatch_apply, dispatch_weight_grad, geometry};
+use super::conv1d::{Apply, Dir, Geom, dispatch_weight_grad, geometry};
 use crate::gpu::{Batch, GpuContext, Tensor};
 use anyhow::Result;
 
@@ -18,16 +18,9 @@ pub fn forward(
     y: &Tensor,
     g: Geom,
 ) -> Result<()> {
-    let p = geometry(y, w, x, g)?;
-    let a = Apply {
-        dir: Dir::Transposed,
-        src: x,
-        w,
-        bias,
-        dst: y,
-        accumulate: false,
-    };
-    dispatch_apply(ctx, batch, p, &a)
+    Apply::new(Dir::Transposed, x, w, y)
+        .with_bias(bias)
+        .run(ctx, batch, g)
 }
 
 /// gx (+)= dL/dx [B, C_in, L] from gy [B, C_out, L_out].
@@ -40,16 +33,9 @@ pub fn input_grad(
     g: Geom,
     accumulate: bool,
 ) -> Result<()> {
-    let p = geometry(gy, w, gx, g)?;
-    let a = Apply {
-        dir: Dir::Forward,
-        src: gy,
-        w,
-        bias: None,
-        dst: gx,
-        accumulate,
-    };
-    dispatch_apply(ctx, batch, p, &a)
+    Apply::new(Dir::Forward, gy, w, gx)
+        .accumulating(accumulate)
+        .run(ctx, batch, g)
 }
 
 /// gw (+)= dL/dw [C_in, C_out, k] from gy and the forward input x. The bias gradient is

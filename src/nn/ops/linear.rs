@@ -10,7 +10,7 @@
 //!
 //! Every output element is a sum in a fixed order, so results repeat bit for bit.
 
-use crate::gpu::pipeline::UNIFORM_WINDOW_FLOATS;
+use crate::gpu::pipeline_cache::UNIFORM_WINDOW_FLOATS;
 use crate::gpu::tune;
 use crate::gpu::{Batch, Bind, DType, GpuContext, Kernel, Tensor};
 use anyhow::{Result, bail};

@@ -6,7 +6,7 @@ use super::{FORWARD_TOL, Report, Row, SCHEDULE_TOL, meta_num, row, row64};
 use crate::diffusion::schedule::{Schedule, StepCoefs};
 use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::ops::ddpm::{self, Noise};
-use crate::util::st::StFile;
+use crate::util::safetensors::StFile;
 use anyhow::{Result, bail};
 
 /// What a guided reverse step takes besides the plan: the states, request ids (unused with

@@ -6,7 +6,7 @@ use super::ops_mlp::labels;
 use super::{FORWARD_TOL, GRAD_FLOOR, GRAD_TOL, Report, row};
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::{MlpEnsemble, pair_rows};
-use crate::util::st::StFile;
+use crate::util::safetensors::StFile;
 use anyhow::{Result, bail};
 
 pub fn verify_fixture(ctx: &GpuContext, f: &StFile) -> Result<Report> {

@@ -10,7 +10,7 @@ pub mod sample;
 pub mod unet;
 
 use crate::gpu::GpuContext;
-use crate::util::st::StFile;
+use crate::util::safetensors::StFile;
 use anyhow::{Result, bail};
 use std::path::Path;
 
@@ -168,8 +168,12 @@ mod tests {
         let meta = [("w", "1.2"), ("K", "twenty")]
             .map(|(k, v)| (k.to_string(), v.to_string()))
             .into();
-        crate::util::st::write(&p, &[crate::util::st::Out::F32("x", vec![1], &[0.0])], meta)
-            .unwrap();
+        crate::util::safetensors::write(
+            &p,
+            &[crate::util::safetensors::Out::F32("x", vec![1], &[0.0])],
+            meta,
+        )
+        .unwrap();
         let f = StFile::open(&p).unwrap();
         assert_eq!(meta_num::<f32>(&f, "w").unwrap(), 1.2);
         for key in ["K", "noise_scale"] {

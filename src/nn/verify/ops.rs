@@ -8,7 +8,7 @@ use super::ops_mlp;
 use super::{FORWARD_TOL, GRAD_FLOOR, GRAD_TOL, Report, Row, row};
 use crate::gpu::{GpuContext, Tensor};
 use crate::nn::ops::{conv_transpose1d, conv1d, embed, group_norm, loss, mish};
-use crate::util::st::StFile;
+use crate::util::safetensors::StFile;
 use anyhow::{Result, bail};
 
 /// The ops this module checks (the `op` metadata values).

@@ -7,7 +7,7 @@ use super::{FORWARD_TOL, GRAD_TOL, Row, expect_len, meta_num, row};
 use crate::gpu::{GpuContext, Tensor};
 use crate::nn::ops::optim::{self, Adam, Moments};
 use crate::nn::ops::{linear, softmax_ce};
-use crate::util::st::StFile;
+use crate::util::safetensors::StFile;
 use anyhow::{Context, Result, bail};
 
 /// `y = x W^T + b` and its input, weight and bias gradients for the cotangent `gy`.

@@ -11,7 +11,7 @@ use crate::gpu::{DType, GpuContext, Tensor};
 use crate::nn::ops::ddpm::{self, Noise};
 use crate::nn::ops::loss;
 use crate::nn::unet::{Inputs, TemporalUnet};
-use crate::util::st::StFile;
+use crate::util::safetensors::StFile;
 use anyhow::{Result, bail};
 
 fn upload(ctx: &GpuContext, f: &StFile, key: &str, shape: &[usize]) -> Result<Tensor> {

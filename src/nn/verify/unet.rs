@@ -5,7 +5,7 @@
 use super::{FORWARD_TOL, GRAD_FLOOR, GRAD_TOL, Report, row};
 use crate::gpu::GpuContext;
 use crate::nn::unet::{Inputs, TemporalUnet};
-use crate::util::st::StFile;
+use crate::util::safetensors::StFile;
 use anyhow::{Result, bail};
 use std::path::Path;
 
