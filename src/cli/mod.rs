@@ -8,6 +8,7 @@ mod ensemble;
 mod evaluate;
 mod expert;
 mod info;
+pub mod reference;
 mod render;
 mod sim;
 mod sim_bench;
