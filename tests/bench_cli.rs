@@ -133,14 +133,18 @@ fn the_sampler_adapter_is_the_unet_forward() {
     assert_ne!(ctx.read_f32(&eps).unwrap(), want);
 }
 
+/// Needs PyTorch: the test run reports it as ignored (not passed) unless asked for with
+/// `cargo test --release --test bench_cli -- --ignored`, and then fails without the venv.
 #[test]
+#[ignore = "needs bench/.venv with PyTorch (python3 bench/check_torch_unet.py makes it); run with --ignored"]
 fn the_pytorch_side_matches_the_unet_fixtures() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let python = root.join("bench/.venv/bin/python");
-    if !python.exists() {
-        eprintln!("skipped: no bench/.venv (python3 bench/check_torch_unet.py makes it)");
-        return;
-    }
+    assert!(
+        python.exists(),
+        "no {}: python3 bench/check_torch_unet.py makes it",
+        python.display()
+    );
     let out = Command::new(python)
         .arg(root.join("bench/check_torch_unet.py"))
         .args(["A", "B", "C"].map(|c| fixture(&format!("unet_{c}.safetensors"))))

@@ -151,6 +151,52 @@ pub struct WarmStart<'a> {
 }
 
 impl WarmStart<'_> {
+    /// Named errors for a warm start the sampler cannot run on [B, H, D] plans.
+    fn check(&self, schedule: &Schedule, spec: &SamplerSpec, [b, h, d]: [usize; 3]) -> Result<()> {
+        if spec.kind != SamplerKind::Ddpm {
+            bail!("sample: warm starts need the DDPM sampler (diffusion.sampler = \"ddpm\")");
+        }
+        if self.steps == 0 || self.steps > schedule.k {
+            bail!(
+                "sample: a warm start of {} steps, expected 1 to K = {}",
+                self.steps,
+                schedule.k
+            );
+        }
+        if self.plans.len() != b * h * d {
+            bail!(
+                "sample: warm-start plans hold {} values, expected [{b}, {h}, {d}]",
+                self.plans.len()
+            );
+        }
+        Ok(())
+    }
+
+    /// Records x := the plans (first rows replaced by `s0`) noised to step `steps`, and
+    /// returns the tensors the batch reads, to be kept until it has run.
+    fn record(
+        &self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        (s0, req, noise): (&[f32], &Tensor, Noise),
+        (schedule, spec): (&Schedule, &SamplerSpec),
+        x: &Tensor,
+    ) -> Result<Vec<Tensor>> {
+        let (b, row) = (req.shape[0], x.shape[1] * x.shape[2]);
+        let d = s0.len() / b;
+        let mut start = self.plans.to_vec();
+        for (r, s) in start.chunks_mut(row).zip(s0.chunks(d)) {
+            r[..d].copy_from_slice(s);
+        }
+        let (ca, cz) = self.coefs(schedule, spec.noise_scale);
+        let coef: Vec<f32> = (0..b).flat_map(|_| [ca, cz]).collect();
+        let x0 = ctx.upload_f32("warm.start", &x.shape, &start)?;
+        let coef = ctx.upload_f32("warm.coef", &[b, 2], &coef)?;
+        let z = ctx.zeros("warm.noise", &x.shape, DType::F32)?;
+        ddpm::q_sample(ctx, batch, &x0, &coef, req, noise, (&z, x))?;
+        Ok(vec![x0, coef, z])
+    }
+
     /// The (plan, noise) coefficients of the re-noising, noise scale included.
     pub fn coefs(&self, schedule: &Schedule, noise_scale: f32) -> (f32, f32) {
         if self.steps >= schedule.k {
@@ -194,22 +240,7 @@ pub fn sample_from(
         );
     }
     if let Some(w) = &warm {
-        if spec.kind != SamplerKind::Ddpm {
-            bail!("sample: warm starts need the DDPM sampler (diffusion.sampler = \"ddpm\")");
-        }
-        if w.steps == 0 || w.steps > schedule.k {
-            bail!(
-                "sample: a warm start of {} steps, expected 1 to K = {}",
-                w.steps,
-                schedule.k
-            );
-        }
-        if w.plans.len() != b * h * d {
-            bail!(
-                "sample: warm-start plans hold {} values, expected [{b}, {h}, {d}]",
-                w.plans.len()
-            );
-        }
+        w.check(schedule, spec, [b, h, d])?;
     }
     // At w = 0 guidance keeps only the unconditional half (eu + 0 (ec - eu) = eu), so that half
     // runs alone: b rows with the return masked out, the same plans at half the cost.
@@ -252,32 +283,13 @@ pub fn sample_from(
     let k = schedule.k as u32;
     let init_noise = Noise::Counter { seed, step: k };
     // Held until the batch has run.
-    let mut warm_tensors = Vec::new();
-    match &warm {
-        None => ddpm::init(
-            ctx,
-            &mut batch,
-            &x,
-            &s0_t,
-            &req,
-            init_noise,
-            spec.noise_scale,
-        )?,
-        Some(w) => {
-            // Row 0 of every plan is the state it starts from.
-            let mut start = w.plans.to_vec();
-            for (row, s) in start.chunks_mut(h * d).zip(s0.chunks(d)) {
-                row[..d].copy_from_slice(s);
-            }
-            let (ca, cz) = w.coefs(schedule, spec.noise_scale);
-            let coef: Vec<f32> = (0..b).flat_map(|_| [ca, cz]).collect();
-            let x0 = ctx.upload_f32("warm.start", &[b, h, d], &start)?;
-            let coef = ctx.upload_f32("warm.coef", &[b, 2], &coef)?;
-            let z = ctx.zeros("warm.noise", &[b, h, d], DType::F32)?;
-            ddpm::q_sample(ctx, &mut batch, &x0, &coef, &req, init_noise, (&z, &x))?;
-            warm_tensors.extend([x0, coef, z]);
+    let warm_tensors = match &warm {
+        None => {
+            ddpm::init(ctx, &mut batch, &x, &s0_t, &req, init_noise, spec.noise_scale)?;
+            Vec::new()
         }
-    }
+        Some(w) => w.record(ctx, &mut batch, (s0, &req, init_noise), (schedule, spec), &x)?,
+    };
     let mut plan = steps(schedule, spec);
     if let Some(w) = &warm {
         plan.retain(|&(t, _, _)| t < w.steps);

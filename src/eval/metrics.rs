@@ -111,6 +111,83 @@ impl Metrics {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::eval::episodes::EpisodeRecord;
+    use crate::plan::planner::{Accounting, PlannerKind, PlannerSpec};
+
+    fn episode(index: u64, len: usize, crashed: bool, ret: f64, high_speed: f64) -> EpisodeRecord {
+        EpisodeRecord {
+            index,
+            seed: index,
+            len,
+            crashed,
+            ret,
+            high_speed,
+            plans: 0,
+        }
+    }
+
+    /// Three made-up episodes, every figure worked out by hand.
+    #[test]
+    fn metrics_of_made_up_episodes_are_the_hand_computed_ones() {
+        let acct = Accounting {
+            env_steps: 250,
+            plans: 50,
+            warm_plans: 0,
+            nfe: 120,
+            sampling_s: 6.0,
+            sim_s: 1.0,
+            ensemble_s: 2.0,
+            ..Accounting::default()
+        };
+        let run = EvalRun {
+            planner: "adaptive(eps=0.1)".into(),
+            kind: PlannerKind::NoReplan.into(),
+            episodes: vec![
+                episode(0, 100, false, 80.0, 0.5),
+                episode(1, 50, true, 30.0, 0.2),
+                episode(2, 100, false, 70.0, 0.2),
+            ],
+            acct,
+            nfe_per_plan: 10,
+            wall_s: 12.5,
+            trace: None,
+        };
+        let m = Metrics::from_run(&run, 3);
+        assert_eq!((m.episodes, m.collisions), (3, 1));
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        // length: mean 250 / 3; population variance ((50/3)^2 2 + (100/3)^2) / 3 = 5000 / 9.
+        assert!(close(m.length.mean, 250.0 / 3.0));
+        assert!(close(m.length.std, (5000.0f64 / 9.0).sqrt()));
+        assert!(close(m.collision_rate.mean, 1.0 / 3.0));
+        assert!(close(m.reward.mean, 60.0));
+        assert!(close(m.high_speed_reward, 0.3));
+        // 50 plans of K 10 over 250 steps: 500 / 250 = 2 NFE a step, saved 1 - 50 / 250.
+        assert!(close(m.saved_nfe_pct, 80.0));
+        assert!(close(m.nfe_per_step, 2.0));
+        assert!(close(m.plans_per_episode, 50.0 / 3.0));
+        assert!(close(m.batched_nfe_per_step, 120.0 / 250.0));
+        assert!(close(m.wall_ms_per_step, 50.0));
+        assert!(close(m.wall_ms_per_plan, 250.0));
+        assert!(close(m.sampling_ms_per_batched_nfe, 50.0));
+        assert!(close(m.other_s, 3.5));
+        // Every interval holds its mean and lies within the data's range.
+        for s in [&m.length, &m.collision_rate, &m.reward] {
+            assert!(s.ci95.0 <= s.mean && s.mean <= s.ci95.1, "{s:?}");
+        }
+        assert!(m.length.ci95.0 >= 50.0 && m.length.ci95.1 <= 100.0);
+        // 20 of the 50 plans warm at k_w 2: 30 * 10 + 20 * 2 = 340 NFE, saved 1 - 340 / 2500.
+        let warm = EvalRun {
+            kind: PlannerSpec::warm(PlannerKind::Continuous, 2),
+            acct: Accounting {
+                warm_plans: 20,
+                ..run.acct.clone()
+            },
+            ..run.clone()
+        };
+        let w = Metrics::from_run(&warm, 3);
+        assert!(close(w.nfe_per_step, 340.0 / 250.0));
+        assert!(close(w.saved_nfe_pct, 100.0 * (1.0 - 340.0 / 2500.0)));
+    }
 
     #[test]
     fn bootstrap_interval_brackets_the_mean_and_shrinks_with_n() {

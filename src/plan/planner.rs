@@ -656,6 +656,58 @@ mod tests {
         assert_eq!((src.calls.len(), src.warm.len()), (2, 4));
     }
 
+    /// Answers every check with the entropy and aleatoric part it was made with.
+    struct Fixed(f32, f32);
+    impl ActionSource for Fixed {
+        fn predict(&mut self, pairs: &[f32]) -> Result<Vec<Prediction>> {
+            Ok((0..pairs.len() / 2)
+                .map(|_| Prediction {
+                    action: 1,
+                    entropy: self.0,
+                    aleatoric: self.1,
+                })
+                .collect())
+        }
+    }
+
+    /// Gate-fired replans over 4 steps of one env (H 6: no plan runs out).
+    fn gate_replans(uncertainty: Uncertainty, epsilon: f32, answer: Fixed) -> u64 {
+        let kind = PlannerKind::Adaptive {
+            epsilon,
+            uncertainty,
+        };
+        let mut p = Planner::new(kind, 1, 1).unwrap();
+        let mut src = Line {
+            h: 6,
+            calls: vec![],
+            warm: vec![],
+        };
+        let mut answer = answer;
+        for t in 0..4 {
+            p.act(&[t as f32], &[true], &[0], &mut src, &mut answer)
+                .unwrap();
+        }
+        p.acct.replans_by_gate
+    }
+
+    #[test]
+    fn the_gate_replans_at_u_equal_epsilon_and_reads_the_uncertainty_it_names() {
+        let total = Uncertainty::Total;
+        // Executes while u < epsilon: u = epsilon replans (3 checks after the first plan).
+        assert_eq!(gate_replans(total, 0.5, Fixed(0.5, 0.0)), 3);
+        assert_eq!(gate_replans(total, 0.5, Fixed(0.499, 0.0)), 0);
+        assert_eq!(gate_replans(total, 0.5, Fixed(0.501, 0.0)), 3);
+        // Epistemic: total 0.75 of which aleatoric 0.5 leaves 0.25 of disagreement.
+        let epi = Uncertainty::Epistemic;
+        assert_eq!(gate_replans(epi, 0.5, Fixed(0.75, 0.5)), 0);
+        assert_eq!(gate_replans(total, 0.5, Fixed(0.75, 0.5)), 3);
+        assert_eq!(gate_replans(epi, 0.25, Fixed(0.75, 0.5)), 3);
+        assert_eq!(gate_replans(epi, 0.26, Fixed(0.75, 0.5)), 0);
+        // Aleatoric above total (rounding) reads as no disagreement, never negative.
+        assert_eq!(gate_replans(epi, 0.0, Fixed(0.2, 0.3)), 3);
+        assert_eq!(gate_replans(epi, 1e-9, Fixed(0.2, 0.3)), 0);
+    }
+
     #[test]
     fn labels_carry_the_warm_start() {
         let adaptive = PlannerKind::Adaptive {
