@@ -10,7 +10,8 @@ const PAGE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/docs/cli.md");
 #[test]
 fn the_cli_page_is_the_help_of_every_command() {
     let page = std::fs::read_to_string(PAGE).unwrap();
-    let fresh = reference::refreshed(&page).expect("docs/cli.md has both generated-section markers");
+    let fresh =
+        reference::refreshed(&page).expect("docs/cli.md has both generated-section markers");
     if std::env::var_os("ADAPLAN_BLESS").is_some() {
         let tmp = format!("{PAGE}.tmp");
         std::fs::write(&tmp, &fresh).unwrap();
@@ -35,13 +36,16 @@ fn every_subcommand_and_flag_is_on_the_page() {
             missing.push(path.clone());
         }
         for a in cmd.get_arguments().filter(|a| !a.is_hide_set()) {
-            if let Some(l) = a.get_long() {
-                if !page.contains(&format!("--{l}")) {
-                    missing.push(format!("{path} --{l}"));
-                }
+            if let Some(l) = a.get_long()
+                && !page.contains(&format!("--{l}"))
+            {
+                missing.push(format!("{path} --{l}"));
             }
         }
-        for s in cmd.get_subcommands().filter(|s| !s.is_hide_set() && s.get_name() != "help") {
+        for s in cmd
+            .get_subcommands()
+            .filter(|s| !s.is_hide_set() && s.get_name() != "help")
+        {
             stack.push((s.clone(), format!("{path} {}", s.get_name())));
         }
     }

@@ -285,10 +285,24 @@ pub fn sample_from(
     // Held until the batch has run.
     let warm_tensors = match &warm {
         None => {
-            ddpm::init(ctx, &mut batch, &x, &s0_t, &req, init_noise, spec.noise_scale)?;
+            ddpm::init(
+                ctx,
+                &mut batch,
+                &x,
+                &s0_t,
+                &req,
+                init_noise,
+                spec.noise_scale,
+            )?;
             Vec::new()
         }
-        Some(w) => w.record(ctx, &mut batch, (s0, &req, init_noise), (schedule, spec), &x)?,
+        Some(w) => w.record(
+            ctx,
+            &mut batch,
+            (s0, &req, init_noise),
+            (schedule, spec),
+            &x,
+        )?,
     };
     let mut plan = steps(schedule, spec);
     if let Some(w) = &warm {

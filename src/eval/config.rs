@@ -19,6 +19,10 @@ pub struct PlanConfig {
     /// re-noised to diffusion step k_w, and denoises k_w steps (DDPM only). 0: cold replans,
     /// K steps from noise. Applies to the planners named without a `warm=` label. Default 0.
     pub warm_start_steps: usize,
+    /// Plans drawn per replan, the one whose first transition the ensemble reads most surely
+    /// kept (NFE counts all of them). Applies to the planners named without an `n=` label.
+    /// Default 1.
+    pub candidates: usize,
     /// Warm-start steps `adaplan sweep` tries for continuous and adaptive (eps `plan.epsilon`)
     /// beside their cold runs. Default [] (none).
     pub sweep_warm: Vec<usize>,
@@ -39,15 +43,18 @@ impl Default for PlanConfig {
             epsilon: 0.1,
             fixed_k: 8,
             warm_start_steps: 0,
+            candidates: 1,
             sweep_warm: Vec::new(),
         }
     }
 }
 
 impl PlanConfig {
-    /// A planner by its `plan.planners` name, replanning warm as `plan.warm_start_steps` says.
+    /// A planner by its `plan.planners` name, replanning as `plan.warm_start_steps` and
+    /// `plan.candidates` say.
     pub fn kind(&self, name: &str) -> Result<PlannerSpec> {
-        Ok(PlannerSpec::warm(self.rule(name)?, self.warm_start_steps))
+        Ok(PlannerSpec::warm(self.rule(name)?, self.warm_start_steps)
+            .with_candidates(self.candidates))
     }
 
     fn rule(&self, name: &str) -> Result<PlannerKind> {
@@ -74,20 +81,21 @@ impl PlanConfig {
 
     /// A planner by its `plan.planners` name (`adaptive` uses `plan.epsilon`) or by its
     /// table label: `adaptive(eps=0.3)`, `epistemic(eps=0.3)`, `fixed(k=4)`, and any of them
-    /// with warm replans, `continuous(warm=3)`, `adaptive(eps=0.3, warm=3)`.
+    /// with warm replans or candidates: `continuous(warm=3)`, `adaptive(eps=0.3, warm=3, n=4)`.
     pub fn named(&self, label: &str) -> Result<PlannerSpec> {
-        let (name, warm) = split_warm(label).ok_or_else(|| {
+        let (name, warm, n) = split_extras(label).ok_or_else(|| {
             anyhow::anyhow!(
-                "planner {label:?}: warm is not a whole number, as in continuous(warm=3)"
+                "planner {label:?}: warm= and n= take whole numbers, as in continuous(warm=3, n=4)"
             )
         })?;
-        match warm {
-            None => Ok(PlannerSpec::warm(
-                self.named_kind(&name)?,
-                self.warm_start_steps,
-            )),
-            Some(w) => Ok(PlannerSpec::warm(self.named_kind(&name)?, w)),
+        if n == Some(0) {
+            bail!("planner {label:?}: n (candidates per replan) must be at least 1");
         }
+        let kind = self.named_kind(&name)?;
+        Ok(
+            PlannerSpec::warm(kind, warm.unwrap_or(self.warm_start_steps))
+                .with_candidates(n.unwrap_or(self.candidates)),
+        )
     }
 
     fn named_kind(&self, name: &str) -> Result<PlannerKind> {
@@ -136,6 +144,9 @@ impl PlanConfig {
         if self.fixed_k == 0 {
             bail!("key `plan.fixed_k`: must be at least 1");
         }
+        if self.candidates == 0 {
+            bail!("key `plan.candidates`: at least 1 plan per replan");
+        }
         if self.sweep_warm.contains(&0) {
             bail!(
                 "key `plan.sweep_warm`: warm starts take at least 1 step (the cold runs are in the sweep already)"
@@ -156,21 +167,30 @@ impl PlanConfig {
     }
 }
 
-/// A label without its `warm=` argument, and that argument: `adaptive(eps=0.1, warm=3)` ->
-/// (`adaptive(eps=0.1)`, Some(3)), `continuous(warm=2)` -> (`continuous`, Some(2)). None
-/// when the argument is not a whole number.
-fn split_warm(label: &str) -> Option<(String, Option<usize>)> {
-    let Some(at) = label.find("warm=") else {
-        return Some((label.to_string(), None));
+/// A label without its `warm=` and `n=` arguments, and those arguments:
+/// `adaptive(eps=0.1, warm=3)` -> (`adaptive(eps=0.1)`, Some(3), None), `continuous(n=2)` ->
+/// (`continuous`, None, Some(2)). None when an argument is not a whole number.
+fn split_extras(label: &str) -> Option<(String, Option<usize>, Option<usize>)> {
+    let Some(open) = label.find('(') else {
+        return Some((label.to_string(), None, None));
     };
-    let rest = &label[at + "warm=".len()..];
-    let w = rest.strip_suffix(')')?.trim().parse().ok()?;
-    let head = label[..at].trim_end();
-    let name = match head.strip_suffix(',') {
-        Some(args) => format!("{})", args.trim_end()),
-        None => head.strip_suffix('(')?.to_string(),
+    let args = label[open + 1..].strip_suffix(')')?;
+    let (mut warm, mut n, mut rest) = (None, None, Vec::new());
+    for arg in args.split(',').map(str::trim) {
+        if let Some(v) = arg.strip_prefix("warm=") {
+            warm = Some(v.trim().parse().ok()?);
+        } else if let Some(v) = arg.strip_prefix("n=") {
+            n = Some(v.trim().parse().ok()?);
+        } else {
+            rest.push(arg);
+        }
+    }
+    let head = &label[..open];
+    let name = match rest.is_empty() {
+        true => head.to_string(),
+        false => format!("{head}({})", rest.join(", ")),
     };
-    Some((name, Some(w)))
+    Some((name, warm, n))
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -289,6 +309,8 @@ mod tests {
             warm(adaptive(1.5, Uncertainty::Epistemic), 1),
             warm(PlannerKind::FixedInterval { k: 4 }, 5),
             warm(PlannerKind::NoReplan, 1),
+            warm(PlannerKind::Continuous, 0).with_candidates(4),
+            warm(adaptive(0.1, Uncertainty::Total), 3).with_candidates(2),
         ] {
             assert_eq!(plan.named(&s.label()).unwrap(), s, "{}", s.label());
         }
@@ -312,6 +334,8 @@ mod tests {
             "",
             "continuous(warm=x)",
             "continuous(warm=3",
+            "continuous(n=0)",
+            "adaptive(eps=0.1, n=-2)",
         ] {
             let e = plan.named(bad).unwrap_err().to_string();
             assert!(e.contains(&format!("{bad:?}")), "{e}");

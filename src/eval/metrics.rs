@@ -84,7 +84,6 @@ impl Metrics {
         let steps = a.env_steps.max(1) as f64;
         let n = ep.len().max(1) as f64;
         let hs = f(&|e| e.high_speed);
-        let warm = run.kind.warm_start_steps;
         Metrics {
             planner: run.planner.clone(),
             episodes: ep.len(),
@@ -93,9 +92,9 @@ impl Metrics {
             collision_rate: spread(&f(&|e| e.crashed as u8 as f64), 1000, seed),
             reward: spread(&f(&|e| e.ret), 1000, seed),
             high_speed_reward: hs.iter().sum::<f64>() / n,
-            saved_nfe_pct: a.saved_nfe_pct(run.nfe_per_plan, warm),
+            saved_nfe_pct: a.saved_nfe_pct(run.nfe_per_plan, &run.kind),
             plans_per_episode: a.plans as f64 / n,
-            nfe_per_step: a.plan_nfe(run.nfe_per_plan, warm) as f64 / steps,
+            nfe_per_step: a.plan_nfe(run.nfe_per_plan, &run.kind) as f64 / steps,
             batched_nfe_per_step: a.nfe as f64 / steps,
             wall_ms_per_step: 1e3 * run.wall_s / steps,
             wall_ms_per_plan: 1e3 * run.wall_s / a.plans.max(1) as f64,

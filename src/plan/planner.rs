@@ -66,23 +66,28 @@ impl PlannerKind {
     }
 }
 
-/// A planner: when it replans (`kind`) and where a replan starts. With `warm_start_steps`
-/// k_w > 0 every replan but an episode's first starts from the env's last plan, shifted to
-/// now and re-noised to diffusion step k_w, and runs k_w denoising steps instead of K.
+/// A planner: when it replans (`kind`), where a replan starts and how many plans it draws.
+/// With `warm_start_steps` k_w > 0 every replan but an episode's first starts from the env's
+/// last plan, shifted to now and re-noised to diffusion step k_w, and runs k_w denoising
+/// steps instead of K. With `candidates` N > 1 each replan draws N plans in the same call and
+/// keeps the one whose first transition the ensemble reads most surely (lowest entropy).
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
 pub struct PlannerSpec {
     #[serde(flatten)]
     pub kind: PlannerKind,
     #[serde(default)]
     pub warm_start_steps: usize,
+    #[serde(default = "one")]
+    pub candidates: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl From<PlannerKind> for PlannerSpec {
     fn from(kind: PlannerKind) -> PlannerSpec {
-        PlannerSpec {
-            kind,
-            warm_start_steps: 0,
-        }
+        PlannerSpec::warm(kind, 0)
     }
 }
 
@@ -91,19 +96,32 @@ impl PlannerSpec {
         PlannerSpec {
             kind,
             warm_start_steps,
+            candidates: 1,
         }
     }
 
-    /// The kind's label, with `warm=k_w` among its arguments when replans start warm:
-    /// `continuous(warm=3)`, `adaptive(eps=0.1, warm=3)`.
+    pub fn with_candidates(self, candidates: usize) -> PlannerSpec {
+        PlannerSpec { candidates, ..self }
+    }
+
+    /// The kind's label, with `warm=k_w` and `n=N` among its arguments where they are not
+    /// the defaults: `continuous(warm=3)`, `adaptive(eps=0.1, warm=3, n=4)`.
     pub fn label(&self) -> String {
         let base = self.kind.label();
-        match self.warm_start_steps {
-            0 => base,
-            w => match base.strip_suffix(')') {
-                Some(open) => format!("{open}, warm={w})"),
-                None => format!("{base}(warm={w})"),
-            },
+        let mut extra = Vec::new();
+        if self.warm_start_steps > 0 {
+            extra.push(format!("warm={}", self.warm_start_steps));
+        }
+        if self.candidates != 1 {
+            extra.push(format!("n={}", self.candidates));
+        }
+        if extra.is_empty() {
+            return base;
+        }
+        let extra = extra.join(", ");
+        match base.strip_suffix(')') {
+            Some(open) => format!("{open}, {extra})"),
+            None => format!("{base}({extra})"),
         }
     }
 }
@@ -189,20 +207,23 @@ impl Accounting {
         self.sampling_s += o.sampling_s;
     }
 
-    /// U-Net forwards per plan summed over plans: K for a cold plan, k_w for a warm one.
-    pub fn plan_nfe(&self, k: usize, warm_start_steps: usize) -> u64 {
+    /// U-Net forwards per plan summed over plans: K for a cold plan, k_w for a warm one,
+    /// times the candidates drawn for each.
+    pub fn plan_nfe(&self, k: usize, spec: &PlannerSpec) -> u64 {
         let warm = self.warm_plans.min(self.plans);
-        (self.plans - warm) * k as u64 + warm * warm_start_steps as u64
+        let one = (self.plans - warm) * k as u64 + warm * spec.warm_start_steps as u64;
+        one * spec.candidates.max(1) as u64
     }
 
     /// The paper's Saved NFE (%) against cold replanning at every step (K NFE a step):
-    /// 100 (1 - plan NFE / (K steps)), i.e. 100 (1 - plans / steps) when every plan is cold.
-    pub fn saved_nfe_pct(&self, k: usize, warm_start_steps: usize) -> f64 {
+    /// 100 (1 - plan NFE / (K steps)), i.e. 100 (1 - plans / steps) when every plan is cold
+    /// and drawn alone.
+    pub fn saved_nfe_pct(&self, k: usize, spec: &PlannerSpec) -> f64 {
         if self.env_steps == 0 || k == 0 {
             0.0
         } else {
             let full = (k as u64 * self.env_steps) as f64;
-            100.0 * (1.0 - self.plan_nfe(k, warm_start_steps) as f64 / full)
+            100.0 * (1.0 - self.plan_nfe(k, spec) as f64 / full)
         }
     }
 }
@@ -236,11 +257,25 @@ pub struct Planner {
     pub kind: PlannerKind,
     /// k_w: denoising steps of a warm replan (0: every replan cold).
     pub warm_start_steps: usize,
+    /// Plans drawn per replan (the surest kept).
+    pub candidates: usize,
     pub dim: usize,
     envs: Vec<EnvPlan>,
     pub acct: Accounting,
     /// Spans of gate and sampling calls, when a trace is wanted.
     pub tracer: Option<crate::report::perfetto::Tracer>,
+}
+
+/// The noise key of candidate `c` of a plan keyed `base` (candidate 0 is the plan's own).
+pub fn candidate_id(base: u32, c: u32) -> u32 {
+    match c {
+        0 => base,
+        // Salted, so that no candidate's key is another episode's plan key by construction.
+        c => {
+            let h = crate::diffusion::noise::hash32;
+            h(h(base ^ 0xC4A1_D1D7) ^ c)
+        }
+    }
 }
 
 /// A 32-bit noise key for plan `p` of episode `e`.
@@ -255,11 +290,16 @@ impl Planner {
         let PlannerSpec {
             kind,
             warm_start_steps,
+            candidates,
         } = spec.into();
         kind.validate()?;
+        if candidates == 0 {
+            bail!("planner candidates must be at least 1");
+        }
         Ok(Planner {
             kind,
             warm_start_steps,
+            candidates,
             dim,
             envs: vec![EnvPlan::default(); n_envs],
             acct: Accounting::default(),
@@ -369,7 +409,7 @@ impl Planner {
                 .partition(|&i| self.warm_start_steps > 0 && !self.envs[i].plan.is_empty());
             for (group, is_warm) in [(cold, false), (warm, true)] {
                 if !group.is_empty() {
-                    self.sample_group(&group, is_warm, obs, episode, plans, h)?;
+                    self.sample_group((&group, is_warm), obs, episode, plans, actions)?;
                 }
             }
             // The first action of a fresh plan, f(s_t, ŝ_1), is executed unconditionally.
@@ -403,24 +443,25 @@ impl Planner {
     }
 
     /// One sampling call for the listed envs (sorted), cold from noise or warm from each
-    /// env's last plan; installs the new plans.
+    /// env's last plan, N candidates an env; installs each env's surest candidate.
     fn sample_group(
         &mut self,
-        group: &[usize],
-        warm: bool,
+        (group, warm): (&[usize], bool),
         obs: &[f32],
         episode: &[u64],
         plans: &mut dyn PlanSource,
-        h: usize,
+        actions: &mut dyn ActionSource,
     ) -> Result<()> {
-        let d = self.dim;
-        let s0: Vec<f32> = group
-            .iter()
-            .flat_map(|&i| obs[i * d..(i + 1) * d].iter().copied())
-            .collect();
+        let (d, h, n) = (self.dim, plans.horizon(), self.candidates);
+        let now = |i: usize| &obs[i * d..(i + 1) * d];
+        // Row j * n + c is env group[j]'s candidate c; candidate 0 keeps the plan's own noise.
+        let s0: Vec<f32> = group.iter().flat_map(|&i| now(i).repeat(n)).collect();
         let reqs: Vec<u32> = group
             .iter()
-            .map(|&i| request_id(episode[i], self.envs[i].plans_this_episode))
+            .flat_map(|&i| {
+                let base = request_id(episode[i], self.envs[i].plans_this_episode);
+                (0..n as u32).map(move |c| candidate_id(base, c))
+            })
             .collect();
         let t0 = std::time::Instant::now();
         let (new, nfe) = if warm {
@@ -428,7 +469,7 @@ impl Planner {
                 .iter()
                 .flat_map(|&i| {
                     let e = &self.envs[i];
-                    shifted_plan(&e.plan, d, e.index, &obs[i * d..(i + 1) * d])
+                    shifted_plan(&e.plan, d, e.index, now(i)).repeat(n)
                 })
                 .collect();
             let k_w = self.warm_start_steps;
@@ -437,26 +478,62 @@ impl Planner {
             (plans.plan(&s0, &reqs)?, plans.nfe_per_call())
         };
         self.timed("sampling", t0, |a, s| a.sampling_s += s);
-        if new.len() != group.len() * h * d {
+        if new.len() != reqs.len() * h * d {
             bail!(
                 "plan source returned {} values for {} plans of [{h}, {d}]",
                 new.len(),
-                group.len()
+                reqs.len()
             );
         }
+        let chosen = if n > 1 {
+            self.surest(&s0, &new, actions)?
+        } else {
+            (0..group.len()).collect()
+        };
         self.acct.plans += group.len() as u64;
         if warm {
             self.acct.warm_plans += group.len() as u64;
         }
         self.acct.sample_calls += 1;
         self.acct.nfe += nfe as u64;
-        for (j, &i) in group.iter().enumerate() {
+        for (&i, &row) in group.iter().zip(&chosen) {
             let e = &mut self.envs[i];
-            e.plan = new[j * h * d..(j + 1) * h * d].to_vec();
+            e.plan = new[row * h * d..(row + 1) * h * d].to_vec();
             e.index = 0;
             e.plans_this_episode += 1;
         }
         Ok(())
+    }
+
+    /// For each env's N candidate rows of `new` ([rows, H, D], `s0` [rows, D]), the row whose
+    /// first transition f(s_t, ŝ_1) has the lowest entropy (the first on ties).
+    fn surest(
+        &mut self,
+        s0: &[f32],
+        new: &[f32],
+        actions: &mut dyn ActionSource,
+    ) -> Result<Vec<usize>> {
+        let (d, n) = (self.dim, self.candidates);
+        let rows = s0.len() / d;
+        let hd = new.len() / rows;
+        let pairs: Vec<f32> = (0..rows)
+            .flat_map(|r| {
+                let s = &s0[r * d..(r + 1) * d];
+                let next = &new[r * hd + d..r * hd + 2 * d];
+                s.iter().chain(next).copied()
+            })
+            .collect();
+        let t0 = std::time::Instant::now();
+        let preds = actions.predict(&pairs)?;
+        self.timed("candidates", t0, |a, s| a.ensemble_s += s);
+        self.acct.ensemble_evals += rows as u64;
+        Ok((0..rows / n)
+            .map(|j| {
+                (j * n..(j + 1) * n)
+                    .min_by(|&a, &b| preds[a].entropy.total_cmp(&preds[b].entropy))
+                    .expect("n >= 1")
+            })
+            .collect())
     }
 
     /// Adds the time since `t0` to a counter and, when tracing, records the span.
@@ -571,7 +648,9 @@ mod tests {
         assert_eq!(a.replans_by_exhaustion, 1);
         let (a, _) = run(PlannerKind::FixedInterval { k: 2 }, 10, 99);
         assert_eq!(a.plans, 5);
-        assert!((a.saved_nfe_pct(10, 0) - 50.0).abs() < 1e-9);
+        assert!(
+            (a.saved_nfe_pct(10, &PlannerKind::FixedInterval { k: 2 }.into()) - 50.0).abs() < 1e-9
+        );
     }
 
     #[test]
@@ -644,11 +723,15 @@ mod tests {
             (a.plans, a.warm_plans, a.nfe, a.sample_calls),
             (5, 4, 18, 5)
         );
-        assert_eq!(a.plan_nfe(10, 2), 18);
-        assert!((a.saved_nfe_pct(10, 2) - 64.0).abs() < 1e-9);
+        assert_eq!(a.plan_nfe(10, &spec), 18);
+        assert!((a.saved_nfe_pct(10, &spec) - 64.0).abs() < 1e-9);
         // Cold, the same run would save nothing.
         let (cold, _) = run(PlannerKind::Continuous, 5, 99);
-        assert_eq!((cold.warm_plans, cold.saved_nfe_pct(10, 0)), (0, 0.0));
+        let cold_spec = PlannerKind::Continuous.into();
+        assert_eq!(
+            (cold.warm_plans, cold.saved_nfe_pct(10, &cold_spec)),
+            (0, 0.0)
+        );
         // A new episode starts cold again.
         p.reset_env(0);
         p.act(&[0.0], &[true], &[1], &mut src, &mut Checker)
@@ -706,6 +789,80 @@ mod tests {
         // Aleatoric above total (rounding) reads as no disagreement, never negative.
         assert_eq!(gate_replans(epi, 0.0, Fixed(0.2, 0.3)), 3);
         assert_eq!(gate_replans(epi, 1e-9, Fixed(0.2, 0.3)), 0);
+    }
+
+    /// Row r of a call (candidate c = r % n of its env) plans ŝ_j = s0 + j (2 - c / 2).
+    struct Slopes {
+        n: usize,
+        requests: Vec<u32>,
+    }
+    impl PlanSource for Slopes {
+        fn horizon(&self) -> usize {
+            4
+        }
+        fn plan(&mut self, s0: &[f32], requests: &[u32]) -> Result<Vec<f32>> {
+            self.requests.extend_from_slice(requests);
+            let n = self.n;
+            Ok((0..requests.len())
+                .flat_map(|r| (0..4).map(move |j| (r, j)))
+                .map(|(r, j)| s0[r] + j as f32 * (2.0 - (r % n) as f32 / 2.0))
+                .collect())
+        }
+        fn nfe_per_call(&self) -> usize {
+            10
+        }
+    }
+
+    /// Entropy |ŝ_1 - s - 1|: a plan that moves by 1 a step reads surely.
+    struct Distance;
+    impl ActionSource for Distance {
+        fn predict(&mut self, pairs: &[f32]) -> Result<Vec<Prediction>> {
+            Ok(pairs
+                .chunks(2)
+                .map(|p| Prediction {
+                    action: 1,
+                    entropy: (p[1] - p[0] - 1.0).abs(),
+                    aleatoric: 0.0,
+                })
+                .collect())
+        }
+    }
+
+    #[test]
+    fn candidates_share_a_call_and_the_surest_is_kept() {
+        let spec = PlannerSpec::from(PlannerKind::Continuous).with_candidates(3);
+        assert_eq!(spec.label(), "continuous(n=3)");
+        let mut p = Planner::new(spec, 2, 1).unwrap();
+        let mut src = Slopes {
+            n: 3,
+            requests: vec![],
+        };
+        let mut rec = Vec::new();
+        p.act_recorded(
+            &[0.0, 5.0],
+            &[true, true],
+            &[0, 1],
+            &mut src,
+            &mut Distance,
+            Some(&mut rec),
+        )
+        .unwrap();
+        // Six rows in one call; each env keeps its slope-1 candidate (c = 2).
+        assert_eq!(src.requests.len(), 6);
+        assert_eq!(src.requests[0], request_id(0, 0));
+        assert_eq!(src.requests[3], request_id(1, 0));
+        let distinct: std::collections::BTreeSet<u32> = src.requests.iter().copied().collect();
+        assert_eq!(distinct.len(), 6, "{:?}", src.requests);
+        let plan = |i: usize| rec[i].as_ref().unwrap().plan.clone();
+        assert_eq!(plan(0), [0.0, 1.0, 2.0, 3.0]);
+        assert_eq!(plan(1), [5.0, 6.0, 7.0, 8.0]);
+        let a = &p.acct;
+        assert_eq!((a.plans, a.sample_calls, a.nfe), (2, 1, 10));
+        // 6 candidate reads, then the 2 first actions.
+        assert_eq!(a.ensemble_evals, 8);
+        // NFE counts every candidate: 2 plans x K 10 x 3.
+        assert_eq!(a.plan_nfe(10, &spec), 60);
+        assert!(Planner::new(spec.with_candidates(0), 1, 1).is_err());
     }
 
     #[test]
