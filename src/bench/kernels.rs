@@ -256,6 +256,25 @@ fn measure(ctx: &GpuContext, kb: &KernelBench) -> Result<Side> {
 pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
     let cfg = &kb.unet;
     let peak = peak_gemm(ctx, kb.peak_n)?;
+    let (chosen, base) = measure_rounds(ctx, kb)?;
+    let flops = (
+        flops::unet_train(cfg, kb.batch),
+        flops::unet_sample(cfg, kb.batch, kb.k),
+    );
+    let mut out = header(ctx, kb, peak);
+    if let Some(base) = &base {
+        out += &speedup_table(base, &chosen);
+    }
+    out += &family_table(&chosen, base.as_ref(), peak);
+    out += &phase_sections(kb, &chosen, flops);
+    let json = json_summary(ctx, peak, &chosen, base.as_ref(), flops);
+    out += &format!("\n{json}\n");
+    Ok(out)
+}
+
+/// `ROUNDS` alternated rounds of the chosen side on `ctx` and (with `kb.baseline`) of the
+/// baseline side on a loop-bounded second device, each the best of its rounds.
+fn measure_rounds(ctx: &GpuContext, kb: &KernelBench) -> Result<(Side, Option<Side>)> {
     let old = GpuContext::new(&crate::gpu::GpuOptions {
         loop_bounding: true,
         ..Default::default()
@@ -275,8 +294,12 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
             base = Some(b.best(baseline()?));
         }
     }
-    let train_fl = flops::unet_train(cfg, kb.batch);
-    let sample_fl = flops::unet_sample(cfg, kb.batch, kb.k);
+    Ok((chosen, base))
+}
+
+/// The report's title line (adapter, sizes, timer, conv variants) and the GEMM ceiling.
+fn header(ctx: &GpuContext, kb: &KernelBench, peak: f64) -> String {
+    let cfg = &kb.unet;
     let mut out = format!(
         "# Kernel benchmark on {} ({:?}, {:?})\n\nU-Net obs {} dim {} mults {:?} H {} (returns MLP: {}), batch {}, K {}; times from {}; conv variants {}.\n",
         ctx.info.name,
@@ -304,34 +327,49 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         "\n## Ceiling\n\nlinear::gemm (best of its vec4 layouts) on {n} x {n} x {n}: {peak:.2} GFLOP/s\n",
         n = kb.peak_n
     );
+    out
+}
+
+/// The baseline against the chosen side: kernel and wall time of both phases, and speed-ups.
+fn speedup_table(base: &Side, chosen: &Side) -> String {
     let row =
         |what: &str, b: f64, c: f64| format!("| {what} | {b:.4} | {c:.4} | {:.2}x |\n", b / c);
-    if let Some(base) = &base {
-        out += &format!(
-            "\n## Against the first kernels, same run\n\nbaseline: the first conv kernels (direct) with each block's conv and GroupNorm -> Mish as two dispatches, shaders with wgpu's loop counters; both sides share the rest (the GroupNorm epilogues, the Linear -> Mish GEMMs, the embeddings once per sampling call, one compute pass per batch, shared bind groups); best of {ROUNDS} alternated rounds per side\n\n| seconds | baseline | now | speed-up |\n|---|---:|---:|---:|\n"
-        );
-        out += &row("training step, kernel time", base.train_s, chosen.train_s);
-        out += &row(
-            "training step, wall (unprofiled)",
-            base.train_wall_s,
-            chosen.train_wall_s,
-        );
-        out += &row("sampling call, kernel time", base.sample_s, chosen.sample_s);
-        out += &row(
-            "sampling call, wall (unprofiled)",
-            base.sample_wall_s,
-            chosen.sample_wall_s,
-        );
-    }
-    out += "\n| family | now GFLOP/s | of peak | baseline GFLOP/s |\n|---|---:|---:|---:|\n";
+    let mut out = format!(
+        "\n## Against the first kernels, same run\n\nbaseline: the first conv kernels (direct) with each block's conv and GroupNorm -> Mish as two dispatches, shaders with wgpu's loop counters; both sides share the rest (the GroupNorm epilogues, the Linear -> Mish GEMMs, the embeddings once per sampling call, one compute pass per batch, shared bind groups); best of {ROUNDS} alternated rounds per side\n\n| seconds | baseline | now | speed-up |\n|---|---:|---:|---:|\n"
+    );
+    out += &row("training step, kernel time", base.train_s, chosen.train_s);
+    out += &row(
+        "training step, wall (unprofiled)",
+        base.train_wall_s,
+        chosen.train_wall_s,
+    );
+    out += &row("sampling call, kernel time", base.sample_s, chosen.sample_s);
+    out += &row(
+        "sampling call, wall (unprofiled)",
+        base.sample_wall_s,
+        chosen.sample_wall_s,
+    );
+    out
+}
+
+/// GFLOP/s per kernel family, as a share of the ceiling, beside the baseline's (NaN without).
+fn family_table(chosen: &Side, base: Option<&Side>, peak: f64) -> String {
+    let mut out = String::from(
+        "\n| family | now GFLOP/s | of peak | baseline GFLOP/s |\n|---|---:|---:|---:|\n",
+    );
     for (name, g) in &chosen.families {
         let b = base
-            .as_ref()
             .and_then(|b| b.families.iter().find(|f| f.0 == *name))
             .map_or(f64::NAN, |f| f.1);
         out += &format!("| {name} | {g:.2} | {:.0} % | {b:.2} |\n", 100.0 * g / peak);
     }
-    out += &format!(
+    out
+}
+
+/// Dispatches per forward, then the training step's and the sampling call's times, rates over
+/// their (train, sample) FLOPs and kernel tables.
+fn phase_sections(kb: &KernelBench, chosen: &Side, (train_fl, sample_fl): (f64, f64)) -> String {
+    let mut out = format!(
         "\nDispatches per U-Net forward: {} in training, {} per step of a sampling call (its \
          time and return embeddings recorded once per call).\n",
         chosen.dispatches_per_forward, chosen.sampling_dispatches_per_forward
@@ -349,7 +387,7 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         "\n## One sampling call: {} plans, K {} DDPM{}\n\nkernel time {:.3} s ({:.2} ms per NFE, {} NFE), {:.2} GFLOP/s; wall {:.3} s unprofiled\n\n{}",
         kb.batch,
         kb.k,
-        if cfg.returns_condition {
+        if kb.unet.returns_condition {
             " with CFG (2B rows per forward)"
         } else {
             ""
@@ -361,13 +399,24 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         chosen.sample_wall_s,
         chosen.sample_table
     );
+    out
+}
+
+/// The report's last line: ceiling, both sides' times and family rates as JSON.
+fn json_summary(
+    ctx: &GpuContext,
+    peak: f64,
+    chosen: &Side,
+    base: Option<&Side>,
+    (train_fl, sample_fl): (f64, f64),
+) -> serde_json::Value {
     let fam = |side: &Side| {
         side.families
             .iter()
             .map(|(n, g)| serde_json::json!({"name": n, "gflops": g, "ratio": g / peak}))
             .collect::<Vec<_>>()
     };
-    let json = serde_json::json!({
+    serde_json::json!({
         "adapter": ctx.info.name,
         "peak_gemm_gflops": peak,
         "train_step_s": chosen.train_s,
@@ -376,9 +425,9 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
         "sample_call_gflops": sample_fl / chosen.sample_s / 1e9,
         "dispatches_per_forward": chosen.dispatches_per_forward,
         "sampling_dispatches_per_forward": chosen.sampling_dispatches_per_forward,
-        "families": fam(&chosen),
+        "families": fam(chosen),
         "wall": {"train_step_s": chosen.train_wall_s, "sample_call_s": chosen.sample_wall_s},
-        "baseline": base.as_ref().map(|base| serde_json::json!({
+        "baseline": base.map(|base| serde_json::json!({
             "conv": "direct",
             "loop_bounding": true,
             "train_step_s": base.train_s,
@@ -386,7 +435,5 @@ pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
             "wall": {"train_step_s": base.train_wall_s, "sample_call_s": base.sample_wall_s},
             "families": fam(base),
         })),
-    });
-    out += &format!("\n{json}\n");
-    Ok(out)
+    })
 }

@@ -161,13 +161,7 @@ pub fn score(
         );
     }
     let (n, per) = (spec.states, spec.plans_per_state.max(1));
-    // t is usable when t + 1 is in t's episode
-    let usable: Vec<(usize, usize)> = (0..ds.n_episodes())
-        .flat_map(|e| {
-            let r = ds.episode(e);
-            (r.start..r.end.saturating_sub(1)).map(move |t| (t, r.end))
-        })
-        .collect();
+    let usable = usable_transitions(ds);
     if usable.is_empty() || n == 0 {
         bail!("planner fidelity: the dataset has no transition with a next state to compare");
     }
@@ -177,136 +171,256 @@ pub fn score(
     };
     let mut rng = crate::util::rng::Stream::new(spec.seed, &[0xF1DE]);
     let picks: Vec<(usize, usize)> = (0..n).map(|_| usable[rng.below(usable.len())]).collect();
-    let normed = |v: &[f32]| {
-        let mut v = v.to_vec();
-        norm.normalize(&mut v);
-        v
+    let scorer = Scorer {
+        ds,
+        norm,
+        cv: spec.constant_velocity,
+        d,
+        h,
+        nf,
+        per,
+        dims: std::iter::once(d)
+            .chain(std::iter::repeat_n(d / nf, nf))
+            .collect(),
+        // the ego is row 0: its vx is column `vx` of the first row
+        vx: spec.features.iter().position(|f| f == "vx"),
     };
-    let groups = nf + 1;
-    let dims: Vec<usize> = std::iter::once(d)
-        .chain(std::iter::repeat_n(d / nf, nf))
-        .collect();
-    let mut acc: [[Acc; 4]; 2] = std::array::from_fn(|_| std::array::from_fn(|_| Acc::new(groups)));
-    let cv = spec.constant_velocity;
-    let mut cv_ok = cv.is_some();
-    let (mut plan_matches, mut data_matches) = (0usize, 0usize);
-    // the ego is row 0: its vx is column `vx` of the first row
-    let vx = spec.features.iter().position(|f| f == "vx");
-    let (mut vx_bias, mut vx_change) = (0.0f64, 0.0f64);
+    let mut tally = Tally::new(nf + 1, spec.constant_velocity.is_some());
     let states_per_call = (CHUNK / per).max(1);
     for (c, chunk) in picks.chunks(states_per_call).enumerate() {
+        let base = (c * states_per_call * per) as u32;
+        scorer.score_chunk((plans, actions), base, chunk, labels, &mut tally)?;
+    }
+    Ok(tally.finish(spec, label_name, n, per, scorer.vx))
+}
+
+/// Every (t, end of t's episode) where t + 1 is still in t's episode.
+fn usable_transitions(ds: &Dataset) -> Vec<(usize, usize)> {
+    (0..ds.n_episodes())
+        .flat_map(|e| {
+            let r = ds.episode(e);
+            (r.start..r.end.saturating_sub(1)).map(move |t| (t, r.end))
+        })
+        .collect()
+}
+
+/// What scoring every picked state shares: the data, the guesses and the sizes.
+struct Scorer<'a> {
+    ds: &'a Dataset,
+    norm: &'a Normalizer,
+    cv: Option<Extrapolate<'a>>,
+    /// Observation values, plan horizon, feature columns, plans per state.
+    d: usize,
+    h: usize,
+    nf: usize,
+    per: usize,
+    /// Values per feature group (index 0: all) of one state.
+    dims: Vec<usize>,
+    /// The ego's vx column, where the observation has one.
+    vx: Option<usize>,
+}
+
+/// Running sums over all scored states.
+struct Tally {
+    /// [next, horizon] x [plan mean, plan best, persistence, constant velocity].
+    acc: [[Acc; 4]; 2],
+    /// Whether the constant-velocity guess was possible at every step.
+    cv_ok: bool,
+    plan_matches: usize,
+    data_matches: usize,
+    vx_bias: f64,
+    vx_change: f64,
+}
+
+impl Scorer<'_> {
+    /// A copy of raw observation `v`, normalised.
+    fn normed(&self, v: &[f32]) -> Vec<f32> {
+        let mut v = v.to_vec();
+        self.norm.normalize(&mut v);
+        v
+    }
+
+    /// Plan j of state i among the `drawn` plans of a chunk.
+    fn plan<'p>(&self, drawn: &'p [f32], i: usize, j: usize) -> &'p [f32] {
+        let (per, hd) = (self.per, self.h * self.d);
+        &drawn[(i * per + j) * hd..(i * per + j + 1) * hd]
+    }
+
+    /// Plans `per` times from each state of `chunk` (request ids from `base`) in one call,
+    /// scores the plans, then scores the ensemble's actions on the plans' and recorded first
+    /// steps in one call.
+    fn score_chunk(
+        &self,
+        (plans, actions): (&mut dyn PlanSource, &mut dyn ActionSource),
+        base: u32,
+        chunk: &[(usize, usize)],
+        labels: &[i64],
+        tally: &mut Tally,
+    ) -> Result<()> {
+        let (d, per) = (self.d, self.per);
         let s0: Vec<f32> = chunk
             .iter()
-            .flat_map(|&(t, _)| std::iter::repeat_n(normed(ds.obs(t)), per).flatten())
+            .flat_map(|&(t, _)| std::iter::repeat_n(self.normed(self.ds.obs(t)), per).flatten())
             .collect();
-        let base = (c * states_per_call * per) as u32;
         let req: Vec<u32> = (0..(chunk.len() * per) as u32).map(|i| base + i).collect();
         let drawn = plans.plan(&s0, &req)?;
         let mut pairs = Vec::with_capacity(chunk.len() * (per + 1) * 2 * d);
         for (i, &(t, end)) in chunk.iter().enumerate() {
             let s_0 = &s0[i * per * d..(i * per + 1) * d];
-            let steps = h.min(end - t);
-            // The constant-velocity guesses of s_1.. in raw units, then normalised.
-            let mut guess = ds.obs(t).to_vec();
-            let mut cv_rows = Vec::new();
-            for _ in 1..steps {
-                match cv.and_then(|f| f(&guess)) {
-                    Some(g) => {
-                        cv_rows.push(normed(&g));
-                        guess = g;
-                    }
-                    None => cv_ok = false,
-                }
-            }
-            let truth: Vec<Vec<f32>> = (1..steps).map(|k| normed(ds.obs(t + k))).collect();
-            // [0]: next state, [1]: horizon; per plan, per group.
-            let plan_errs: Vec<[Vec<f64>; 2]> = (0..per)
-                .map(|j| {
-                    let plan = &drawn[(i * per + j) * h * d..(i * per + j + 1) * h * d];
-                    let mut hor = vec![0.0; groups];
-                    let mut next = vec![0.0; groups];
-                    for (k, tr) in truth.iter().enumerate() {
-                        let e = group_errors(&plan[(k + 1) * d..(k + 2) * d], tr, nf);
-                        if k == 0 {
-                            next = e.clone();
-                        }
-                        hor.iter_mut().zip(&e).for_each(|(a, b)| *a += b);
-                    }
-                    [next, hor]
-                })
-                .collect();
-            let horizon_dims: Vec<usize> = dims.iter().map(|x| x * truth.len()).collect();
-            for (w, count) in [(0, &dims), (1, &horizon_dims)] {
-                for e in &plan_errs {
-                    acc[w][0].add(&e[w], count);
-                }
-                let best = plan_errs
-                    .iter()
-                    .min_by(|a, b| a[w][0].total_cmp(&b[w][0]))
-                    .expect("at least one plan");
-                acc[w][1].add(&best[w], count);
-            }
-            for (k, tr) in truth.iter().enumerate() {
-                let p = group_errors(s_0, tr, nf);
-                let cvk = cv_rows.get(k).map(|g| group_errors(g, tr, nf));
-                if k == 0 {
-                    acc[0][2].add(&p, &dims);
-                    if let Some(e) = &cvk {
-                        acc[0][3].add(e, &dims);
-                    }
-                }
-                acc[1][2].add(&p, &dims);
-                if let Some(e) = &cvk {
-                    acc[1][3].add(e, &dims);
-                }
-            }
-            for j in 0..per {
-                let plan = &drawn[(i * per + j) * h * d..(i * per + j + 1) * h * d];
-                pairs.extend_from_slice(s_0);
-                pairs.extend_from_slice(&plan[d..2 * d]);
-                if let Some(c) = vx {
-                    vx_bias += (plan[d + c] - truth[0][c]) as f64;
-                }
-            }
-            if let Some(c) = vx {
-                vx_change += (truth[0][c] - s_0[c]) as f64;
-            }
-            pairs.extend_from_slice(s_0);
-            pairs.extend(normed(ds.obs(t + 1)));
+            self.score_state((i, t, end), s_0, &drawn, &mut pairs, tally);
         }
         let pred = actions.predict(&pairs)?;
         for (i, &(t, _)) in chunk.iter().enumerate() {
             let a = labels[t] as usize;
             let row = &pred[i * (per + 1)..(i + 1) * (per + 1)];
-            plan_matches += row[..per].iter().filter(|p| p.action == a).count();
-            data_matches += usize::from(row[per].action == a);
+            tally.plan_matches += row[..per].iter().filter(|p| p.action == a).count();
+            tally.data_matches += usize::from(row[per].action == a);
+        }
+        Ok(())
+    }
+
+    /// Scores the plans of chunk state i (dataset step t of an episode ending at `end`, from
+    /// normalised s_0) and the two guesses against the recorded future; appends the state's
+    /// (s_0, s_1) pairs, each plan's then the recorded one, to `pairs`.
+    fn score_state(
+        &self,
+        (i, t, end): (usize, usize, usize),
+        s_0: &[f32],
+        drawn: &[f32],
+        pairs: &mut Vec<f32>,
+        tally: &mut Tally,
+    ) {
+        let (d, nf) = (self.d, self.nf);
+        let steps = self.h.min(end - t);
+        let cv_rows = self.constant_velocity_rows(t, steps, &mut tally.cv_ok);
+        let truth: Vec<Vec<f32>> = (1..steps)
+            .map(|k| self.normed(self.ds.obs(t + k)))
+            .collect();
+        let plan_errs: Vec<[Vec<f64>; 2]> = (0..self.per)
+            .map(|j| self.plan_errors(self.plan(drawn, i, j), &truth))
+            .collect();
+        let horizon_dims: Vec<usize> = self.dims.iter().map(|x| x * truth.len()).collect();
+        for (w, count) in [(0, &self.dims), (1, &horizon_dims)] {
+            for e in &plan_errs {
+                tally.acc[w][0].add(&e[w], count);
+            }
+            let best = plan_errs
+                .iter()
+                .min_by(|a, b| a[w][0].total_cmp(&b[w][0]))
+                .expect("at least one plan");
+            tally.acc[w][1].add(&best[w], count);
+        }
+        for (k, tr) in truth.iter().enumerate() {
+            let p = group_errors(s_0, tr, nf);
+            let cvk = cv_rows.get(k).map(|g| group_errors(g, tr, nf));
+            if k == 0 {
+                tally.acc[0][2].add(&p, &self.dims);
+                if let Some(e) = &cvk {
+                    tally.acc[0][3].add(e, &self.dims);
+                }
+            }
+            tally.acc[1][2].add(&p, &self.dims);
+            if let Some(e) = &cvk {
+                tally.acc[1][3].add(e, &self.dims);
+            }
+        }
+        for j in 0..self.per {
+            let plan = self.plan(drawn, i, j);
+            pairs.extend_from_slice(s_0);
+            pairs.extend_from_slice(&plan[d..2 * d]);
+            if let Some(c) = self.vx {
+                tally.vx_bias += (plan[d + c] - truth[0][c]) as f64;
+            }
+        }
+        if let Some(c) = self.vx {
+            tally.vx_change += (truth[0][c] - s_0[c]) as f64;
+        }
+        pairs.extend_from_slice(s_0);
+        pairs.extend(self.normed(self.ds.obs(t + 1)));
+    }
+
+    /// The constant-velocity guesses of s_1..s_{steps-1} from dataset step t, extrapolated in
+    /// raw units, then normalised; clears `cv_ok` at every step with no guess.
+    fn constant_velocity_rows(&self, t: usize, steps: usize, cv_ok: &mut bool) -> Vec<Vec<f32>> {
+        let mut guess = self.ds.obs(t).to_vec();
+        let mut cv_rows = Vec::new();
+        for _ in 1..steps {
+            match self.cv.and_then(|f| f(&guess)) {
+                Some(g) => {
+                    cv_rows.push(self.normed(&g));
+                    guess = g;
+                }
+                None => *cv_ok = false,
+            }
+        }
+        cv_rows
+    }
+
+    /// One plan's per-group error sums against the recorded future `truth` (s_1..):
+    /// [0] of the next state, [1] over the horizon.
+    fn plan_errors(&self, plan: &[f32], truth: &[Vec<f32>]) -> [Vec<f64>; 2] {
+        let (d, groups) = (self.d, self.nf + 1);
+        let mut hor = vec![0.0; groups];
+        let mut next = vec![0.0; groups];
+        for (k, tr) in truth.iter().enumerate() {
+            let e = group_errors(&plan[(k + 1) * d..(k + 2) * d], tr, self.nf);
+            if k == 0 {
+                next = e.clone();
+            }
+            hor.iter_mut().zip(&e).for_each(|(a, b)| *a += b);
+        }
+        [next, hor]
+    }
+}
+
+impl Tally {
+    /// Zero sums over `groups` feature groups; `cv_ok`: whether there is a constant-velocity guess.
+    fn new(groups: usize, cv_ok: bool) -> Tally {
+        Tally {
+            acc: std::array::from_fn(|_| std::array::from_fn(|_| Acc::new(groups))),
+            cv_ok,
+            plan_matches: 0,
+            data_matches: 0,
+            vx_bias: 0.0,
+            vx_change: 0.0,
         }
     }
-    let errors = |w: usize, g: usize| Errors {
-        plan_mean: acc[w][0].mean(g),
-        plan_best: acc[w][1].mean(g),
-        persistence: acc[w][2].mean(g),
-        constant_velocity: cv_ok.then(|| acc[w][3].mean(g)),
-    };
-    let features = std::iter::once("all".to_string())
-        .chain(spec.features.iter().cloned())
-        .enumerate()
-        .map(|(g, feature)| FeatureErrors {
-            feature,
-            next: errors(0, g),
-            horizon: errors(1, g),
-        })
-        .collect();
-    Ok(Fidelity {
-        states: n,
-        plans_per_state: per,
-        features,
-        labels: label_name.into(),
-        plan_action_match: plan_matches as f64 / (n * per) as f64,
-        data_action_match: data_matches as f64 / n as f64,
-        ego_vx_bias: vx.map(|_| vx_bias / (n * per) as f64),
-        ego_vx_change: vx.map(|_| vx_change / n as f64),
-    })
+
+    /// The means over `n` states of `per` plans each, one row per feature group.
+    fn finish(
+        self,
+        spec: &FidelitySpec,
+        label_name: &str,
+        n: usize,
+        per: usize,
+        vx: Option<usize>,
+    ) -> Fidelity {
+        let errors = |w: usize, g: usize| Errors {
+            plan_mean: self.acc[w][0].mean(g),
+            plan_best: self.acc[w][1].mean(g),
+            persistence: self.acc[w][2].mean(g),
+            constant_velocity: self.cv_ok.then(|| self.acc[w][3].mean(g)),
+        };
+        let features = std::iter::once("all".to_string())
+            .chain(spec.features.iter().cloned())
+            .enumerate()
+            .map(|(g, feature)| FeatureErrors {
+                feature,
+                next: errors(0, g),
+                horizon: errors(1, g),
+            })
+            .collect();
+        Fidelity {
+            states: n,
+            plans_per_state: per,
+            features,
+            labels: label_name.into(),
+            plan_action_match: self.plan_matches as f64 / (n * per) as f64,
+            data_action_match: self.data_matches as f64 / n as f64,
+            ego_vx_bias: vx.map(|_| self.vx_bias / (n * per) as f64),
+            ego_vx_change: vx.map(|_| self.vx_change / n as f64),
+        }
+    }
 }
 
 impl Fidelity {

@@ -53,23 +53,72 @@ pub fn step_x(t: f64, len: usize, width: f64) -> f64 {
 /// Draws the chart at pixel row `top`; `marks` are (step, letter) of the panels above, drawn
 /// as dotted lines so a panel can be found on the time axis.
 pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, char)]) {
-    let len = w.steps.len();
-    let col = (width - LEFT - RIGHT) / len.max(1) as f64;
-    let x = |t: usize| step_x(t as f64, len, width);
-    let gate = w.gate();
     let checks: Vec<Option<&Prediction>> =
         w.steps.iter().map(|s| s.decision.check.as_ref()).collect();
-    let top_value = checks
-        .iter()
-        .flatten()
-        .map(|p| p.entropy)
-        .chain(w.steps.iter().map(|s| s.decision.executed.entropy))
-        .chain(gate.map(|g| g.0))
-        .filter(|v| v.is_finite())
-        .fold(0.05f32, f32::max) as f64
-        * 1.15;
-    let plot_top = top + 14.0;
-    let y = |v: f32| plot_top + PLOT_H * (1.0 - (f64::from(v) / top_value).clamp(0.0, 1.0));
+    let gate = w.gate();
+    let f = Frame::new(w, &checks, gate, top, width);
+    draw_plot_frame(s, &f, gate, top);
+    draw_panel_marks(s, &f, marks);
+    draw_uncertainty_series(s, &f, &checks);
+    draw_fresh_plan_rings(s, &f, w);
+    let plans_top = draw_action_and_plan_rows(s, &f, w);
+    let axis_y = draw_step_axis(s, &f, plans_top);
+    legend(s, w, axis_y + 16.0);
+    s.push_str("</g>\n");
+}
+
+/// The plot's geometry: step columns along x, uncertainty (nats) up to `top_value` along y.
+struct Frame {
+    len: usize,
+    width: f64,
+    /// One step's column width in pixels.
+    col: f64,
+    plot_top: f64,
+    top_value: f64,
+}
+
+impl Frame {
+    /// Scales y to the largest finite uncertainty or epsilon shown (at least 0.05), plus 15 %.
+    fn new(
+        w: &Watched,
+        checks: &[Option<&Prediction>],
+        gate: Option<(f32, Uncertainty)>,
+        top: f64,
+        width: f64,
+    ) -> Frame {
+        let len = w.steps.len();
+        let top_value = checks
+            .iter()
+            .flatten()
+            .map(|p| p.entropy)
+            .chain(w.steps.iter().map(|s| s.decision.executed.entropy))
+            .chain(gate.map(|g| g.0))
+            .filter(|v| v.is_finite())
+            .fold(0.05f32, f32::max) as f64
+            * 1.15;
+        Frame {
+            len,
+            width,
+            col: (width - LEFT - RIGHT) / len.max(1) as f64,
+            plot_top: top + 14.0,
+            top_value,
+        }
+    }
+
+    /// Step t's column centre in pixels.
+    fn x(&self, t: usize) -> f64 {
+        step_x(t as f64, self.len, self.width)
+    }
+
+    /// Uncertainty v's pixel row, clamped to the plot.
+    fn y(&self, v: f32) -> f64 {
+        self.plot_top + PLOT_H * (1.0 - (f64::from(v) / self.top_value).clamp(0.0, 1.0))
+    }
+}
+
+/// The plot's box, its title (what the gate thresholds, if anything), y ticks and epsilon line.
+fn draw_plot_frame(s: &mut String, f: &Frame, gate: Option<(f32, Uncertainty)>, top: f64) {
+    let (width, plot_top, top_value) = (f.width, f.plot_top, f.top_value);
     let _ = writeln!(
         s,
         r##"<g class="chart"><rect x="{LEFT}" y="{plot_top}" width="{}" height="{PLOT_H}" fill="white" stroke="#999"/>"##,
@@ -91,7 +140,7 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
             s,
             r#"<text x="{}" y="{}" text-anchor="end" font-size="10">{v:.2}</text>"#,
             LEFT - 4.0,
-            y(v as f32) + 3.0
+            f.y(v as f32) + 3.0
         );
     }
     if let Some((eps, _)) = gate.filter(|g| g.0 >= 0.0) {
@@ -100,12 +149,17 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
             r#"<line class="epsilon" x1="{LEFT}" y1="{y}" x2="{}" y2="{y}" stroke="{TOTAL}" stroke-dasharray="6,4"/><text x="{}" y="{}" text-anchor="end" fill="{TOTAL}" font-size="10">epsilon = {eps}</text>"#,
             width - RIGHT,
             width - RIGHT - 4.0,
-            y(eps) - 3.0,
-            y = y(eps)
+            f.y(eps) - 3.0,
+            y = f.y(eps)
         );
     }
+}
+
+/// Dotted lines at the steps of the panels above, each labelled with its panel's letter.
+fn draw_panel_marks(s: &mut String, f: &Frame, marks: &[(usize, char)]) {
+    let plot_top = f.plot_top;
     for &(t, letter) in marks {
-        let px = step_x(t as f64 - 0.5, len, width).clamp(LEFT, width - RIGHT);
+        let px = step_x(t as f64 - 0.5, f.len, f.width).clamp(LEFT, f.width - RIGHT);
         let _ = writeln!(
             s,
             r##"<line x1="{px}" y1="{plot_top}" x2="{px}" y2="{}" stroke="#555" stroke-dasharray="1,3"/><text x="{px}" y="{}" text-anchor="middle" font-size="10">{letter}</text>"##,
@@ -113,17 +167,21 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
             plot_top + 10.0
         );
     }
-    // A line per uncertainty through consecutive checked steps, broken where none was made.
+}
+
+/// A line per uncertainty through consecutive checked steps, broken where none was made, and
+/// a dot at every checked step.
+fn draw_uncertainty_series(s: &mut String, f: &Frame, checks: &[Option<&Prediction>]) {
     type Of = fn(&Prediction) -> f32;
     let series: [(&str, &str, Of); 2] = [
         ("u-total", TOTAL, |p| p.entropy),
         ("u-epistemic", EPISTEMIC, Prediction::epistemic),
     ];
-    for (class, color, f) in series {
+    for (class, color, of) in series {
         let mut segment: Vec<String> = Vec::new();
         for (t, p) in checks.iter().chain([&None]).enumerate() {
             match p {
-                Some(p) => segment.push(format!("{:.1},{:.1}", x(t), y(f(p)))),
+                Some(p) => segment.push(format!("{:.1},{:.1}", f.x(t), f.y(of(p)))),
                 None => {
                     if segment.len() > 1 {
                         let _ = writeln!(
@@ -141,24 +199,33 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
                 let _ = writeln!(
                     s,
                     r#"<circle class="{class}-point" cx="{:.1}" cy="{:.1}" r="2" fill="{color}"/>"#,
-                    x(t),
-                    y(f(p))
+                    f.x(t),
+                    f.y(of(p))
                 );
             }
         }
     }
-    // What the ensemble thought of a fresh plan's first action (executed without a check).
+}
+
+/// A ring at what the ensemble thought of a fresh plan's first action (executed unchecked).
+fn draw_fresh_plan_rings(s: &mut String, f: &Frame, w: &Watched) {
     for (t, st) in w.steps.iter().enumerate() {
         if st.decision.replan.is_some() {
             let _ = writeln!(
                 s,
                 r##"<circle class="u-fresh" cx="{:.1}" cy="{:.1}" r="3" fill="none" stroke="#555"/>"##,
-                x(t),
-                y(st.decision.executed.entropy)
+                f.x(t),
+                f.y(st.decision.executed.entropy)
             );
         }
     }
-    let actions_top = plot_top + PLOT_H + 6.0;
+}
+
+/// The rows under the plot: each step's action as a coloured cell (lettered where wide
+/// enough), and a dot where a plan was made; returns the plan row's top.
+fn draw_action_and_plan_rows(s: &mut String, f: &Frame, w: &Watched) -> f64 {
+    let col = f.col;
+    let actions_top = f.plot_top + PLOT_H + 6.0;
     let plans_top = actions_top + ROW_H + 4.0;
     for (row_top, label) in [(actions_top, "action"), (plans_top, "plan made")] {
         let _ = writeln!(
@@ -172,7 +239,7 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
     for (t, st) in w.steps.iter().enumerate() {
         let a = st.decision.action;
         let name = names.get(a).copied().unwrap_or("?");
-        let left = x(t) - col / 2.0;
+        let left = f.x(t) - col / 2.0;
         let _ = write!(
             s,
             r#"<rect class="action" x="{left:.1}" y="{actions_top}" width="{:.1}" height="{ROW_H}" fill="{}"><title>step {t}: {name}</title></rect>"#,
@@ -183,7 +250,7 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
             let _ = write!(
                 s,
                 r#"<text x="{:.1}" y="{}" text-anchor="middle" font-size="9">{}</text>"#,
-                x(t),
+                f.x(t),
                 actions_top + ROW_H - 4.0,
                 action_letter(name)
             );
@@ -193,7 +260,7 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
             let _ = writeln!(
                 s,
                 r#"<circle class="replan" cx="{:.1}" cy="{}" r="{:.1}" fill="{}"><title>step {t}: plan {} ({})</title></circle>"#,
-                x(t),
+                f.x(t),
                 plans_top + ROW_H / 2.0,
                 (col / 2.0 - 0.5).clamp(1.0, 5.0),
                 replan_color(r),
@@ -202,6 +269,13 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
             );
         }
     }
+    plans_top
+}
+
+/// Step numbers at a round interval (at most about 12 labels) under the rows; returns their
+/// baseline's pixel row.
+fn draw_step_axis(s: &mut String, f: &Frame, plans_top: f64) -> f64 {
+    let len = f.len;
     let axis_y = plans_top + ROW_H + 14.0;
     let every = [1, 2, 5, 10, 20, 50, 100, 200, 500]
         .into_iter()
@@ -211,7 +285,7 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
         let _ = writeln!(
             s,
             r#"<text x="{:.1}" y="{axis_y}" text-anchor="middle" font-size="10">{t}</text>"#,
-            step_x(t as f64 - 0.5, len, width)
+            step_x(t as f64 - 0.5, len, f.width)
         );
     }
     let _ = writeln!(
@@ -219,8 +293,7 @@ pub fn draw(s: &mut String, w: &Watched, top: f64, width: f64, marks: &[(usize, 
         r#"<text x="{}" y="{axis_y}" text-anchor="end" font-size="10">step</text>"#,
         LEFT - 4.0
     );
-    legend(s, w, axis_y + 16.0);
-    s.push_str("</g>\n");
+    axis_y
 }
 
 /// Two legend lines: the chart's marks, then the action and replan colours.

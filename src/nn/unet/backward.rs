@@ -4,7 +4,7 @@
 //! its gradient written by the first and accumulated by the second.
 
 use super::names::{self, Block};
-use super::{GROUPS, InputGrads, KERNEL, Res, TemporalUnet};
+use super::{GROUPS, InputGrads, KERNEL, Res, TemporalUnet, UnetConfig};
 use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::ops::linear::{self, Grads};
 use crate::nn::ops::{conv_transpose1d, conv1d, elementwise, embed, group_norm, mish};
@@ -196,9 +196,41 @@ impl TemporalUnet {
             }
         };
         let cfg = self.cfg.clone();
-        let (dim, n) = (cfg.dim, cfg.levels());
+        let n = cfg.levels();
         gy.expect_shape(&[b, cfg.horizon, cfg.obs_dim])?;
         self.ws.written.clear();
+        self.output_head_bwd(ctx, batch, gy, &cfg, b)?;
+        self.up_path_bwd(ctx, batch, &cfg)?;
+        self.res_bwd(ctx, batch, &cfg.mid_res(1), &cfg.mid_res(0).name)?;
+        self.res_bwd(ctx, batch, &cfg.mid_res(0), &cfg.down_res(n - 1, 1).name)?;
+        self.down_path_bwd(ctx, batch, &cfg)?;
+        let gx = self.buf(ctx, &names::grad("x"), &[b, cfg.horizon, cfg.obs_dim])?;
+        embed::transpose(ctx, batch, &self.saved(&names::grad("x_t"))?, &gx)?;
+        // the embedding: mish, then split into the time part and the (masked) returns part
+        let gme = self.saved(&names::grad("emb_mish"))?;
+        let ge = self.mish_bwd(ctx, batch, "emb", &gme)?;
+        self.time_mlp_bwd(ctx, batch, &ge, b)?;
+        let greturns = match returns {
+            Some(_) => self.returns_mlp_bwd(ctx, batch, &ge, b, mask.as_ref())?,
+            None => None,
+        };
+        Ok(InputGrads {
+            x: gx,
+            returns: greturns,
+        })
+    }
+
+    /// Backward of the output head: dL/dy to channels-first, the final 1x1 conv, then the
+    /// final block into the gradient of the up path's (or, with one level, mid's) output.
+    fn output_head_bwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        gy: &Tensor,
+        cfg: &UnetConfig,
+        b: usize,
+    ) -> Result<()> {
+        let n = cfg.levels();
         let go = self.buf(
             ctx,
             &names::grad("final.out"),
@@ -213,37 +245,66 @@ impl TemporalUnet {
             cfg.mid_res(1).name
         };
         let gfb = self.saved(&names::grad(&fb.out()))?;
-        self.block_bwd(ctx, batch, &fb, &top, &gfb)?;
-        for j in (0..n - 1).rev() {
-            let up = names::upsample(j);
-            let gu = self.saved(&names::grad(&up))?;
-            let res1 = cfg.up_res(j, 1).name;
-            self.conv_bwd(ctx, batch, (&up, &res1), &gu, (2, 1), true)?;
+        self.block_bwd(ctx, batch, &fb, &top, &gfb)
+    }
+
+    /// Backward of the up path, top level first: the upsampling conv, both residual blocks,
+    /// then the level's concat gradient split between the path below and the skip.
+    fn up_path_bwd(&mut self, ctx: &GpuContext, batch: &mut Batch, cfg: &UnetConfig) -> Result<()> {
+        for j in (0..cfg.levels() - 1).rev() {
+            self.resample_bwd(
+                ctx,
+                batch,
+                &names::upsample(j),
+                &cfg.up_res(j, 1).name,
+                true,
+            )?;
             self.res_bwd(ctx, batch, &cfg.up_res(j, 1), &cfg.up_res(j, 0).name)?;
             self.res_bwd(ctx, batch, &cfg.up_res(j, 0), &names::up_cat(j))?;
-            // split the concat's gradient: current path first, then the skip
-            let gcat = self.saved(&names::grad(&names::up_cat(j)))?;
-            let (_, co) = cfg.up_channels(j);
-            let prev = if j == 0 {
-                cfg.mid_res(1).name
-            } else {
-                names::upsample(j - 1)
-            };
-            let skip = cfg.down_res(n - 1 - j, 1).name;
-            for (name, off) in [(prev, 0), (skip, co)] {
-                let shape = self.saved(&name)?.shape;
-                let (g, acc) = self.grad_buf(ctx, &name, &shape)?;
-                embed::copy_channels(ctx, batch, (&gcat, off), (&g, 0), co, None, acc)?;
-            }
+            self.split_concat_grad(ctx, batch, cfg, j)?;
         }
-        self.res_bwd(ctx, batch, &cfg.mid_res(1), &cfg.mid_res(0).name)?;
-        self.res_bwd(ctx, batch, &cfg.mid_res(0), &cfg.down_res(n - 1, 1).name)?;
+        Ok(())
+    }
+
+    /// Splits the gradient of up level j's concat: current path first (into mid's or the
+    /// previous upsample's output), then the skip (into its down level's output).
+    fn split_concat_grad(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        cfg: &UnetConfig,
+        j: usize,
+    ) -> Result<()> {
+        let n = cfg.levels();
+        let gcat = self.saved(&names::grad(&names::up_cat(j)))?;
+        let (_, co) = cfg.up_channels(j);
+        let prev = if j == 0 {
+            cfg.mid_res(1).name
+        } else {
+            names::upsample(j - 1)
+        };
+        let skip = cfg.down_res(n - 1 - j, 1).name;
+        for (name, off) in [(prev, 0), (skip, co)] {
+            let shape = self.saved(&name)?.shape;
+            let (g, acc) = self.grad_buf(ctx, &name, &shape)?;
+            embed::copy_channels(ctx, batch, (&gcat, off), (&g, 0), co, None, acc)?;
+        }
+        Ok(())
+    }
+
+    /// Backward of the down path, deepest level first: the downsampling conv (all levels but
+    /// the last), then both residual blocks into the level's input (x_t at level 0).
+    fn down_path_bwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        cfg: &UnetConfig,
+    ) -> Result<()> {
+        let n = cfg.levels();
         for i in (0..n).rev() {
             if i + 1 < n {
-                let down = names::downsample(i);
-                let gd = self.saved(&names::grad(&down))?;
                 let res1 = cfg.down_res(i, 1).name;
-                self.conv_bwd(ctx, batch, (&down, &res1), &gd, (2, 1), false)?;
+                self.resample_bwd(ctx, batch, &names::downsample(i), &res1, false)?;
             }
             self.res_bwd(ctx, batch, &cfg.down_res(i, 1), &cfg.down_res(i, 0).name)?;
             let input = if i == 0 {
@@ -253,59 +314,96 @@ impl TemporalUnet {
             };
             self.res_bwd(ctx, batch, &cfg.down_res(i, 0), &input)?;
         }
-        let gx = self.buf(ctx, &names::grad("x"), &[b, cfg.horizon, cfg.obs_dim])?;
-        embed::transpose(ctx, batch, &self.saved(&names::grad("x_t"))?, &gx)?;
-        // the embedding: mish, then split into the time part and the (masked) returns part
-        let gme = self.saved(&names::grad("emb_mish"))?;
-        let ge = self.mish_bwd(ctx, batch, "emb", &gme)?;
+        Ok(())
+    }
+
+    /// Backward of stride-2 conv `name` (transposed: an upsample) on activation `x_name`,
+    /// from its output's gradient `g.<name>`.
+    fn resample_bwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        name: &str,
+        x_name: &str,
+        transposed: bool,
+    ) -> Result<()> {
+        let gy = self.saved(&names::grad(name))?;
+        self.conv_bwd(ctx, batch, (name, x_name), &gy, (2, 1), transposed)
+    }
+
+    /// Backward of the time MLP from the embedding's time half; its sinusoidal input takes no
+    /// gradient.
+    fn time_mlp_bwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        ge: &Tensor,
+        b: usize,
+    ) -> Result<()> {
+        let gtemb = self.embedding_part_grad(ctx, batch, (ge, 0), "temb", b, None)?;
+        let lin1 = ("time_mlp.lin1", "time_mlp.m0", "time_mlp.h0");
+        let gh0 = self.linear_mish_bwd(ctx, batch, lin1, gtemb)?;
+        self.linear_bwd(ctx, batch, "time_mlp.lin0", "temb_sin", &gh0, false)?;
+        Ok(())
+    }
+
+    /// Backward of the returns MLP from the embedding's returns half, its rows scaled by the
+    /// keep-mask when given; returns dL/d(returns).
+    fn returns_mlp_bwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        ge: &Tensor,
+        b: usize,
+        mask: Option<&Tensor>,
+    ) -> Result<Option<Tensor>> {
+        let dim = self.cfg.dim;
+        let mut g = self.embedding_part_grad(ctx, batch, (ge, dim), "returns_mlp.out", b, mask)?;
+        for layer in [
+            ("returns_mlp.lin2", "returns_mlp.m1", "returns_mlp.h1"),
+            ("returns_mlp.lin1", "returns_mlp.m0", "returns_mlp.h0"),
+        ] {
+            g = self.linear_mish_bwd(ctx, batch, layer, g)?;
+        }
+        self.linear_bwd(ctx, batch, "returns_mlp.lin0", "returns", &g, true)
+    }
+
+    /// dL/d(one half of the embedding) into a fresh `g.<name>` [B, dim]: channels
+    /// `off..off + dim` of the embedding's gradient `ge`, rows scaled by `mask` when given.
+    fn embedding_part_grad(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        (ge, off): (&Tensor, usize),
+        name: &str,
+        b: usize,
+        mask: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let dim = self.cfg.dim;
         let col = |t: &Tensor| t.reshape(&[t.shape[0], t.shape[1], 1]);
-        let gtemb = self.buf(ctx, &names::grad("temb"), &[b, dim])?;
+        let g = self.buf(ctx, &names::grad(name), &[b, dim])?;
         embed::copy_channels(
             ctx,
             batch,
-            (&col(&ge)?, 0),
-            (&col(&gtemb)?, 0),
+            (&col(ge)?, off),
+            (&col(&g)?, 0),
             dim,
-            None,
+            mask,
             false,
         )?;
-        let gm0 = self.linear_bwd(ctx, batch, "time_mlp.lin1", "time_mlp.m0", &gtemb, true)?;
-        let gh0 = self.mish_bwd(ctx, batch, "time_mlp.h0", &gm0.unwrap_or(gtemb))?;
-        self.linear_bwd(ctx, batch, "time_mlp.lin0", "temb_sin", &gh0, false)?;
-        let greturns = match returns {
-            Some(_) => {
-                let gr2 = self.buf(ctx, &names::grad("returns_mlp.out"), &[b, dim])?;
-                embed::copy_channels(
-                    ctx,
-                    batch,
-                    (&col(&ge)?, dim),
-                    (&col(&gr2)?, 0),
-                    dim,
-                    mask.as_ref(),
-                    false,
-                )?;
-                let mut g = gr2;
-                for (lin, x_name, pre_mish) in [
-                    ("lin2", "returns_mlp.m1", "returns_mlp.h1"),
-                    ("lin1", "returns_mlp.m0", "returns_mlp.h0"),
-                ] {
-                    let gm = self.linear_bwd(
-                        ctx,
-                        batch,
-                        &format!("returns_mlp.{lin}"),
-                        x_name,
-                        &g,
-                        true,
-                    )?;
-                    g = self.mish_bwd(ctx, batch, pre_mish, &gm.unwrap_or(g))?;
-                }
-                self.linear_bwd(ctx, batch, "returns_mlp.lin0", "returns", &g, true)?
-            }
-            None => None,
-        };
-        Ok(InputGrads {
-            x: gx,
-            returns: greturns,
-        })
+        Ok(g)
+    }
+
+    /// Back through Linear(`lin`) on activation `x_name` = mish(`pre_mish`): dL/d(`pre_mish`)
+    /// from the linear's output gradient `g`.
+    fn linear_mish_bwd(
+        &mut self,
+        ctx: &GpuContext,
+        batch: &mut Batch,
+        (lin, x_name, pre_mish): (&str, &str, &str),
+        g: Tensor,
+    ) -> Result<Tensor> {
+        let gm = self.linear_bwd(ctx, batch, lin, x_name, &g, true)?;
+        self.mish_bwd(ctx, batch, pre_mish, &gm.unwrap_or(g))
     }
 }
