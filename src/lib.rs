@@ -6,6 +6,7 @@
 //! arguments and calls it. Network math goes through `gpu` (device, tensors, pipelines,
 //! timing) and `nn` (ops and models built from them).
 
+pub mod bc;
 pub mod bench;
 pub mod cli;
 pub mod config;

@@ -15,12 +15,14 @@ fn pipeline(out: &Path, results: &Path) {
     pipeline::run(&cfg, &RunDir::new(out, results), None).unwrap();
 }
 
-const ARTIFACTS: [&str; 5] = [
+const ARTIFACTS: [&str; 7] = [
     "expert/policy.safetensors",
     "data/dataset.safetensors",
     "diffusion/model.safetensors",
     "diffusion/train_state.safetensors",
     "ensemble/ensemble.safetensors",
+    "bc/bc.safetensors",
+    "bc/report.json",
 ];
 
 #[test]
@@ -55,9 +57,9 @@ fn ci_config_runs_end_to_end_deterministically() {
         table.contains("### Planner fidelity (256 dataset states, 8 plans each)"),
         "{table}"
     );
-    // Every pair of the 5 planners, in 3 metrics, over the shared episodes.
+    // Every pair of the 6 planners (bc among them), in 3 metrics, over the shared episodes.
     let paired = &json(&ra.join("metrics.json"))["paired"];
-    assert_eq!(paired.as_array().unwrap().len(), 10 * 3, "{paired}");
+    assert_eq!(paired.as_array().unwrap().len(), 15 * 3, "{paired}");
     assert!(
         table.contains("| continuous | no-replan | 6 |"),
         "paired row missing: {table}"
@@ -68,6 +70,7 @@ fn ci_config_runs_end_to_end_deterministically() {
         "adaptive(eps=0.1)",
         "fixed(k=3)",
         "epistemic(eps=0.1)",
+        "bc",
     ] {
         assert!(
             table.contains(&format!("| {p} |")),

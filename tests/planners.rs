@@ -127,6 +127,31 @@ fn rendered_episode_is_the_evaluated_one() {
 }
 
 #[test]
+fn the_bc_row_plans_nothing_and_acts_on_the_state_alone() {
+    let cfg = common::ci_config(&[]);
+    let mut stack = Stack::load(common::gpu(), &cfg, trained()).unwrap();
+    let bc = cfg.plan.named("bc").unwrap();
+    let run = evaluated(&mut stack, &cfg, bc, 2);
+    assert_eq!(run.planner, "bc");
+    assert_eq!((run.acct.plans, run.acct.nfe), (0, 0));
+    assert_eq!(run.acct.ensemble_evals, run.acct.env_steps);
+    // The same episodes however many envs play together.
+    assert_eq!(evaluated(&mut stack, &cfg, bc, 3).episodes, run.episodes);
+    // Its actions are the policy's on (s_t, s_t) of the first observed state.
+    let w = stack.watch(&cfg, bc, 0).unwrap();
+    assert_eq!(w.record, run.episodes[0]);
+    assert!(w.plans.is_empty());
+    // Without a trained policy the row is a named error.
+    stack.bc = None;
+    let e = stack
+        .evaluate(&cfg, &[bc], 0..1, false, |_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("adaplan train bc"), "{e}");
+}
+
+#[test]
 fn warm_replans_of_k_steps_are_cold_ones_and_fewer_steps_cost_fewer_nfe() {
     let cfg = common::ci_config(&[]);
     let mut stack = Stack::load(common::gpu(), &cfg, trained()).unwrap();

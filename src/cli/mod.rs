@@ -72,6 +72,8 @@ pub enum TrainCommand {
     Expert(RunArgs),
     /// The inverse-dynamics action ensemble on the dataset.
     Ensemble(RunArgs),
+    /// The behaviour-cloning baseline policy (the `bc` planner) on the dataset.
+    Bc(RunArgs),
     /// The diffusion planner (DDPM over dataset windows).
     Diffusion(diffusion::TrainDiffusionArgs),
 }
@@ -134,6 +136,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Sim(c) => sim::run(&c),
         Command::Train(TrainCommand::Expert(a)) => expert::train(&a),
         Command::Train(TrainCommand::Ensemble(a)) => ensemble::run(&a),
+        Command::Train(TrainCommand::Bc(a)) => ensemble::run_bc(&a),
         Command::Eval(EvalCommand::Expert(a)) => expert::eval(&a),
         Command::Eval(EvalCommand::Planners(a)) => evaluate::eval(&a),
         Command::Train(TrainCommand::Diffusion(a)) => diffusion::train(&a),

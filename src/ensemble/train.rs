@@ -124,6 +124,17 @@ impl Pairs {
         }
         Pairs { x, labels, dim: d }
     }
+
+    /// The pairs with each next state replaced by its state, (s_t, s_t): what a policy of
+    /// the state alone sees through the ensemble's two-state input (`crate::bc`).
+    pub fn state_only(mut self) -> Pairs {
+        let d = self.dim;
+        for row in self.x.chunks_mut(2 * d) {
+            let (s, next) = row.split_at_mut(d);
+            next.copy_from_slice(s);
+        }
+        self
+    }
 }
 
 /// Accuracy and expected calibration error (15 equal-width confidence bins).
@@ -277,32 +288,59 @@ pub fn draw(streams: &mut [Stream], b: usize, n: usize) -> Vec<usize> {
 }
 
 /// Trains a fresh ensemble; `on_step(step, loss)` is called every `log_every` steps.
+/// The training pairs and the held-out pairs of the dataset's episode split, `view` applied
+/// to both (the identity for the ensemble, `Pairs::state_only` for behaviour cloning).
+pub fn split_pairs(
+    ds: &Dataset,
+    norm: &Normalizer,
+    (cfg, seed): (&EnsembleConfig, u64),
+    view: fn(Pairs) -> Pairs,
+) -> Result<(Pairs, Pairs)> {
+    cfg.validate()?;
+    let (train_eps, held_eps) = split_episodes(ds.n_episodes(), cfg.holdout, seed);
+    let labels_of = labels(ds, cfg)?;
+    Ok((
+        view(Pairs::from_dataset(ds, labels_of, norm, &train_eps)),
+        view(Pairs::from_dataset(ds, labels_of, norm, &held_eps)),
+    ))
+}
+
 pub fn train(
     ctx: &GpuContext,
     cfg: &EnsembleConfig,
     seed: u64,
     ds: &Dataset,
     norm: &Normalizer,
+    on_step: impl FnMut(usize, f64),
+) -> Result<(MlpEnsemble, EnsembleReport)> {
+    let pairs = split_pairs(ds, norm, (cfg, seed), |p| p)?;
+    fit(ctx, (cfg, seed), ds.n_actions, pairs, on_step)
+}
+
+/// Trains `cfg.members` MLPs on `train_pairs` and assesses them on `held` (on the training
+/// pairs when nothing is held out).
+pub fn fit(
+    ctx: &GpuContext,
+    (cfg, seed): (&EnsembleConfig, u64),
+    classes: usize,
+    (train_pairs, held): (Pairs, Pairs),
     mut on_step: impl FnMut(usize, f64),
 ) -> Result<(MlpEnsemble, EnsembleReport)> {
     cfg.validate()?;
-    let (train_eps, held_eps) = split_episodes(ds.n_episodes(), cfg.holdout, seed);
-    let labels_of = labels(ds, cfg)?;
-    let train_pairs = Pairs::from_dataset(ds, labels_of, norm, &train_eps);
-    let held = Pairs::from_dataset(ds, labels_of, norm, &held_eps);
+    let obs_dim = train_pairs.dim;
     if train_pairs.is_empty() {
         bail!("ensemble: the dataset has no consecutive state pairs to train on");
     }
     let shape = Shape {
         members: cfg.members,
-        obs: ds.obs_dim,
+        obs: obs_dim,
         hidden: cfg.hidden,
-        classes: ds.n_actions,
+        classes,
     };
     let mut ens = MlpEnsemble::new(ctx, shape, seed)?;
     ens.adam.lr = cfg.learning_rate;
     let b = cfg.batch_size;
-    let d2 = 2 * ds.obs_dim;
+    let d2 = 2 * obs_dim;
     let m = cfg.members;
     // Each member its own minibatches, from its own stream: the members differ in their data
     // order as well as their initialisation.
@@ -411,6 +449,18 @@ mod tests {
         );
         let same = m0.iter().zip(m1).filter(|(x, y)| x == y).count();
         assert!(same < 4, "{same} of 64 indices shared");
+    }
+
+    #[test]
+    fn state_only_pairs_repeat_the_state() {
+        let p = Pairs {
+            x: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0],
+            labels: vec![0, 3],
+            dim: 2,
+        }
+        .state_only();
+        assert_eq!(p.x, [1.0, 2.0, 1.0, 2.0, 5.0, 6.0, 5.0, 6.0]);
+        assert_eq!(p.labels, [0, 3]);
     }
 
     #[test]

@@ -9,7 +9,8 @@ use serde::{Deserialize, Serialize};
 #[serde(deny_unknown_fields, default)]
 pub struct PlanConfig {
     /// Planners `adaplan eval` compares: "continuous", "no-replan", "adaptive",
-    /// "fixed-interval", "epistemic". Default: all five.
+    /// "fixed-interval", "epistemic", "bc" (the behaviour-cloning baseline), or labels such
+    /// as "continuous(warm=3)". Default: all six.
     pub planners: Vec<String>,
     /// Replanning threshold epsilon (nats) of the adaptive planners. Default 0.1 (the paper).
     pub epsilon: f32,
@@ -37,6 +38,7 @@ impl Default for PlanConfig {
                 "adaptive",
                 "fixed-interval",
                 "epistemic",
+                "bc",
             ]
             .map(String::from)
             .to_vec(),
@@ -70,8 +72,9 @@ impl PlanConfig {
                 uncertainty: Uncertainty::Epistemic,
             },
             "fixed-interval" => PlannerKind::FixedInterval { k: self.fixed_k },
+            "bc" => PlannerKind::Bc,
             other => bail!(
-                "key `plan.planners`: unknown planner {other:?}, expected continuous, no-replan, adaptive, fixed-interval or epistemic"
+                "key `plan.planners`: unknown planner {other:?}, expected continuous, no-replan, adaptive, fixed-interval, epistemic or bc"
             ),
         };
         k.validate()

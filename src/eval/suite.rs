@@ -13,7 +13,7 @@ use crate::expert::env::highway_envs;
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::MlpEnsemble;
 use crate::nn::unet::{TemporalUnet, UnetConfig};
-use crate::plan::planner::PlannerSpec;
+use crate::plan::planner::{PlannerKind, PlannerSpec};
 use crate::plan::sources::{DiffusionSource, EnsembleSource};
 use anyhow::{Result, bail};
 use std::path::Path;
@@ -67,10 +67,28 @@ fn check_prediction_matches(f: &crate::util::safetensors::StFile, want: Predicti
     Ok(())
 }
 
+/// What a planner reads actions from: the ensemble, or for `bc` the policy.
+fn actions_for<'b, 'a>(
+    ensemble: &'b mut EnsembleSource<'a>,
+    bc: &'b mut Option<EnsembleSource<'a>>,
+    kind: PlannerKind,
+) -> Result<&'b mut EnsembleSource<'a>> {
+    match kind {
+        PlannerKind::Bc => bc.as_mut().ok_or_else(|| {
+            anyhow::anyhow!(
+                "planner bc: no trained policy in the run folder (adaplan train bc, or adaplan run)"
+            )
+        }),
+        _ => Ok(ensemble),
+    }
+}
+
 /// The trained diffusion model, ensemble and normaliser of a run, ready to plan.
 pub struct Stack<'a> {
     pub plans: DiffusionSource<'a>,
     pub actions: EnsembleSource<'a>,
+    /// The behaviour-cloning policy, where the run trained one (the `bc` planner).
+    pub bc: Option<EnsembleSource<'a>>,
     pub norm: Normalizer,
 }
 
@@ -99,6 +117,14 @@ impl<'a> Stack<'a> {
                 ens.shape.obs
             );
         }
+        let bc_path = crate::bc::BcPaths::new(run_dir).model();
+        let bc = match bc_path.exists() {
+            true => Some(EnsembleSource {
+                ctx,
+                ens: MlpEnsemble::load(ctx, &bc_path)?,
+            }),
+            false => None,
+        };
         let d = &cfg.diffusion;
         // target_return is in the training condition's units: a fraction of the best window.
         Ok(Stack {
@@ -111,6 +137,7 @@ impl<'a> Stack<'a> {
                 last: SampleStats::default(),
             },
             actions: EnsembleSource { ctx, ens },
+            bc,
             norm,
         })
     }
@@ -133,10 +160,11 @@ impl<'a> Stack<'a> {
             } else {
                 0
             };
+            let actions = actions_for(&mut self.actions, &mut self.bc, kind.kind)?;
             let models = crate::eval::episodes::Models {
                 norm: &self.norm,
                 plans: &mut self.plans,
-                actions: &mut self.actions,
+                actions,
             };
             let run = run_planner(
                 envs,
@@ -162,10 +190,11 @@ impl<'a> Stack<'a> {
         index: u64,
     ) -> Result<super::watch::Watched> {
         let env = crate::sim::HighwayEnv::new(&cfg.env)?;
+        let kind = kind.into();
         let models = super::watch::Models {
             norm: &self.norm,
             plans: &mut self.plans,
-            actions: &mut self.actions,
+            actions: actions_for(&mut self.actions, &mut self.bc, kind.kind)?,
         };
         let view = super::watch::EnvView::new(&cfg.env)?;
         super::watch::watch_episode(env, eval_seed(cfg), index, kind, models, &view)

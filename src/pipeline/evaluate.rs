@@ -74,6 +74,7 @@ fn shard_key(cfg: &Config, run: &RunDir) -> Result<serde_json::Value> {
         "config": cfg.to_toml(),
         "diffusion": stage(&run.diffusion().dir)?,
         "ensemble": stage(&run.ensemble().dir)?,
+        "bc": stage(&run.bc().dir)?,
     }))
 }
 

@@ -4,6 +4,7 @@
 //! skips the stages whose inputs have not changed (`stage`). The command line (`cli`) only
 //! parses arguments and calls these.
 
+pub mod bc;
 pub mod dataset;
 pub mod diffusion;
 pub mod ensemble;

@@ -1,8 +1,8 @@
-//! `adaplan run`: every stage in order (expert -> dataset -> diffusion -> ensemble ->
+//! `adaplan run`: every stage in order (expert -> dataset -> diffusion -> ensemble -> bc ->
 //! evaluation -> sweep -> report) on one GPU context, skipping the up-to-date ones.
 
 use super::stage::{Markers, Stage, contents};
-use super::{RunDir, dataset, diffusion, ensemble, evaluate, expert};
+use super::{RunDir, bc, dataset, diffusion, ensemble, evaluate, expert};
 use crate::config::Config;
 use crate::gpu::GpuContext;
 use anyhow::Result;
@@ -78,6 +78,15 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
         },
         || ensemble::train(gpu.get()?, cfg, run),
     )?;
+    st.run(
+        Stage {
+            id: "bc",
+            name: "bc training",
+            output: run.bc().dir,
+            key: json!({"config": {"data": k_data, "ensemble": cfg.ensemble}, "data": data}),
+        },
+        || bc::train(gpu.get()?, cfg, run),
+    )?;
     let episodes = episodes.unwrap_or(cfg.eval.episodes);
     let sweep_n = cfg.eval.sweep_n(episodes);
     // The evaluation reads the models by content: retrained models are always evaluated.
@@ -85,7 +94,8 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
         "config": {"data": k_data, "diffusion": cfg.diffusion, "ensemble": cfg.ensemble,
                    "plan": cfg.plan, "eval": cfg.eval},
         "models": {"data": data, "diffusion": contents(&run.diffusion().dir)?,
-                   "ensemble": contents(&run.ensemble().dir)?},
+                   "ensemble": contents(&run.ensemble().dir)?,
+                   "bc": contents(&run.bc().dir)?},
         "results": run.results,
         "report_format": REPORT_FORMAT,
     });

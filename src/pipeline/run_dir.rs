@@ -2,6 +2,7 @@
 //! `results/<name>/`. Every stage folder is named here and nowhere else; each stage's own
 //! file names stay with the stage (`ExpertPaths`, `DataPaths`, ...).
 
+use crate::bc::BcPaths;
 use crate::config::Config;
 use crate::data::DataPaths;
 use crate::diffusion::train::DiffusionPaths;
@@ -44,6 +45,9 @@ impl RunDir {
     }
     pub fn ensemble(&self) -> EnsemblePaths {
         EnsemblePaths::new(&self.models)
+    }
+    pub fn bc(&self) -> BcPaths {
+        BcPaths::new(&self.models)
     }
     /// The skip markers of `adaplan run` (never committed: a fresh clone runs its own stages).
     pub fn markers(&self) -> PathBuf {

@@ -27,6 +27,9 @@ pub enum PlannerKind {
     },
     /// Replan every `k` steps (the clock baseline, for equal-NFE comparisons).
     FixedInterval { k: usize },
+    /// No plans: the behaviour-cloning policy's action for the observed state (`crate::bc`),
+    /// read through the action source as the pair (s_t, s_t).
+    Bc,
 }
 
 impl PlannerKind {
@@ -57,6 +60,7 @@ impl PlannerKind {
                 uncertainty: Uncertainty::Epistemic,
             } => format!("epistemic(eps={epsilon})"),
             PlannerKind::FixedInterval { k } => format!("fixed(k={k})"),
+            PlannerKind::Bc => "bc".into(),
         }
     }
 
@@ -341,6 +345,9 @@ impl Planner {
         actions: &mut dyn ActionSource,
         decisions: Option<&mut Vec<Option<Decision>>>,
     ) -> Result<Vec<usize>> {
+        if self.kind == PlannerKind::Bc {
+            return self.act_policy(obs, active, actions, decisions);
+        }
         let n = self.envs.len();
         let h = plans.horizon();
         let mut out = vec![0usize; n];
@@ -436,6 +443,50 @@ impl Planner {
                     plan: e.plan.clone(),
                     index: e.index,
                     plans_so_far: e.plans_this_episode,
+                })
+            }));
+        }
+        Ok(out)
+    }
+
+    /// The bc row: every active env's action from (s_t, s_t), no plan.
+    fn act_policy(
+        &mut self,
+        obs: &[f32],
+        active: &[bool],
+        policy: &mut dyn ActionSource,
+        decisions: Option<&mut Vec<Option<Decision>>>,
+    ) -> Result<Vec<usize>> {
+        let d = self.dim;
+        let idx: Vec<usize> = (0..self.envs.len()).filter(|&i| active[i]).collect();
+        let pairs: Vec<f32> = idx
+            .iter()
+            .flat_map(|&i| obs[i * d..(i + 1) * d].repeat(2))
+            .collect();
+        let mut out = vec![0usize; self.envs.len()];
+        let mut preds = vec![None; self.envs.len()];
+        if !idx.is_empty() {
+            let t0 = std::time::Instant::now();
+            let got = policy.predict(&pairs)?;
+            self.timed("policy", t0, |a, s| a.ensemble_s += s);
+            for (&i, p) in idx.iter().zip(got) {
+                out[i] = p.action;
+                preds[i] = Some(p);
+            }
+        }
+        self.acct.ensemble_evals += idx.len() as u64;
+        self.acct.env_steps += idx.len() as u64;
+        if let Some(rec) = decisions {
+            rec.clear();
+            rec.extend(preds.into_iter().map(|p| {
+                Some(Decision {
+                    action: p.as_ref()?.action,
+                    replan: None,
+                    check: None,
+                    executed: p?,
+                    plan: Vec::new(),
+                    index: 0,
+                    plans_so_far: 0,
                 })
             }));
         }

@@ -22,10 +22,11 @@ pub fn ci_config(sets: &[&str]) -> Config {
     Config::load(Some(Path::new(CI_CONFIG)), &sets).expect("configs/ci.toml loads")
 }
 
-/// Trains every model stage (expert, dataset, diffusion, ensemble) of `cfg` into `run`.
+/// Trains every model stage (expert, dataset, diffusion, ensemble, bc) of `cfg` into `run`.
 pub fn train_stages(cfg: &Config, run: &RunDir) {
     pipeline::expert::train(cfg, run).unwrap();
     pipeline::dataset::generate_dataset(cfg, run, None).unwrap();
     pipeline::diffusion::train(gpu(), cfg, run, false).unwrap();
     pipeline::ensemble::train(gpu(), cfg, run).unwrap();
+    pipeline::bc::train(gpu(), cfg, run).unwrap();
 }
