@@ -3,28 +3,57 @@
 
 use super::RunDir;
 use crate::config::Config;
+use crate::data::dataset::Dataset;
+use crate::data::normalizer::Normalizer;
+use crate::ensemble::train::EnsembleReport;
 use crate::ensemble::train::train as train_members;
 use crate::gpu::GpuContext;
+use crate::nn::mlp_ensemble::MlpEnsemble;
 use crate::util::fsx::write_atomic;
 use crate::util::progress::Progress;
 use anyhow::Result;
+use std::path::{Path, PathBuf};
 
-/// Trains the run's ensemble, writes it and its report, and prints the report's tables.
-pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir) -> Result<()> {
+/// A trainer of MLPs on the run's data, reporting (step, loss).
+type Fit<'a> = dyn FnOnce(
+        &Dataset,
+        &Normalizer,
+        &mut dyn FnMut(usize, f64),
+    ) -> Result<(MlpEnsemble, EnsembleReport)>
+    + 'a;
+
+/// Loads the run's data, trains with a progress bar named `label`, and writes the model, its
+/// report and the resolved config into (folder, model, report).
+pub(super) fn fit_and_write(
+    ctx: &GpuContext,
+    cfg: &Config,
+    run: &RunDir,
+    (label, (dir, model, report)): (&str, (&Path, PathBuf, PathBuf)),
+    fit: Box<Fit>,
+) -> Result<EnsembleReport> {
     let (ds, norm) = crate::data::load_for(cfg, &run.models)?;
-    let bar = Progress::new(cfg.ensemble.steps as u64, "ensemble");
-    let (ens, report) = train_members(ctx, &cfg.ensemble, cfg.seed, &ds, &norm, |step, loss| {
+    let bar = Progress::new(cfg.ensemble.steps as u64, label);
+    let (net, rep) = fit(&ds, &norm, &mut |step, loss| {
         bar.set_position(step as u64);
         bar.set_message(format!("loss {loss:.4}"));
     })?;
     bar.finish_and_clear();
+    net.save(ctx, &model)?;
+    write_atomic(&report, serde_json::to_string_pretty(&rep)?.as_bytes())?;
+    cfg.write_resolved(dir)?;
+    Ok(rep)
+}
+
+/// Trains the run's ensemble, writes it and its report, and prints the report's tables.
+pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir) -> Result<()> {
     let paths = run.ensemble();
-    ens.save(ctx, &paths.model())?;
-    write_atomic(
-        &paths.report(),
-        serde_json::to_string_pretty(&report)?.as_bytes(),
-    )?;
-    cfg.write_resolved(&paths.dir)?;
+    let files = (paths.dir.as_path(), paths.model(), paths.report());
+    let fit = Box::new(
+        |ds: &Dataset, norm: &Normalizer, on_step: &mut dyn FnMut(usize, f64)| {
+            train_members(ctx, &cfg.ensemble, cfg.seed, ds, norm, on_step)
+        },
+    );
+    let report = fit_and_write(ctx, cfg, run, ("ensemble", files), fit)?;
     println!(
         "trained {} members on {} pairs ({} held out) on {}",
         report.members.len(),

@@ -177,12 +177,14 @@ pub fn write_sweep(
         by_nfe("adaptive (epsilon grid)", adaptive),
         by_nfe("fixed interval (k grid)", fixed),
     ];
-    // The warm grid alternates continuous and adaptive, cold first, then by k_w.
+    // The warm grid alternates continuous and adaptive, cold first, then by k_w; each
+    // series is drawn in order of its cost.
     for (name, first) in [
-        ("continuous (cold, then k_w grid)", 0),
-        ("adaptive (cold, then k_w grid)", 1),
+        ("continuous (k_w grid, cold)", 0),
+        ("adaptive (k_w grid, cold)", 1),
     ] {
-        let runs: Vec<Metrics> = warm.iter().skip(first).step_by(2).cloned().collect();
+        let mut runs: Vec<Metrics> = warm.iter().skip(first).step_by(2).cloned().collect();
+        runs.sort_by(|a, b| a.nfe_per_step.total_cmp(&b.nfe_per_step));
         if !runs.is_empty() {
             pareto.push(by_nfe(name, &runs));
         }
