@@ -20,5 +20,6 @@ pub mod nn;
 pub mod pipeline;
 pub mod plan;
 pub mod report;
+pub mod rollout;
 pub mod sim;
 pub mod util;

@@ -6,10 +6,10 @@
 //! dataset records what was executed, and its effective action (IDLE where it changed nothing).
 
 use super::dataset::{Dataset, EpisodeData};
-use crate::expert::env::Env;
 use crate::expert::policy::{ActMode, Policy, choose};
-use crate::expert::runner::Runner;
 use crate::expert::shield::{ShieldConfig, verdicts};
+use crate::rollout::env::Env;
+use crate::rollout::runner::Runner;
 use crate::util::rng::Stream;
 use anyhow::Result;
 use std::collections::BTreeMap;
@@ -134,7 +134,7 @@ fn fresh(seed: u64) -> EpisodeData {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::expert::env::MatchEnv;
+    use crate::rollout::env::MatchEnv;
 
     fn make(n_envs: usize) -> Dataset {
         let mut rng = Stream::new(2, &[]);

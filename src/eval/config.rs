@@ -55,8 +55,12 @@ impl PlanConfig {
     /// A planner by its `plan.planners` name, replanning as `plan.warm_start_steps` and
     /// `plan.candidates` say.
     pub fn kind(&self, name: &str) -> Result<PlannerSpec> {
-        Ok(PlannerSpec::warm(self.rule(name)?, self.warm_start_steps)
-            .with_candidates(self.candidates))
+        match self.rule(name)? {
+            PlannerKind::Bc => Ok(PlannerKind::Bc.into()),
+            kind => {
+                Ok(PlannerSpec::warm(kind, self.warm_start_steps).with_candidates(self.candidates))
+            }
+        }
     }
 
     fn rule(&self, name: &str) -> Result<PlannerKind> {
@@ -91,10 +95,15 @@ impl PlanConfig {
                 "planner {label:?}: warm= and n= take whole numbers, as in continuous(warm=3, n=4)"
             )
         })?;
-        if n == Some(0) {
-            bail!("planner {label:?}: n (candidates per replan) must be at least 1");
+        let max = crate::plan::planner::MAX_CANDIDATES;
+        if n.is_some_and(|n| !(1..=max).contains(&n)) {
+            bail!("planner {label:?}: n (candidates per replan) must be 1 to {max}");
         }
         let kind = self.named_kind(&name)?;
+        // bc makes no plans: warm starts and candidates do not apply to it.
+        if kind == PlannerKind::Bc {
+            return Ok(kind.into());
+        }
         Ok(
             PlannerSpec::warm(kind, warm.unwrap_or(self.warm_start_steps))
                 .with_candidates(n.unwrap_or(self.candidates)),
@@ -147,8 +156,12 @@ impl PlanConfig {
         if self.fixed_k == 0 {
             bail!("key `plan.fixed_k`: must be at least 1");
         }
-        if self.candidates == 0 {
-            bail!("key `plan.candidates`: at least 1 plan per replan");
+        let max = crate::plan::planner::MAX_CANDIDATES;
+        if !(1..=max).contains(&self.candidates) {
+            bail!(
+                "key `plan.candidates`: 1 to {max} plans per replan, got {}",
+                self.candidates
+            );
         }
         if self.sweep_warm.contains(&0) {
             bail!(
@@ -329,6 +342,14 @@ mod tests {
             warmed.named("continuous(warm=0)").unwrap(),
             warm(PlannerKind::Continuous, 0)
         );
+        // bc plans nothing: the warm and candidate defaults leave it as it is.
+        let both = PlanConfig {
+            candidates: 3,
+            ..warmed.clone()
+        };
+        assert_eq!(both.named("bc").unwrap(), PlannerKind::Bc.into());
+        assert_eq!(both.kind("bc").unwrap(), PlannerKind::Bc.into());
+        assert_eq!(both.named("bc").unwrap().label(), "bc");
         for bad in [
             "adaptive(eps=x)",
             "fixed(k=0)",
@@ -338,6 +359,7 @@ mod tests {
             "continuous(warm=x)",
             "continuous(warm=3",
             "continuous(n=0)",
+            "continuous(n=65)",
             "adaptive(eps=0.1, n=-2)",
         ] {
             let e = plan.named(bad).unwrap_err().to_string();

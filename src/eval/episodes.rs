@@ -2,10 +2,10 @@
 //! index so every planner meets the same traffic.
 
 use crate::data::normalizer::Normalizer;
-use crate::expert::env::Env;
-use crate::expert::runner::Runner;
 use crate::plan::decision::Decision;
 use crate::plan::planner::{Accounting, ActionSource, PlanSource, Planner, PlannerSpec};
+use crate::rollout::env::Env;
+use crate::rollout::runner::Runner;
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
@@ -128,8 +128,8 @@ pub fn run_planner<E: Env>(
 mod tests {
     use super::*;
     use crate::data::normalizer::NormKind;
-    use crate::expert::env::MatchEnv;
     use crate::plan::gate::Prediction;
+    use crate::rollout::env::MatchEnv;
 
     /// Plans that repeat the current state.
     struct Still(usize);

@@ -9,12 +9,12 @@ use crate::diffusion::denoiser::UnetDenoiser;
 use crate::diffusion::sample::{Prediction, SampleStats, sample};
 use crate::diffusion::schedule::Schedule;
 use crate::diffusion::train::DiffusionPaths;
-use crate::expert::env::highway_envs;
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::MlpEnsemble;
 use crate::nn::unet::{TemporalUnet, UnetConfig};
 use crate::plan::planner::{PlannerKind, PlannerSpec};
 use crate::plan::sources::{DiffusionSource, EnsembleSource};
+use crate::rollout::env::highway_envs;
 use anyhow::{Result, bail};
 use std::path::Path;
 
@@ -125,6 +125,13 @@ impl<'a> Stack<'a> {
             }),
             false => None,
         };
+        if let Some(b) = bc.as_ref().filter(|b| b.ens.shape.obs != obs_dim) {
+            bail!(
+                "{}: the bc policy takes states of {} dims, but the config's [env] observes {obs_dim}",
+                bc_path.display(),
+                b.ens.shape.obs
+            );
+        }
         let d = &cfg.diffusion;
         // target_return is in the training condition's units: a fraction of the best window.
         Ok(Stack {
@@ -151,6 +158,10 @@ impl<'a> Stack<'a> {
         trace_first: bool,
         mut progress: impl FnMut(&str, usize),
     ) -> Result<Vec<(EvalRun, Metrics)>> {
+        // A missing policy is an error before any episode is played, not after the others.
+        for k in kinds {
+            actions_for(&mut self.actions, &mut self.bc, k.kind)?;
+        }
         let mut out = Vec::new();
         for (i, &kind) in kinds.iter().enumerate() {
             let envs = highway_envs(&cfg.env, cfg.eval.n_envs)?;

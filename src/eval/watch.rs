@@ -9,10 +9,10 @@
 pub use super::episodes::Models;
 use super::episodes::{EpisodeRecord, StepObserver, run_planner};
 use crate::data::normalizer::Normalizer;
-use crate::expert::env::Env;
 use crate::plan::decision::{Decision, Replan};
 use crate::plan::gate::Uncertainty;
 use crate::plan::planner::{PlannerKind, PlannerSpec};
+use crate::rollout::env::Env;
 use crate::sim::observe::Observer;
 use crate::sim::vehicle::Vehicle;
 use crate::sim::{EnvConfig, HighwayEnv};
@@ -255,9 +255,9 @@ impl<E: Scene> StepObserver<E> for Recorder<'_> {
 pub(crate) mod stand_in {
     use super::*;
     use crate::data::normalizer::NormKind;
-    use crate::expert::env::MatchEnv;
     use crate::plan::gate::{Prediction, Uncertainty};
     use crate::plan::planner::{ActionSource, PlanSource};
+    use crate::rollout::env::MatchEnv;
     use crate::sim::vehicle::Driver;
 
     /// Where the stand-in ego always is.

@@ -1,10 +1,10 @@
 //! Judging a policy: N seeded episodes against the random, always-IDLE and always-SLOWER
 //! baselines, so one can see the data policy is good before it makes the dataset.
 
-use super::env::Env;
 use super::policy::{ActMode, Policy};
-use super::runner::{Episode, Runner};
 use super::shield::{ShieldConfig, verdicts};
+use crate::rollout::env::Env;
+use crate::rollout::runner::{Episode, Runner};
 use crate::util::rng::Stream;
 use anyhow::Result;
 use serde::Serialize;
@@ -163,7 +163,7 @@ pub fn table(rows: &[PolicyScore]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::expert::env::MatchEnv;
+    use crate::rollout::env::MatchEnv;
 
     #[test]
     fn baselines_score_as_expected_on_the_matching_game() {
@@ -199,7 +199,7 @@ mod tests {
     #[test]
     fn the_shielded_expert_on_the_highway_reports_its_veto_rate() {
         let cfg = crate::sim::EnvConfig::default();
-        let envs = crate::expert::env::highway_envs(&cfg, 2).unwrap();
+        let envs = crate::rollout::env::highway_envs(&cfg, 2).unwrap();
         let mut rng = Stream::new(3, &[]);
         let p = Policy::new(25, 5, &[16], &mut rng);
         let sh = ShieldConfig {

@@ -5,11 +5,11 @@
 //! PPO defaults for the rest (gae_lambda 0.95, clip 0.2, ent_coef 0, vf_coef 0.5,
 //! max_grad_norm 0.5, Adam eps 1e-5, advantages normalised per minibatch, timeouts bootstrapped).
 
-use super::env::Env;
 use super::mlp::Mlp;
 use super::optim::Adam;
 use super::policy::{Policy, softmax_rows};
-use super::runner::{Episode, Runner};
+use crate::rollout::env::Env;
+use crate::rollout::runner::{Episode, Runner};
 use crate::util::rng::Stream;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
@@ -396,7 +396,7 @@ impl<E: Env> Ppo<E> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::expert::env::MatchEnv;
+    use crate::rollout::env::MatchEnv;
 
     #[test]
     fn learns_to_read_the_observation() {

@@ -4,7 +4,7 @@
 //! LANE_RIGHT) held for the rest of the horizon, does not crash; the proposed action is kept when safe, else the most likely
 //! safe alternative is taken, else the one that crashes latest.
 
-use super::env::Env;
+use crate::rollout::env::Env;
 use crate::sim::HighwayEnv;
 use crate::sim::control::Meta;
 use anyhow::{Result, bail};

@@ -1,10 +1,10 @@
 //! `adaplan train expert`: PPO on the configured highway environment, with a learning curve
 //! (CSV + SVG), periodic checkpoints and the final policy, all written atomically.
 
-use super::env::highway_envs;
 use super::ppo::{CurveRow, Ppo};
 use crate::config::Config;
 use crate::report::plot::{Series, lines};
+use crate::rollout::env::highway_envs;
 use crate::util::fsx::write_atomic;
 use anyhow::Result;
 use std::collections::HashMap;

@@ -74,7 +74,8 @@ fn shard_key(cfg: &Config, run: &RunDir) -> Result<serde_json::Value> {
         "config": cfg.to_toml(),
         "diffusion": stage(&run.diffusion().dir)?,
         "ensemble": stage(&run.ensemble().dir)?,
-        "bc": stage(&run.bc().dir)?,
+        // Runs trained before the bc stage have no bc folder; their shards still agree.
+        "bc": run.bc().dir.exists().then(|| stage(&run.bc().dir)).transpose()?,
     }))
 }
 
@@ -185,10 +186,12 @@ pub fn evaluate(
 
 /// The sweep's planners: the epsilon grid (adaptive, total entropy), the interval grid, and
 /// with `plan.sweep_warm` the warm-start grid: continuous and adaptive (eps `plan.epsilon`)
-/// cold, then both at each k_w. The grids replan as `plan.warm_start_steps` says.
+/// cold, then both at each k_w (one candidate each). The epsilon and interval grids replan as
+/// `plan.warm_start_steps` and `plan.candidates` say.
 fn sweep_kinds(cfg: &Config) -> Vec<PlannerSpec> {
     let (e, plan) = (&cfg.eval, &cfg.plan);
-    let grid = |kind| PlannerSpec::warm(kind, plan.warm_start_steps);
+    let grid =
+        |kind| PlannerSpec::warm(kind, plan.warm_start_steps).with_candidates(plan.candidates);
     let adaptive = |epsilon| PlannerKind::Adaptive {
         epsilon,
         uncertainty: Uncertainty::Total,

@@ -3,10 +3,10 @@
 
 use super::RunDir;
 use crate::config::Config;
-use crate::expert::env::highway_envs;
 use crate::expert::evaluate::{Actor, PolicyScore, play, score, table};
 use crate::expert::policy::{ActMode, Policy};
 use crate::expert::train::train_expert;
+use crate::rollout::env::highway_envs;
 use crate::util::progress::Progress;
 use anyhow::Result;
 use std::path::Path;

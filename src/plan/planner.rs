@@ -270,6 +270,9 @@ pub struct Planner {
     pub tracer: Option<crate::report::perfetto::Tracer>,
 }
 
+/// Most plans one replan may draw (a bound on the sampling call's rows per env).
+pub const MAX_CANDIDATES: usize = 64;
+
 /// The noise key of candidate `c` of a plan keyed `base` (candidate 0 is the plan's own).
 pub fn candidate_id(base: u32, c: u32) -> u32 {
     match c {
@@ -297,8 +300,8 @@ impl Planner {
             candidates,
         } = spec.into();
         kind.validate()?;
-        if candidates == 0 {
-            bail!("planner candidates must be at least 1");
+        if !(1..=MAX_CANDIDATES).contains(&candidates) {
+            bail!("planner candidates must be 1 to {MAX_CANDIDATES}, got {candidates}");
         }
         Ok(Planner {
             kind,
@@ -468,6 +471,13 @@ impl Planner {
         if !idx.is_empty() {
             let t0 = std::time::Instant::now();
             let got = policy.predict(&pairs)?;
+            if got.len() != idx.len() {
+                bail!(
+                    "policy returned {} actions for {} states",
+                    got.len(),
+                    idx.len()
+                );
+            }
             self.timed("policy", t0, |a, s| a.ensemble_s += s);
             for (&i, p) in idx.iter().zip(got) {
                 out[i] = p.action;
@@ -914,6 +924,24 @@ mod tests {
         // NFE counts every candidate: 2 plans x K 10 x 3.
         assert_eq!(a.plan_nfe(10, &spec), 60);
         assert!(Planner::new(spec.with_candidates(0), 1, 1).is_err());
+    }
+
+    #[test]
+    fn runs_written_before_warm_starts_read_as_cold_single_plans() {
+        let old: PlannerSpec = serde_json::from_str(r#"{"kind": "continuous"}"#).unwrap();
+        assert_eq!(old, PlannerKind::Continuous.into());
+        let old: PlannerSpec = serde_json::from_str(
+            r#"{"kind": "adaptive", "epsilon": 0.5, "uncertainty": "epistemic"}"#,
+        )
+        .unwrap();
+        let kind = PlannerKind::Adaptive {
+            epsilon: 0.5,
+            uncertainty: Uncertainty::Epistemic,
+        };
+        assert_eq!(old, kind.into());
+        let spec = PlannerSpec::warm(kind, 3).with_candidates(2);
+        let json = serde_json::to_string(&spec).unwrap();
+        assert_eq!(serde_json::from_str::<PlannerSpec>(&json).unwrap(), spec);
     }
 
     #[test]

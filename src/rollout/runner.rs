@@ -172,7 +172,7 @@ impl<E: Env> Runner<E> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::expert::env::MatchEnv;
+    use crate::rollout::env::MatchEnv;
 
     fn play(n_envs: usize, threads: usize) -> Vec<Episode> {
         let pool = rayon::ThreadPoolBuilder::new()

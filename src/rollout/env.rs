@@ -29,8 +29,8 @@ pub trait Env: Send {
     fn shielded(
         &self,
         _ranked: &[usize],
-        _cfg: &super::shield::ShieldConfig,
-    ) -> Option<super::shield::Verdict> {
+        _cfg: &crate::expert::shield::ShieldConfig,
+    ) -> Option<crate::expert::shield::Verdict> {
         None
     }
 }
@@ -64,9 +64,9 @@ impl Env for crate::sim::HighwayEnv {
     fn shielded(
         &self,
         ranked: &[usize],
-        cfg: &super::shield::ShieldConfig,
-    ) -> Option<super::shield::Verdict> {
-        Some(super::shield::shield(self, ranked, cfg))
+        cfg: &crate::expert::shield::ShieldConfig,
+    ) -> Option<crate::expert::shield::Verdict> {
+        Some(crate::expert::shield::shield(self, ranked, cfg))
     }
 }
 
