@@ -18,7 +18,7 @@ ADAPLAN=${ADAPLAN:-target/release/adaplan}
 name=$(sed -n 's/^name *= *"\([^"]*\)".*/\1/p' "$CONFIG" | head -1)
 name=${name:-$(basename "$CONFIG" .toml)}
 RUN=${RUN:-runs/$name} RESULTS=${RESULTS:-results/$name}
-for stage in "train expert" "data gen" "train diffusion" "train ensemble"; do
+for stage in "train expert" "data gen" "train diffusion" "train ensemble" "train bc"; do
   # shellcheck disable=SC2086
   "$ADAPLAN" $stage -c "$CONFIG" --out "$RUN"
 done
