@@ -97,7 +97,11 @@ impl Metrics {
             nfe_per_step: a.plan_nfe(run.nfe_per_plan, &run.kind) as f64 / steps,
             batched_nfe_per_step: a.nfe as f64 / steps,
             wall_ms_per_step: 1e3 * run.wall_s / steps,
-            wall_ms_per_plan: 1e3 * run.wall_s / a.plans.max(1) as f64,
+            // NaN without plans (bc), rather than the run's whole wall time.
+            wall_ms_per_plan: match a.plans {
+                0 => f64::NAN,
+                p => 1e3 * run.wall_s / p as f64,
+            },
             sampling_ms_per_batched_nfe: 1e3 * a.sampling_s / a.nfe.max(1) as f64,
             sim_s: a.sim_s,
             ensemble_s: a.ensemble_s,

@@ -12,11 +12,9 @@ use anyhow::Result;
 pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir) -> Result<()> {
     let paths = run.bc();
     let files = (paths.dir.as_path(), paths.model(), paths.report());
-    let fit = Box::new(
-        |ds: &Dataset, norm: &Normalizer, on_step: &mut dyn FnMut(usize, f64)| {
-            crate::bc::train(ctx, (&cfg.ensemble, cfg.seed), ds, norm, on_step)
-        },
-    );
+    let fit = |ds: &Dataset, norm: &Normalizer, on_step: &mut dyn FnMut(usize, f64)| {
+        crate::bc::train(ctx, (&cfg.ensemble, cfg.seed), ds, norm, on_step)
+    };
     let report = fit_and_write(ctx, cfg, run, ("bc", files), fit)?;
     println!(
         "trained the bc policy on {} states ({} held out): held-out accuracy {:.4}",

@@ -14,14 +14,6 @@ use crate::util::progress::Progress;
 use anyhow::Result;
 use std::path::{Path, PathBuf};
 
-/// A trainer of MLPs on the run's data, reporting (step, loss).
-type Fit<'a> = dyn FnOnce(
-        &Dataset,
-        &Normalizer,
-        &mut dyn FnMut(usize, f64),
-    ) -> Result<(MlpEnsemble, EnsembleReport)>
-    + 'a;
-
 /// Loads the run's data, trains with a progress bar named `label`, and writes the model, its
 /// report and the resolved config into (folder, model, report).
 pub(super) fn fit_and_write(
@@ -29,7 +21,11 @@ pub(super) fn fit_and_write(
     cfg: &Config,
     run: &RunDir,
     (label, (dir, model, report)): (&str, (&Path, PathBuf, PathBuf)),
-    fit: Box<Fit>,
+    fit: impl FnOnce(
+        &Dataset,
+        &Normalizer,
+        &mut dyn FnMut(usize, f64),
+    ) -> Result<(MlpEnsemble, EnsembleReport)>,
 ) -> Result<EnsembleReport> {
     let (ds, norm) = crate::data::load_for(cfg, &run.models)?;
     let bar = Progress::new(cfg.ensemble.steps as u64, label);
@@ -48,11 +44,9 @@ pub(super) fn fit_and_write(
 pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir) -> Result<()> {
     let paths = run.ensemble();
     let files = (paths.dir.as_path(), paths.model(), paths.report());
-    let fit = Box::new(
-        |ds: &Dataset, norm: &Normalizer, on_step: &mut dyn FnMut(usize, f64)| {
-            train_members(ctx, &cfg.ensemble, cfg.seed, ds, norm, on_step)
-        },
-    );
+    let fit = |ds: &Dataset, norm: &Normalizer, on_step: &mut dyn FnMut(usize, f64)| {
+        train_members(ctx, &cfg.ensemble, cfg.seed, ds, norm, on_step)
+    };
     let report = fit_and_write(ctx, cfg, run, ("ensemble", files), fit)?;
     println!(
         "trained {} members on {} pairs ({} held out) on {}",
