@@ -144,8 +144,9 @@ def cosine_schedule(k, s=0.008):
 
 @torch.no_grad()
 def sample_cfg(model, s0, returns, k, w, gen, noise_scale=0.5):
-    """K reverse DDPM steps with classifier-free guidance (cond and uncond as one 2B batch),
-    clamped x0, low-temperature noise and the row-0 overwrite. s0 [B, obs] -> plans [B, H, obs]."""
+    """K reverse DDPM steps with classifier-free guidance (cond and uncond as one 2B batch; at
+    w 0 the unconditional half alone, as adaplan runs it), clamped x0, low-temperature noise and
+    the row-0 overwrite. s0 [B, obs] -> plans [B, H, obs]."""
     b, obs = s0.shape
     h = model.cfg["horizon"]
     betas, ac = cosine_schedule(k)
@@ -159,9 +160,13 @@ def sample_cfg(model, s0, returns, k, w, gen, noise_scale=0.5):
     x = noise_scale * torch.randn(b, h, obs, generator=gen, device=dev)
     x[:, 0] = s0
     for t in range(k - 1, -1, -1):
-        tt = torch.full((2 * b,), t, dtype=torch.long, device=dev)
-        eps2 = model(torch.cat([x, x]), tt, r2, mask)
-        eps = eps2[b:] + w * (eps2[:b] - eps2[b:])
+        if w == 0:
+            tt = torch.full((b,), t, dtype=torch.long, device=dev)
+            eps = model(x, tt, returns, mask[b:])
+        else:
+            tt = torch.full((2 * b,), t, dtype=torch.long, device=dev)
+            eps2 = model(torch.cat([x, x]), tt, r2, mask)
+            eps = eps2[b:] + w * (eps2[:b] - eps2[b:])
         x0 = ((1 / ac[t]).sqrt().float() * x - (1 / ac[t] - 1).sqrt().float() * eps).clamp(-1, 1)
         x = c1[t] * x0 + c2[t] * x
         if t > 0:

@@ -14,6 +14,7 @@ mod elementwise;
 mod embed;
 mod ensemble;
 mod fixture_check;
+mod fma_probe;
 mod group_norm;
 mod linear;
 mod loss;

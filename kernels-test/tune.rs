@@ -163,3 +163,67 @@ fn a_tuned_shape_that_accumulates_is_its_own_choice() {
         "{keys:?}"
     );
 }
+
+/// With no time to spend on a shape, tuning times the default alone, keeps it, and writes the
+/// candidates it left out beside the choice; the run goes on.
+#[test]
+fn a_spent_tuning_budget_keeps_the_default_and_says_what_was_left_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let ctx = GpuContext::new(&GpuOptions {
+        autotune: true,
+        tune_cache: Some(dir.path().to_path_buf()),
+        tune_budget: std::time::Duration::ZERO,
+        ..Default::default()
+    })
+    .unwrap();
+    let ran = conv_once(&ctx);
+    assert!(
+        ran[0].starts_with("conv1d::forward_blocked[WG=32,BR=8,KT=5]"),
+        "{ran:?}"
+    );
+    let v = read(&dir.path().join("autotune.json"));
+    let (adapter, choices) = v["adapters"].as_object().unwrap().iter().next().unwrap();
+    let (key, label) = choices.as_object().unwrap().iter().next().unwrap();
+    assert_eq!(label, "blocked-br8-wg32");
+    let left: Vec<&str> = v["left_out"][adapter][key]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| l.as_str().unwrap())
+        .collect();
+    let tuned = conv1d::Variant::all()
+        .iter()
+        .filter(|v| adaplan::gpu::tune::Variant::tuned(*v))
+        .count();
+    assert!(left.len() >= 2 && left.len() < tuned, "{left:?}");
+    assert!(
+        left.iter()
+            .all(|l| l.ends_with(": not tried (shape budget spent)")),
+        "{left:?}"
+    );
+    assert!(!left.iter().any(|l| l.starts_with("blocked-br8-wg32:")));
+}
+
+/// A run given no time is over its budget once it has finished, not an error: a slow
+/// candidate is waited out and reported, never fatal.
+#[test]
+fn a_run_past_its_budget_is_reported_not_fatal() {
+    use adaplan::gpu::tune::measure::{Run, time_within};
+    let ctx = GpuContext::new(&GpuOptions::default()).unwrap();
+    let x = ctx.zeros("x", &[8, 32, 64], DType::F32).unwrap();
+    let w = ctx.zeros("w", &[32, 32, 5], DType::F32).unwrap();
+    let y = ctx.zeros("y", &[8, 32, 64], DType::F32).unwrap();
+    let mut bt = ctx.batch("slow candidate");
+    conv1d::forward(&ctx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2)).unwrap();
+    let hang = std::time::Duration::from_secs(120);
+    match time_within(&ctx, bt, Some(0.0), hang, "a test run").unwrap() {
+        Run::Over(t) => assert!(t > 0.0),
+        r => panic!("{r:?}"),
+    }
+    let mut bt = ctx.batch("unbudgeted");
+    conv1d::forward(&ctx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2)).unwrap();
+    assert!(matches!(
+        time_within(&ctx, bt, None, hang, "a test run").unwrap(),
+        Run::Within(_)
+    ));
+}

@@ -64,6 +64,10 @@ pub struct GpuConfig {
     /// per adapter under the user's cache directory (docs/kernels.md). Results do not depend on
     /// it. Default: true.
     pub autotune: bool,
+    /// Seconds tuning may spend on one shape; candidates not yet tried then are left out (and
+    /// listed in the cache file). A candidate far slower than the default is dropped after one
+    /// run whatever this says. Default: 5.
+    pub tune_budget_s: f64,
 }
 
 impl Default for GpuConfig {
@@ -71,6 +75,7 @@ impl Default for GpuConfig {
         Self {
             poll_timeout_s: 120.0,
             autotune: true,
+            tune_budget_s: 5.0,
         }
     }
 }
@@ -80,6 +85,7 @@ impl GpuConfig {
         crate::gpu::GpuOptions {
             poll_timeout: std::time::Duration::from_secs_f64(self.poll_timeout_s),
             autotune: self.autotune,
+            tune_budget: std::time::Duration::from_secs_f64(self.tune_budget_s),
             ..Default::default()
         }
     }
@@ -161,6 +167,10 @@ impl Config {
         let t = self.gpu.poll_timeout_s;
         if !(t.is_finite() && t > 0.0) {
             bail!("key `gpu.poll_timeout_s`: must be a positive number of seconds, got {t}");
+        }
+        let b = self.gpu.tune_budget_s;
+        if !(b.is_finite() && b >= 0.0) {
+            bail!("key `gpu.tune_budget_s`: must be a number of seconds >= 0, got {b}");
         }
         self.expert.validate()?;
         self.data.validate()?;

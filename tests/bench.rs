@@ -221,12 +221,20 @@ fn report_rates_speedups_and_files() {
         warmup: 1,
         reference: Err("--no-python".into()),
         load_average: [1.5, 2.25],
+        fma_gflops: Some(adaplan::bench::probe::FmaRates {
+            no_load: 100.0,
+            uniform: 10.0,
+            storage: 1.0,
+        }),
         rows,
         omitted: vec!["end to end: no eval command".into()],
     };
     assert_eq!(report.date_utc, "2023-11-14 22:13");
     let md = report.markdown();
-    assert!(md.contains("**No GPU numbers exist yet.**"), "{md}");
+    assert!(md.contains("This run used a software adapter"), "{md}");
+    // the network rows' GFLOP/s as shares of the uniform-fed FMA rate (1 of 10 GFLOP/s)
+    assert!(md.contains("**10.0 with one vec4 operand"), "{md}");
+    assert!(md.contains("| 1.00 (10 %) |"), "{md}");
     assert!(md.contains("Reference side: not run (--no-python)"));
     assert!(md.contains("| 400x |") && md.contains("| 0.250x |"), "{md}");
     assert!(md.contains("55x fewer FLOPs"), "{md}");

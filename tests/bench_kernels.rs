@@ -27,7 +27,6 @@ fn toy_bench(k: usize) -> String {
             unet,
             batch: 2,
             k,
-            peak_n: 64,
             baseline: true,
         },
     )
@@ -57,9 +56,15 @@ fn kernel_bench_reports_every_family() {
         assert!(total > 0.0, "{row}");
     }
     assert!(md.contains("One sampling call: 2 plans, K 3"), "{md}");
-    // the summary: the last line is JSON with the ceiling, both sides and the conv families
+    // the summary: the last line is JSON with the FMA rates, both sides and the conv families
     let json: serde_json::Value = serde_json::from_str(md.lines().last().unwrap()).unwrap();
-    assert!(json["peak_gemm_gflops"].as_f64().unwrap() > 0.0, "{json}");
+    for src in ["no_load", "uniform", "storage"] {
+        assert!(json["fma_gflops"][src].as_f64().unwrap() > 0.0, "{json}");
+    }
+    assert!(
+        md.contains("| family | now GFLOP/s | of uniform-fed FMA |"),
+        "{md}"
+    );
     assert!(
         json["baseline"]["sample_call_s"].as_f64().unwrap() > 0.0,
         "{json}"
@@ -74,7 +79,9 @@ fn kernel_bench_reports_every_family() {
             .iter()
             .find(|r| r["name"] == f)
             .unwrap_or_else(|| panic!("{f}: {json}"));
-        assert!(row["gflops"].as_f64().unwrap() > 0.0 && row["ratio"].as_f64().unwrap() > 0.0);
+        assert!(
+            row["gflops"].as_f64().unwrap() > 0.0 && row["of_uniform_fma"].as_f64().unwrap() > 0.0
+        );
     }
     // the U-Net forward's own dispatches, counted where it records them
     assert!(

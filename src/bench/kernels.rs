@@ -5,10 +5,12 @@
 //! clock, best of a few). Both phases run for two sides, alternated, best of two rounds each:
 //! with the conv kernels the tuner (or the default) chooses, and a baseline on a second device
 //! whose shaders carry wgpu's loop counters, with the first conv kernels
-//! (`conv1d::Variant::Direct`) and the U-Net blocks split (`conv_norm::Variant::Split`). The ceiling is the best linear GEMM variant on a square
-//! product.
+//! (`conv1d::Variant::Direct`) and the U-Net blocks split (`conv_norm::Variant::Split`).
+//! Each family's rate is set against the adapter's FMA rate with an operand fed from a uniform
+//! window and from storage (`bench::probe`).
 
 use super::flops;
+use super::probe::FmaRates;
 use crate::diffusion::denoiser::UnetDenoiser;
 use crate::diffusion::init::init_values;
 use crate::diffusion::sample::{SamplerKind, SamplerSpec, sample};
@@ -16,7 +18,7 @@ use crate::diffusion::schedule::Schedule;
 use crate::gpu::tune;
 use crate::gpu::{GpuContext, Tensor};
 use crate::nn::ops::optim::Adam;
-use crate::nn::ops::{conv_norm, conv1d, linear};
+use crate::nn::ops::{conv_norm, conv1d};
 use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
 use anyhow::Result;
 use std::time::Instant;
@@ -26,8 +28,6 @@ pub struct KernelBench {
     pub unet: UnetConfig,
     pub batch: usize,
     pub k: usize,
-    /// Side of the square GEMM that measures the ceiling (1024 on the command line).
-    pub peak_n: usize,
     /// Measure the baseline side too (the first conv kernels with loop counters).
     pub baseline: bool,
 }
@@ -87,41 +87,6 @@ fn sampling_forward_dispatches(
     let n = batch.len() - before;
     batch.run()?;
     Ok(n)
-}
-
-/// The adapter's ceiling: GFLOP/s of `linear::gemm` on an n x n x n product, the best of its
-/// three vec4 layouts (`gemm_kdot`, `gemm_outer`, `gemm_kvec`), each best of two after a warm-up.
-pub fn peak_gemm(ctx: &GpuContext, n: usize) -> Result<f64> {
-    let t = |name: &str| ctx.zeros(name, &[n, n], crate::gpu::DType::F32);
-    let (a, b, c) = (t("peak a")?, t("peak b")?, t("peak c")?);
-    let once = |lay: usize| -> Result<f64> {
-        // (A's row and k strides, B's k and column strides) of y = x W^T, dW = dy^T x, dx = dy W
-        let (ao, ai, bo, bi) = [(n, 1, 1, n), (1, n, n, 1), (n, 1, n, 1)][lay];
-        let g = linear::Gemm {
-            a: linear::Operand::new(&a, 0, ao, ai),
-            b: linear::Operand::new(&b, 0, bo, bi),
-            c: linear::Operand::new(&c, 0, n, 1),
-            bias: None,
-            batch: 1,
-            rows: n,
-            cols: n,
-            depth: n,
-            accumulate: false,
-            act: None,
-        };
-        let ((), s) = ctx.profiled(|| {
-            let mut bt = ctx.batch("bench kernels: peak gemm");
-            linear::gemm(ctx, &mut bt, &g)?;
-            bt.run()
-        })?;
-        Ok(2.0 * (n as f64).powi(3) / s / 1e9)
-    };
-    let mut best = 0.0f64;
-    for lay in 0..3 {
-        once(lay)?;
-        best = best.max(once(lay)?).max(once(lay)?);
-    }
-    Ok(best)
 }
 
 /// One configuration's measurements (chosen variants or the baseline).
@@ -255,19 +220,19 @@ fn measure(ctx: &GpuContext, kb: &KernelBench) -> Result<Side> {
 /// (markdown) whose last line is its JSON summary.
 pub fn run(ctx: &GpuContext, kb: &KernelBench) -> Result<String> {
     let cfg = &kb.unet;
-    let peak = peak_gemm(ctx, kb.peak_n)?;
+    let fma = super::probe::measure(ctx)?;
     let (chosen, base) = measure_rounds(ctx, kb)?;
     let flops = (
         flops::unet_train(cfg, kb.batch),
         flops::unet_sample(cfg, kb.batch, kb.k),
     );
-    let mut out = header(ctx, kb, peak);
+    let mut out = header(ctx, kb, &fma);
     if let Some(base) = &base {
         out += &speedup_table(base, &chosen);
     }
-    out += &family_table(&chosen, base.as_ref(), peak);
+    out += &family_table(&chosen, base.as_ref(), &fma);
     out += &phase_sections(kb, &chosen, flops);
-    let json = json_summary(ctx, peak, &chosen, base.as_ref(), flops);
+    let json = json_summary(ctx, &fma, &chosen, base.as_ref(), flops);
     out += &format!("\n{json}\n");
     Ok(out)
 }
@@ -297,8 +262,8 @@ fn measure_rounds(ctx: &GpuContext, kb: &KernelBench) -> Result<(Side, Option<Si
     Ok((chosen, base))
 }
 
-/// The report's title line (adapter, sizes, timer, conv variants) and the GEMM ceiling.
-fn header(ctx: &GpuContext, kb: &KernelBench, peak: f64) -> String {
+/// The report's title line (adapter, sizes, timer, conv variants) and the FMA rates.
+fn header(ctx: &GpuContext, kb: &KernelBench, fma: &FmaRates) -> String {
     let cfg = &kb.unet;
     let mut out = format!(
         "# Kernel benchmark on {} ({:?}, {:?})\n\nU-Net obs {} dim {} mults {:?} H {} (returns MLP: {}), batch {}, K {}; times from {}; conv variants {}.\n",
@@ -323,10 +288,7 @@ fn header(ctx: &GpuContext, kb: &KernelBench, peak: f64) -> String {
             "at their fixed default (tuning off)"
         }
     );
-    out += &format!(
-        "\n## Ceiling\n\nlinear::gemm (best of its vec4 layouts) on {n} x {n} x {n}: {peak:.2} GFLOP/s\n",
-        n = kb.peak_n
-    );
+    out += &format!("\n## Ceiling\n\n{}", fma.markdown());
     out
 }
 
@@ -352,16 +314,21 @@ fn speedup_table(base: &Side, chosen: &Side) -> String {
     out
 }
 
-/// GFLOP/s per kernel family, as a share of the ceiling, beside the baseline's (NaN without).
-fn family_table(chosen: &Side, base: Option<&Side>, peak: f64) -> String {
+/// GFLOP/s per kernel family, as shares of the uniform-fed and storage-fed FMA rates, beside
+/// the baseline's (NaN without).
+fn family_table(chosen: &Side, base: Option<&Side>, fma: &FmaRates) -> String {
     let mut out = String::from(
-        "\n| family | now GFLOP/s | of peak | baseline GFLOP/s |\n|---|---:|---:|---:|\n",
+        "\n| family | now GFLOP/s | of uniform-fed FMA | of storage-fed FMA | baseline GFLOP/s |\n|---|---:|---:|---:|---:|\n",
     );
     for (name, g) in &chosen.families {
         let b = base
             .and_then(|b| b.families.iter().find(|f| f.0 == *name))
             .map_or(f64::NAN, |f| f.1);
-        out += &format!("| {name} | {g:.2} | {:.0} % | {b:.2} |\n", 100.0 * g / peak);
+        out += &format!(
+            "| {name} | {g:.2} | {:.0} % | {:.0} % | {b:.2} |\n",
+            100.0 * g / fma.uniform,
+            100.0 * g / fma.storage
+        );
     }
     out
 }
@@ -405,7 +372,7 @@ fn phase_sections(kb: &KernelBench, chosen: &Side, (train_fl, sample_fl): (f64, 
 /// The report's last line: ceiling, both sides' times and family rates as JSON.
 fn json_summary(
     ctx: &GpuContext,
-    peak: f64,
+    fma: &FmaRates,
     chosen: &Side,
     base: Option<&Side>,
     (train_fl, sample_fl): (f64, f64),
@@ -413,12 +380,12 @@ fn json_summary(
     let fam = |side: &Side| {
         side.families
             .iter()
-            .map(|(n, g)| serde_json::json!({"name": n, "gflops": g, "ratio": g / peak}))
+            .map(|(n, g)| serde_json::json!({"name": n, "gflops": g, "of_uniform_fma": g / fma.uniform}))
             .collect::<Vec<_>>()
     };
     serde_json::json!({
         "adapter": ctx.info.name,
-        "peak_gemm_gflops": peak,
+        "fma_gflops": fma,
         "train_step_s": chosen.train_s,
         "train_step_gflops": train_fl / chosen.train_s / 1e9,
         "sample_call_s": chosen.sample_s,

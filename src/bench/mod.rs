@@ -9,6 +9,7 @@ pub mod eval;
 pub mod flops;
 pub mod kernels;
 pub mod plan;
+pub mod probe;
 pub mod py;
 pub mod report;
 pub mod run;

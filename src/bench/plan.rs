@@ -115,3 +115,71 @@ impl Plan {
         }
     }
 }
+
+impl Plan {
+    /// The U-Net cases at `cfg`'s sizes (named `source` in the report): its network (dim,
+    /// mults, horizon, return conditioning, observation width), K, guidance weight, training
+    /// batch (`diffusion.batch_size`) and sampling batch (`eval.n_envs`, also the largest
+    /// forward batch). The sampler's arithmetic stays the eps form on both sides: a residual
+    /// or x0 model costs the same network evaluations.
+    pub fn with_config(mut self, cfg: &crate::config::Config, source: &str) -> Plan {
+        let d = &cfg.diffusion;
+        let obs = &cfg.env.observation;
+        self.unet = d.unet(obs.vehicles_count * obs.features.len());
+        self.k = d.k;
+        self.guidance = if d.returns_condition { d.guidance } else { 0.0 };
+        self.train_batch = d.batch_size;
+        let n = cfg.eval.n_envs;
+        self.forward_batches = vec![1, 8.min(n), n];
+        self.forward_batches.dedup();
+        self.sample_batches = vec![n];
+        let u = &self.unet;
+        self.note = format!(
+            "{source}'s U-Net (dim {}, mults {:?}, H {}, obs {}, return-conditioned: {}), K {}, \
+             guidance w {}, training batch {}, sampling batch {}",
+            u.dim,
+            u.dim_mults,
+            u.horizon,
+            u.obs_dim,
+            u.returns_condition,
+            self.k,
+            self.guidance,
+            self.train_batch,
+            n
+        );
+        self
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_config_sets_the_unet_cases_sizes() {
+        let cfg = crate::config::Config::load(
+            Some(std::path::Path::new("configs/quick.toml")),
+            &["eval.n_envs=24".into()],
+        )
+        .unwrap();
+        let p = Plan::new(Size::Software).with_config(&cfg, "configs/quick.toml");
+        let u = &p.unet;
+        assert_eq!(
+            (u.dim, &u.dim_mults[..], u.horizon),
+            (48, &[1, 1, 1][..], 16)
+        );
+        assert_eq!((u.obs_dim, u.returns_condition), (25, true));
+        assert_eq!((p.k, p.guidance, p.train_batch), (10, 0.0, 32));
+        assert_eq!(
+            (&p.forward_batches[..], &p.sample_batches[..]),
+            (&[1, 8, 24][..], &[24][..])
+        );
+        assert!(
+            p.note.starts_with("configs/quick.toml's U-Net (dim 48"),
+            "{}",
+            p.note
+        );
+        // the size class's cases stay where no config is given
+        assert_eq!(Plan::new(Size::Software).unet.dim, 32);
+    }
+}

@@ -85,6 +85,8 @@ pub struct Report {
     pub reference: Result<serde_json::Value, String>,
     /// The machine's 1-minute load average before and after (other processes compete).
     pub load_average: [f64; 2],
+    /// The adapter's FMA rates (`bench::probe`), the ceiling of the network rows.
+    pub fma_gflops: Option<super::probe::FmaRates>,
     pub rows: Vec<Row>,
     /// Cases left out, and why.
     pub omitted: Vec<String>,
@@ -124,11 +126,17 @@ impl Report {
         if self.software_adapter {
             let _ = writeln!(
                 m,
-                "**No GPU numbers exist yet.** This run used a software adapter (Mesa lavapipe: \
-                 the WGSL kernels run on these CPU cores at about 1-8 GFLOP/s; it is a \
-                 correctness device, not a fast one), so the network rows compare our shaders \
-                 on a CPU emulation of a GPU with PyTorch's native CPU kernels. \
-                 `scripts/gpu-check.sh` makes the GPU run when a machine with a GPU is lent.\n"
+                "This run used a software adapter (Mesa lavapipe: the WGSL kernels run on these \
+                 CPU cores), so the network rows compare our shaders on a CPU emulation of a GPU \
+                 with PyTorch's native CPU kernels. `scripts/gpu-check.sh` makes the GPU run \
+                 when a machine with a GPU is lent.\n"
+            );
+        }
+        if let Some(f) = &self.fma_gflops {
+            let _ = writeln!(
+                m,
+                "{}",
+                f.markdown().replace("Family rates", "Network rows")
             );
         }
         let _ = writeln!(m, "Sizes: {}.\n", self.sizes_note);
@@ -192,7 +200,11 @@ impl Report {
                     num(s.rate()),
                     r.unit
                 )),
-                r.gflops(&r.adaplan).map_or_else(dash, num),
+                r.gflops(&r.adaplan)
+                    .map_or_else(dash, |g| match &self.fma_gflops {
+                        Some(f) => format!("{} ({:.0} %)", num(g), 100.0 * g / f.uniform),
+                        None => num(g),
+                    }),
                 r.reference
                     .as_ref()
                     .and_then(|s| r.gflops(s))

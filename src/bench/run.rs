@@ -26,6 +26,8 @@ pub struct Options {
     /// Overrides the plan's number of timed repetitions.
     pub reps: Option<usize>,
     pub seed: u64,
+    /// The U-Net cases at this config's sizes (`-c`), with its path; None: the size class's.
+    pub unet_config: Option<(crate::config::Config, String)>,
     /// The command line, for the report.
     pub command: String,
     /// Where checkpoints and inputs shared with the Python side go (removed afterwards).
@@ -75,6 +77,9 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
         Size::Gpu
     };
     let mut plan = Plan::new(size);
+    if let Some((cfg, source)) = &o.unet_config {
+        plan = plan.with_config(cfg, source);
+    }
     if let Some(r) = o.reps {
         plan.reps = r;
     }
@@ -117,9 +122,14 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
         warmup: plan.warmup,
         reference,
         load_average: [report::load_average(), 0.0],
+        fma_gflops: None,
         rows: Vec::new(),
         omitted: omitted(&wanted),
     };
+    if families.iter().any(|f| ["unet", "ensemble"].contains(f)) {
+        eprintln!("bench: the adapter's FMA rates ...");
+        report.fma_gflops = Some(super::probe::measure(ctx)?);
+    }
     for fam in families {
         eprintln!("bench: {fam} ...");
         let new = match fam {

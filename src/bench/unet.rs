@@ -324,7 +324,12 @@ pub fn rows(
         let requests: Vec<u32> = (0..b as u32).collect();
         let returns = vec![0.9f32; b];
         let ret = cfg.returns_condition.then_some(&returns[..]);
-        let name = format!("sample, K {} CFG, batch {b}", plan.k);
+        let how = if spec.guidance.is_some_and(|w| w != 0.0) {
+            "CFG"
+        } else {
+            "w 0"
+        };
+        let name = format!("sample, K {} {how}, batch {b}", plan.k);
         let setup = json!({"case": "unet_sample", "weights": weights, "batch": b,
                            "k": plan.k, "guidance": plan.guidance, "seed": seed});
         let mut py_s = py::setup(py.as_deref_mut(), &name, setup);

@@ -30,9 +30,6 @@ pub struct KernelArgs {
     /// Diffusion steps of the sampling call.
     #[arg(long, default_value_t = 10)]
     pub k: usize,
-    /// Side of the square GEMM that measures the adapter's ceiling.
-    #[arg(long, default_value_t = 1024)]
-    pub peak_n: usize,
     /// Run each conv family's fixed default instead of timing its variants.
     #[arg(long)]
     pub no_tune: bool,
@@ -63,7 +60,6 @@ fn kernels(a: &KernelArgs) -> Result<()> {
         unet,
         batch: a.batch,
         k: a.k,
-        peak_n: a.peak_n,
         baseline: !a.no_baseline,
     };
     let md = crate::bench::kernels::run(&ctx, &kb)?;
@@ -126,6 +122,11 @@ pub fn run(c: &BenchCommand) -> Result<()> {
         torch_threads: a.torch_threads,
         reps: a.reps,
         seed: a.seed,
+        unet_config: a
+            .cfg
+            .config
+            .as_ref()
+            .map(|p| (cfg.clone(), p.display().to_string())),
         command: std::env::args().collect::<Vec<_>>().join(" "),
         work: std::env::temp_dir().join(format!("adaplan-bench-{}", std::process::id())),
         out: Some(a.out.clone()),

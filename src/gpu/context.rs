@@ -23,6 +23,8 @@ pub struct GpuOptions {
     pub autotune: bool,
     /// Where measured choices persist; None keeps them in memory.
     pub tune_cache: Option<std::path::PathBuf>,
+    /// Time tuning one shape may spend before the candidates not yet tried are left out.
+    pub tune_budget: Duration,
     /// Let wgpu add a counter to every shader loop that breaks out of an endless one. Off by
     /// default: our loops all end, and with the counters the first conv kernels ran slower on
     /// lavapipe (docs/kernels.md; `bench kernels` runs its baseline with them on).
@@ -36,6 +38,7 @@ impl Default for GpuOptions {
             poll_timeout: Duration::from_secs(120),
             autotune: false,
             tune_cache: super::tune::default_cache_dir(),
+            tune_budget: Duration::from_secs(5),
             loop_bounding: false,
         }
     }
@@ -165,7 +168,12 @@ impl GpuContext {
             sink.lock().unwrap().push(e.to_string());
         }));
         let profiler = Profiler::new();
-        let tuner = super::tune::Tuner::new(opts.autotune, opts.tune_cache.clone(), &info);
+        let tuner = super::tune::Tuner::new(
+            opts.autotune,
+            opts.tune_cache.clone(),
+            opts.tune_budget,
+            &info,
+        );
         Ok(Self {
             tuner,
             loop_bounding: opts.loop_bounding,

@@ -33,6 +33,7 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("softmax_ce", include_str!("../../shaders/softmax_ce.wgsl")),
     ("ensemble", include_str!("../../shaders/ensemble.wgsl")),
     ("embed", include_str!("../../shaders/embed.wgsl")),
+    ("fma_probe", include_str!("../../shaders/fma_probe.wgsl")),
     (
         "group_norm",
         concat!(

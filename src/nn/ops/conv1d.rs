@@ -580,9 +580,7 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
         }
         let mut batch = ctx.batch("conv1d tuning");
         record(&mut batch, v, e, &v.plan(ctx, e, p, &b)?)?;
-        let t0 = std::time::Instant::now();
-        batch.run()?;
-        Ok(t0.elapsed().as_secs_f64())
+        Ok(batch)
     })
 }
 

@@ -356,9 +356,7 @@ pub fn forward(ctx: &GpuContext, batch: &mut Batch, blk: &Block) -> Result<()> {
         let b = blk.with_outputs(out);
         let mut tb = ctx.batch("conv_norm tuning");
         record(ctx, &mut tb, v, (&b, &p), plan(ctx, v, &p, &b)?)?;
-        let t0 = std::time::Instant::now();
-        tb.run()?;
-        Ok(t0.elapsed().as_secs_f64())
+        Ok(tb)
     })?;
     let planned = plans
         .borrow_mut()

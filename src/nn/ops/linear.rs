@@ -430,9 +430,7 @@ fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
             let out = scratch.as_ref().expect("made above");
             let mut batch = ctx.batch("linear tuning");
             record(&mut batch, plan(ctx, g, &q, v, m, (out, None))?)?;
-            let t0 = std::time::Instant::now();
-            batch.run()?;
-            Ok(t0.elapsed().as_secs_f64())
+            Ok(batch)
         },
     )
 }

@@ -6,9 +6,17 @@
 //! check them against one another bit for bit), so tuning is safe for seeded runs. With tuning
 //! off the family's fixed default runs. A cache file that does not parse, has another format,
 //! or names variants this build does not know is ignored with a warning, never trusted.
+//!
+//! Tuning is bounded (`measure`): a candidate far slower than the default is dropped after one
+//! run, a shape stops trying candidates once it has spent `gpu.tune_budget_s`, long waits say
+//! so on stderr, and what was left out is written beside the choice in the cache file.
+
+pub mod measure;
 
 use super::context::GpuContext;
+use super::pipeline_cache::Batch;
 use anyhow::Result;
+use measure::Outcome;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -18,10 +26,11 @@ use std::sync::Mutex;
 /// name the candidate set, so a cache made before a family gained variants is not trusted to
 /// have timed them.
 const FORMAT: u32 = 2;
-/// Timed repetitions per candidate (the minimum is kept: noise only adds time).
-const REPS: usize = 3;
-/// ... unless its first is this many times the fastest candidate's so far.
-const SLOW: f64 = 2.0;
+/// A tuning run counts as hung (an error) after this many `poll_timeout`s; a slow one is
+/// waited out and dropped.
+const HANG_TIMEOUTS: u32 = 10;
+/// A shape whose tuning took this long says so on stderr.
+const REPORT_AFTER_S: f64 = 1.0;
 
 /// A variant of one kernel family: a label for the cache and the reports.
 pub trait Variant: Copy + PartialEq {
@@ -38,6 +47,10 @@ struct CacheFile {
     format: u32,
     /// adapter key -> (family:shape key -> variant label)
     adapters: BTreeMap<String, BTreeMap<String, String>>,
+    /// adapter key -> (family:shape key -> the candidates not kept for want of time, and why):
+    /// a record for the reader; a key's choice above is what is used.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    left_out: BTreeMap<String, BTreeMap<String, Vec<String>>>,
 }
 
 /// Where the choices live, and whether to measure at all.
@@ -45,6 +58,8 @@ pub struct Tuner {
     enabled: bool,
     path: Option<PathBuf>,
     adapter: String,
+    /// Time one shape's tuning may spend before its untried candidates are left out.
+    shape_budget: std::time::Duration,
     state: Mutex<State>,
 }
 
@@ -102,9 +117,15 @@ pub fn default_cache_dir() -> Option<PathBuf> {
 
 impl Tuner {
     /// `cache_dir` None keeps choices in memory only.
-    pub fn new(enabled: bool, cache_dir: Option<PathBuf>, info: &wgpu::AdapterInfo) -> Tuner {
+    pub fn new(
+        enabled: bool,
+        cache_dir: Option<PathBuf>,
+        shape_budget: std::time::Duration,
+        info: &wgpu::AdapterInfo,
+    ) -> Tuner {
         Tuner {
             enabled,
+            shape_budget,
             path: cache_dir.map(|d| d.join("autotune.json")),
             adapter: format!(
                 "{} | {:?} | {} | {}",
@@ -165,16 +186,16 @@ impl Tuner {
 
 /// The variant of `family` for the shape named by `shape`, among the variants in `all` that
 /// `applies` accepts: forced (a forced variant that does not apply to this shape runs the
-/// default), cached, measured (each tuned candidate timed by `time`, which returns seconds), or
-/// `default` when tuning is off.
-pub fn choose<V: Variant>(
-    ctx: &GpuContext,
+/// default), cached, measured (each tuned candidate recorded by `record` into a batch that the
+/// tuner times, within the budgets of [`measure`]), or `default` when tuning is off.
+pub fn choose<'c, V: Variant>(
+    ctx: &'c GpuContext,
     family: &'static str,
     shape: impl FnOnce() -> String,
     all: &[V],
     applies: impl Fn(V) -> bool,
     default: V,
-    mut time: impl FnMut(V) -> Result<f64>,
+    mut record: impl FnMut(V) -> Result<Batch<'c>>,
 ) -> Result<V> {
     let t = &ctx.tuner;
     let by_label = |label: &str| all.iter().copied().find(|v| v.label() == label);
@@ -206,39 +227,67 @@ pub fn choose<V: Variant>(
             );
         }
     }
+    // the default first: it is what the run does untuned, and the budgets are set from it
+    let mut cands: Vec<V> = all
+        .iter()
+        .copied()
+        .filter(|v| v.tuned() && applies(*v))
+        .collect();
+    if let Some(i) = cands.iter().position(|v| *v == default) {
+        cands[..=i].rotate_right(1);
+    }
     // Measure with profiling off: tuning runs are not part of what a profile reports.
     let profiling = ctx.profiler.lock().unwrap().enabled;
     ctx.set_profiling(false);
-    // A candidate whose first timed run is over SLOW x the best so far is not timed again:
-    // noise only adds time, so it cannot be the fastest, and its repetitions are most of what
-    // tuning a family of slow candidates costs.
-    let mut fastest = f64::INFINITY;
-    let timed: Result<Vec<(V, f64)>> = all
-        .iter()
-        .filter(|v| v.tuned() && applies(**v))
-        .map(|&v| {
-            time(v)?; // warm-up: first-use costs
-            let mut best = time(v)?;
-            if best <= SLOW * fastest {
-                for _ in 1..REPS {
-                    best = best.min(time(v)?);
-                }
-            }
-            fastest = fastest.min(best);
-            Ok((v, best))
-        })
-        .collect();
+    let t0 = std::time::Instant::now();
+    let hang = ctx.poll_timeout * HANG_TIMEOUTS;
+    let outcomes = measure::measure(&cands, t.shape_budget.as_secs_f64(), |v, budget| {
+        let what = format!("tuning {key}: candidate `{}`", v.label());
+        measure::time_within(ctx, record(v)?, budget, hang, &what)
+    });
     ctx.set_profiling(profiling);
-    let best = timed?
-        .into_iter()
+    let outcomes = outcomes?;
+    let best = outcomes
+        .iter()
+        .filter_map(|(v, o)| match o {
+            Outcome::Timed(t) => Some((*v, *t)),
+            _ => None,
+        })
         .min_by(|a, b| a.1.total_cmp(&b.1))
         .map_or(default, |(v, _)| v);
+    let left_out: Vec<String> = outcomes
+        .iter()
+        .filter_map(|(v, o)| match o {
+            Outcome::OverBudget(t) => Some(format!("{}: over budget ({t:.2} s)", v.label())),
+            Outcome::Untried => Some(format!("{}: not tried (shape budget spent)", v.label())),
+            Outcome::Timed(_) => None,
+        })
+        .collect();
+    let took = t0.elapsed().as_secs_f64();
+    if took >= REPORT_AFTER_S {
+        eprintln!(
+            "tuning {key}: {} candidates in {took:.1} s, kept `{}`{}",
+            cands.len(),
+            best.label(),
+            if left_out.is_empty() {
+                String::new()
+            } else {
+                format!(" (left out: {})", left_out.join("; "))
+            }
+        );
+    }
     let mut s = t.state.lock().unwrap();
     s.file
         .adapters
         .entry(t.adapter.clone())
         .or_default()
         .insert(key.clone(), best.label());
+    let dropped = s.file.left_out.entry(t.adapter.clone()).or_default();
+    if left_out.is_empty() {
+        dropped.remove(&key);
+    } else {
+        dropped.insert(key.clone(), left_out);
+    }
     t.save(&s);
     if let Some(i) = all.iter().position(|a| *a == best) {
         s.resolved.insert(key, i);

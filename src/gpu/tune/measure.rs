@@ -1,0 +1,219 @@
+//! Timing a family's candidates at one shape within a budget, so that no candidate can stall
+//! or kill a run.
+//!
+//! GPU work cannot be taken back once queued: a slow candidate's run is always waited out.
+//! What the budget bounds is how many runs a shape gets: the default is timed first (it is what
+//! the run would do anyway), each later candidate's run may take at most a few times the
+//! fastest so far or it is dropped after that one run, and once a shape has spent its budget
+//! the candidates left are not tried. Long waits print a line, so a first run that tunes does
+//! not sit silent.
+
+use super::super::context::GpuContext;
+use super::super::pipeline_cache::Batch;
+use anyhow::{Result, bail};
+use std::time::{Duration, Instant};
+
+/// Timed repetitions per candidate (the minimum is kept: noise only adds time).
+const REPS: usize = 3;
+/// A timed run over this many times the fastest candidate's so far is dropped: noise only adds
+/// time, so it cannot be the fastest.
+const SLOW: f64 = 2.0;
+/// The warm-up run (first-use costs) may take this many times the fastest.
+const WARM_SLOW: f64 = 4.0;
+/// No run shorter than this counts as over budget: at such sizes a drop saves nothing.
+const FLOOR_S: f64 = 0.05;
+/// How often a long wait says that it is still waiting.
+const PROGRESS_EVERY: Duration = Duration::from_secs(10);
+
+/// What one run of a candidate did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Run {
+    /// Finished within its budget, in these seconds.
+    Within(f64),
+    /// Ran past its budget; took these seconds in all.
+    Over(f64),
+}
+
+impl Run {
+    fn secs(self) -> f64 {
+        match self {
+            Run::Within(t) | Run::Over(t) => t,
+        }
+    }
+}
+
+/// How one candidate fared at a shape.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Outcome {
+    /// Its best timed run, seconds.
+    Timed(f64),
+    /// Dropped: a run went past its budget (seconds that run took).
+    OverBudget(f64),
+    /// Not run: the shape had spent its budget before its turn.
+    Untried,
+}
+
+/// Times `cands` in order (the first is the default and runs without a budget) through `run`,
+/// which gets each run's budget in seconds (None: none). Stops trying new candidates once
+/// `shape_budget` seconds are spent.
+pub fn measure<V: Copy>(
+    cands: &[V],
+    shape_budget: f64,
+    mut run: impl FnMut(V, Option<f64>) -> Result<Run>,
+) -> Result<Vec<(V, Outcome)>> {
+    let mut spent = 0.0;
+    let mut fastest = f64::INFINITY;
+    let mut out = Vec::with_capacity(cands.len());
+    let budget =
+        |factor: f64, fastest: f64| fastest.is_finite().then(|| (factor * fastest).max(FLOOR_S));
+    for &v in cands {
+        if !out.is_empty() && spent >= shape_budget {
+            out.push((v, Outcome::Untried));
+            continue;
+        }
+        let warm = run(v, budget(WARM_SLOW, fastest))?;
+        spent += warm.secs();
+        if let Run::Over(t) = warm {
+            out.push((v, Outcome::OverBudget(t)));
+            continue;
+        }
+        let mut best = f64::INFINITY;
+        let mut outcome = None;
+        for r in 0..REPS {
+            // a first timed run past SLOW x the fastest is not repeated; nor past the budget
+            if r > 0 && (best > SLOW * fastest || spent >= shape_budget) {
+                break;
+            }
+            match run(v, budget(SLOW, fastest))? {
+                Run::Within(t) => {
+                    spent += t;
+                    best = best.min(t);
+                }
+                Run::Over(t) => {
+                    spent += t;
+                    outcome = Some(Outcome::OverBudget(t));
+                    break;
+                }
+            }
+        }
+        let outcome = outcome.unwrap_or(Outcome::Timed(best));
+        if let Outcome::Timed(t) = outcome {
+            fastest = fastest.min(t);
+        }
+        out.push((v, outcome));
+    }
+    Ok(out)
+}
+
+/// Submits `batch` and waits for it: `Within` if it finished inside `budget` (or there was
+/// none), else `Over` once it has finished. Waits of over `PROGRESS_EVERY` print a line naming
+/// `what`; only a wait past `hang` seconds is an error (a device that stopped, not a slow
+/// variant).
+pub fn time_within(
+    ctx: &GpuContext,
+    batch: Batch<'_>,
+    budget: Option<f64>,
+    hang: Duration,
+    what: &str,
+) -> Result<Run> {
+    let t0 = Instant::now();
+    let idx = batch.submit()?;
+    let first = budget.map_or(PROGRESS_EVERY, |b| {
+        Duration::from_secs_f64(b).min(PROGRESS_EVERY)
+    });
+    let mut wait = first;
+    loop {
+        match ctx.device.poll(wgpu::PollType::Wait {
+            submission_index: Some(idx.clone()),
+            timeout: Some(wait),
+        }) {
+            Ok(_) => break,
+            Err(wgpu::PollError::Timeout) => {}
+            Err(e) => bail!("GPU error while {what}: {e}"),
+        }
+        let t = t0.elapsed();
+        if t >= hang {
+            bail!("GPU did not finish {what} within {hang:?}: the device looks hung");
+        }
+        if t >= PROGRESS_EVERY {
+            let over = budget.map_or(String::new(), |b| format!(" (over its {b:.2} s budget)"));
+            eprintln!(
+                "tuning: still waiting for {what}{over} after {:.0} s; queued GPU work cannot be withdrawn",
+                t.as_secs_f64()
+            );
+        }
+        wait = PROGRESS_EVERY;
+    }
+    ctx.take_uncaptured(what)?;
+    let t = t0.elapsed().as_secs_f64();
+    Ok(match budget {
+        Some(b) if t > b => Run::Over(t),
+        _ => Run::Within(t),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Candidates that take fixed times; records every run with its budget.
+    fn fake(times: &[(char, f64)]) -> impl FnMut(char, Option<f64>) -> Result<Run> + '_ {
+        move |v, budget| {
+            let t = times.iter().find(|(c, _)| *c == v).unwrap().1;
+            Ok(match budget {
+                Some(b) if t > b => Run::Over(t),
+                _ => Run::Within(t),
+            })
+        }
+    }
+
+    #[test]
+    fn the_fastest_is_timed_and_a_slow_candidate_is_dropped_after_one_run() {
+        let times = [('d', 1.0), ('f', 0.5), ('s', 30.0)];
+        let mut runs = Vec::new();
+        let mut inner = fake(&times);
+        let out = measure(&['d', 'f', 's'], 100.0, |v, b| {
+            runs.push((v, b));
+            inner(v, b)
+        })
+        .unwrap();
+        assert_eq!(
+            out,
+            [
+                ('d', Outcome::Timed(1.0)),
+                ('f', Outcome::Timed(0.5)),
+                ('s', Outcome::OverBudget(30.0))
+            ]
+        );
+        // the default: warm-up and 3 timed runs, no budget; f: budgets from d's time; s: one run
+        assert_eq!(&runs[..4], &[('d', None); 4]);
+        assert_eq!(runs[4], ('f', Some(4.0)));
+        assert_eq!(runs[5], ('f', Some(2.0)));
+        assert_eq!(runs.last(), Some(&('s', Some(2.0))), "{runs:?}");
+        assert_eq!(runs.iter().filter(|(v, _)| *v == 's').count(), 1);
+    }
+
+    #[test]
+    fn a_spent_shape_budget_leaves_the_rest_untried() {
+        let times = [('d', 2.0), ('a', 3.0), ('b', 0.1)];
+        let out = measure(&['d', 'a', 'b'], 5.0, fake(&times)).unwrap();
+        // d: warm-up (2 s) and timed runs until 5 s are spent (6 s): nothing else is run
+        assert_eq!(out[0], ('d', Outcome::Timed(2.0)));
+        assert_eq!(out[1], ('a', Outcome::Untried));
+        assert_eq!(out[2], ('b', Outcome::Untried));
+    }
+
+    #[test]
+    fn short_runs_are_never_over_budget() {
+        // 0.04 s is 40 x the default's time but under the floor
+        let times = [('d', 0.001), ('x', 0.04)];
+        let out = measure(&['d', 'x'], 10.0, fake(&times)).unwrap();
+        assert_eq!(out[1], ('x', Outcome::Timed(0.04)));
+    }
+
+    #[test]
+    fn an_error_is_not_a_slow_candidate() {
+        let out = measure(&['d'], 10.0, |_, _| bail!("device lost"));
+        assert!(out.unwrap_err().to_string().contains("device lost"));
+    }
+}
