@@ -75,7 +75,15 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
     )
     .unwrap();
     let mut losses = Vec::new();
-    run(&mut t, &ds, &norm, &learn, |_, l, _| losses.push(l)).unwrap();
+    run(
+        &mut t,
+        &ds,
+        &norm,
+        &learn,
+        |_, l, _| losses.push(l),
+        |_, _| {},
+    )
+    .unwrap();
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (first, last) = (mean(&losses[..10]), mean(&losses[50..]));
     assert!(last < 0.9 * first, "loss {first} -> {last}");
@@ -83,15 +91,15 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
     // Straight: 12 steps.
     let straight = DiffusionPaths::new(&dir.path().join("a"));
     let mut t = Trainer::new(ctx, &cfg(12), 5, &ds, None).unwrap();
-    run(&mut t, &ds, &norm, &straight, |_, _, _| {}).unwrap();
+    run(&mut t, &ds, &norm, &straight, |_, _, _| {}, |_, _| {}).unwrap();
 
     // 6 steps, then resume to 12.
     let split = DiffusionPaths::new(&dir.path().join("b"));
     let mut t = Trainer::new(ctx, &cfg(6), 5, &ds, None).unwrap();
-    run(&mut t, &ds, &norm, &split, |_, _, _| {}).unwrap();
+    run(&mut t, &ds, &norm, &split, |_, _, _| {}, |_, _| {}).unwrap();
     let mut t = Trainer::new(ctx, &cfg(12), 5, &ds, Some(&split.state())).unwrap();
     assert_eq!(t.step, 6);
-    run(&mut t, &ds, &norm, &split, |_, _, _| {}).unwrap();
+    run(&mut t, &ds, &norm, &split, |_, _, _| {}, |_, _| {}).unwrap();
     let a = StFile::open(&straight.state()).unwrap();
     let b = StFile::open(&split.state()).unwrap();
     for name in a.names() {
@@ -121,7 +129,7 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
     let mut bad = ds.clone();
     bad.observations.iter_mut().for_each(|v| *v = f32::NAN);
     let mut t = Trainer::new(ctx, &cfg(20), 5, &bad, Some(&split.state())).unwrap();
-    let e = run(&mut t, &bad, &norm, &split, |_, _, _| {})
+    let e = run(&mut t, &bad, &norm, &split, |_, _, _| {}, |_, _| {})
         .unwrap_err()
         .to_string();
     assert!(e.contains("step 13"), "{e}");
@@ -169,13 +177,14 @@ fn interrupt_checkpoints_and_resumes(
         ..cfg(12)
     };
     let mut t = Trainer::new(ctx, &c, 5, ds, None).unwrap();
-    let e = run(&mut t, ds, norm, &paths, |s, _, _| {
+    let stop_at_4 = |s, _, _| {
         if s == 4 {
             INTERRUPTED.store(true, Ordering::SeqCst);
         }
-    })
-    .unwrap_err()
-    .to_string();
+    };
+    let e = run(&mut t, ds, norm, &paths, stop_at_4, |_, _| {})
+        .unwrap_err()
+        .to_string();
     INTERRUPTED.store(false, Ordering::SeqCst);
     let state = paths.state();
     assert!(
@@ -187,7 +196,7 @@ fn interrupt_checkpoints_and_resumes(
     assert_eq!(StFile::open(&state).unwrap().meta("step").unwrap(), "4");
     let mut t = Trainer::new(ctx, &cfg(12), 5, ds, Some(&state)).unwrap();
     assert_eq!(t.step, 4);
-    run(&mut t, ds, norm, &paths, |_, _, _| {}).unwrap();
+    run(&mut t, ds, norm, &paths, |_, _, _| {}, |_, _| {}).unwrap();
     let (a, b) = (
         StFile::open(&straight.state()).unwrap(),
         StFile::open(&state).unwrap(),
@@ -206,4 +215,97 @@ fn bad_horizons_are_named() {
     };
     let e = c.validate().unwrap_err().to_string();
     assert!(e.contains("diffusion.horizon") && e.contains("10"), "{e}");
+}
+
+/// Held-out episodes: validation every 4 steps writes val.csv, the kept model is the
+/// validation with the lowest loss (its step in the model's metadata), the held-out windows
+/// are no training window's episode, and a run resumed past a validation keeps what it kept.
+#[test]
+fn validation_picks_the_kept_model_and_survives_a_resume() {
+    use adaplan::diffusion::config::Select;
+    let ctx = common::gpu();
+    let ds = lines(20, 16);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let c = |steps| DiffusionConfig {
+        val_fraction: 0.2,
+        val_every: 4,
+        val_windows: 20,
+        val_states: 6,
+        select: Select::ValLoss,
+        ..cfg(steps)
+    };
+    let paths = DiffusionPaths::new(&dir.path().join("val"));
+    let mut t = Trainer::new(ctx, &c(12), 5, &ds, None).unwrap();
+    let val = t.val.as_ref().unwrap();
+    // 4 of 20 episodes held out, whole: no training window comes from them
+    assert_eq!(val.held.n_episodes(), 4);
+    assert_eq!(
+        val.rows.len(),
+        24,
+        "20 rows rounded up to whole batches of 8"
+    );
+    let trained: std::collections::BTreeSet<usize> = t.windows.index.iter().map(|w| w.0).collect();
+    assert_eq!(trained.len(), 16);
+    let mut seen = Vec::new();
+    run(
+        &mut t,
+        &ds,
+        &norm,
+        &paths,
+        |_, _, _| {},
+        |r, k| seen.push((*r, k)),
+    )
+    .unwrap();
+    assert_eq!(
+        seen.iter().map(|(r, _)| r.step).collect::<Vec<_>>(),
+        [4, 8, 12]
+    );
+    for (r, _) in &seen {
+        assert!(r.loss.is_finite() && r.loss > 0.0, "{r:?}");
+        assert!(
+            r.next_state.is_finite() && r.persistence.is_finite(),
+            "{r:?}"
+        );
+    }
+    // the same weights give the same loss: validation draws nothing new
+    assert_eq!(t.val_loss(&ds, &norm).unwrap(), seen[2].0.loss);
+    let best = seen
+        .iter()
+        .min_by(|a, b| a.0.loss.total_cmp(&b.0.loss))
+        .unwrap()
+        .0;
+    // kept exactly when below every earlier validation's loss
+    let mut lowest = f64::INFINITY;
+    for (r, kept) in &seen {
+        assert_eq!(*kept, r.loss < lowest, "{seen:?}");
+        lowest = lowest.min(r.loss);
+    }
+    assert_eq!(t.kept.unwrap().step, best.step);
+    let model = StFile::open(&paths.model()).unwrap();
+    assert_eq!(model.meta("step").unwrap(), best.step.to_string());
+    assert!(model.meta("validation").unwrap().contains("\"loss\""));
+    let csv = std::fs::read_to_string(paths.val_csv()).unwrap();
+    assert_eq!(csv.lines().count(), 4, "{csv}");
+    assert!(csv.starts_with("step,val_loss,next_state_error,persistence_error,kept\n"));
+
+    // resumed from step 12 to 16: the kept row comes back from the state
+    let mut r = Trainer::new(ctx, &c(16), 5, &ds, Some(&paths.state())).unwrap();
+    assert_eq!(r.kept.unwrap().step, best.step);
+    run(&mut r, &ds, &norm, &paths, |_, _, _| {}, |_, _| {}).unwrap();
+    let csv = std::fs::read_to_string(paths.val_csv()).unwrap();
+    assert_eq!(csv.lines().count(), 5, "{csv}");
+
+    // choosing without held-out episodes is a named error
+    let e = DiffusionConfig {
+        val_fraction: 0.0,
+        ..c(4)
+    }
+    .validate()
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("diffusion.select") && e.contains("val_fraction"),
+        "{e}"
+    );
 }

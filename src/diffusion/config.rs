@@ -57,6 +57,29 @@ pub struct DiffusionConfig {
     pub ddim_steps: usize,
     /// Multiplier of the sampling noise (0.5 in the reference code). Default 0.5.
     pub noise_scale: f32,
+    /// Share of the dataset's episodes held out for validation, whole episodes (the same
+    /// seeded split as the ensemble's `holdout` at the same fraction). 0: none. Default 0.
+    pub val_fraction: f64,
+    /// Validate every this many steps (and at the last step). Default 250.
+    pub val_every: usize,
+    /// Held-out windows the validation loss averages over (rounded up to whole batches; the
+    /// same windows, timesteps and noise every time). Default 256.
+    pub val_windows: usize,
+    /// Held-out states planned from (one plan each, the config's sampler) for the plans'
+    /// next-state error against "nothing moves"; 0: none. Default 64.
+    pub val_states: usize,
+    /// Which EMA weights `model.safetensors` keeps: "last" (the last step's), "val_loss" or
+    /// "next_state" (the validation with the lowest of that figure). Default "last".
+    pub select: Select,
+}
+
+/// What the kept model is chosen on (`diffusion.select`).
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum Select {
+    Last,
+    ValLoss,
+    NextState,
 }
 
 /// `[diffusion]` keys only the sampler reads.
@@ -94,6 +117,11 @@ impl Default for DiffusionConfig {
             sampler: SamplerKind::Ddpm,
             ddim_steps: 10,
             noise_scale: 0.5,
+            val_fraction: 0.0,
+            val_every: 250,
+            val_windows: 256,
+            val_states: 64,
+            select: Select::Last,
         }
     }
 }
@@ -123,9 +151,13 @@ impl DiffusionConfig {
     }
 
     /// The keys training reads, as the diffusion stage's key: the sampling-only keys are left
-    /// out, so a run that changes how plans are drawn keeps its trained model.
+    /// out, so a run that changes how plans are drawn keeps its trained model, unless the kept
+    /// model is chosen on its plans (`select = "next_state"`), which the sampler draws.
     pub fn training_key(&self) -> serde_json::Value {
         let mut v = serde_json::to_value(self).expect("a config serialises");
+        if self.select == Select::NextState {
+            return v;
+        }
         if let Some(m) = v.as_object_mut() {
             for k in SAMPLING_KEYS {
                 m.remove(*k);
@@ -172,6 +204,8 @@ impl DiffusionConfig {
             ("ema_every", self.ema_every),
             ("log_every", self.log_every),
             ("ddim_steps", self.ddim_steps),
+            ("val_every", self.val_every),
+            ("val_windows", self.val_windows),
         ] {
             if v == 0 {
                 bail!("key `diffusion.{k}`: must be at least 1");
@@ -195,6 +229,21 @@ impl DiffusionConfig {
                 "key `diffusion.learning_rate`: must be a positive number, got {}",
                 self.learning_rate
             );
+        }
+        if !(0.0..1.0).contains(&self.val_fraction) {
+            bail!(
+                "key `diffusion.val_fraction`: must be in [0, 1), got {}",
+                self.val_fraction
+            );
+        }
+        if self.select != Select::Last && self.val_fraction == 0.0 {
+            bail!(
+                "key `diffusion.select`: {:?} needs held-out episodes (set `diffusion.val_fraction` above 0)",
+                self.select
+            );
+        }
+        if self.select == Select::NextState && self.val_states == 0 {
+            bail!("key `diffusion.select`: \"next_state\" needs `diffusion.val_states` above 0");
         }
         if !(0.0..=1.0).contains(&self.ema_decay) {
             bail!(

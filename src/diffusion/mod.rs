@@ -8,6 +8,7 @@ pub mod noise;
 pub mod sample;
 pub mod schedule;
 pub mod train;
+pub mod validate;
 pub mod windows;
 
 pub use config::DiffusionConfig;

@@ -5,11 +5,12 @@
 //! a run resumed from a checkpoint continues bit for bit. The loss is read back every step and
 //! a non-finite value stops training with the step number, leaving the last good checkpoint.
 
-use super::config::DiffusionConfig;
+use super::config::{DiffusionConfig, Select};
 use super::init::init_values;
 use super::noise::fold_seed;
 use super::sample::Prediction;
 use super::schedule::Schedule;
+use super::validate::{ValRow, Validation};
 use super::windows::Windows;
 use crate::data::dataset::Dataset;
 use crate::data::normalizer::Normalizer;
@@ -49,6 +50,10 @@ impl DiffusionPaths {
     pub fn loss_csv(&self) -> PathBuf {
         self.dir.join("loss.csv")
     }
+    /// One row per validation (`diffusion.val_fraction` > 0).
+    pub fn val_csv(&self) -> PathBuf {
+        self.dir.join("val.csv")
+    }
     pub fn normalizer(&self) -> PathBuf {
         self.dir.join("normalizer.safetensors")
     }
@@ -63,6 +68,10 @@ pub struct Trainer<'a> {
     pub ema: ParamSet,
     schedule: Schedule,
     pub windows: Windows,
+    /// The held-out episodes' figures, where some are held out.
+    pub val: Option<Validation>,
+    /// The validation whose EMA weights `model.safetensors` holds (with `select`).
+    pub kept: Option<ValRow>,
     pub step: u64,
     io: Io,
 }
@@ -99,6 +108,9 @@ fn meta_common(t: &Trainer) -> HashMap<String, String> {
     ])
 }
 
+/// Seed tag of the validation rows' noise (apart from every training step's).
+const VAL_NOISE: u64 = 0x7A1;
+
 impl<'a> Trainer<'a> {
     /// A fresh model (or, with `resume`, the state in `state_path`) for `ds`.
     pub fn new(
@@ -118,7 +130,9 @@ impl<'a> Trainer<'a> {
                 .max()
                 .unwrap_or(0)
         };
-        let episodes: Vec<usize> = (0..ds.n_episodes()).collect();
+        // the ensemble's split at the same fraction: its held-out episodes are these
+        let (episodes, held) =
+            crate::ensemble::train::split_episodes(ds.n_episodes(), cfg.val_fraction, seed);
         let windows = Windows::new(ds, &episodes, cfg.horizon, max_len, cfg.return_gamma);
         if windows.is_empty() {
             bail!(
@@ -126,12 +140,20 @@ impl<'a> Trainer<'a> {
                 cfg.horizon
             );
         }
+        let val = Validation::new(ds, &held, &windows, cfg, max_len, seed);
+        if cfg.val_fraction > 0.0 && val.is_none() {
+            bail!(
+                "diffusion: `val_fraction` {} holds out no window (episodes: {})",
+                cfg.val_fraction,
+                ds.n_episodes()
+            );
+        }
         let specs = ucfg.param_shapes();
-        let (net, ema, step) = match resume {
+        let (net, ema, step, kept) = match resume {
             None => {
                 let v = init_values(&ucfg, seed);
                 let ema = ParamSet::from_host(ctx, &specs, &v, "ema.")?;
-                (TemporalUnet::new(ctx, ucfg, &v)?, ema, 0)
+                (TemporalUnet::new(ctx, ucfg, &v)?, ema, 0, None)
             }
             Some(p) => Self::load_state(ctx, &ucfg, p)?,
         };
@@ -163,6 +185,8 @@ impl<'a> Trainer<'a> {
             ema,
             schedule: Schedule::cosine(cfg.k),
             windows,
+            val,
+            kept,
             step,
             io,
         })
@@ -172,7 +196,7 @@ impl<'a> Trainer<'a> {
         ctx: &GpuContext,
         ucfg: &crate::nn::unet::UnetConfig,
         path: &Path,
-    ) -> Result<(TemporalUnet, ParamSet, u64)> {
+    ) -> Result<(TemporalUnet, ParamSet, u64, Option<ValRow>)> {
         let f = StFile::open(path)?;
         let p = path.display();
         let specs = ucfg.param_shapes();
@@ -204,26 +228,52 @@ impl<'a> Trainer<'a> {
                 .collect::<Result<Vec<_>>>()?;
             net.set_moments(moments, step);
         }
-        Ok((net, ema, step))
+        let kept = match f.meta("kept") {
+            Ok(j) => Some(
+                ValRow::from_meta(j)
+                    .with_context(|| format!("{p}: metadata `kept` does not read: {j:?}"))?,
+            ),
+            Err(_) => None,
+        };
+        Ok((net, ema, step, kept))
     }
 
     /// Fills micro-batch `micro` of the current step on the host and uploads it.
     fn upload_micro(&mut self, ds: &Dataset, norm: &Normalizer, micro: usize) -> Result<()> {
         let cfg = &self.cfg;
-        let (b, hd) = (cfg.batch_size, cfg.horizon * ds.obs_dim);
         let mut rng = Stream::new(self.seed, &[0xD1FF, self.step, micro as u64]);
-        let mut x0 = vec![0f32; b * hd];
+        let rows: Vec<(usize, usize, bool)> = (0..cfg.batch_size)
+            .map(|_| {
+                let w = rng.below(self.windows.len());
+                let t = rng.below(cfg.k);
+                (w, t, rng.uniform() >= cfg.cond_drop)
+            })
+            .collect();
+        let first = (micro * cfg.batch_size) as u32;
+        self.upload_rows(ds, norm, &self.windows, &rows, first)
+    }
+
+    /// Uploads `rows` (window of `windows`, timestep, whether the return is kept) as the
+    /// micro-batch, request ids from `first`.
+    fn upload_rows(
+        &self,
+        ds: &Dataset,
+        norm: &Normalizer,
+        windows: &Windows,
+        rows: &[(usize, usize, bool)],
+        first: u32,
+    ) -> Result<()> {
+        let cfg = &self.cfg;
+        let hd = cfg.horizon * ds.obs_dim;
+        let mut x0 = vec![0f32; rows.len() * hd];
         let (mut coef, mut t, mut ret, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for r in 0..b {
-            let w = rng.below(self.windows.len());
-            self.windows
-                .fill(ds, norm, w, &mut x0[r * hd..(r + 1) * hd]);
-            let tt = rng.below(cfg.k);
+        for (r, &(w, tt, keep)) in rows.iter().enumerate() {
+            windows.fill(ds, norm, w, &mut x0[r * hd..(r + 1) * hd]);
             t.push(tt as u32);
             coef.push(self.schedule.sqrt_alphas_cumprod[tt] as f32);
             coef.push(self.schedule.sqrt_one_minus_alphas_cumprod[tt] as f32);
-            ret.push(self.windows.returns[w]);
-            mask.push((rng.uniform() >= cfg.cond_drop) as u8 as f32);
+            ret.push(windows.returns[w]);
+            mask.push(keep as u8 as f32);
         }
         let ctx = self.ctx;
         let io = &self.io;
@@ -239,10 +289,106 @@ impl<'a> Trainer<'a> {
         ctx.write_f32(&io.mask, &mask)?;
         ctx.queue
             .write_buffer(&io.t.buffer, 0, bytemuck::cast_slice(&t));
-        let req: Vec<u32> = (0..b as u32).map(|r| r + (micro * b) as u32).collect();
+        let req: Vec<u32> = (0..rows.len() as u32).map(|r| r + first).collect();
         ctx.queue
             .write_buffer(&io.request.buffer, 0, bytemuck::cast_slice(&req));
         Ok(())
+    }
+
+    /// Records the noising and the U-Net forward of the uploaded micro-batch, noise keyed by
+    /// (`seed`, request, `step`); returns the prediction and its target.
+    fn record_denoise(
+        &mut self,
+        batch: &mut crate::gpu::Batch,
+        seed: u32,
+        step: u32,
+    ) -> Result<(Tensor, Tensor)> {
+        let ctx = self.ctx;
+        let io = &self.io;
+        let noise = ddpm::Noise::Counter { seed, step };
+        let out = (&io.noise, &io.x_noisy);
+        ddpm::q_sample(ctx, batch, &io.x0, &io.coef, &io.request, noise, out)?;
+        let returns = self.net.cfg.returns_condition.then_some(&io.returns);
+        let mask = returns.map(|_| &io.mask);
+        let inp = Inputs {
+            x: &io.x_noisy,
+            t: &io.t,
+            returns,
+            mask,
+        };
+        let y = self.net.record_forward(ctx, batch, &inp)?;
+        let target = match self.cfg.predict {
+            Prediction::Eps => &io.noise,
+            Prediction::X0 => &io.x0,
+            Prediction::Residual => &io.change,
+        };
+        Ok((y, target.clone()))
+    }
+
+    /// The EMA weights' mean denoising loss on the validation rows (the unconditional pass:
+    /// what sampling at w 0 runs, and half of every guided step), the same rows and noise
+    /// every time.
+    pub fn val_loss(&mut self, ds: &Dataset, norm: &Normalizer) -> Result<f64> {
+        let Some(val) = self.val.take() else {
+            bail!("diffusion: no episodes are held out for validation");
+        };
+        std::mem::swap(&mut self.net.params, &mut self.ema);
+        let r = self.val_loss_of(ds, norm, &val);
+        std::mem::swap(&mut self.net.params, &mut self.ema);
+        self.val = Some(val);
+        r
+    }
+
+    fn val_loss_of(&mut self, ds: &Dataset, norm: &Normalizer, val: &Validation) -> Result<f64> {
+        let ctx = self.ctx;
+        let seed = fold_seed(crate::util::rng::derive(self.seed, &[VAL_NOISE]));
+        let mut total = 0.0;
+        let chunks = val.rows.chunks_exact(self.cfg.batch_size);
+        let n = chunks.len();
+        for (j, chunk) in chunks.enumerate() {
+            let rows: Vec<_> = chunk.iter().map(|&(w, t)| (w, t, false)).collect();
+            self.upload_rows(ds, norm, &val.windows, &rows, 0)?;
+            let mut batch = ctx.batch("diffusion validation");
+            let (y, target) = self.record_denoise(&mut batch, seed, j as u32)?;
+            let io = &self.io;
+            loss::mse_forward(ctx, &mut batch, &y, &target, &io.weights, &io.loss[0])?;
+            batch.run()?;
+            total += ctx.read_f32(&io.loss[0])?[0] as f64;
+        }
+        Ok(total / n.max(1) as f64)
+    }
+
+    /// The EMA weights' plans from the validation states: (next-state error, persistence's),
+    /// NaN without states.
+    pub fn val_plans(&self, norm: &Normalizer) -> Result<(f64, f64)> {
+        let Some(val) = self.val.as_ref().filter(|v| v.states > 0) else {
+            return Ok((f64::NAN, f64::NAN));
+        };
+        let ctx = self.ctx;
+        let net = TemporalUnet::new(ctx, self.net.cfg.clone(), &self.ema.read_all(ctx)?)?;
+        let mut plans = crate::plan::sources::DiffusionSource {
+            ctx,
+            model: super::denoiser::UnetDenoiser::new(net),
+            schedule: self.schedule.clone(),
+            spec: self
+                .cfg
+                .sampler(crate::util::rng::derive(self.seed, &[VAL_NOISE, 1])),
+            target_return: self.cfg.target_return,
+            last: Default::default(),
+        };
+        super::validate::next_state_errors(&mut plans, norm, val, self.seed)
+    }
+
+    /// Both validation figures at the current step.
+    pub fn validate(&mut self, ds: &Dataset, norm: &Normalizer) -> Result<ValRow> {
+        let loss = self.val_loss(ds, norm)?;
+        let (next_state, persistence) = self.val_plans(norm)?;
+        Ok(ValRow {
+            step: self.step,
+            loss,
+            next_state,
+            persistence,
+        })
     }
 
     /// One Adam step (all micro-batches); returns the mean loss.
@@ -253,31 +399,12 @@ impl<'a> Trainer<'a> {
         for micro in 0..accum {
             self.upload_micro(ds, norm, micro)?;
             let mut batch = ctx.batch("diffusion train");
+            let (y, target) =
+                self.record_denoise(&mut batch, fold_seed(self.seed), self.step as u32)?;
             let io = &self.io;
-            let seed = fold_seed(self.seed);
-            let noise = ddpm::Noise::Counter {
-                seed,
-                step: self.step as u32,
-            };
-            let out = (&io.noise, &io.x_noisy);
-            ddpm::q_sample(ctx, &mut batch, &io.x0, &io.coef, &io.request, noise, out)?;
-            let returns = self.net.cfg.returns_condition.then_some(&io.returns);
-            let mask = returns.map(|_| &io.mask);
-            let inp = Inputs {
-                x: &io.x_noisy,
-                t: &io.t,
-                returns,
-                mask,
-            };
-            let y = self.net.record_forward(ctx, &mut batch, &inp)?;
-            let target = match self.cfg.predict {
-                Prediction::Eps => &io.noise,
-                Prediction::X0 => &io.x0,
-                Prediction::Residual => &io.change,
-            };
-            loss::mse_forward(ctx, &mut batch, &y, target, &io.weights, &io.loss[micro])?;
+            loss::mse_forward(ctx, &mut batch, &y, &target, &io.weights, &io.loss[micro])?;
             let share = 1.0 / accum as f32;
-            loss::mse_grad(ctx, &mut batch, &y, target, &io.weights, share, &io.gy)?;
+            loss::mse_grad(ctx, &mut batch, &y, &target, &io.weights, share, &io.gy)?;
             // Micro-batches after the first add into the gradients; each carries 1/accum.
             self.net.accumulate_grads = micro > 0;
             self.net.record_backward(ctx, &mut batch, &io.gy)?;
@@ -349,42 +476,100 @@ impl<'a> Trainer<'a> {
         }
         let mut meta = meta_common(self);
         meta.insert("kind".into(), "diffusion_train_state".into());
+        if let Some(k) = &self.kept {
+            meta.insert("kept".into(), k.to_meta());
+        }
         crate::util::safetensors::write(&paths.state(), &outs, meta)?;
+        if self.cfg.select == Select::Last {
+            self.write_model(paths, norm, &ema, None)?;
+        }
+        Ok(())
+    }
+
+    /// Writes `ema` as the model sampling loads (with the validation it was chosen on).
+    fn write_model(
+        &self,
+        paths: &DiffusionPaths,
+        norm: &Normalizer,
+        ema: &[Vec<f32>],
+        chosen: Option<&ValRow>,
+    ) -> Result<()> {
+        let specs = self.net.cfg.param_shapes();
+        let names: Vec<String> = specs
+            .iter()
+            .map(|(n, _)| format!("{PARAM_PREFIX}{n}"))
+            .collect();
         let model: Vec<Out> = specs
             .iter()
             .enumerate()
-            .map(|(i, (_, s))| Out::F32(&names[i][0], s.clone(), &ema[i]))
+            .map(|(i, (_, s))| Out::F32(&names[i], s.clone(), &ema[i]))
             .collect();
         let mut meta = meta_common(self);
         meta.insert("kind".into(), "temporal_unet".into());
+        if let Some(v) = chosen {
+            meta.insert("step".into(), v.step.to_string());
+            meta.insert("validation".into(), serde_json::to_string(v)?);
+        }
         crate::util::safetensors::write(&paths.model(), &model, meta)?;
         norm.save(&paths.normalizer())
     }
+
+    /// Validates, and with `select` keeps the EMA weights as the model when they beat the kept
+    /// ones; returns the row and whether it was kept.
+    fn validate_and_keep(
+        &mut self,
+        ds: &Dataset,
+        norm: &Normalizer,
+        paths: &DiffusionPaths,
+    ) -> Result<(ValRow, bool)> {
+        let row = self.validate(ds, norm)?;
+        let select = self.cfg.select;
+        let better = match (row.metric(select), self.kept.and_then(|k| k.metric(select))) {
+            (None, _) => false,
+            (Some(m), Some(best)) => m < best,
+            (Some(m), None) => !m.is_nan(),
+        };
+        if better {
+            self.kept = Some(row);
+            let ema = self.ema.read_all(self.ctx)?;
+            self.write_model(paths, norm, &ema, Some(&row))?;
+        }
+        Ok((row, better))
+    }
 }
 
-/// Runs training to `cfg.steps`, logging, checkpointing and honouring Ctrl-C.
+/// `path`'s rows up to step `step` when resuming (its header and rows whose first column is a
+/// step at most `step`), else `header` alone.
+fn resumed_csv(path: &Path, step: u64, header: &str) -> String {
+    match std::fs::read_to_string(path) {
+        Ok(old) if step > 0 => old
+            .lines()
+            .filter(|l| {
+                l.split(',')
+                    .next()
+                    .and_then(|s| s.parse::<u64>().ok())
+                    .is_none_or(|s| s <= step)
+            })
+            .map(|l| format!("{l}\n"))
+            .collect(),
+        _ => format!("{header}\n"),
+    }
+}
+
+/// Runs training to `cfg.steps`, logging, validating, checkpointing and honouring Ctrl-C.
+/// `on_log` gets (step, loss, steps/s); `on_val` each validation row and whether it was kept.
 pub fn run(
     trainer: &mut Trainer,
     ds: &Dataset,
     norm: &Normalizer,
     paths: &DiffusionPaths,
     mut on_log: impl FnMut(u64, f64, f64),
+    mut on_val: impl FnMut(&ValRow, bool),
 ) -> Result<()> {
     std::fs::create_dir_all(&paths.dir)?;
-    let mut csv = match std::fs::read_to_string(paths.loss_csv()) {
-        // Keep the rows up to the resumed step.
-        Ok(old) if trainer.step > 0 => old
-            .lines()
-            .filter(|l| {
-                l.split(',')
-                    .next()
-                    .and_then(|s| s.parse::<u64>().ok())
-                    .is_none_or(|s| s <= trainer.step)
-            })
-            .map(|l| format!("{l}\n"))
-            .collect(),
-        _ => "step,loss,steps_per_s\n".to_string(),
-    };
+    let mut csv = resumed_csv(&paths.loss_csv(), trainer.step, "step,loss,steps_per_s");
+    let validating = trainer.val.is_some();
+    let mut val_csv = resumed_csv(&paths.val_csv(), trainer.step, ValRow::CSV_HEADER);
     let total = trainer.cfg.steps as u64;
     let mut t0 = std::time::Instant::now();
     let mut since = 0u64;
@@ -399,11 +584,21 @@ pub fn run(
             t0 = std::time::Instant::now();
             since = 0;
         }
+        if validating && (s.is_multiple_of(trainer.cfg.val_every as u64) || s == total) {
+            let (row, kept) = trainer.validate_and_keep(ds, norm, paths)?;
+            val_csv += &row.csv(kept);
+            on_val(&row, kept);
+            // validation time is not training speed
+            t0 = std::time::Instant::now();
+        }
         let every = trainer.cfg.checkpoint_every as u64;
         let stop = INTERRUPTED.load(Ordering::SeqCst);
         if (every > 0 && s.is_multiple_of(every)) || s == total || stop {
             trainer.checkpoint(paths, norm)?;
             crate::util::fsx::write_atomic(&paths.loss_csv(), csv.as_bytes())?;
+            if validating {
+                crate::util::fsx::write_atomic(&paths.val_csv(), val_csv.as_bytes())?;
+            }
         }
         if stop {
             bail!(

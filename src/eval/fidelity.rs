@@ -140,13 +140,20 @@ pub fn fidelity(
         features: obs.features().to_vec(),
         constant_velocity: Some(&cv),
     };
-    score(&mut stack.plans, &mut stack.actions, &stack.norm, ds, &spec)
+    score(
+        &mut stack.plans,
+        Some(&mut stack.actions),
+        &stack.norm,
+        ds,
+        &spec,
+    )
 }
 
-/// `fidelity` with any plan and action source.
+/// `fidelity` with any plan source, and an action source for the action match (without one
+/// both matches are NaN).
 pub fn score(
     plans: &mut dyn PlanSource,
-    actions: &mut dyn ActionSource,
+    mut actions: Option<&mut dyn ActionSource>,
     norm: &Normalizer,
     ds: &Dataset,
     spec: &FidelitySpec,
@@ -189,9 +196,14 @@ pub fn score(
     let states_per_call = (CHUNK / per).max(1);
     for (c, chunk) in picks.chunks(states_per_call).enumerate() {
         let base = (c * states_per_call * per) as u32;
-        scorer.score_chunk((plans, actions), base, chunk, labels, &mut tally)?;
+        scorer.score_chunk((plans, &mut actions), base, chunk, labels, &mut tally)?;
     }
-    Ok(tally.finish(spec, label_name, n, per, scorer.vx))
+    let mut f = tally.finish(spec, label_name, n, per, scorer.vx);
+    if actions.is_none() {
+        f.plan_action_match = f64::NAN;
+        f.data_action_match = f64::NAN;
+    }
+    Ok(f)
 }
 
 /// Every (t, end of t's episode) where t + 1 is still in t's episode.
@@ -251,7 +263,7 @@ impl Scorer<'_> {
     /// steps in one call.
     fn score_chunk(
         &self,
-        (plans, actions): (&mut dyn PlanSource, &mut dyn ActionSource),
+        (plans, actions): (&mut dyn PlanSource, &mut Option<&mut dyn ActionSource>),
         base: u32,
         chunk: &[(usize, usize)],
         labels: &[i64],
@@ -269,6 +281,9 @@ impl Scorer<'_> {
             let s_0 = &s0[i * per * d..(i * per + 1) * d];
             self.score_state((i, t, end), s_0, &drawn, &mut pairs, tally);
         }
+        let Some(actions) = actions else {
+            return Ok(());
+        };
         let pred = actions.predict(&pairs)?;
         for (i, &(t, _)) in chunk.iter().enumerate() {
             let a = labels[t] as usize;
@@ -590,7 +605,7 @@ mod tests {
             spread,
             per: per as u32,
         };
-        score(&mut plans, &mut StepReader, &norm, ds, &spec(per)).unwrap()
+        score(&mut plans, Some(&mut StepReader), &norm, ds, &spec(per)).unwrap()
     }
 
     #[test]
@@ -677,7 +692,7 @@ mod tests {
         };
         let mut sp = spec(8);
         sp.features = vec!["vx".into()];
-        let f = score(&mut plans, &mut StepReader, &norm, &ds, &sp).unwrap();
+        let f = score(&mut plans, Some(&mut StepReader), &norm, &ds, &sp).unwrap();
         assert!((f.ego_vx_bias.unwrap() - 0.0105).abs() < 1e-5, "{f:?}");
         // recorded steps are STEP * (a + 1): between one and five steps
         let c = f.ego_vx_change.unwrap();
@@ -699,7 +714,7 @@ mod tests {
             spread: 0.0,
             per: 1,
         };
-        let e = score(&mut plans, &mut StepReader, &norm, &ds, &spec(1)).unwrap_err();
+        let e = score(&mut plans, Some(&mut StepReader), &norm, &ds, &spec(1)).unwrap_err();
         assert!(e.to_string().contains("no transition"), "{e}");
     }
 }

@@ -39,10 +39,21 @@ pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir, resume: bool) -> Resu
         trainer.windows.len(),
         ctx.info.name
     );
-    train_loop(&mut trainer, &ds, &norm, &paths, |s, loss, rate| {
+    let on_log = |s, loss, rate| {
         bar.set_position(s);
         bar.set_message(format!("loss {loss:.4} | {rate:.2} steps/s"));
-    })?;
+    };
+    let on_val = |v: &crate::diffusion::validate::ValRow, kept: bool| {
+        bar.println(format!(
+            "validation at step {}: loss {:.4}, next-state error {:.4} (nothing moves {:.4}){}",
+            v.step,
+            v.loss,
+            v.next_state,
+            v.persistence,
+            if kept { ", kept" } else { "" }
+        ));
+    };
+    train_loop(&mut trainer, &ds, &norm, &paths, on_log, on_val)?;
     bar.finish();
     println!(
         "model: {}\nstate: {}\nloss:  {}",
@@ -50,6 +61,15 @@ pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir, resume: bool) -> Resu
         paths.state().display(),
         paths.loss_csv().display()
     );
+    if let Some(k) = &trainer.kept {
+        println!(
+            "kept:  the EMA weights of step {} (validation {:?}: {}), {}",
+            k.step,
+            cfg.diffusion.select,
+            k.metric(cfg.diffusion.select).unwrap_or(f64::NAN),
+            paths.val_csv().display()
+        );
+    }
     Ok(())
 }
 

@@ -147,6 +147,16 @@ impl Progress {
         self.log.lock().unwrap().msg = msg;
     }
 
+    /// A line of its own: above the bar, or to the log.
+    pub fn println(&self, msg: String) {
+        match &self.bar {
+            Some(b) => b.println(msg),
+            None => {
+                let _ = writeln!(self.log.lock().unwrap().sink, "{msg}");
+            }
+        }
+    }
+
     /// Ends the bar (left on screen) or writes the last log line.
     pub fn finish(&self) {
         match &self.bar {
