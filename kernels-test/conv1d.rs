@@ -153,8 +153,9 @@ fn conv1d_matches_cpu_on_awkward_shapes() {
 /// column counts that leave partial blocks, channel counts past one block of 16, and stride-1
 /// shapes with lengths a multiple of 4 (where the window variants apply; pads 0 to 3), and two
 /// past one 64 x 64 tile of the tiled forward in both channels and columns, with a partial
-/// chunk of input channels.
-const VARIANT_SHAPES: [(Kind, [usize; 7]); 12] = [
+/// chunk of input channels; and where the rearranged-weight windows apply (channel counts a
+/// multiple of 4, one of them short of a block of 8 or 16).
+const VARIANT_SHAPES: [(Kind, [usize; 7]); 14] = [
     (Kind::Conv, [3, 5, 7, 1, 5, 1, 2]),
     (Kind::Conv, [2, 9, 19, 13, 5, 1, 2]),
     (Kind::Conv, [1, 6, 5, 67, 3, 2, 1]),
@@ -167,7 +168,43 @@ const VARIANT_SHAPES: [(Kind, [usize; 7]); 12] = [
     (Kind::Transposed, [2, 17, 3, 12, 5, 1, 2]),
     (Kind::Conv, [3, 6, 70, 30, 5, 1, 2]),
     (Kind::Conv, [2, 5, 66, 70, 3, 2, 1]),
+    (Kind::Conv, [2, 8, 12, 16, 5, 1, 2]),
+    (Kind::Transposed, [2, 12, 20, 8, 3, 1, 1]),
 ];
+
+/// The rearranged-weight window variant runs where it applies (both entries, the weights
+/// rearranged first) instead of falling back to the default.
+#[test]
+fn the_rearranged_weight_windows_run_where_they_apply() {
+    let _forced = adaplan::gpu::tune::force(conv1d::FAMILY, "window-wt-br8-wg8".into());
+    let cx = ctx();
+    let up = |n: &str, s: &[usize]| cx.zeros(n, s, adaplan::gpu::DType::F32).unwrap();
+    let (x, w, y) = (
+        up("x", &[2, 8, 16]),
+        up("w", &[12, 8, 5]),
+        up("y", &[2, 12, 16]),
+    );
+    let ((), _) = cx
+        .profiled(|| {
+            let mut bt = cx.batch("window-wt");
+            conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2))?;
+            conv1d::input_grad(cx, &mut bt, &y, &w, &x, conv1d::Geom::new(1, 2), false)?;
+            bt.run()
+        })
+        .unwrap();
+    let ran: Vec<String> = cx.kernel_stats().into_iter().map(|(n, _)| n).collect();
+    for k in [
+        "conv1d::weights_ci_k_co",
+        "conv1d::forward_window_wt",
+        "conv1d::weights_co_k_ci",
+        "conv1d::transposed_window_wt",
+    ] {
+        assert!(
+            ran.iter().any(|r| r.starts_with(k)),
+            "{k} did not run: {ran:?}"
+        );
+    }
+}
 
 /// Every conv variant, forced in turn, against the CPU loop; the ones the tuner picks among
 /// also bit for bit against one another (it may pick any, so none may change a result).

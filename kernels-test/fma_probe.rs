@@ -33,11 +33,11 @@ fn every_probe_entry_sums_what_an_f64_replay_sums() {
             let mut s = [[0.0; 4]; 4];
             let mut x = v4(gx);
             for k in 0..iters as usize {
-                if entry == "no_load" {
-                    x = x.map(|v| (v as f32 * 0.999) as f64);
-                } else {
-                    x = v4(gy * 1024 + k);
-                }
+                x = match entry {
+                    "no_load" => x.map(|v| (v as f32 * 0.999) as f64),
+                    "storage_lanes" => v4(k * 256 + gx),
+                    _ => v4(gy * 1024 + k),
+                };
                 fmas(x, y, &mut s);
             }
             for l in 0..4 {

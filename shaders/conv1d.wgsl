@@ -482,6 +482,92 @@ fn transposed_window(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
     store_blocked(&acc, win.cols, 0u, i0, p.cx, p.cx, p.lx);
 }
 
+// The weights of the `*_window_wt` entries, rearranged by `weights_ci_k_co` (forward) or
+// `weights_co_k_ci` (transposed) so that the 4 neighbouring channels of one register block's
+// (summed channel, tap) are one vec4: BR/4 vector loads where `*_window` makes BR scalar ones.
+@group(0) @binding(9) var<storage, read> w4: array<vec4<f32>>;
+
+// The index into w [CY, CX, K] of invocation `gid`, or n past the end.
+fn weight_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * 64u;
+}
+
+// dst [CX, K, CY] := w [CY, CX, K].
+@compute @workgroup_size(64)
+fn weights_ci_k_co(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n = weight_index(gid, nwg);
+    if n >= p.cy * p.cx * p.k {
+        return;
+    }
+    let j = n % p.k;
+    let i = (n / p.k) % p.cx;
+    let o = n / (p.k * p.cx);
+    dst[(i * p.k + j) * p.cy + o] = w[n];
+}
+
+// dst [CY, K, CX] := w [CY, CX, K].
+@compute @workgroup_size(64)
+fn weights_co_k_ci(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let n = weight_index(gid, nwg);
+    if n >= p.cy * p.cx * p.k {
+        return;
+    }
+    let j = n % p.k;
+    let i = (n / p.k) % p.cx;
+    let o = n / (p.k * p.cx);
+    dst[(o * p.k + j) * p.cx + i] = w[n];
+}
+
+// acc[4 q + l] += w4[row + min(q0 + q, last)][l] * v for q < BR / 4: `forward_window`'s
+// multiply-adds, in its order, with the weights read as vec4s.
+fn fma_block4(acc: ptr<function, array<vec4<f32>, MAX_BR>>, row: u32, q0: u32, last: u32, v: vec4<f32>) {
+    for (var q = 0u; q < BR / 4u; q++) {
+        let wv = w4[row + min(q0 + q, last)];
+        (*acc)[4u * q] = fma(vec4(wv.x), v, (*acc)[4u * q]);
+        (*acc)[4u * q + 1u] = fma(vec4(wv.y), v, (*acc)[4u * q + 1u]);
+        (*acc)[4u * q + 2u] = fma(vec4(wv.z), v, (*acc)[4u * q + 2u]);
+        (*acc)[4u * q + 3u] = fma(vec4(wv.w), v, (*acc)[4u * q + 3u]);
+    }
+}
+
+// `forward_window` with w4 = w as [CX, K, CY] (CY and BR multiples of 4).
+@compute @workgroup_size(WG)
+fn forward_window_wt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * BR;
+    let win = window(wid, lid, p.ly);
+    let nq = p.lx / 4u;
+    let cq = p.cy / 4u;
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var i = 0u; i < p.cx; i++) {
+        let x = window12(win, (win.b * p.cx + i) * nq);
+        for (var j = 0u; j < KT; j++) {
+            let s = j + 4u - PT;
+            let xv = vec4(x[s], x[s + 1u], x[s + 2u], x[s + 3u]);
+            fma_block4(&acc, (i * KT + j) * cq, o0 / 4u, cq - 1u, xv);
+        }
+    }
+    store_blocked(&acc, win.cols, 0u, o0, p.cy, p.cy, p.ly);
+}
+
+// `transposed_window` with w4 = w as [CY, K, CX] (CX and BR multiples of 4).
+@compute @workgroup_size(WG)
+fn transposed_window_wt(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i0 = wid.y * BR;
+    let win = window(wid, lid, p.lx);
+    let nq = p.ly / 4u;
+    let xq = p.cx / 4u;
+    var acc: array<vec4<f32>, MAX_BR>;
+    for (var o = 0u; o < p.cy; o++) {
+        let g = window12(win, (win.b * p.cy + o) * nq);
+        for (var j = 0u; j < KT; j++) {
+            let s = PT + 4u - j;
+            let gv = vec4(g[s], g[s + 1u], g[s + 2u], g[s + 3u]);
+            fma_block4(&acc, (o * KT + j) * xq, i0 / 4u, xq - 1u, gv);
+        }
+    }
+    store_blocked(&acc, win.cols, 0u, i0, p.cx, p.cx, p.lx);
+}
+
 @compute @workgroup_size(WG)
 fn weight_grad_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let o0 = wid.y * BR;

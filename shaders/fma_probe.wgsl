@@ -1,7 +1,8 @@
 // The adapter's FMA rate by where an operand comes from (host: src/bench/probe.rs). Each
 // invocation keeps 4 dependent vec4 FMA chains (16 FMAs an iteration) and loads one vec4 an
 // iteration: none (`no_load`), from a 64 KiB uniform window (`uniform_load`) or from storage
-// (`storage_load`), at an address shared by the workgroup. The conv and GEMM kernels read
+// (`storage_load`) at an address shared by the workgroup, or from storage at an address of
+// each lane's own, neighbours contiguous (`storage_lanes`). The conv and GEMM kernels read
 // their operands one of these two ways, so the two rates bound what each family can reach.
 
 override ITERS: u32 = 1024u;
@@ -68,6 +69,16 @@ fn storage_load(
     var s = Sums();
     for (var k = 0u; k < ITERS; k++) {
         s = fmas(src[(wid.y * 1024u + k) & 4095u], y, s);
+    }
+    store(gid, s);
+}
+
+@compute @workgroup_size(64)
+fn storage_lanes(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let y = src[gid.y & 4095u];
+    var s = Sums();
+    for (var k = 0u; k < ITERS; k++) {
+        s = fmas(src[(k * 256u + gid.x) & 4095u], y, s);
     }
     store(gid, s);
 }

@@ -225,6 +225,7 @@ fn report_rates_speedups_and_files() {
             no_load: 100.0,
             uniform: 10.0,
             storage: 1.0,
+            storage_lanes: 0.5,
         }),
         rows,
         omitted: vec!["end to end: no eval command".into()],

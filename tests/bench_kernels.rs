@@ -58,7 +58,7 @@ fn kernel_bench_reports_every_family() {
     assert!(md.contains("One sampling call: 2 plans, K 3"), "{md}");
     // the summary: the last line is JSON with the FMA rates, both sides and the conv families
     let json: serde_json::Value = serde_json::from_str(md.lines().last().unwrap()).unwrap();
-    for src in ["no_load", "uniform", "storage"] {
+    for src in ["no_load", "uniform", "storage", "storage_lanes"] {
         assert!(json["fma_gflops"][src].as_f64().unwrap() > 0.0, "{json}");
     }
     assert!(

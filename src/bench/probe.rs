@@ -11,8 +11,12 @@ use serde::Serialize;
 #[derive(Clone, Copy, Debug, Serialize)]
 pub struct FmaRates {
     pub no_load: f64,
+    /// The operand at an address shared by the workgroup, from a uniform window ...
     pub uniform: f64,
+    /// ... or from storage.
     pub storage: f64,
+    /// From storage at each lane's own address (neighbouring lanes, neighbouring vec4s).
+    pub storage_lanes: f64,
 }
 
 /// Invocations: 256 x 1024, in workgroups of 64 along x.
@@ -33,7 +37,7 @@ pub struct Probe<'c> {
 }
 
 /// The probe's entries, by operand source.
-pub const ENTRIES: [&str; 3] = ["no_load", "uniform_load", "storage_load"];
+pub const ENTRIES: [&str; 4] = ["no_load", "uniform_load", "storage_load", "storage_lanes"];
 
 impl<'c> Probe<'c> {
     /// `src`: 4096 vec4s (16384 floats).
@@ -99,6 +103,7 @@ pub fn measure(ctx: &GpuContext) -> Result<FmaRates> {
         no_load: p.rate(ENTRIES[0])?,
         uniform: p.rate(ENTRIES[1])?,
         storage: p.rate(ENTRIES[2])?,
+        storage_lanes: p.rate(ENTRIES[3])?,
     })
 }
 
@@ -107,9 +112,10 @@ impl FmaRates {
     pub fn markdown(&self) -> String {
         format!(
             "The adapter's FMA rate (`shaders/fma_probe.wgsl`, best of 3): {:.1} GFLOP/s with no \
-             loads, **{:.1} with one vec4 operand a step from a uniform window**, {:.1} from \
-             storage. Family rates below are shares of the uniform-fed rate.\n",
-            self.no_load, self.uniform, self.storage
+             loads; with one vec4 operand a step shared by the workgroup, **{:.1} from a uniform \
+             window** and {:.1} from storage; {:.1} from storage at each lane's own address. \
+             Family rates below are shares of the uniform-fed rate.\n",
+            self.no_load, self.uniform, self.storage, self.storage_lanes
         )
     }
 }

@@ -178,6 +178,11 @@ pub enum Variant {
     /// three aligned vec4s shared by every tap (`forward_window`, `transposed_window`; stride 1,
     /// lengths a multiple of 4, see [`Variant::applies`]).
     Window { br: u32, wg: u32 },
+    /// `Window` with the weights first rearranged (one small dispatch) so that 4 neighbouring
+    /// output channels of a (summed channel, tap) are one vec4: BR/4 vector loads where
+    /// `Window` makes BR scalar ones (`*_window_wt`; `br` and the block's channel count
+    /// multiples of 4).
+    WindowT { br: u32, wg: u32 },
     /// `Blocked`'s work split and summation order with both operands read through 64 KiB
     /// uniform windows (the `*_uniform` entries), one dispatch per chunk of batch rows and
     /// channels that fits them ([`uniform_chunks`]). On lavapipe a storage load runs lane by
@@ -203,6 +208,7 @@ impl crate::gpu::tune::Variant for Variant {
             Variant::Direct => "direct".into(),
             Variant::Blocked { br, wg } => format!("blocked-br{br}-wg{wg}"),
             Variant::Window { br, wg } => format!("window-br{br}-wg{wg}"),
+            Variant::WindowT { br, wg } => format!("window-wt-br{br}-wg{wg}"),
             Variant::Uniform { br, wg } => format!("uniform-br{br}-wg{wg}"),
             Variant::Tiled => "tiled".into(),
         }
@@ -224,6 +230,7 @@ impl Variant {
                     v.push(Variant::Blocked { br, wg });
                     v.push(Variant::Window { br, wg });
                     v.push(Variant::Uniform { br, wg });
+                    v.push(Variant::WindowT { br, wg });
                 }
             }
             v
@@ -246,6 +253,16 @@ impl Variant {
                     && p.pad <= 4
                     && p.k <= p.pad + 5
             }
+            Variant::WindowT { br, wg } => {
+                let blocked = match e {
+                    Entry::Forward => p.cy,
+                    Entry::Transposed => p.cx,
+                    Entry::WeightGrad => return false,
+                };
+                br.is_multiple_of(4)
+                    && blocked.is_multiple_of(4)
+                    && Variant::Window { br, wg }.applies(e, p)
+            }
             Variant::Tiled => e == Entry::Forward && p.k <= TILE_K,
         }
     }
@@ -265,11 +282,13 @@ impl Variant {
             (Variant::Blocked { .. }, Entry::Transposed) => "transposed_blocked",
             (Variant::Blocked { .. }, Entry::WeightGrad) => "weight_grad_blocked",
             (Variant::Window { .. }, Entry::Forward) => "forward_window",
+            (Variant::WindowT { .. }, Entry::Forward) => "forward_window_wt",
             (Variant::Uniform { .. }, Entry::Forward) => "forward_uniform",
             (Variant::Uniform { .. }, Entry::Transposed) => "transposed_uniform",
             (Variant::Uniform { .. }, Entry::WeightGrad) => "weight_grad_uniform",
             // not applicable (`applies`); never launched
             (Variant::Window { .. }, _) => "transposed_window",
+            (Variant::WindowT { .. }, _) => "transposed_window_wt",
             (Variant::Tiled, _) => "forward_tiled",
         }
     }
@@ -277,7 +296,7 @@ impl Variant {
     /// The binding the shader reads the source through: the window entries read it as vec4s.
     fn source_binding(self) -> u32 {
         match self {
-            Variant::Window { .. } => 6,
+            Variant::Window { .. } | Variant::WindowT { .. } => 6,
             _ => 1,
         }
     }
@@ -307,7 +326,7 @@ impl Variant {
                 taps(&mut c);
                 (c, wg * 4, br)
             }
-            Variant::Window { br, wg } => {
+            Variant::Window { br, wg } | Variant::WindowT { br, wg } => {
                 let mut c = vec![("WG", wg as f64), ("BR", br as f64), ("PT", p.pad as f64)];
                 taps(&mut c);
                 (c, wg * 4, br)
@@ -348,6 +367,8 @@ struct Launch {
     params: Params,
     binds: Vec<(u32, Bind)>,
     groups: [u32; 3],
+    /// Whether it does the entry's multiply-adds (`WindowT`'s weight rearrangement does none).
+    sums: bool,
 }
 
 impl Variant {
@@ -367,8 +388,12 @@ impl Variant {
                 params,
                 binds,
                 groups,
+                sums: true,
             })
         };
+        if let Variant::WindowT { .. } = self {
+            return self.plan_wt(ctx, e, p, binds, one).map(Some);
+        }
         if !matches!(self, Variant::Uniform { .. }) {
             return Ok(Some(vec![one(*p, self.bindings(binds))?]));
         }
@@ -395,6 +420,43 @@ impl Variant {
             out.push(one(q, b)?);
         }
         Ok(Some(out))
+    }
+}
+
+impl Variant {
+    /// `WindowT`'s two dispatches: the weights (binding 2) rearranged into a scratch buffer,
+    /// then the window entry reading them from there (binding 9).
+    fn plan_wt(
+        self,
+        ctx: &GpuContext,
+        e: Entry,
+        p: &Params,
+        binds: &[(u32, Bind)],
+        one: impl Fn(Params, Vec<(u32, Bind)>) -> Result<Launch>,
+    ) -> Result<Vec<Launch>> {
+        let Some((_, w)) = binds.iter().find(|(i, _)| *i == 2) else {
+            bail!("conv1d: {e:?} has no weight binding");
+        };
+        let n = (p.cy * p.cx * p.k) as usize;
+        let wt = ctx.zeros("conv1d weights, rearranged", &[n], DType::F32)?;
+        let entry = match e {
+            Entry::Forward => "weights_ci_k_co",
+            _ => "weights_co_k_ci",
+        };
+        let rearrange = Launch {
+            kernel: ctx.kernel(SHADER, entry, &[])?,
+            params: *p,
+            binds: vec![(2, w.clone()), (4, (&wt).into())],
+            groups: ctx.grid_1d(n, 64),
+            sums: false,
+        };
+        let mut b: Vec<(u32, Bind)> = self
+            .bindings(binds)
+            .into_iter()
+            .filter(|(i, _)| *i != 2)
+            .collect();
+        b.push((9, (&wt).into()));
+        Ok(vec![rearrange, one(*p, b)?])
     }
 }
 
@@ -561,7 +623,7 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
     let windows = std::cell::OnceCell::new();
     let applies = |v: Variant| {
         v.applies(e, p)
-            && (vec4_source || !matches!(v, Variant::Window { .. }))
+            && (vec4_source || !matches!(v, Variant::Window { .. } | Variant::WindowT { .. }))
             && (!matches!(v, Variant::Uniform { .. })
                 || *windows
                     .get_or_init(|| matches!(uniform_windows(ctx, e, p, binds), Ok(Some(_)))))
@@ -613,7 +675,7 @@ fn record(batch: &mut Batch, v: Variant, e: Entry, plan: &Option<Vec<Launch>>) -
         };
         batch.dispatch(&l.kernel, Some(bytemuck::bytes_of(q)), &l.binds, l.groups)?;
         let macs = q.b as f64 * summed as f64 * q.ly as f64 * q.cx as f64 * q.k as f64;
-        batch.count(e.family(), 2.0 * macs);
+        batch.count(e.family(), if l.sums { 2.0 * macs } else { 0.0 });
     }
     Ok(())
 }
