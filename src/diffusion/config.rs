@@ -57,6 +57,9 @@ pub struct DiffusionConfig {
     pub ddim_steps: usize,
     /// Multiplier of the sampling noise (0.5 in the reference code). Default 0.5.
     pub noise_scale: f32,
+    /// Loss weight of the plan's first predicted state, row 1 (row 0, the current state, weighs
+    /// 0 and rows 2.. weigh 1): what a replan executes first. Default 1.
+    pub next_state_weight: f32,
     /// Share of the dataset's episodes held out for validation, whole episodes (the same
     /// seeded split as the ensemble's `holdout` at the same fraction). 0: none. Default 0.
     pub val_fraction: f64,
@@ -117,6 +120,7 @@ impl Default for DiffusionConfig {
             sampler: SamplerKind::Ddpm,
             ddim_steps: 10,
             noise_scale: 0.5,
+            next_state_weight: 1.0,
             val_fraction: 0.0,
             val_every: 250,
             val_windows: 256,
@@ -228,6 +232,12 @@ impl DiffusionConfig {
             bail!(
                 "key `diffusion.learning_rate`: must be a positive number, got {}",
                 self.learning_rate
+            );
+        }
+        if !(self.next_state_weight.is_finite() && self.next_state_weight >= 0.0) {
+            bail!(
+                "key `diffusion.next_state_weight`: must be a number >= 0, got {}",
+                self.next_state_weight
             );
         }
         if !(0.0..1.0).contains(&self.val_fraction) {

@@ -159,8 +159,7 @@ impl<'a> Trainer<'a> {
         };
         let (b, h, d) = (cfg.batch_size, cfg.horizon, ds.obs_dim);
         let z = |n: &str, s: &[usize]| ctx.zeros(n, s, DType::F32);
-        let mut w = vec![1f32; h * d];
-        w[..d].iter_mut().for_each(|v| *v = 0.0);
+        let w = loss_weights(h, d, cfg.next_state_weight);
         let io = Io {
             x0: z("train.x0", &[b, h, d])?,
             change: z("train.change", &[b, h, d])?,
@@ -610,6 +609,18 @@ pub fn run(
     Ok(())
 }
 
+/// The loss weight of every plan value [H, D]: 0 for row 0 (the current state, given),
+/// `next` for row 1, 1 after.
+fn loss_weights(h: usize, d: usize, next: f32) -> Vec<f32> {
+    (0..h * d)
+        .map(|e| match e / d {
+            0 => 0.0,
+            1 => next,
+            _ => 1.0,
+        })
+        .collect()
+}
+
 /// Windows [B, H, D] as their change from their first state: every state minus row 0 of its
 /// window (row 0 becomes zeros, which the loss weights 0 anyway).
 fn change_from_first_state(x0: &[f32], h: usize, d: usize) -> Vec<f32> {
@@ -620,6 +631,15 @@ fn change_from_first_state(x0: &[f32], h: usize, d: usize) -> Vec<f32> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn loss_weights_give_row_0_nothing_and_row_1_its_own_weight() {
+        assert_eq!(
+            super::loss_weights(3, 2, 4.0),
+            [0.0, 0.0, 4.0, 4.0, 1.0, 1.0]
+        );
+        assert_eq!(super::loss_weights(2, 1, 1.0), [0.0, 1.0]);
+    }
+
     #[test]
     fn change_from_first_state_subtracts_each_windows_row_0() {
         // two windows of H 3, D 2
