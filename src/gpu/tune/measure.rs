@@ -4,7 +4,8 @@
 //! GPU work cannot be taken back once queued: a slow candidate's run is always waited out.
 //! What the budget bounds is how many runs a shape gets: the default is timed first (it is what
 //! the run would do anyway), each later candidate's run may take at most a few times the
-//! fastest so far or it is dropped after that one run, and once a shape has spent its budget
+//! fastest so far (its warm-up, which pays first-use costs, at least a second) or it is
+//! dropped after that one run, and once a shape has spent its budget
 //! the candidates left are not tried. Long waits print a line, so a first run that tunes does
 //! not sit silent.
 
@@ -22,6 +23,10 @@ const SLOW: f64 = 2.0;
 const WARM_SLOW: f64 = 4.0;
 /// No run shorter than this counts as over budget: at such sizes a drop saves nothing.
 const FLOOR_S: f64 = 0.05;
+/// Nor a warm-up shorter than this: it pays first-use costs (a software adapter compiles a
+/// pipeline on its first dispatch, 0.1-0.2 s for the conv entries here), which say nothing
+/// about the candidate's speed.
+const WARM_FLOOR_S: f64 = 1.0;
 /// How often a long wait says that it is still waiting.
 const PROGRESS_EVERY: Duration = Duration::from_secs(10);
 
@@ -64,14 +69,15 @@ pub fn measure<V: Copy>(
     let mut spent = 0.0;
     let mut fastest = f64::INFINITY;
     let mut out = Vec::with_capacity(cands.len());
-    let budget =
-        |factor: f64, fastest: f64| fastest.is_finite().then(|| (factor * fastest).max(FLOOR_S));
+    let budget = |factor: f64, floor: f64, fastest: f64| {
+        fastest.is_finite().then(|| (factor * fastest).max(floor))
+    };
     for &v in cands {
         if !out.is_empty() && spent >= shape_budget {
             out.push((v, Outcome::Untried));
             continue;
         }
-        let warm = run(v, budget(WARM_SLOW, fastest))?;
+        let warm = run(v, budget(WARM_SLOW, WARM_FLOOR_S, fastest))?;
         spent += warm.secs();
         if let Run::Over(t) = warm {
             out.push((v, Outcome::OverBudget(t)));
@@ -84,7 +90,7 @@ pub fn measure<V: Copy>(
             if r > 0 && (best > SLOW * fastest || spent >= shape_budget) {
                 break;
             }
-            match run(v, budget(SLOW, fastest))? {
+            match run(v, budget(SLOW, FLOOR_S, fastest))? {
                 Run::Within(t) => {
                     spent += t;
                     best = best.min(t);
@@ -209,6 +215,25 @@ mod tests {
         let times = [('d', 0.001), ('x', 0.04)];
         let out = measure(&['d', 'x'], 10.0, fake(&times)).unwrap();
         assert_eq!(out[1], ('x', Outcome::Timed(0.04)));
+    }
+
+    #[test]
+    fn a_slow_first_use_does_not_drop_a_fast_candidate() {
+        // x's warm-up pays a 0.3 s compile, 300 x the default's run; its runs after are fast
+        let mut first = true;
+        let out = measure(&['d', 'x'], 10.0, |v, b| {
+            let t = match v {
+                'd' => 0.001,
+                _ if std::mem::take(&mut first) => 0.3,
+                _ => 0.0005,
+            };
+            Ok(match b {
+                Some(b) if t > b => Run::Over(t),
+                _ => Run::Within(t),
+            })
+        })
+        .unwrap();
+        assert_eq!(out[1], ('x', Outcome::Timed(0.0005)));
     }
 
     #[test]
