@@ -90,7 +90,7 @@ impl PlanConfig {
     /// table label: `adaptive(eps=0.3)`, `epistemic(eps=0.3)`, `fixed(k=4)`, and any of them
     /// with warm replans or candidates: `continuous(warm=3)`, `adaptive(eps=0.3, warm=3, n=4)`.
     pub fn named(&self, label: &str) -> Result<PlannerSpec> {
-        let (name, warm, n) = split_extras(label).ok_or_else(|| {
+        let (name, Extras { warm, n, vote }) = split_extras(label).ok_or_else(|| {
             anyhow::anyhow!(
                 "planner {label:?}: warm= and n= take whole numbers, as in continuous(warm=3, n=4)"
             )
@@ -104,9 +104,14 @@ impl PlanConfig {
         if kind == PlannerKind::Bc {
             return Ok(kind.into());
         }
+        let n = n.unwrap_or(self.candidates);
+        if vote && n < 2 {
+            bail!("planner {label:?}: a vote needs n= of 2 or more candidates per replan");
+        }
         Ok(
             PlannerSpec::warm(kind, warm.unwrap_or(self.warm_start_steps))
-                .with_candidates(n.unwrap_or(self.candidates)),
+                .with_candidates(n)
+                .with_vote(vote),
         )
     }
 
@@ -183,20 +188,30 @@ impl PlanConfig {
     }
 }
 
-/// A label without its `warm=` and `n=` arguments, and those arguments:
-/// `adaptive(eps=0.1, warm=3)` -> (`adaptive(eps=0.1)`, Some(3), None), `continuous(n=2)` ->
-/// (`continuous`, None, Some(2)). None when an argument is not a whole number.
-fn split_extras(label: &str) -> Option<(String, Option<usize>, Option<usize>)> {
+/// A label's `warm=`, `n=` and `vote` arguments.
+#[derive(Debug, Default, PartialEq)]
+struct Extras {
+    warm: Option<usize>,
+    n: Option<usize>,
+    vote: bool,
+}
+
+/// A label without its `warm=`, `n=` and `vote` arguments, and those arguments:
+/// `adaptive(eps=0.1, warm=3)` -> (`adaptive(eps=0.1)`, warm 3), `continuous(n=2, vote)` ->
+/// (`continuous`, n 2, vote). None when `warm=` or `n=` is not a whole number.
+fn split_extras(label: &str) -> Option<(String, Extras)> {
     let Some(open) = label.find('(') else {
-        return Some((label.to_string(), None, None));
+        return Some((label.to_string(), Extras::default()));
     };
     let args = label[open + 1..].strip_suffix(')')?;
-    let (mut warm, mut n, mut rest) = (None, None, Vec::new());
+    let (mut x, mut rest) = (Extras::default(), Vec::new());
     for arg in args.split(',').map(str::trim) {
         if let Some(v) = arg.strip_prefix("warm=") {
-            warm = Some(v.trim().parse().ok()?);
+            x.warm = Some(v.trim().parse().ok()?);
         } else if let Some(v) = arg.strip_prefix("n=") {
-            n = Some(v.trim().parse().ok()?);
+            x.n = Some(v.trim().parse().ok()?);
+        } else if arg == "vote" {
+            x.vote = true;
         } else {
             rest.push(arg);
         }
@@ -206,7 +221,7 @@ fn split_extras(label: &str) -> Option<(String, Option<usize>, Option<usize>)> {
         true => head.to_string(),
         false => format!("{head}({})", rest.join(", ")),
     };
-    Some((name, warm, n))
+    Some((name, x))
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
@@ -327,9 +342,22 @@ mod tests {
             warm(PlannerKind::NoReplan, 1),
             warm(PlannerKind::Continuous, 0).with_candidates(4),
             warm(adaptive(0.1, Uncertainty::Total), 3).with_candidates(2),
+            warm(PlannerKind::Continuous, 0)
+                .with_candidates(4)
+                .with_vote(true),
+            warm(PlannerKind::FixedInterval { k: 4 }, 0)
+                .with_candidates(2)
+                .with_vote(true),
         ] {
             assert_eq!(plan.named(&s.label()).unwrap(), s, "{}", s.label());
         }
+        assert_eq!(
+            warm(PlannerKind::Continuous, 0)
+                .with_candidates(4)
+                .with_vote(true)
+                .label(),
+            "continuous(n=4, vote)"
+        );
         let warmed = PlanConfig {
             warm_start_steps: 4,
             ..plan.clone()
@@ -361,6 +389,8 @@ mod tests {
             "continuous(n=0)",
             "continuous(n=65)",
             "adaptive(eps=0.1, n=-2)",
+            "continuous(vote)",
+            "fixed(k=4, n=1, vote)",
         ] {
             let e = plan.named(bad).unwrap_err().to_string();
             assert!(e.contains(&format!("{bad:?}")), "{e}");

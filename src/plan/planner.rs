@@ -83,6 +83,10 @@ pub struct PlannerSpec {
     pub warm_start_steps: usize,
     #[serde(default = "one")]
     pub candidates: usize,
+    /// Keep the surest candidate among those whose first action is the most common one (the
+    /// candidates' vote), instead of the surest of all.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub vote: bool,
 }
 
 fn one() -> usize {
@@ -101,11 +105,16 @@ impl PlannerSpec {
             kind,
             warm_start_steps,
             candidates: 1,
+            vote: false,
         }
     }
 
     pub fn with_candidates(self, candidates: usize) -> PlannerSpec {
         PlannerSpec { candidates, ..self }
+    }
+
+    pub fn with_vote(self, vote: bool) -> PlannerSpec {
+        PlannerSpec { vote, ..self }
     }
 
     /// The kind's label, with `warm=k_w` and `n=N` among its arguments where they are not
@@ -118,6 +127,9 @@ impl PlannerSpec {
         }
         if self.candidates != 1 {
             extra.push(format!("n={}", self.candidates));
+        }
+        if self.vote {
+            extra.push("vote".into());
         }
         if extra.is_empty() {
             return base;
@@ -263,11 +275,38 @@ pub struct Planner {
     pub warm_start_steps: usize,
     /// Plans drawn per replan (the surest kept).
     pub candidates: usize,
+    /// Keep the surest of the candidates that agree with the most common first action.
+    pub vote: bool,
     pub dim: usize,
     envs: Vec<EnvPlan>,
     pub acct: Accounting,
     /// Spans of gate and sampling calls, when a trace is wanted.
     pub tracer: Option<crate::report::perfetto::Tracer>,
+}
+
+/// For each run of `n` predictions (one env's candidates), the index of the one kept: the
+/// lowest entropy, among all (`vote` false) or among those whose action is the most common
+/// (ties between actions go to the one with the surest candidate); the first on ties.
+pub fn pick_candidates(preds: &[Prediction], n: usize, vote: bool) -> Vec<usize> {
+    let surest = |rows: &mut dyn Iterator<Item = usize>| {
+        rows.min_by(|&a, &b| preds[a].entropy.total_cmp(&preds[b].entropy))
+    };
+    (0..preds.len() / n)
+        .map(|j| {
+            let rows = j * n..(j + 1) * n;
+            let best = surest(&mut rows.clone()).expect("n >= 1");
+            if !vote {
+                return best;
+            }
+            let count = |a: usize| rows.clone().filter(|&r| preds[r].action == a).count();
+            let top = rows
+                .clone()
+                .map(|r| count(preds[r].action))
+                .max()
+                .unwrap_or(0);
+            surest(&mut rows.clone().filter(|&r| count(preds[r].action) == top)).unwrap_or(best)
+        })
+        .collect()
 }
 
 /// Most plans one replan may draw (a bound on the sampling call's rows per env).
@@ -298,15 +337,20 @@ impl Planner {
             kind,
             warm_start_steps,
             candidates,
+            vote,
         } = spec.into();
         kind.validate()?;
         if !(1..=MAX_CANDIDATES).contains(&candidates) {
             bail!("planner candidates must be 1 to {MAX_CANDIDATES}, got {candidates}");
         }
+        if vote && candidates < 2 {
+            bail!("planner: a vote needs 2 or more candidates per replan, got {candidates}");
+        }
         Ok(Planner {
             kind,
             warm_start_steps,
             candidates,
+            vote,
             dim,
             envs: vec![EnvPlan::default(); n_envs],
             acct: Accounting::default(),
@@ -588,13 +632,7 @@ impl Planner {
         let preds = actions.predict(&pairs)?;
         self.timed("candidates", t0, |a, s| a.ensemble_s += s);
         self.acct.ensemble_evals += rows as u64;
-        Ok((0..rows / n)
-            .map(|j| {
-                (j * n..(j + 1) * n)
-                    .min_by(|&a, &b| preds[a].entropy.total_cmp(&preds[b].entropy))
-                    .expect("n >= 1")
-            })
-            .collect())
+        Ok(pick_candidates(&preds, n, self.vote))
     }
 
     /// Adds the time since `t0` to a counter and, when tracing, records the span.
@@ -626,6 +664,31 @@ impl Planner {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn candidates_are_kept_by_entropy_or_by_their_vote() {
+        let p = |action: usize, entropy: f32| Prediction {
+            action,
+            entropy,
+            aleatoric: 0.0,
+        };
+        // env 0: actions 1, 2, 2, 3; env 1: a tie of two actions two each
+        let preds = [
+            p(1, 0.1),
+            p(2, 0.5),
+            p(2, 0.4),
+            p(3, 0.2),
+            p(0, 0.3),
+            p(4, 0.6),
+            p(4, 0.2),
+            p(0, 0.25),
+        ];
+        assert_eq!(pick_candidates(&preds, 4, false), [0, 6]);
+        // the most common action (2), its surest candidate; the tie goes to the surest (4)
+        assert_eq!(pick_candidates(&preds, 4, true), [2, 6]);
+        // no majority: every action once, the surest of all
+        assert_eq!(pick_candidates(&preds[..2], 2, true), [0]);
+    }
+
     use super::*;
 
     /// Plans a straight line: ŝ_j = s0 + j (every dimension); warm calls are recorded.
