@@ -43,13 +43,13 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
     let ran = conv_once(&tuned_ctx(dir.path()));
     assert_eq!(ran.len(), 1, "tuning runs stay out of the profile: {ran:?}");
     let v = read(&file);
-    assert_eq!(v["format"], 2);
+    assert_eq!(v["format"], 3);
     let adapters = v["adapters"].as_object().unwrap();
     assert_eq!(adapters.len(), 1);
     let (adapter, choices) = adapters.iter().next().unwrap();
     let (key, label) = choices.as_object().unwrap().iter().next().unwrap();
     assert!(
-        key.starts_with("conv1d[") && key.contains("]:Forward b2 cx3 lx6 cy4 ly6 k5 s1 p2 f0"),
+        key.starts_with("conv1d[") && key.contains("]:Forward rows<=2 cx3 lx6 cy4 ly6 k5 s1 p2 f0"),
         "{key}"
     );
     let labels: Vec<String> = conv1d::Variant::all()
@@ -71,6 +71,17 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
     let ran = conv_once(&tuned_ctx(dir.path()));
     assert!(ran[0].starts_with("conv1d::forward["), "{ran:?}");
 
+    // a known label that does not apply at this batch of its bucket (window needs lengths a
+    // multiple of 4): the default runs, and the entry stays
+    edited["adapters"][adapter][key] = "window-br8-wg8".into();
+    std::fs::write(&file, edited.to_string()).unwrap();
+    let ran = conv_once(&tuned_ctx(dir.path()));
+    assert!(
+        ran[0].starts_with("conv1d::forward_blocked[WG=32,BR=8,KT=5]"),
+        "{ran:?}"
+    );
+    assert_eq!(read(&file)["adapters"][adapter][key], "window-br8-wg8");
+
     // a label this build does not know: tuned again and replaced
     edited["adapters"][adapter][key] = "im2col-from-the-future".into();
     std::fs::write(&file, edited.to_string()).unwrap();
@@ -89,7 +100,7 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
     // a choice made among another candidate set (a build with other variants): not used
     let stale = format!("conv1d[00000000]{}", &key[key.find(']').unwrap() + 1..]);
     let other_set =
-        serde_json::json!({"format": 2, "adapters": {adapter.clone(): {stale: "direct"}}});
+        serde_json::json!({"format": 3, "adapters": {adapter.clone(): {stale: "direct"}}});
     std::fs::write(&file, other_set.to_string()).unwrap();
     let ran = conv_once(&tuned_ctx(dir.path()));
     assert!(!ran[0].starts_with("conv1d::forward["), "{ran:?}");
@@ -97,7 +108,7 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
     // another format: ignored whole
     std::fs::write(&file, r#"{"format": 99, "adapters": {}}"#).unwrap();
     conv_once(&tuned_ctx(dir.path()));
-    assert_eq!(read(&file)["format"], 2);
+    assert_eq!(read(&file)["format"], 3);
 }
 
 #[test]

@@ -52,6 +52,16 @@ fn ci_config_runs_end_to_end_deterministically() {
     ] {
         assert!(ra.join(f).exists(), "results/{f} missing");
     }
+    // the run record: each stage's time and the share of it spent tuning kernels
+    let record = json(&ra.join("run.json"));
+    for stage in ["expert", "dataset", "diffusion", "ensemble", "evaluation"] {
+        let (t, k) = (&record["stage_s"][stage], &record["tuning_s"][stage]);
+        assert!(t.as_f64().unwrap() > 0.0, "{stage}: {record}");
+        assert!(
+            (0.0..=t.as_f64().unwrap()).contains(&k.as_f64().unwrap()),
+            "{stage}: {record}"
+        );
+    }
     let table = std::fs::read_to_string(ra.join("table.md")).unwrap();
     assert!(
         table.contains("### Planner fidelity (256 dataset states, 8 plans each)"),

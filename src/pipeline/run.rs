@@ -124,6 +124,7 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
             "git": crate::report::write::git_revision(),
             "wall_s": t0.elapsed().as_secs_f64(),
             "stage_s": st.times,
+            "tuning_s": st.tuning,
             "run_dir": run.models,
         });
         crate::util::fsx::write_atomic(

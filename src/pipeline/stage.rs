@@ -44,6 +44,8 @@ fn write_json(path: &Path, v: &Value) -> Result<()> {
 pub struct Markers {
     dir: PathBuf,
     pub times: Map<String, Value>,
+    /// Of each stage's time, the seconds spent tuning kernels (`gpu::tune`).
+    pub tuning: Map<String, Value>,
 }
 
 impl Markers {
@@ -51,6 +53,7 @@ impl Markers {
         Markers {
             dir,
             times: Map::new(),
+            tuning: Map::new(),
         }
     }
 
@@ -80,12 +83,15 @@ impl Markers {
         let _ = std::fs::remove_file(&marker);
         write_json(&started, &key)?;
         let t0 = std::time::Instant::now();
+        let tuned0 = crate::gpu::tune::spent_s();
         f()?;
         write_json(&dir.join("stage.json"), &key)?;
         write_json(&marker, &key)?;
         let secs = t0.elapsed().as_secs_f64();
-        eprintln!("== {name}: done in {secs:.1} s");
+        let tuning = crate::gpu::tune::spent_s() - tuned0;
+        eprintln!("== {name}: done in {secs:.1} s ({tuning:.1} s of it tuning kernels)");
         self.times.insert(s.id.to_string(), json!(secs));
+        self.tuning.insert(s.id.to_string(), json!(tuning));
         Ok(())
     }
 }

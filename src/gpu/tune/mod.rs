@@ -24,8 +24,24 @@ use std::sync::Mutex;
 
 /// Bumped when the meaning of a key or a label changes; other formats are ignored. 2: keys
 /// name the candidate set, so a cache made before a family gained variants is not trusted to
-/// have timed them.
-const FORMAT: u32 = 2;
+/// have timed them. 3: the conv families' keys name a batch bucket (`rows`), not the batch.
+const FORMAT: u32 = 3;
+
+/// Seconds this process has spent tuning, in nanoseconds (every context together): what the
+/// run record reports per stage.
+static SPENT_NS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Seconds spent tuning so far in this process.
+pub fn spent_s() -> f64 {
+    SPENT_NS.load(std::sync::atomic::Ordering::Relaxed) as f64 * 1e-9
+}
+
+/// The batch as a tuning key names it: the next power of two, so that the batch sizes an
+/// evaluation meets as its episodes end (31, 30, ... envs replanning) share one tuning
+/// instead of one each. A choice that does not apply at a batch of its bucket runs the default.
+pub fn rows(b: u32) -> String {
+    format!("rows<={}", b.max(1).next_power_of_two())
+}
 /// A tuning run counts as hung (an error) after this many `poll_timeout`s; a slow one is
 /// waited out and dropped.
 const HANG_TIMEOUTS: u32 = 10;
@@ -216,15 +232,14 @@ pub fn choose<'c, V: Variant>(
         }
         t.load(&mut s);
         let cached = s.file.adapters.get(&t.adapter).and_then(|m| m.get(&key));
-        if let Some(v) = cached.and_then(|l| by_label(l)).filter(|v| applies(*v)) {
+        if let Some(v) = cached.and_then(|l| by_label(l)) {
             let i = all.iter().position(|a| *a == v).expect("found in all");
             s.resolved.insert(key, i);
-            return Ok(v);
+            // a batch of the key's bucket where the bucket's choice does not apply
+            return Ok(if applies(v) { v } else { default });
         }
         if let Some(l) = cached {
-            eprintln!(
-                "warning: autotune cache names `{l}` for {key}, unknown or not applicable here; tuning again"
-            );
+            eprintln!("warning: autotune cache names `{l}` for {key}, unknown here; tuning again");
         }
     }
     // the default first: it is what the run does untuned, and the budgets are set from it
@@ -264,6 +279,10 @@ pub fn choose<'c, V: Variant>(
         })
         .collect();
     let took = t0.elapsed().as_secs_f64();
+    SPENT_NS.fetch_add(
+        t0.elapsed().as_nanos() as u64,
+        std::sync::atomic::Ordering::Relaxed,
+    );
     if took >= REPORT_AFTER_S {
         eprintln!(
             "tuning {key}: {} candidates in {took:.1} s, kept `{}`{}",
@@ -305,4 +324,21 @@ fn fingerprint(labels: &str) -> String {
 
 fn labels<V: Variant>(c: &[V]) -> String {
     c.iter().map(|v| v.label()).collect::<Vec<_>>().join(", ")
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn batches_share_a_bucket_up_to_the_next_power_of_two() {
+        let r = super::rows;
+        assert_eq!(
+            (r(0), r(1), r(2)),
+            ("rows<=1".into(), "rows<=1".into(), "rows<=2".into())
+        );
+        assert_eq!(
+            (r(17), r(31), r(32)),
+            ("rows<=32".into(), "rows<=32".into(), "rows<=32".into())
+        );
+        assert_eq!(r(33), "rows<=64");
+    }
 }

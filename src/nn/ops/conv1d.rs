@@ -604,8 +604,16 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
     // the flags too: whether the output accumulates decides where `Uniform` applies
     let shape = || {
         format!(
-            "{e:?} b{} cx{} lx{} cy{} ly{} k{} s{} p{} f{}",
-            p.b, p.cx, p.lx, p.cy, p.ly, p.k, p.stride, p.pad, p.flags
+            "{e:?} {} cx{} lx{} cy{} ly{} k{} s{} p{} f{}",
+            tune::rows(p.b),
+            p.cx,
+            p.lx,
+            p.cy,
+            p.ly,
+            p.k,
+            p.stride,
+            p.pad,
+            p.flags
         )
     };
     let out_len = match e {

@@ -325,7 +325,10 @@ pub fn forward(ctx: &GpuContext, batch: &mut Batch, blk: &Block) -> Result<()> {
     let p = params(blk)?;
     // the epilogue's flags are left out: they decide no variant's applicability, and blocks
     // that differ only in them share one timing
-    let shape = || format!("b{} cx{} l{} cy{} k{} g{}", p.b, p.cx, p.lx, p.cy, p.k, p.g);
+    let shape = || {
+        let rows = tune::rows(p.b);
+        format!("{rows} cx{} l{} cy{} k{} g{}", p.cx, p.lx, p.cy, p.k, p.g)
+    };
     // each variant's plan made once: asking whether it applies plans it, and the chosen one's
     // plan is then recorded as it is (this runs for every block of every sampling step)
     let plans = std::cell::RefCell::new(Vec::<(Variant, Option<Vec<Launch>>)>::new());
