@@ -234,7 +234,7 @@ fn report_rates_speedups_and_files() {
     let md = report.markdown();
     assert!(md.contains("This run used a software adapter"), "{md}");
     // the network rows' GFLOP/s as shares of the uniform-fed FMA rate (1 of 10 GFLOP/s)
-    assert!(md.contains("**10.0 with one vec4 operand"), "{md}");
+    assert!(md.contains("**10.0 from a uniform window**"), "{md}");
     assert!(md.contains("| 1.00 (10 %) |"), "{md}");
     assert!(md.contains("Reference side: not run (--no-python)"));
     assert!(md.contains("| 400x |") && md.contains("| 0.250x |"), "{md}");
