@@ -24,7 +24,7 @@ use std::sync::Mutex;
 
 /// Bumped when the meaning of a key or a label changes; other formats are ignored. 2: keys
 /// name the candidate set, so a cache made before a family gained variants is not trusted to
-/// have timed them. 3: the conv families' keys name a batch bucket (`rows`), not the batch.
+/// have timed them. 3: keys name a batch (or GEMM rows) bucket (`rows`), not the exact count.
 const FORMAT: u32 = 3;
 
 /// Seconds this process has spent tuning, in nanoseconds (every context together): what the

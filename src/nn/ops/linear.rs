@@ -414,7 +414,13 @@ fn mode(ctx: &GpuContext, g: &Gemm, p: &Params, v: Variant) -> Result<Mode> {
         flags: p.flags & !MISH,
         ..*p
     };
-    let shape = || format!("{v:?} z{} {q:?}", g.batch);
+    // the layout (`v`) and sizes, rows by their bucket: the strides follow from them, and the
+    // row counts an evaluation meets (pairs of the envs still driving) share one tuning
+    let shape = || {
+        let rows = tune::rows(q.rows);
+        let (z, c, d, f) = (g.batch, q.cols, q.depth, q.flags);
+        format!("{v:?} z{z} {rows} cols{c} depth{d} f{f}")
+    };
     let mut scratch = None;
     tune::choose(
         ctx,
