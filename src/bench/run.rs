@@ -128,7 +128,10 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
     };
     if families.iter().any(|f| ["unet", "ensemble"].contains(f)) {
         eprintln!("bench: the adapter's FMA rates ...");
-        report.fma_gflops = Some(super::probe::measure(ctx)?);
+        // the rates frame the rows; an adapter the probe cannot run still gets its rows
+        report.fma_gflops = super::probe::measure(ctx)
+            .map_err(|e| eprintln!("bench: no FMA rates: {e:#}"))
+            .ok();
     }
     for fam in families {
         eprintln!("bench: {fam} ...");

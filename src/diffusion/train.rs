@@ -606,6 +606,13 @@ pub fn run(
             );
         }
     }
+    if trainer.cfg.select != Select::Last && trainer.kept.is_none() {
+        bail!(
+            "diffusion: `select` {:?} kept no model: no validation gave a number to rank by (see {})",
+            trainer.cfg.select,
+            paths.val_csv().display()
+        );
+    }
     Ok(())
 }
 

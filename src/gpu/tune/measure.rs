@@ -97,7 +97,10 @@ pub fn measure<V: Copy>(
                 }
                 Run::Over(t) => {
                     spent += t;
-                    outcome = Some(Outcome::OverBudget(t));
+                    // a later repetition over budget is noise on a timed candidate: keep its best
+                    if r == 0 {
+                        outcome = Some(Outcome::OverBudget(t));
+                    }
                     break;
                 }
             }
@@ -142,7 +145,9 @@ pub fn time_within(
             bail!("GPU did not finish {what} within {hang:?}: the device looks hung");
         }
         if t >= PROGRESS_EVERY {
-            let over = budget.map_or(String::new(), |b| format!(" (over its {b:.2} s budget)"));
+            let over = budget
+                .filter(|&b| t.as_secs_f64() > b)
+                .map_or(String::new(), |b| format!(" (over its {b:.2} s budget)"));
             eprintln!(
                 "tuning: still waiting for {what}{over} after {:.0} s; queued GPU work cannot be withdrawn",
                 t.as_secs_f64()
@@ -234,6 +239,27 @@ mod tests {
         })
         .unwrap();
         assert_eq!(out[1], ('x', Outcome::Timed(0.0005)));
+    }
+
+    #[test]
+    fn a_noisy_repetition_keeps_the_timing_already_made() {
+        // x's first timed run is fast, its second a 10x spike over its budget
+        let mut calls = 0;
+        let out = measure(&['d', 'x'], 100.0, |v, b| {
+            let t = match v {
+                'd' => 1.0,
+                _ => {
+                    calls += 1;
+                    if calls == 3 { 9.0 } else { 0.9 }
+                }
+            };
+            Ok(match b {
+                Some(b) if t > b => Run::Over(t),
+                _ => Run::Within(t),
+            })
+        })
+        .unwrap();
+        assert_eq!(out[1], ('x', Outcome::Timed(0.9)));
     }
 
     #[test]

@@ -255,7 +255,7 @@ pub fn choose<'c, V: Variant>(
     let profiling = ctx.profiler.lock().unwrap().enabled;
     ctx.set_profiling(false);
     let t0 = std::time::Instant::now();
-    let hang = ctx.poll_timeout * HANG_TIMEOUTS;
+    let hang = ctx.poll_timeout.saturating_mul(HANG_TIMEOUTS);
     let outcomes = measure::measure(&cands, t.shape_budget.as_secs_f64(), |v, budget| {
         let what = format!("tuning {key}: candidate `{}`", v.label());
         measure::time_within(ctx, record(v)?, budget, hang, &what)
