@@ -7,9 +7,15 @@ use serde_json::Value;
 use std::path::Path;
 
 fn tuned_ctx(dir: &Path) -> GpuContext {
+    tuned_ctx_within(dir, GpuOptions::default().tune_budget)
+}
+
+/// A tuning context whose shapes may spend `budget` each.
+fn tuned_ctx_within(dir: &Path, budget: std::time::Duration) -> GpuContext {
     GpuContext::new(&GpuOptions {
         autotune: true,
         tune_cache: Some(dir.to_path_buf()),
+        tune_budget: budget,
         ..Default::default()
     })
     .unwrap()
@@ -180,13 +186,7 @@ fn a_tuned_shape_that_accumulates_is_its_own_choice() {
 #[test]
 fn a_spent_tuning_budget_keeps_the_default_and_says_what_was_left_out() {
     let dir = tempfile::tempdir().unwrap();
-    let ctx = GpuContext::new(&GpuOptions {
-        autotune: true,
-        tune_cache: Some(dir.path().to_path_buf()),
-        tune_budget: std::time::Duration::ZERO,
-        ..Default::default()
-    })
-    .unwrap();
+    let ctx = tuned_ctx_within(dir.path(), std::time::Duration::ZERO);
     let ran = conv_once(&ctx);
     assert!(
         ran[0].starts_with("conv1d::forward_blocked[WG=32,BR=8,KT=5]"),

@@ -487,35 +487,41 @@ fn transposed_window(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoc
 // (summed channel, tap) are one vec4: BR/4 vector loads where `*_window` makes BR scalar ones.
 @group(0) @binding(9) var<storage, read> w4: array<vec4<f32>>;
 
-// The index into w [CY, CX, K] of invocation `gid`, or n past the end.
-fn weight_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return gid.x + gid.y * nwg.x * 64u;
+// Element n of w [CY, CX, K] that invocation `gid` moves, with its (o, i, j).
+struct WeightAt {
+    n: u32,
+    o: u32,
+    i: u32,
+    j: u32,
+    inside: bool,
+}
+
+fn weight_at(gid: vec3<u32>, nwg: vec3<u32>) -> WeightAt {
+    var a: WeightAt;
+    a.n = gid.x + gid.y * nwg.x * 64u;
+    a.inside = a.n < p.cy * p.cx * p.k;
+    a.j = a.n % p.k;
+    a.i = (a.n / p.k) % p.cx;
+    a.o = a.n / (p.k * p.cx);
+    return a;
 }
 
 // dst [CX, K, CY] := w [CY, CX, K].
 @compute @workgroup_size(64)
 fn weights_ci_k_co(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = weight_index(gid, nwg);
-    if n >= p.cy * p.cx * p.k {
-        return;
+    let a = weight_at(gid, nwg);
+    if a.inside {
+        dst[(a.i * p.k + a.j) * p.cy + a.o] = w[a.n];
     }
-    let j = n % p.k;
-    let i = (n / p.k) % p.cx;
-    let o = n / (p.k * p.cx);
-    dst[(i * p.k + j) * p.cy + o] = w[n];
 }
 
 // dst [CY, K, CX] := w [CY, CX, K].
 @compute @workgroup_size(64)
 fn weights_co_k_ci(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let n = weight_index(gid, nwg);
-    if n >= p.cy * p.cx * p.k {
-        return;
+    let a = weight_at(gid, nwg);
+    if a.inside {
+        dst[(a.o * p.k + a.j) * p.cx + a.i] = w[a.n];
     }
-    let j = n % p.k;
-    let i = (n / p.k) % p.cx;
-    let o = n / (p.k * p.cx);
-    dst[(o * p.k + j) * p.cx + i] = w[n];
 }
 
 // acc[4 q + l] += w4[row + min(q0 + q, last)][l] * v for q < BR / 4: `forward_window`'s
