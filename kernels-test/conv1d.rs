@@ -172,11 +172,10 @@ const VARIANT_SHAPES: [(Kind, [usize; 7]); 14] = [
     (Kind::Transposed, [2, 12, 20, 8, 3, 1, 1]),
 ];
 
-/// The rearranged-weight window variant runs where it applies (both entries, the weights
-/// rearranged first) instead of falling back to the default.
-#[test]
-fn the_rearranged_weight_windows_run_where_they_apply() {
-    let _forced = adaplan::gpu::tune::force(conv1d::FAMILY, "window-wt-br8-wg8".into());
+/// The kernels that ran for a forward and an input gradient at a window-friendly shape (2 x 8
+/// x 16 in, 12 channels out, k 5) with the conv variant `label` forced.
+fn kernels_run_by(label: &str) -> Vec<String> {
+    let _forced = adaplan::gpu::tune::force(conv1d::FAMILY, label.into());
     let cx = ctx();
     let up = |n: &str, s: &[usize]| cx.zeros(n, s, adaplan::gpu::DType::F32).unwrap();
     let (x, w, y) = (
@@ -186,23 +185,39 @@ fn the_rearranged_weight_windows_run_where_they_apply() {
     );
     let ((), _) = cx
         .profiled(|| {
-            let mut bt = cx.batch("window-wt");
+            let mut bt = cx.batch(label);
             conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2))?;
             conv1d::input_grad(cx, &mut bt, &y, &w, &x, conv1d::Geom::new(1, 2), false)?;
             bt.run()
         })
         .unwrap();
-    let ran: Vec<String> = cx.kernel_stats().into_iter().map(|(n, _)| n).collect();
-    for k in [
-        "conv1d::weights_ci_k_co",
-        "conv1d::forward_window_wt",
-        "conv1d::weights_co_k_ci",
-        "conv1d::transposed_window_wt",
-    ] {
-        assert!(
-            ran.iter().any(|r| r.starts_with(k)),
-            "{k} did not run: {ran:?}"
-        );
+    cx.kernel_stats().into_iter().map(|(n, _)| n).collect()
+}
+
+/// The rearranged-weight window variant and the whole-row variant run where they apply (the
+/// former's weights rearranged first) instead of falling back to the default.
+#[test]
+fn the_window_and_row_variants_run_where_they_apply() {
+    let cases: [(&str, &[&str]); 2] = [
+        (
+            "window-wt-br8-wg8",
+            &[
+                "conv1d::weights_ci_k_co",
+                "conv1d::forward_window_wt",
+                "conv1d::weights_co_k_ci",
+                "conv1d::transposed_window_wt",
+            ],
+        ),
+        ("rows-br8-wg8", &["conv1d::forward_rows"]),
+    ];
+    for (label, want) in cases {
+        let ran = kernels_run_by(label);
+        for k in want {
+            assert!(
+                ran.iter().any(|r| r.starts_with(k)),
+                "{label}: {k} did not run: {ran:?}"
+            );
+        }
     }
 }
 
@@ -367,13 +382,16 @@ fn bad_conv_shapes_are_named_errors() {
 }
 
 /// GFLOP/s of the three conv entries at a U-Net shape, best of 5: run by hand with
-/// `CONV_BENCH=B,C,L cargo test --test kernels conv_bench -- --ignored --nocapture`.
+/// `CONV_BENCH=B,C,L [CONV_FORCE=label] [CONV_REPS=n] cargo test --test kernels conv_bench -- --ignored --nocapture`.
 #[test]
 #[ignore = "a timing probe, not a check"]
 fn conv_bench() {
     let spec = std::env::var("CONV_BENCH").unwrap_or_else(|_| "16,512,8".into());
     let v: Vec<usize> = spec.split(',').map(|s| s.parse().unwrap()).collect();
     let (b, ch, l) = (v[0], v[1], v[2]);
+    let _forced = std::env::var("CONV_FORCE")
+        .ok()
+        .map(|label| adaplan::gpu::tune::force(conv1d::FAMILY, label));
     let cx = ctx();
     let up = |n: &str, s: &[usize]| cx.upload_f32(n, s, &data(s.iter().product(), 3)).unwrap();
     let (x, w, y) = (
@@ -405,7 +423,8 @@ fn conv_bench() {
     ];
     for (name, rec) in runs {
         let mut best = f64::MAX;
-        for _ in 0..5 {
+        let reps = std::env::var("CONV_REPS").map_or(5, |r| r.parse().unwrap());
+        for _ in 0..reps {
             let t0 = std::time::Instant::now();
             run(name, |bt| rec(bt));
             best = best.min(t0.elapsed().as_secs_f64());

@@ -120,6 +120,21 @@ fn run_variant(v: Variant, s: Shape, inp: &Inputs, post: (bool, bool)) -> (Vec<V
     (out.read(), n)
 }
 
+/// Whether forcing variant `v` at shape `s` runs the kernel entry named `entry`.
+fn runs_entry(v: Variant, s: Shape, entry: &str) -> bool {
+    let inp = Inputs::new(s, 7);
+    let ((), _) = ctx()
+        .profiled(|| {
+            run_variant(v, s, &inp, (true, true));
+            Ok(())
+        })
+        .unwrap();
+    ctx()
+        .kernel_stats()
+        .iter()
+        .any(|(k, _)| k.starts_with(entry))
+}
+
 /// Equal bit for bit (NaN included: the wide tensor stays NaN outside the copy).
 fn same_bits(a: &[f32], b: &[f32]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
@@ -183,7 +198,12 @@ fn every_fused_variant_writes_the_split_kernels_bits() {
             for &v in &Variant::all()[1..] {
                 let what = format!("{} {s:?} {post:?}", v.label());
                 let (got, n) = run_variant(v, s, &inp, post);
-                assert_eq!(n, 1, "{what}: dispatches");
+                // the row entry holds whole rows of up to 16 positions, a multiple of 4; where
+                // it cannot, the forced label runs the block's default
+                let rows_apply = s.l % 4 == 0 && s.l <= 16;
+                if !matches!(v, Variant::FusedRows { .. }) || rows_apply {
+                    assert_eq!(n, 1, "{what}: dispatches");
+                }
                 for (i, name) in ["z", "y", "stats", "act", "wide"].iter().enumerate() {
                     if i < 4 {
                         assert!(got[i].iter().all(|v| v.is_finite()), "{what}: {name}");
@@ -194,6 +214,16 @@ fn every_fused_variant_writes_the_split_kernels_bits() {
             }
         }
     }
+}
+
+/// The row entry runs where whole rows fit it (the quick U-Net's block, a row of 12 with a
+/// group of 6 channels cut into blocks of 4 and 2), and not on a row of 5.
+#[test]
+fn the_row_entry_runs_where_rows_fit() {
+    let rows = Variant::FusedRows { br: 4, wg: 8 };
+    assert!(runs_entry(rows, SHAPES[1], "conv_norm::forward_norm_rows"));
+    assert!(runs_entry(rows, SHAPES[4], "conv_norm::forward_norm_rows"));
+    assert!(!runs_entry(rows, SHAPES[0], "conv_norm::forward_norm_rows"));
 }
 
 #[test]

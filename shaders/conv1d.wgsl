@@ -684,6 +684,81 @@ fn forward_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
     store_blocked(&acc, cols, p.b0 * p.ly, o0, p.c1, p.cy, p.ly);
 }
 
+// `Rows` (forward_uniform's windows and chunks): an invocation owns a whole row of the chunk,
+// LQ vec4s of positions (stride 1, same length in and out, 4 LQ long), for BR output channels.
+// Every weight it gathers then feeds 4 LQ positions instead of 4: on lavapipe each such load is
+// a gather although all lanes read the same weight (docs/kernels.md), so this is the load the
+// block amortises. Each output sums channels outer, taps inner, as forward_blocked does, and
+// taps past the row's ends multiply a zero as there: the two agree bit for bit.
+const MAX_LQ: u32 = 4u;
+override LQ: u32 = 4u;
+
+// The row block's sums of tap j for summed channel i, the row's values in x (position m at
+// index m + 4, zeros outside the row). One function per tap, called with a constant j (below):
+// a loop over taps would be too large for the shader compiler to unroll at every block size,
+// and then x would be indexed at run time.
+fn rows_tap(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, x: array<f32, 24>, wrow: array<u32, MAX_BR>, i: u32, j: u32) {
+    for (var u = 0u; u < BR; u++) {
+        let wv = vec4(wu_at(wrow[u] + i * KT + j));
+        for (var q = 0u; q < LQ; q++) {
+            // position 4 q + v + j - PT sits at index 4 q + v + j - PT + 4
+            let s = 4u * q + j + 4u - PT;
+            (*acc)[q][u] = fma(wv, vec4(x[s], x[s + 1u], x[s + 2u], x[s + 3u]), (*acc)[q][u]);
+        }
+    }
+}
+
+// The sums of chunk row `row` (all 4 LQ positions) for the BR channels whose weight rows start
+// at `wrow` (in wu): summed channels outer, taps inner. Shared with conv_norm.wgsl's rows entry.
+fn row_sums(row: u32, wrow: array<u32, MAX_BR>) -> array<array<vec4<f32>, MAX_BR>, MAX_LQ> {
+    var acc: array<array<vec4<f32>, MAX_BR>, MAX_LQ>;
+    for (var i = 0u; i < p.cx; i++) {
+        var x: array<f32, 24>;
+        for (var q = 0u; q < LQ; q++) {
+            let v = su[(row * p.cx + i) * LQ + q];
+            x[4u * q + 4u] = v.x;
+            x[4u * q + 5u] = v.y;
+            x[4u * q + 6u] = v.z;
+            x[4u * q + 7u] = v.w;
+        }
+        // the taps in order (KT <= MAX_K = 8)
+        rows_tap(&acc, x, wrow, i, 0u);
+        if KT > 1u { rows_tap(&acc, x, wrow, i, 1u); }
+        if KT > 2u { rows_tap(&acc, x, wrow, i, 2u); }
+        if KT > 3u { rows_tap(&acc, x, wrow, i, 3u); }
+        if KT > 4u { rows_tap(&acc, x, wrow, i, 4u); }
+        if KT > 5u { rows_tap(&acc, x, wrow, i, 5u); }
+        if KT > 6u { rows_tap(&acc, x, wrow, i, 6u); }
+        if KT > 7u { rows_tap(&acc, x, wrow, i, 7u); }
+    }
+    return acc;
+}
+
+// dst [B, CY, L] (+)= acc (+ bias) for chunk row `row`, channels c0 + u below `end`.
+fn store_row(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, row: u32, c0: u32, end: u32) {
+    for (var q = 0u; q < LQ; q++) {
+        for (var u = 0u; u < BR; u++) {
+            let ch = c0 + u;
+            if ch < end {
+                let at = ((p.b0 + row) * p.cy + ch) * p.ly + 4u * q;
+                for (var v = 0u; v < 4u; v++) {
+                    put(at + v, ch, (*acc)[q][u][v]);
+                }
+            }
+        }
+    }
+}
+
+@compute @workgroup_size(WG)
+fn forward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = p.c0 + wid.y * BR;
+    let r = wid.x * WG + lid;
+    var acc = row_sums(min(r, p.b - 1u), rows(o0 - p.c0, p.c1 - p.c0, p.cx * KT));
+    if r < p.b {
+        store_row(&acc, r, o0, p.c1);
+    }
+}
+
 // su = the chunk's y rows, wu = the weight rows of summed channels c0..c1.
 @compute @workgroup_size(WG)
 fn transposed_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

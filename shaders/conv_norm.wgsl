@@ -179,3 +179,26 @@ fn forward_norm_serial(@builtin(global_invocation_id) gid: vec3<u32>) {
         norm_act_at(b, grp * cpg + i / p.ly, i % p.ly, ms);
     }
 }
+
+// `FusedRows` (for CPU adapters): `FusedSerial` with conv1d.wgsl's row sums, BR channels of the
+// group at a time over the whole row (4 LQ positions), so each weight gathered feeds the row.
+@compute @workgroup_size(WG)
+fn forward_norm_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let cpg = p.cy / p.g;
+    let ng = (p.c1 - p.c0) / cpg;
+    if gid.x >= p.b * ng {
+        return;
+    }
+    let row = gid.x / ng;
+    let grp = p.c0 / cpg + gid.x % ng;
+    let end = (grp + 1u) * cpg;
+    for (var c = grp * cpg; c < end; c += BR) {
+        var acc = row_sums(row, rows(c - p.c0, p.c1 - p.c0, p.cx * KT));
+        store_row(&acc, row, c, end);
+    }
+    let b = p.b0 + row;
+    let ms = group_moments(b, grp);
+    for (var i = 0u; i < cpg * p.ly; i++) {
+        norm_act_at(b, grp * cpg + i / p.ly, i % p.ly, ms);
+    }
+}

@@ -189,6 +189,10 @@ pub enum Variant {
     /// lane and a uniform one as a vector gather (docs/kernels.md). One chunk agrees with
     /// `Blocked` bit for bit; a later chunk of summed channels or batch rows adds its partial sum.
     Uniform { br: u32, wg: u32 },
+    /// `Uniform`'s windows and chunks for the forward, with a whole row of positions (4 LQ,
+    /// LQ <= 4; stride 1, same length in and out) x `br` channels per invocation, so each
+    /// weight it gathers feeds the row's positions instead of 4 (`forward_rows`).
+    Rows { br: u32, wg: u32 },
     /// 64 output channels x 64 columns per workgroup of 256 invocations, each input-channel
     /// chunk staged in workgroup memory (`forward_tiled`; the forward entry, k <= 5): the GPU
     /// form. On a CPU adapter its barriers cost more than the reuse saves, which the tuner
@@ -198,6 +202,8 @@ pub enum Variant {
 
 /// Taps the blocked and window entries hold per invocation (the shader's MAX_K).
 pub(crate) const MAX_K: u32 = 8;
+/// Vec4s of positions a `Rows` invocation holds (the shader's MAX_LQ).
+const MAX_LQ: u32 = 4;
 /// Taps the tiled entry's workgroup tiles hold (the shader's TILE_K), and its tile edge.
 const TILE_K: u32 = 5;
 const TILE: u32 = 64;
@@ -210,6 +216,7 @@ impl crate::gpu::tune::Variant for Variant {
             Variant::Window { br, wg } => format!("window-br{br}-wg{wg}"),
             Variant::WindowT { br, wg } => format!("window-wt-br{br}-wg{wg}"),
             Variant::Uniform { br, wg } => format!("uniform-br{br}-wg{wg}"),
+            Variant::Rows { br, wg } => format!("rows-br{br}-wg{wg}"),
             Variant::Tiled => "tiled".into(),
         }
     }
@@ -225,12 +232,16 @@ impl Variant {
         static ALL: std::sync::OnceLock<Vec<Variant>> = std::sync::OnceLock::new();
         ALL.get_or_init(|| {
             let mut v = vec![Variant::Direct, Variant::Tiled];
-            for br in [4, 8, 16] {
-                for wg in [8, 32, 64] {
+            for wg in [8, 32, 64] {
+                for br in [4, 8, 16] {
                     v.push(Variant::Blocked { br, wg });
                     v.push(Variant::Window { br, wg });
                     v.push(Variant::Uniform { br, wg });
                     v.push(Variant::WindowT { br, wg });
+                }
+                // a row of up to 16 positions x br channels: past 32 sums an invocation spills
+                for br in [2, 4, 8] {
+                    v.push(Variant::Rows { br, wg });
                 }
             }
             v
@@ -263,6 +274,11 @@ impl Variant {
                     && blocked.is_multiple_of(4)
                     && Variant::Window { br, wg }.applies(e, p)
             }
+            Variant::Rows { br, wg } => {
+                e == Entry::Forward
+                    && p.lx <= 4 * MAX_LQ
+                    && Variant::Window { br, wg }.applies(e, p)
+            }
             Variant::Tiled => e == Entry::Forward && p.k <= TILE_K,
         }
     }
@@ -286,6 +302,7 @@ impl Variant {
             (Variant::Uniform { .. }, Entry::Forward) => "forward_uniform",
             (Variant::Uniform { .. }, Entry::Transposed) => "transposed_uniform",
             (Variant::Uniform { .. }, Entry::WeightGrad) => "weight_grad_uniform",
+            (Variant::Rows { .. }, _) => "forward_rows",
             // not applicable (`applies`); never launched
             (Variant::Window { .. }, _) => "transposed_window",
             (Variant::WindowT { .. }, _) => "transposed_window_wt",
@@ -307,7 +324,7 @@ impl Variant {
             bail!("conv1d: variant {self:?} does not apply to {e:?} on {p:?}");
         }
         let (mut channels, ncol) = e.extent(p);
-        if let (Variant::Uniform { .. }, Entry::Forward) = (self, e) {
+        if let (Variant::Uniform { .. } | Variant::Rows { .. }, Entry::Forward) = (self, e) {
             channels = p.c1 - p.c0;
         }
         let taps = |c: &mut Vec<(&'static str, f64)>| {
@@ -335,6 +352,14 @@ impl Variant {
                 let mut c = Vec::new();
                 taps(&mut c);
                 (c, TILE, TILE)
+            }
+            Variant::Rows { br, wg } => {
+                let lq = (p.ly / 4) as f64;
+                let mut c = vec![("WG", wg as f64), ("BR", br as f64), ("PT", p.pad as f64)];
+                taps(&mut c);
+                c.push(("LQ", lq));
+                // one invocation per row: ncol / ly rows
+                (c, wg * p.ly, br)
             }
         };
         let x = ncol.div_ceil(per_group as usize);
@@ -394,7 +419,7 @@ impl Variant {
         if let Variant::WindowT { .. } = self {
             return self.plan_wt(ctx, e, p, binds, one).map(Some);
         }
-        if !matches!(self, Variant::Uniform { .. }) {
+        if !matches!(self, Variant::Uniform { .. } | Variant::Rows { .. }) {
             return Ok(Some(vec![one(*p, self.bindings(binds))?]));
         }
         let Some(windows) = uniform_windows(ctx, e, p, binds)? else {
@@ -632,7 +657,7 @@ fn variant(ctx: &GpuContext, e: Entry, p: &Params, binds: &[(u32, Bind)]) -> Res
     let applies = |v: Variant| {
         v.applies(e, p)
             && (vec4_source || !matches!(v, Variant::Window { .. } | Variant::WindowT { .. }))
-            && (!matches!(v, Variant::Uniform { .. })
+            && (!matches!(v, Variant::Uniform { .. } | Variant::Rows { .. })
                 || *windows
                     .get_or_init(|| matches!(uniform_windows(ctx, e, p, binds), Ok(Some(_)))))
     };
@@ -679,6 +704,7 @@ fn record(batch: &mut Batch, v: Variant, e: Entry, plan: &Option<Vec<Launch>>) -
         let q = &l.params;
         let summed = match (v, e) {
             (Variant::Uniform { .. }, Entry::Forward | Entry::Transposed) => q.c1 - q.c0,
+            (Variant::Rows { .. }, Entry::Forward) => q.c1 - q.c0,
             _ => q.cy,
         };
         batch.dispatch(&l.kernel, Some(bytemuck::bytes_of(q)), &l.binds, l.groups)?;

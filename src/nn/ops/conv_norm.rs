@@ -38,6 +38,10 @@ pub enum Variant {
     /// is the group's channels (in blocks of up to 16), so at up to 16 channels a group no row
     /// of it is wasted.
     FusedSerial { wg: u32 },
+    /// `forward_norm_rows`: `FusedSerial` with each invocation summing `br` of its group's
+    /// channels over the whole row at a time (`conv1d::Variant::Rows`' sums: rows of up to 16
+    /// positions, a multiple of 4), so each weight it gathers feeds the row, not 4 positions.
+    FusedRows { br: u32, wg: u32 },
 }
 
 impl tune::Variant for Variant {
@@ -47,6 +51,7 @@ impl tune::Variant for Variant {
             Variant::Fused { br, wg } => format!("fused-br{br}-wg{wg}"),
             Variant::FusedUniform { br, wg } => format!("fused-uniform-br{br}-wg{wg}"),
             Variant::FusedSerial { wg } => format!("fused-serial-wg{wg}"),
+            Variant::FusedRows { br, wg } => format!("fused-rows-br{br}-wg{wg}"),
         }
     }
 }
@@ -64,6 +69,9 @@ impl Variant {
             }
             for wg in [8, 32] {
                 v.push(Variant::FusedSerial { wg });
+                for br in [2, 4] {
+                    v.push(Variant::FusedRows { br, wg });
+                }
             }
             v
         })
@@ -73,7 +81,9 @@ impl Variant {
     fn shape(self, p: &Params) -> Option<(u32, u32)> {
         match self {
             Variant::Split => None,
-            Variant::Fused { br, wg } | Variant::FusedUniform { br, wg } => Some((br, wg)),
+            Variant::Fused { br, wg }
+            | Variant::FusedUniform { br, wg }
+            | Variant::FusedRows { br, wg } => Some((br, wg)),
             Variant::FusedSerial { wg } => Some(((p.cy / p.g).min(MAX_BR), wg)),
         }
     }
@@ -192,7 +202,12 @@ fn plan(ctx: &GpuContext, v: Variant, p: &Params, blk: &Block) -> Result<Option<
         Variant::Fused { .. } => STORAGE_BUFFERS,
         _ => STORAGE_BUFFERS - 2,
     };
-    let serial_entry = matches!(v, Variant::FusedSerial { .. });
+    let serial_entry = matches!(v, Variant::FusedSerial { .. } | Variant::FusedRows { .. });
+    // the row entry holds a whole row in registers, its taps within 4 of the row's ends
+    let row_fits = p.ly.is_multiple_of(4) && p.ly <= 16 && p.pad <= 4 && p.k <= p.pad + 5;
+    if matches!(v, Variant::FusedRows { .. }) && !row_fits {
+        return Ok(None);
+    }
     // the serial entry's invocations each take a whole group: no workgroup to fill
     let gpw = if serial_entry {
         1
@@ -286,10 +301,14 @@ fn kernel(ctx: &GpuContext, v: Variant, p: &Params) -> Result<Arc<Kernel>> {
         Variant::Fused { .. } => "forward_norm",
         Variant::FusedUniform { .. } => "forward_norm_uniform",
         Variant::FusedSerial { .. } => "forward_norm_serial",
+        Variant::FusedRows { .. } => "forward_norm_rows",
         Variant::Split => bail!("conv_norm: the split variant has no kernel of its own"),
     };
     let (br, wg) = v.shape(p).expect("a fused variant");
-    let consts = [("WG", wg as f64), ("BR", br as f64), ("KT", p.k as f64)];
+    let mut consts = vec![("WG", wg as f64), ("BR", br as f64), ("KT", p.k as f64)];
+    if let Variant::FusedRows { .. } = v {
+        consts.extend([("LQ", (p.ly / 4) as f64), ("PT", p.pad as f64)]);
+    }
     ctx.kernel(SHADER, entry, &consts)
 }
 
