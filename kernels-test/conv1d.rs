@@ -208,7 +208,10 @@ fn the_window_and_row_variants_run_where_they_apply() {
                 "conv1d::transposed_window_wt",
             ],
         ),
-        ("rows-br8-wg8", &["conv1d::forward_rows"]),
+        (
+            "rows-br8-wg8",
+            &["conv1d::forward_rows", "conv1d::transposed_rows"],
+        ),
     ];
     for (label, want) in cases {
         let ran = kernels_run_by(label);
@@ -437,10 +440,10 @@ fn conv_bench() {
     }
 }
 
-/// Convs too big for one 64 KiB uniform window: the uniform variant cuts them into chunks (the
-/// batch rows, the output channels, and the summed channels and rows that it resumes) and still
-/// agrees bit for bit with the blocked variant, and both with the CPU loop. Both kinds, with
-/// biases on both sides of the cut sums.
+/// Convs too big for one 64 KiB uniform window: the uniform and row variants cut them into
+/// chunks (the batch rows, the output channels, and the summed channels and rows that they
+/// resume) and still agree bit for bit with the blocked variant, and all with the CPU loop.
+/// Both kinds, with biases on both sides of the cut sums.
 #[test]
 fn uniform_windows_cut_big_convs_and_agree_bit_for_bit() {
     use adaplan::gpu::tune;
@@ -465,11 +468,14 @@ fn uniform_windows_cut_big_convs_and_agree_bit_for_bit() {
             let _f = tune::force(conv1d::FAMILY, "blocked-br8-wg32".into());
             against_cpu(kind, c)
         };
-        let _f = tune::force(conv1d::FAMILY, "uniform-br8-wg8".into());
-        assert!(
-            against_cpu(kind, c) == blocked,
-            "{c:?}: uniform differs from blocked"
-        );
+        // the whole-row variant in the same chunks (the stride-2 shape runs the default)
+        for label in ["uniform-br8-wg8", "rows-br4-wg8"] {
+            let _f = tune::force(conv1d::FAMILY, label.into());
+            assert!(
+                against_cpu(kind, c) == blocked,
+                "{c:?}: {label} differs from blocked"
+            );
+        }
     }
     // the first shape's forward: 2 batch chunks x 2 output-channel chunks (a fallback would be 1)
     let _f = tune::force(conv1d::FAMILY, "uniform-br8-wg8".into());

@@ -693,54 +693,65 @@ fn forward_uniform(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
 const MAX_LQ: u32 = 4u;
 override LQ: u32 = 4u;
 
-// The row block's sums of tap j for summed channel i, the row's values in x (position m at
-// index m + 4, zeros outside the row). One function per tap, called with a constant j (below):
-// a loop over taps would be too large for the shader compiler to unroll at every block size,
-// and then x would be indexed at run time.
-fn rows_tap(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, x: array<f32, 24>, wrow: array<u32, MAX_BR>, i: u32, j: u32) {
+// The row block's sums of tap j of one summed channel: weights wu_at(wrow[u] + wbase + j), the
+// row's values in x (position m at index m + 4, zeros outside the row). `forward`: output m
+// reads m + j - PT; the transposed entry: m + PT - j. Called once per tap with a constant j
+// (rows_taps): a loop over taps is too large for the shader compiler to unroll at some block
+// sizes, and x is then indexed at run time.
+fn rows_tap(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, x: array<f32, 24>, wrow: array<u32, MAX_BR>, wbase: u32, j: u32, forward: bool) {
+    let s0 = select(PT + 4u - j, j + 4u - PT, forward);
     for (var u = 0u; u < BR; u++) {
-        let wv = vec4(wu_at(wrow[u] + i * KT + j));
+        let wv = vec4(wu_at(wrow[u] + wbase + j));
         for (var q = 0u; q < LQ; q++) {
-            // position 4 q + v + j - PT sits at index 4 q + v + j - PT + 4
-            let s = 4u * q + j + 4u - PT;
+            let s = 4u * q + s0;
             (*acc)[q][u] = fma(wv, vec4(x[s], x[s + 1u], x[s + 2u], x[s + 3u]), (*acc)[q][u]);
         }
     }
 }
 
-// The sums of chunk row `row` (all 4 LQ positions) for the BR channels whose weight rows start
-// at `wrow` (in wu): summed channels outer, taps inner. Shared with conv_norm.wgsl's rows entry.
+// Every tap of one summed channel, in order (KT <= MAX_K = 8).
+fn rows_taps(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, x: array<f32, 24>, wrow: array<u32, MAX_BR>, wbase: u32, forward: bool) {
+    rows_tap(acc, x, wrow, wbase, 0u, forward);
+    if KT > 1u { rows_tap(acc, x, wrow, wbase, 1u, forward); }
+    if KT > 2u { rows_tap(acc, x, wrow, wbase, 2u, forward); }
+    if KT > 3u { rows_tap(acc, x, wrow, wbase, 3u, forward); }
+    if KT > 4u { rows_tap(acc, x, wrow, wbase, 4u, forward); }
+    if KT > 5u { rows_tap(acc, x, wrow, wbase, 5u, forward); }
+    if KT > 6u { rows_tap(acc, x, wrow, wbase, 6u, forward); }
+    if KT > 7u { rows_tap(acc, x, wrow, wbase, 7u, forward); }
+}
+
+// Channel c of chunk row `row` in su (rows of `channels` channels of 4 LQ positions), with 4
+// zeros either side: position m at index m + 4.
+fn row_window(row: u32, channels: u32, c: u32) -> array<f32, 24> {
+    var x: array<f32, 24>;
+    for (var q = 0u; q < LQ; q++) {
+        let v = su[(row * channels + c) * LQ + q];
+        x[4u * q + 4u] = v.x;
+        x[4u * q + 5u] = v.y;
+        x[4u * q + 6u] = v.z;
+        x[4u * q + 7u] = v.w;
+    }
+    return x;
+}
+
+// The forward's sums of chunk row `row` (all 4 LQ positions) for the BR channels whose weight
+// rows start at `wrow` (in wu): summed channels outer, taps inner. Shared with conv_norm.wgsl.
 fn row_sums(row: u32, wrow: array<u32, MAX_BR>) -> array<array<vec4<f32>, MAX_BR>, MAX_LQ> {
     var acc: array<array<vec4<f32>, MAX_BR>, MAX_LQ>;
     for (var i = 0u; i < p.cx; i++) {
-        var x: array<f32, 24>;
-        for (var q = 0u; q < LQ; q++) {
-            let v = su[(row * p.cx + i) * LQ + q];
-            x[4u * q + 4u] = v.x;
-            x[4u * q + 5u] = v.y;
-            x[4u * q + 6u] = v.z;
-            x[4u * q + 7u] = v.w;
-        }
-        // the taps in order (KT <= MAX_K = 8)
-        rows_tap(&acc, x, wrow, i, 0u);
-        if KT > 1u { rows_tap(&acc, x, wrow, i, 1u); }
-        if KT > 2u { rows_tap(&acc, x, wrow, i, 2u); }
-        if KT > 3u { rows_tap(&acc, x, wrow, i, 3u); }
-        if KT > 4u { rows_tap(&acc, x, wrow, i, 4u); }
-        if KT > 5u { rows_tap(&acc, x, wrow, i, 5u); }
-        if KT > 6u { rows_tap(&acc, x, wrow, i, 6u); }
-        if KT > 7u { rows_tap(&acc, x, wrow, i, 7u); }
+        rows_taps(&acc, row_window(row, p.cx, i), wrow, i * KT, true);
     }
     return acc;
 }
 
-// dst [B, CY, L] (+)= acc (+ bias) for chunk row `row`, channels c0 + u below `end`.
-fn store_row(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, row: u32, c0: u32, end: u32) {
+// dst [B, C, L] (+)= acc (+ bias) for chunk row `row`, channels c0 + u below `end`.
+fn store_row(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, row: u32, c0: u32, end: u32, c: u32, l: u32) {
     for (var q = 0u; q < LQ; q++) {
         for (var u = 0u; u < BR; u++) {
             let ch = c0 + u;
             if ch < end {
-                let at = ((p.b0 + row) * p.cy + ch) * p.ly + 4u * q;
+                let at = ((p.b0 + row) * c + ch) * l + 4u * q;
                 for (var v = 0u; v < 4u; v++) {
                     put(at + v, ch, (*acc)[q][u][v]);
                 }
@@ -755,7 +766,32 @@ fn forward_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     let r = wid.x * WG + lid;
     var acc = row_sums(min(r, p.b - 1u), rows(o0 - p.c0, p.c1 - p.c0, p.cx * KT));
     if r < p.b {
-        store_row(&acc, r, o0, p.c1);
+        store_row(&acc, r, o0, p.c1, p.cy, p.ly);
+    }
+}
+
+// `Rows` for the transposed entry (stride 1): su = the chunk's y rows, wu = the weight rows of
+// summed channels c0..c1, which a later chunk resumes as transposed_uniform does.
+@compute @workgroup_size(WG)
+fn transposed_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i0 = wid.y * BR;
+    let r = wid.x * WG + lid;
+    let row = min(r, p.b - 1u);
+    let wcol = rows(i0, p.cx, KT);
+    var acc: array<array<vec4<f32>, MAX_BR>, MAX_LQ>;
+    if (p.flags & RESUME) != 0u {
+        for (var q = 0u; q < LQ; q++) {
+            for (var u = 0u; u < BR; u++) {
+                let at = ((p.b0 + row) * p.cx + min(i0 + u, p.cx - 1u)) * p.lx + 4u * q;
+                acc[q][u] = vec4(dst[at], dst[at + 1u], dst[at + 2u], dst[at + 3u]);
+            }
+        }
+    }
+    for (var o = p.c0; o < p.c1; o++) {
+        rows_taps(&acc, row_window(row, p.cy, o), wcol, (o - p.c0) * p.cx * KT, false);
+    }
+    if r < p.b {
+        store_row(&acc, r, i0, p.cx, p.cx, p.lx);
     }
 }
 

@@ -194,7 +194,7 @@ fn forward_norm_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
     let end = (grp + 1u) * cpg;
     for (var c = grp * cpg; c < end; c += BR) {
         var acc = row_sums(row, rows(c - p.c0, p.c1 - p.c0, p.cx * KT));
-        store_row(&acc, row, c, end);
+        store_row(&acc, row, c, end, p.cy, p.ly);
     }
     let b = p.b0 + row;
     let ms = group_moments(b, grp);

@@ -189,9 +189,10 @@ pub enum Variant {
     /// lane and a uniform one as a vector gather (docs/kernels.md). One chunk agrees with
     /// `Blocked` bit for bit; a later chunk of summed channels or batch rows adds its partial sum.
     Uniform { br: u32, wg: u32 },
-    /// `Uniform`'s windows and chunks for the forward, with a whole row of positions (4 LQ,
-    /// LQ <= 4; stride 1, same length in and out) x `br` channels per invocation, so each
-    /// weight it gathers feeds the row's positions instead of 4 (`forward_rows`).
+    /// `Uniform`'s windows and chunks for the forward and transposed entries, with a whole row
+    /// of positions (4 LQ, LQ <= 4; stride 1, same length in and out) x `br` channels per
+    /// invocation, so each weight it gathers feeds the row's positions instead of 4
+    /// (`forward_rows`, `transposed_rows`).
     Rows { br: u32, wg: u32 },
     /// 64 output channels x 64 columns per workgroup of 256 invocations, each input-channel
     /// chunk staged in workgroup memory (`forward_tiled`; the forward entry, k <= 5): the GPU
@@ -275,7 +276,7 @@ impl Variant {
                     && Variant::Window { br, wg }.applies(e, p)
             }
             Variant::Rows { br, wg } => {
-                e == Entry::Forward
+                e != Entry::WeightGrad
                     && p.lx <= 4 * MAX_LQ
                     && Variant::Window { br, wg }.applies(e, p)
             }
@@ -302,7 +303,8 @@ impl Variant {
             (Variant::Uniform { .. }, Entry::Forward) => "forward_uniform",
             (Variant::Uniform { .. }, Entry::Transposed) => "transposed_uniform",
             (Variant::Uniform { .. }, Entry::WeightGrad) => "weight_grad_uniform",
-            (Variant::Rows { .. }, _) => "forward_rows",
+            (Variant::Rows { .. }, Entry::Forward) => "forward_rows",
+            (Variant::Rows { .. }, _) => "transposed_rows",
             // not applicable (`applies`); never launched
             (Variant::Window { .. }, _) => "transposed_window",
             (Variant::WindowT { .. }, _) => "transposed_window_wt",
@@ -704,7 +706,7 @@ fn record(batch: &mut Batch, v: Variant, e: Entry, plan: &Option<Vec<Launch>>) -
         let q = &l.params;
         let summed = match (v, e) {
             (Variant::Uniform { .. }, Entry::Forward | Entry::Transposed) => q.c1 - q.c0,
-            (Variant::Rows { .. }, Entry::Forward) => q.c1 - q.c0,
+            (Variant::Rows { .. }, Entry::Forward | Entry::Transposed) => q.c1 - q.c0,
             _ => q.cy,
         };
         batch.dispatch(&l.kernel, Some(bytemuck::bytes_of(q)), &l.binds, l.groups)?;
