@@ -172,8 +172,9 @@ const VARIANT_SHAPES: [(Kind, [usize; 7]); 14] = [
     (Kind::Transposed, [2, 12, 20, 8, 3, 1, 1]),
 ];
 
-/// The kernels that ran for a forward and an input gradient at a window-friendly shape (2 x 8
-/// x 16 in, 12 channels out, k 5) with the conv variant `label` forced.
+/// The kernels that ran for a forward, an input gradient and a weight gradient at a
+/// window-friendly shape (2 x 8 x 16 in, 12 channels out, k 5) with the conv variant `label`
+/// forced.
 fn kernels_run_by(label: &str) -> Vec<String> {
     let _forced = adaplan::gpu::tune::force(conv1d::FAMILY, label.into());
     let cx = ctx();
@@ -188,6 +189,7 @@ fn kernels_run_by(label: &str) -> Vec<String> {
             let mut bt = cx.batch(label);
             conv1d::forward(cx, &mut bt, &x, &w, None, &y, conv1d::Geom::new(1, 2))?;
             conv1d::input_grad(cx, &mut bt, &y, &w, &x, conv1d::Geom::new(1, 2), false)?;
+            conv1d::weight_grad(cx, &mut bt, &y, &x, &w, conv1d::Geom::new(1, 2), false)?;
             bt.run()
         })
         .unwrap();

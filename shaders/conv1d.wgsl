@@ -721,12 +721,17 @@ fn rows_taps(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, x: arr
     if KT > 7u { rows_tap(acc, x, wrow, wbase, 7u, forward); }
 }
 
-// Channel c of chunk row `row` in su (rows of `channels` channels of 4 LQ positions), with 4
-// zeros either side: position m at index m + 4.
-fn row_window(row: u32, channels: u32, c: u32) -> array<f32, 24> {
+// Channel c of chunk row `row` in su (or, `from_w`, wu: rows of `channels` channels of 4 LQ
+// positions), with 4 zeros either side: position m at index m + 4.
+fn row_window(row: u32, channels: u32, c: u32, from_w: bool) -> array<f32, 24> {
     var x: array<f32, 24>;
     for (var q = 0u; q < LQ; q++) {
-        let v = su[(row * channels + c) * LQ + q];
+        var v: vec4<f32>;
+        if from_w {
+            v = wu[(row * channels + c) * LQ + q];
+        } else {
+            v = su[(row * channels + c) * LQ + q];
+        }
         x[4u * q + 4u] = v.x;
         x[4u * q + 5u] = v.y;
         x[4u * q + 6u] = v.z;
@@ -740,7 +745,7 @@ fn row_window(row: u32, channels: u32, c: u32) -> array<f32, 24> {
 fn row_sums(row: u32, wrow: array<u32, MAX_BR>) -> array<array<vec4<f32>, MAX_BR>, MAX_LQ> {
     var acc: array<array<vec4<f32>, MAX_BR>, MAX_LQ>;
     for (var i = 0u; i < p.cx; i++) {
-        rows_taps(&acc, row_window(row, p.cx, i), wrow, i * KT, true);
+        rows_taps(&acc, row_window(row, p.cx, i, false), wrow, i * KT, true);
     }
     return acc;
 }
@@ -788,10 +793,83 @@ fn transposed_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocat
         }
     }
     for (var o = p.c0; o < p.c1; o++) {
-        rows_taps(&acc, row_window(row, p.cy, o), wcol, (o - p.c0) * p.cx * KT, false);
+        rows_taps(&acc, row_window(row, p.cy, o, false), wcol, (o - p.c0) * p.cx * KT, false);
     }
     if r < p.b {
         store_row(&acc, r, i0, p.cx, p.cx, p.lx);
+    }
+}
+
+// `Rows` for the weight gradient (stride 1, rows of 4 LQ positions): an invocation owns one
+// summed channel i x BR output channels x every tap, su = the chunk's y rows (gy), wu = its x
+// rows. Per batch row it gathers the x row once and BR gy rows, each value then feeding KT
+// sums (`weight_grad_uniform` gathers a gy value per 4 sums). Each output sums batch rows
+// outer, positions inner, with taps past the row's ends multiplying a zero, as there.
+fn wg_rows_tap(acc: ptr<function, array<array<f32, MAX_K>, MAX_BR>>, g: ptr<function, array<array<f32, 16>, MAX_BR>>, x: array<f32, 24>, j: u32) {
+    for (var u = 0u; u < BR; u++) {
+        var a = (*acc)[u][j];
+        for (var l = 0u; l < 4u * LQ; l++) {
+            // x position l + j - PT sits at index l + j - PT + 4
+            a = fma((*g)[u][l], x[l + j + 4u - PT], a);
+        }
+        (*acc)[u][j] = a;
+    }
+}
+
+@compute @workgroup_size(WG)
+fn weight_grad_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let o0 = wid.y * BR;
+    let n = wid.x * WG + lid;
+    let i = min(n, p.cx - 1u);
+    let ncol = p.cx * KT;
+    var acc: array<array<f32, MAX_K>, MAX_BR>;
+    if (p.flags & RESUME) != 0u {
+        for (var u = 0u; u < BR; u++) {
+            for (var j = 0u; j < KT; j++) {
+                acc[u][j] = dst[min(o0 + u, p.cy - 1u) * ncol + i * KT + j];
+            }
+        }
+    }
+    for (var b = 0u; b < p.b; b++) {
+        let x = row_window(b, p.cx, i, true);
+        var g: array<array<f32, 16>, MAX_BR>;
+        for (var u = 0u; u < BR; u++) {
+            for (var q = 0u; q < LQ; q++) {
+                let v = su[(b * p.cy + min(o0 + u, p.cy - 1u)) * LQ + q];
+                g[u][4u * q] = v.x;
+                g[u][4u * q + 1u] = v.y;
+                g[u][4u * q + 2u] = v.z;
+                g[u][4u * q + 3u] = v.w;
+            }
+        }
+        // the taps, each with a constant j (KT <= MAX_K = 8)
+        wg_rows_tap(&acc, &g, x, 0u);
+        if KT > 1u { wg_rows_tap(&acc, &g, x, 1u); }
+        if KT > 2u { wg_rows_tap(&acc, &g, x, 2u); }
+        if KT > 3u { wg_rows_tap(&acc, &g, x, 3u); }
+        if KT > 4u { wg_rows_tap(&acc, &g, x, 4u); }
+        if KT > 5u { wg_rows_tap(&acc, &g, x, 5u); }
+        if KT > 6u { wg_rows_tap(&acc, &g, x, 6u); }
+        if KT > 7u { wg_rows_tap(&acc, &g, x, 7u); }
+    }
+    if n < p.cx {
+        for (var u = 0u; u < BR; u++) {
+            let o = o0 + u;
+            if o < p.cy {
+                for (var j = 0u; j < KT; j++) {
+                    let at = o * ncol + i * KT + j;
+                    var prev = 0.0;
+                    if (p.flags & 2u) != 0u {
+                        prev = dst[at];
+                    }
+                    if (p.flags & PARTIAL) != 0u {
+                        dst[at] = acc[u][j];
+                    } else {
+                        dst[at] = prev + acc[u][j];
+                    }
+                }
+            }
+        }
     }
 }
 

@@ -189,10 +189,12 @@ pub enum Variant {
     /// lane and a uniform one as a vector gather (docs/kernels.md). One chunk agrees with
     /// `Blocked` bit for bit; a later chunk of summed channels or batch rows adds its partial sum.
     Uniform { br: u32, wg: u32 },
-    /// `Uniform`'s windows and chunks for the forward and transposed entries, with a whole row
-    /// of positions (4 LQ, LQ <= 4; stride 1, same length in and out) x `br` channels per
-    /// invocation, so each weight it gathers feeds the row's positions instead of 4
-    /// (`forward_rows`, `transposed_rows`).
+    /// `Uniform`'s windows and chunks with whole rows of positions (4 LQ, LQ <= 4; stride 1,
+    /// same length in and out): the forward and transposed entries hold a row x `br` channels
+    /// per invocation, so each weight they gather feeds the row's positions instead of 4
+    /// (`forward_rows`, `transposed_rows`); the weight gradient holds one summed channel x
+    /// `br` output channels x every tap, so each gy value it gathers feeds k sums
+    /// (`weight_grad_rows`).
     Rows { br: u32, wg: u32 },
     /// 64 output channels x 64 columns per workgroup of 256 invocations, each input-channel
     /// chunk staged in workgroup memory (`forward_tiled`; the forward entry, k <= 5): the GPU
@@ -275,10 +277,14 @@ impl Variant {
                     && blocked.is_multiple_of(4)
                     && Variant::Window { br, wg }.applies(e, p)
             }
-            Variant::Rows { br, wg } => {
-                e != Entry::WeightGrad
+            Variant::Rows { .. } => {
+                // whole rows, and the taps of a position within 4 of the row's ends
+                p.stride == 1
+                    && p.lx == p.ly
+                    && p.lx.is_multiple_of(4)
                     && p.lx <= 4 * MAX_LQ
-                    && Variant::Window { br, wg }.applies(e, p)
+                    && p.pad <= 4
+                    && p.k <= p.pad + 5
             }
             Variant::Tiled => e == Entry::Forward && p.k <= TILE_K,
         }
@@ -304,7 +310,8 @@ impl Variant {
             (Variant::Uniform { .. }, Entry::Transposed) => "transposed_uniform",
             (Variant::Uniform { .. }, Entry::WeightGrad) => "weight_grad_uniform",
             (Variant::Rows { .. }, Entry::Forward) => "forward_rows",
-            (Variant::Rows { .. }, _) => "transposed_rows",
+            (Variant::Rows { .. }, Entry::Transposed) => "transposed_rows",
+            (Variant::Rows { .. }, Entry::WeightGrad) => "weight_grad_rows",
             // not applicable (`applies`); never launched
             (Variant::Window { .. }, _) => "transposed_window",
             (Variant::WindowT { .. }, _) => "transposed_window_wt",
@@ -360,8 +367,13 @@ impl Variant {
                 let mut c = vec![("WG", wg as f64), ("BR", br as f64), ("PT", p.pad as f64)];
                 taps(&mut c);
                 c.push(("LQ", lq));
-                // one invocation per row: ncol / ly rows
-                (c, wg * p.ly, br)
+                if e == Entry::WeightGrad {
+                    c.push(("KT", p.k as f64));
+                }
+                // one invocation per row (ncol / ly of them), or per summed channel and its
+                // k taps for the weight gradient
+                let per = if e == Entry::WeightGrad { p.k } else { p.ly };
+                (c, wg * per, br)
             }
         };
         let x = ncol.div_ceil(per_group as usize);
