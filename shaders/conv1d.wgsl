@@ -601,6 +601,19 @@ fn weight_grad_blocked(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_inv
     store_weight_grad(&acc, cols, o0);
 }
 
+// gw[at] (+)= sum, or the running sum alone in a chunk that a later one resumes (PARTIAL).
+fn put_weight_grad(at: u32, sum: f32) {
+    var prev = 0.0;
+    if (p.flags & 2u) != 0u {
+        prev = dst[at];
+    }
+    if (p.flags & PARTIAL) != 0u {
+        dst[at] = sum;
+    } else {
+        dst[at] = prev + sum;
+    }
+}
+
 // gw [CY, CX * K] (+)= acc for (i, j) columns `cols`, channels o0.. of this workgroup.
 fn store_weight_grad(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, o0: u32) {
     let ncol = p.cx * p.k;
@@ -608,16 +621,7 @@ fn store_weight_grad(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u3
         for (var u = 0u; u < BR; u++) {
             let o = o0 + u;
             if cols[v] < ncol && o < p.cy {
-                let at = o * ncol + cols[v];
-                var prev = 0.0;
-                if (p.flags & 2u) != 0u {
-                    prev = dst[at];
-                }
-                if (p.flags & PARTIAL) != 0u {
-                    dst[at] = (*acc)[u][v];
-                } else {
-                    dst[at] = prev + (*acc)[u][v];
-                }
+                put_weight_grad(o * ncol + cols[v], (*acc)[u][v]);
             }
         }
     }
@@ -857,16 +861,7 @@ fn weight_grad_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invoca
             let o = o0 + u;
             if o < p.cy {
                 for (var j = 0u; j < KT; j++) {
-                    let at = o * ncol + i * KT + j;
-                    var prev = 0.0;
-                    if (p.flags & 2u) != 0u {
-                        prev = dst[at];
-                    }
-                    if (p.flags & PARTIAL) != 0u {
-                        dst[at] = acc[u][j];
-                    } else {
-                        dst[at] = prev + acc[u][j];
-                    }
+                    put_weight_grad(o * ncol + i * KT + j, acc[u][j]);
                 }
             }
         }

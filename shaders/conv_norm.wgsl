@@ -157,44 +157,38 @@ fn norm_act_at(b: u32, ch: u32, l: u32, ms: vec2<f32>) {
 // invocation of the workgroup, which costs more than this block's sums at small sizes.
 @compute @workgroup_size(WG)
 fn forward_norm_serial(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let cpg = p.cy / p.g;
-    let ng = (p.c1 - p.c0) / cpg;
-    if gid.x >= p.b * ng {
-        return;
-    }
-    let row = gid.x / ng;
-    let grp = p.c0 / cpg + gid.x % ng;
-    let end = (grp + 1u) * cpg;
-    for (var c = grp * cpg; c < end; c += BR) {
-        let wrow = rows(c - p.c0, p.c1 - p.c0, p.cx * KT);
-        for (var l0 = 0u; l0 < p.ly; l0 += 4u) {
-            let cols = row_columns(row, l0);
-            var acc = forward_sums_uniform(forward_taps(cols), wrow);
-            store_blocked(&acc, cols, p.b0 * p.ly, c, end, p.cy, p.ly);
-        }
-    }
-    let b = p.b0 + row;
-    let ms = group_moments(b, grp);
-    for (var i = 0u; i < cpg * p.ly; i++) {
-        norm_act_at(b, grp * cpg + i / p.ly, i % p.ly, ms);
-    }
+    serial_block(gid.x, false);
 }
 
 // `FusedRows` (for CPU adapters): `FusedSerial` with conv1d.wgsl's row sums, BR channels of the
 // group at a time over the whole row (4 LQ positions), so each weight gathered feeds the row.
 @compute @workgroup_size(WG)
 fn forward_norm_rows(@builtin(global_invocation_id) gid: vec3<u32>) {
+    serial_block(gid.x, true);
+}
+
+// Invocation n's (batch row, group) block, its conv summed by row (`by_row`) or by 4 positions.
+fn serial_block(n: u32, by_row: bool) {
     let cpg = p.cy / p.g;
     let ng = (p.c1 - p.c0) / cpg;
-    if gid.x >= p.b * ng {
+    if n >= p.b * ng {
         return;
     }
-    let row = gid.x / ng;
-    let grp = p.c0 / cpg + gid.x % ng;
+    let row = n / ng;
+    let grp = p.c0 / cpg + n % ng;
     let end = (grp + 1u) * cpg;
     for (var c = grp * cpg; c < end; c += BR) {
-        var acc = row_sums(row, rows(c - p.c0, p.c1 - p.c0, p.cx * KT));
-        store_row(&acc, row, c, end, p.cy, p.ly);
+        let wrow = rows(c - p.c0, p.c1 - p.c0, p.cx * KT);
+        if by_row {
+            var acc = row_sums(row, wrow);
+            store_row(&acc, row, c, end, p.cy, p.ly);
+        } else {
+            for (var l0 = 0u; l0 < p.ly; l0 += 4u) {
+                let cols = row_columns(row, l0);
+                var acc = forward_sums_uniform(forward_taps(cols), wrow);
+                store_blocked(&acc, cols, p.b0 * p.ly, c, end, p.cy, p.ly);
+            }
+        }
     }
     let b = p.b0 + row;
     let ms = group_moments(b, grp);

@@ -279,10 +279,7 @@ pub fn choose<'c, V: Variant>(
         })
         .collect();
     let took = t0.elapsed().as_secs_f64();
-    SPENT_NS.fetch_add(
-        t0.elapsed().as_nanos() as u64,
-        std::sync::atomic::Ordering::Relaxed,
-    );
+    SPENT_NS.fetch_add((took * 1e9) as u64, std::sync::atomic::Ordering::Relaxed);
     if took >= REPORT_AFTER_S {
         eprintln!(
             "tuning {key}: {} candidates in {took:.1} s, kept `{}`{}",

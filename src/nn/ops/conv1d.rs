@@ -258,15 +258,7 @@ impl Variant {
             Variant::Blocked { .. } | Variant::Uniform { .. } => {
                 e == Entry::WeightGrad || p.k <= MAX_K
             }
-            // the taps of 4 neighbouring positions stay inside the 12 values around them
-            Variant::Window { .. } => {
-                e != Entry::WeightGrad
-                    && p.stride == 1
-                    && p.lx == p.ly
-                    && p.lx.is_multiple_of(4)
-                    && p.pad <= 4
-                    && p.k <= p.pad + 5
-            }
+            Variant::Window { .. } => e != Entry::WeightGrad && aligned_taps(p),
             Variant::WindowT { br, wg } => {
                 let blocked = match e {
                     Entry::Forward => p.cy,
@@ -277,15 +269,8 @@ impl Variant {
                     && blocked.is_multiple_of(4)
                     && Variant::Window { br, wg }.applies(e, p)
             }
-            Variant::Rows { .. } => {
-                // whole rows, and the taps of a position within 4 of the row's ends
-                p.stride == 1
-                    && p.lx == p.ly
-                    && p.lx.is_multiple_of(4)
-                    && p.lx <= 4 * MAX_LQ
-                    && p.pad <= 4
-                    && p.k <= p.pad + 5
-            }
+            // whole rows of up to 4 MAX_LQ positions in registers
+            Variant::Rows { .. } => p.lx <= 4 * MAX_LQ && aligned_taps(p),
             Variant::Tiled => e == Entry::Forward && p.k <= TILE_K,
         }
     }
@@ -398,6 +383,13 @@ impl Variant {
             .map(|(i, b)| (if *i == 1 { src } else { *i }, b.clone()))
             .collect()
     }
+}
+
+/// Where the window and row entries apply: stride 1, the same length in and out, a multiple of
+/// 4, and every tap of a vec4 of positions within the vec4s either side of it (pad <= 4,
+/// k - 1 - pad <= 4).
+fn aligned_taps(p: &Params) -> bool {
+    p.stride == 1 && p.lx == p.ly && p.lx.is_multiple_of(4) && p.pad <= 4 && p.k <= p.pad + 5
 }
 
 /// One dispatch of a variant: its pipeline, parameters, bindings and grid.

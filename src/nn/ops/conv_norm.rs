@@ -203,10 +203,12 @@ fn plan(ctx: &GpuContext, v: Variant, p: &Params, blk: &Block) -> Result<Option<
         _ => STORAGE_BUFFERS - 2,
     };
     let serial_entry = matches!(v, Variant::FusedSerial { .. } | Variant::FusedRows { .. });
-    // the row entry holds a whole row in registers, its taps within 4 of the row's ends
-    let row_fits = p.ly.is_multiple_of(4) && p.ly <= 16 && p.pad <= 4 && p.k <= p.pad + 5;
-    if matches!(v, Variant::FusedRows { .. }) && !row_fits {
-        return Ok(None);
+    // the row entry sums as conv1d's row variant does, where that applies
+    if let Variant::FusedRows { br, wg } = v {
+        let rows = conv1d::Variant::Rows { br, wg };
+        if !rows.applies(conv1d::Entry::Forward, p) {
+            return Ok(None);
+        }
     }
     // the serial entry's invocations each take a whole group: no workgroup to fill
     let gpw = if serial_entry {
