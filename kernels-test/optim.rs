@@ -1,8 +1,9 @@
 //! shaders/optim.wgsl: Adam against the PyTorch fixture (3 steps) and a float64 loop on an
-//! awkward size; EMA against a plain loop.
+//! awkward size; EMA against a plain loop; the `ParamSet` forms against the per-tensor ones.
 
 use crate::common::{assert_close, assert_rel, ctx, data, fixture};
-use adaplan::nn::ops::optim::{self, Adam, Moments};
+use adaplan::nn::checkpoint::{self, ParamSet};
+use adaplan::nn::ops::optim::{self, Adam, Moments, SetMoments};
 
 #[test]
 fn adam_matches_torch_fixture_over_three_steps() {
@@ -136,4 +137,128 @@ fn ema_matches_loop_and_decay_zero_copies() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("decay"), "{e}");
+}
+
+/// Awkward parameter shapes: none a multiple of the view alignment, one a single element.
+fn awkward_specs() -> Vec<(String, Vec<usize>)> {
+    [vec![3usize], vec![5, 7], vec![1], vec![130], vec![2, 3, 11]]
+        .into_iter()
+        .enumerate()
+        .map(|(i, s)| (format!("t{i}"), s))
+        .collect()
+}
+
+#[test]
+fn param_set_views_are_aligned_apart_and_split_at_the_binding_limit() {
+    let specs = awkward_specs();
+    let mut l = wgpu::Limits {
+        min_storage_buffer_offset_alignment: 256,
+        min_uniform_buffer_offset_alignment: 64,
+        ..wgpu::Limits::default()
+    };
+    let (at, lens) = checkpoint::layout(&l, &specs);
+    // 256-byte alignment = 64 floats: one flat buffer, every view on its own 64-float step
+    assert_eq!(at, vec![(0, 0), (0, 64), (0, 128), (0, 192), (0, 384)]);
+    assert_eq!(lens, vec![384 + 66]);
+    // a binding limit of 200 floats: a new flat buffer where the next view would pass it
+    l.max_storage_buffer_binding_size = 200 * 4;
+    let (at, lens) = checkpoint::layout(&l, &specs);
+    assert_eq!(at, vec![(0, 0), (0, 64), (0, 128), (1, 0), (2, 0)]);
+    assert_eq!(lens, vec![129, 130, 66]);
+    // on the adapter: each view reads back what was written, the gaps stay zero
+    let c = ctx();
+    let values: Vec<Vec<f32>> = specs
+        .iter()
+        .enumerate()
+        .map(|(i, (_, s))| data(s.iter().product(), 40 + i as u64))
+        .collect();
+    let set = ParamSet::from_host(c, &specs, &values, "p.").unwrap();
+    assert_eq!(set.read_all(c).unwrap(), values);
+    let flat = c.read_f32(&set.flats[0]).unwrap();
+    let live: usize = values.iter().map(|v| v.len()).sum();
+    let nonzero = flat.iter().filter(|x| **x != 0.0).count();
+    assert_eq!(nonzero, live, "only the views' elements are non-zero");
+}
+
+#[test]
+fn adam_and_ema_over_a_param_set_equal_the_per_tensor_kernels_bit_for_bit() {
+    let c = ctx();
+    let specs = awkward_specs();
+    let opt = Adam {
+        lr: 1e-2,
+        ..Adam::default()
+    };
+    let p0: Vec<Vec<f32>> = specs
+        .iter()
+        .enumerate()
+        .map(|(i, (_, s))| data(s.iter().product(), 60 + i as u64))
+        .collect();
+    let params = ParamSet::from_host(c, &specs, &p0, "p.").unwrap();
+    let grads = ParamSet::zeros(c, &specs, "g.").unwrap();
+    let moments = SetMoments::zeros(c, &params).unwrap();
+    let ema = ParamSet::from_host(c, &specs, &p0, "e.").unwrap();
+    // the per-tensor reference: one buffer a tensor
+    let one = |n: &str, v: &[f32]| c.upload_f32(n, &[v.len()], v).unwrap();
+    let refs: Vec<_> = p0
+        .iter()
+        .map(|v| {
+            let p = one("rp", v);
+            let m = Moments::zeros(c, &p).unwrap();
+            (p, one("rg", &vec![0.0; v.len()]), m, one("re", v))
+        })
+        .collect();
+    for step in 1..=3u64 {
+        let g: Vec<Vec<f32>> = p0
+            .iter()
+            .enumerate()
+            .map(|(i, v)| data(v.len(), 100 * step + i as u64))
+            .collect();
+        let mut b = c.batch("adam set");
+        for (t, v) in grads.tensors.iter().zip(&g) {
+            c.write_f32(t, v).unwrap();
+        }
+        optim::adam_set(c, &mut b, &opt, step, (&params, &grads), &moments).unwrap();
+        optim::ema_set(c, &mut b, 0.9, &ema, &params).unwrap();
+        for ((p, rg, m, e), v) in refs.iter().zip(&g) {
+            c.write_f32(rg, v).unwrap();
+            optim::adam(c, &mut b, &opt, step, p, rg, m).unwrap();
+            optim::ema(c, &mut b, 0.9, e, p).unwrap();
+        }
+        b.run().unwrap();
+    }
+    let got = params.read_all(c).unwrap();
+    let got_ema = ema.read_all(c).unwrap();
+    let got_m = moments.m.read_all(c).unwrap();
+    for (i, (p, _, m, e)) in refs.iter().enumerate() {
+        assert_eq!(got[i], c.read_f32(p).unwrap(), "param {i}");
+        assert_ne!(got[i], p0[i], "param {i} moved");
+        assert_eq!(got_m[i], c.read_f32(&m.m).unwrap(), "exp_avg {i}");
+        assert_eq!(got_ema[i], c.read_f32(e).unwrap(), "ema {i}");
+    }
+    let gaps = |s: &ParamSet| {
+        let flat = c.read_f32(&s.flats[0]).unwrap();
+        let mut live = vec![false; flat.len()];
+        for t in &s.tensors {
+            let at = (t.offset / 4) as usize;
+            live[at..at + t.numel()].iter_mut().for_each(|x| *x = true);
+        }
+        flat.iter()
+            .zip(&live)
+            .filter(|(x, l)| !**l && **x != 0.0)
+            .count()
+    };
+    assert_eq!(
+        gaps(&params) + gaps(&moments.v) + gaps(&ema),
+        0,
+        "gaps stay zero"
+    );
+    // sets laid out differently are refused by name
+    let other = ParamSet::zeros(c, &specs[1..], "o.").unwrap();
+    let e = optim::adam_set(c, &mut c.batch("bad"), &opt, 4, (&params, &other), &moments)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("laid out differently") && e.contains("o.flat0"),
+        "{e}"
+    );
 }

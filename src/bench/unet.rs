@@ -12,7 +12,7 @@ use crate::diffusion::sample::{SamplerKind, SamplerSpec, sample};
 use crate::diffusion::schedule::Schedule;
 use crate::gpu::{DType, GpuContext, Tensor};
 use crate::nn::ops::loss;
-use crate::nn::ops::optim::{self, Adam, Moments};
+use crate::nn::ops::optim::Adam;
 use crate::nn::unet::{Inputs, TemporalUnet, UnetConfig};
 use crate::util::safetensors::{self, StFile};
 use anyhow::{Result, bail};
@@ -161,14 +161,13 @@ impl DevInputs {
     }
 }
 
-/// One training step's extra state: loss buffers, the loss weights and Adam's moments.
+/// One training step's extra state: loss buffers and the loss weights (Adam's moments are the
+/// net's).
 struct Trainer {
     weights: Tensor,
     loss: Tensor,
     gy: Tensor,
-    moments: Vec<Moments>,
     adam: Adam,
-    step: u64,
 }
 
 impl Trainer {
@@ -182,14 +181,7 @@ impl Trainer {
             weights: ctx.upload_f32("bench.loss_weights", &[c.horizon, c.obs_dim], &w)?,
             loss: ctx.zeros("bench.loss", &[1], DType::F32)?,
             gy: ctx.zeros("bench.gy", &[b, c.horizon, c.obs_dim], DType::F32)?,
-            moments: net
-                .params
-                .tensors
-                .iter()
-                .map(|p| Moments::zeros(ctx, p))
-                .collect::<Result<_>>()?,
             adam: Adam::default(),
-            step: 0,
         })
     }
 
@@ -199,16 +191,7 @@ impl Trainer {
         loss::mse_forward(ctx, &mut b, &y, &d.target, &self.weights, &self.loss)?;
         loss::mse_grad(ctx, &mut b, &y, &d.target, &self.weights, 1.0, &self.gy)?;
         net.record_backward(ctx, &mut b, &self.gy)?;
-        self.step += 1;
-        for ((p, g), m) in net
-            .params
-            .tensors
-            .iter()
-            .zip(&net.grads.tensors)
-            .zip(&self.moments)
-        {
-            optim::adam(ctx, &mut b, &self.adam, self.step, p, g, m)?;
-        }
+        net.record_adam(ctx, &mut b, &self.adam)?;
         b.run()
     }
 }

@@ -16,7 +16,7 @@ use crate::data::dataset::Dataset;
 use crate::data::normalizer::Normalizer;
 use crate::gpu::{DType, GpuContext, Tensor};
 use crate::nn::checkpoint::ParamSet;
-use crate::nn::ops::optim::{self, Adam, Moments};
+use crate::nn::ops::optim::{self, Adam, SetMoments};
 use crate::nn::ops::{ddpm, loss};
 use crate::nn::unet::{Inputs, PARAM_PREFIX, TemporalUnet};
 use crate::util::rng::Stream;
@@ -215,16 +215,7 @@ impl<'a> Trainer<'a> {
             .with_context(|| format!("{p}: metadata `step`"))?;
         if step > 0 {
             let (m, v) = (load("adam_m.")?, load("adam_v.")?);
-            let moments = specs
-                .iter()
-                .zip(m.iter().zip(&v))
-                .map(|((name, shape), (m, v))| {
-                    Ok(Moments {
-                        m: ctx.upload_f32(&format!("adam_m.{name}"), shape, m)?,
-                        v: ctx.upload_f32(&format!("adam_v.{name}"), shape, v)?,
-                    })
-                })
-                .collect::<Result<Vec<_>>>()?;
+            let moments = SetMoments::from_host(ctx, &net.params, &m, &v)?;
             net.set_moments(moments, step);
         }
         let kept = match f.meta("kept") {
@@ -286,11 +277,9 @@ impl<'a> Trainer<'a> {
         ctx.write_f32(&io.coef, &coef)?;
         ctx.write_f32(&io.returns, &ret)?;
         ctx.write_f32(&io.mask, &mask)?;
-        ctx.queue
-            .write_buffer(&io.t.buffer, 0, bytemuck::cast_slice(&t));
+        ctx.write_u32(&io.t, &t)?;
         let req: Vec<u32> = (0..rows.len() as u32).map(|r| r + first).collect();
-        ctx.queue
-            .write_buffer(&io.request.buffer, 0, bytemuck::cast_slice(&req));
+        ctx.write_u32(&io.request, &req)?;
         Ok(())
     }
 
@@ -422,9 +411,7 @@ impl<'a> Trainer<'a> {
             } else {
                 self.cfg.ema_decay
             };
-            for (e, p) in self.ema.tensors.iter().zip(&self.net.params.tensors) {
-                optim::ema(ctx, &mut batch, decay, e, p)?;
-            }
+            optim::ema_set(ctx, &mut batch, decay, &self.ema, &self.net.params)?;
         }
         batch.run()?;
         let mut total = 0.0;
@@ -447,12 +434,10 @@ impl<'a> Trainer<'a> {
         let specs = self.net.cfg.param_shapes();
         let online = self.net.params.read_all(ctx)?;
         let ema = self.ema.read_all(ctx)?;
-        let moments: Vec<(Vec<f32>, Vec<f32>)> = self
-            .net
-            .moments()
-            .iter()
-            .map(|m| Ok((ctx.read_f32(&m.m)?, ctx.read_f32(&m.v)?)))
-            .collect::<Result<_>>()?;
+        let (m, v) = match self.net.moments() {
+            Some(mo) => (mo.m.read_all(ctx)?, mo.v.read_all(ctx)?),
+            None => (Vec::new(), Vec::new()),
+        };
         let names: Vec<[String; 4]> = specs
             .iter()
             .map(|(n, _)| {
@@ -468,7 +453,7 @@ impl<'a> Trainer<'a> {
         for (i, (_, shape)) in specs.iter().enumerate() {
             outs.push(Out::F32(&names[i][0], shape.clone(), &online[i]));
             outs.push(Out::F32(&names[i][1], shape.clone(), &ema[i]));
-            if let Some((m, v)) = moments.get(i) {
+            if let (Some(m), Some(v)) = (m.get(i), v.get(i)) {
                 outs.push(Out::F32(&names[i][2], shape.clone(), m));
                 outs.push(Out::F32(&names[i][3], shape.clone(), v));
             }

@@ -360,8 +360,7 @@ pub fn fit(
             lb[r] = train_pairs.labels[j];
         }
         ctx.write_f32(&x, &xb)?;
-        ctx.queue
-            .write_buffer(&labels.buffer, 0, bytemuck::cast_slice(&lb));
+        ctx.write_u32(&labels, &lb)?;
         ens.train_step(ctx, &x, &labels, &mask)?;
         if step % cfg.log_every == 0 || step == cfg.steps {
             let loss = ens.read_loss(ctx)?;

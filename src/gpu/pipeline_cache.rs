@@ -187,7 +187,7 @@ pub struct Bind {
 impl Bind {
     pub fn range(t: &Tensor, start: usize, len: usize) -> Result<Bind> {
         let bytes = t.dtype.size() as u64;
-        let (offset, size) = (start as u64 * bytes, len as u64 * bytes);
+        let (offset, size) = (t.offset + start as u64 * bytes, len as u64 * bytes);
         if start + len > t.numel() {
             bail!(
                 "range {start}..{} outside tensor `{}` {:?}",
@@ -248,7 +248,7 @@ impl From<&Tensor> for Bind {
         Bind {
             buffer: t.buffer.clone(),
             buffer_label: t.name.clone(),
-            offset: 0,
+            offset: t.offset,
             size: Some((t.numel() * t.dtype.size()).max(4) as u64),
         }
     }

@@ -16,10 +16,13 @@ impl DType {
     }
 }
 
-/// A buffer on the device with a shape. Cloning shares the buffer.
+/// A buffer on the device with a shape, or a view into part of one (`offset` bytes in, e.g.
+/// one parameter of a `ParamSet`'s flat buffer). Cloning shares the buffer.
 #[derive(Clone)]
 pub struct Tensor {
     pub buffer: Arc<wgpu::Buffer>,
+    /// Where the elements start in `buffer`, in bytes.
+    pub offset: u64,
     pub shape: Vec<usize>,
     pub dtype: DType,
     pub name: String,
@@ -77,6 +80,7 @@ impl GpuContext {
         });
         Ok(Tensor {
             buffer: Arc::new(buffer),
+            offset: 0,
             shape: shape.to_vec(),
             dtype,
             name: name.to_string(),
@@ -100,10 +104,15 @@ impl GpuContext {
             );
         }
         let t = self.zeros(name, shape, dtype)?;
-        if !bytes.is_empty() {
-            self.queue.write_buffer(&t.buffer, 0, bytes);
-        }
+        self.write_bytes(&t, bytes);
         Ok(t)
+    }
+
+    /// Writes raw bytes at the tensor's first element (ordered before the next submit).
+    fn write_bytes(&self, t: &Tensor, bytes: &[u8]) {
+        if !bytes.is_empty() {
+            self.queue.write_buffer(&t.buffer, t.offset, bytes);
+        }
     }
 
     pub fn upload_f32(&self, name: &str, shape: &[usize], data: &[f32]) -> Result<Tensor> {
@@ -125,8 +134,22 @@ impl GpuContext {
                 data.len()
             );
         }
-        self.queue
-            .write_buffer(&t.buffer, 0, bytemuck::cast_slice(data));
+        self.write_bytes(t, bytemuck::cast_slice(data));
+        Ok(())
+    }
+
+    /// Overwrites a U32 tensor's contents from the host (ordered before the next submit).
+    pub fn write_u32(&self, t: &Tensor, data: &[u32]) -> Result<()> {
+        if t.dtype != DType::U32 || data.len() != t.numel() {
+            bail!(
+                "tensor `{}` {:?} {:?}: cannot write {} u32 values",
+                t.name,
+                t.shape,
+                t.dtype,
+                data.len()
+            );
+        }
+        self.write_bytes(t, bytemuck::cast_slice(data));
         Ok(())
     }
 
@@ -147,7 +170,7 @@ impl GpuContext {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
                 label: Some("readback"),
             });
-        enc.copy_buffer_to_buffer(&t.buffer, 0, &staging, 0, size);
+        enc.copy_buffer_to_buffer(&t.buffer, t.offset, &staging, 0, size);
         let idx = self.queue.submit([enc.finish()]);
         let slice = staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -198,6 +221,24 @@ impl Tensor {
             );
         }
         Ok(())
+    }
+
+    /// The `shape`d elements from element `start` of this tensor, sharing its buffer.
+    pub fn view(&self, name: &str, start: usize, shape: &[usize]) -> Result<Tensor> {
+        if start + numel(shape) > self.numel() {
+            bail!(
+                "view `{name}` {shape:?} at element {start} runs past tensor `{}` {:?}",
+                self.name,
+                self.shape
+            );
+        }
+        Ok(Tensor {
+            buffer: self.buffer.clone(),
+            offset: self.offset + (start * self.dtype.size()) as u64,
+            shape: shape.to_vec(),
+            dtype: self.dtype,
+            name: name.to_string(),
+        })
     }
 
     /// Same buffer, new shape with the same element count.

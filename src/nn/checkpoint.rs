@@ -1,24 +1,55 @@
-//! Named parameter tensors on the GPU (one buffer per tensor) and their safetensors form:
+//! Named parameter tensors on the GPU (views into flat buffers) and their safetensors form:
 //! `<prefix><name>` F32 tensors plus string metadata, written atomically.
 
-use crate::gpu::{GpuContext, Tensor};
+use crate::gpu::{DType, GpuContext, Tensor};
 use crate::util::safetensors::{self, StFile};
-use anyhow::{Result, anyhow};
+use anyhow::{Result, anyhow, bail};
 use std::collections::HashMap;
 use std::path::Path;
 
 /// (name, shape) of every tensor, in a fixed order.
 pub type Specs = [(String, Vec<usize>)];
 
-/// Named f32 tensors in a fixed order, e.g. a model's parameters or their gradients.
+/// Named f32 tensors in a fixed order, e.g. a model's parameters or their gradients, each a
+/// view into a few flat buffers (`flats`): an optimiser then updates them all in one dispatch
+/// per flat buffer instead of one per tensor. Two sets made from the same specs on the same
+/// adapter share one layout, so their flats line up element for element.
 pub struct ParamSet {
     pub names: Vec<String>,
     pub tensors: Vec<Tensor>,
+    /// The flat buffers, whole; the gaps between tensors (alignment) hold zeros.
+    pub flats: Vec<Tensor>,
     index: HashMap<String, usize>,
 }
 
+/// Where each tensor of `specs` sits: (flat buffer, first element), and each flat buffer's
+/// length. Views start at the adapter's storage and uniform offset alignments; a flat buffer
+/// is cut where the next tensor would pass the largest storage binding.
+pub fn layout(l: &wgpu::Limits, specs: &Specs) -> (Vec<(usize, usize)>, Vec<usize>) {
+    let align_bytes = l
+        .min_storage_buffer_offset_alignment
+        .max(l.min_uniform_buffer_offset_alignment)
+        .max(4) as usize;
+    let align = align_bytes / 4;
+    let max_len = (l.max_storage_buffer_binding_size / 4) as usize;
+    let (mut at, mut lens) = (Vec::with_capacity(specs.len()), vec![0usize]);
+    for (_, shape) in specs {
+        let n = shape.iter().product::<usize>();
+        let last = lens.len() - 1;
+        let start = lens[last].next_multiple_of(align);
+        if lens[last] > 0 && start + n > max_len {
+            lens.push(n);
+            at.push((last + 1, 0));
+        } else {
+            lens[last] = start + n;
+            at.push((last, start));
+        }
+    }
+    (at, lens)
+}
+
 impl ParamSet {
-    /// One tensor per spec from host values; GPU tensors are named `<label><name>`.
+    /// One view per spec, holding the host values; GPU tensors are named `<label><name>`.
     pub fn from_host(
         ctx: &GpuContext,
         specs: &Specs,
@@ -32,9 +63,17 @@ impl ParamSet {
                 specs.len()
             ));
         }
+        let (at, lens) = layout(&ctx.limits, specs);
+        let flats = lens
+            .iter()
+            .enumerate()
+            .map(|(i, &n)| ctx.zeros(&format!("{label}flat{i}"), &[n], DType::F32))
+            .collect::<Result<Vec<_>>>()?;
         let mut tensors = Vec::with_capacity(specs.len());
-        for ((name, shape), v) in specs.iter().zip(values) {
-            tensors.push(ctx.upload_f32(&format!("{label}{name}"), shape, v)?);
+        for (((name, shape), v), &(f, start)) in specs.iter().zip(values).zip(&at) {
+            let t = flats[f].view(&format!("{label}{name}"), start, shape)?;
+            ctx.write_f32(&t, v)?;
+            tensors.push(t);
         }
         let names: Vec<String> = specs.iter().map(|(n, _)| n.clone()).collect();
         let index = names
@@ -45,6 +84,7 @@ impl ParamSet {
         Ok(ParamSet {
             names,
             tensors,
+            flats,
             index,
         })
     }
@@ -56,6 +96,31 @@ impl ParamSet {
             .map(|(_, s)| vec![0.0; s.iter().product()])
             .collect();
         Self::from_host(ctx, specs, &values, label)
+    }
+
+    /// The (name, shape) of every tensor, in order.
+    pub fn specs(&self) -> Vec<(String, Vec<usize>)> {
+        self.names
+            .iter()
+            .cloned()
+            .zip(self.tensors.iter().map(|t| t.shape.clone()))
+            .collect()
+    }
+
+    /// Fails unless `other`'s flat buffers line up with these, element for element.
+    pub fn expect_same_layout(&self, other: &ParamSet) -> Result<()> {
+        let lens = |p: &ParamSet| p.flats.iter().map(|t| t.numel()).collect::<Vec<_>>();
+        let offsets = |p: &ParamSet| p.tensors.iter().map(|t| t.offset).collect::<Vec<_>>();
+        if lens(self) != lens(other) || offsets(self) != offsets(other) {
+            bail!(
+                "parameter sets `{}` and `{}` are laid out differently (flat lengths {:?} and {:?})",
+                self.flats.first().map_or("", |t| t.name.as_str()),
+                other.flats.first().map_or("", |t| t.name.as_str()),
+                lens(self),
+                lens(other)
+            );
+        }
+        Ok(())
     }
 
     pub fn get(&self, name: &str) -> Result<&Tensor> {

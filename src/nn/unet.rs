@@ -16,7 +16,7 @@ pub use config::{GROUPS, KERNEL, Res, UnetConfig};
 use crate::gpu::{Batch, GpuContext, Tensor};
 use crate::nn::checkpoint::{self, ParamSet};
 use crate::nn::ops::embed;
-use crate::nn::ops::optim::{self, Adam, Moments};
+use crate::nn::ops::optim::{self, Adam, SetMoments};
 use crate::util::safetensors::StFile;
 use anyhow::{Result, anyhow};
 use std::collections::{HashMap, HashSet};
@@ -65,7 +65,7 @@ pub struct TemporalUnet {
     ws: Workspace,
     saved: Option<Saved>,
     /// Adam state, made on the first update.
-    moments: Vec<Moments>,
+    moments: Option<SetMoments>,
     /// Adam steps taken.
     pub step: u64,
 }
@@ -91,7 +91,7 @@ impl TemporalUnet {
             time_table,
             ws: Workspace::default(),
             saved: None,
-            moments: Vec::new(),
+            moments: None,
             step: 0,
         })
     }
@@ -126,38 +126,27 @@ impl TemporalUnet {
         )
     }
 
-    /// Adam's moments, one per parameter (empty before the first update), for checkpoints.
-    pub fn moments(&self) -> &[Moments] {
-        &self.moments
+    /// Adam's moments (None before the first update), for checkpoints.
+    pub fn moments(&self) -> Option<&SetMoments> {
+        self.moments.as_ref()
     }
 
-    /// Restores the Adam state of a checkpoint: moments in parameter order and the step count.
-    pub fn set_moments(&mut self, moments: Vec<Moments>, step: u64) {
-        self.moments = moments;
+    /// Restores the Adam state of a checkpoint and its step count.
+    pub fn set_moments(&mut self, moments: SetMoments, step: u64) {
+        self.moments = Some(moments);
         self.step = step;
     }
 
     /// Records one Adam update of every parameter from `grads` (the last backward pass).
     pub fn record_adam(&mut self, ctx: &GpuContext, batch: &mut Batch, opt: &Adam) -> Result<()> {
-        if self.moments.is_empty() {
-            self.moments = self
-                .params
-                .tensors
-                .iter()
-                .map(|p| Moments::zeros(ctx, p))
-                .collect::<Result<_>>()?;
+        if self.moments.is_none() {
+            self.moments = Some(SetMoments::zeros(ctx, &self.params)?);
         }
+        let Some(m) = &self.moments else {
+            unreachable!("made above")
+        };
         self.step += 1;
-        for ((p, g), m) in self
-            .params
-            .tensors
-            .iter()
-            .zip(&self.grads.tensors)
-            .zip(&self.moments)
-        {
-            optim::adam(ctx, batch, opt, self.step, p, g, m)?;
-        }
-        Ok(())
+        optim::adam_set(ctx, batch, opt, self.step, (&self.params, &self.grads), m)
     }
 
     /// A forward activation by the fixtures' `act.` name (`temb_sin`, `emb`, `down.0.res1`,

@@ -1,8 +1,11 @@
 //! Host side of `shaders/optim.wgsl`: Adam (PyTorch semantics) and an EMA of weights, each one
-//! dispatch over a flat parameter tensor.
+//! dispatch over a flat parameter tensor; the `_set` forms update a whole `ParamSet` with one
+//! dispatch per flat buffer (about 80 us a dispatch on lavapipe: 150 of them were 12 % of the
+//! quick U-Net's training step).
 
 use super::activation::same_shapes;
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
+use crate::nn::checkpoint::ParamSet;
 use anyhow::{Result, bail};
 
 const SHADER: &str = "optim";
@@ -61,6 +64,75 @@ impl Moments {
             )?,
         })
     }
+}
+
+/// Adam's moments for every tensor of a `ParamSet`, laid out like it.
+pub struct SetMoments {
+    pub m: ParamSet,
+    pub v: ParamSet,
+}
+
+impl SetMoments {
+    /// Zeroed moments for `params`.
+    pub fn zeros(ctx: &GpuContext, params: &ParamSet) -> Result<SetMoments> {
+        let specs = params.specs();
+        Ok(SetMoments {
+            m: ParamSet::zeros(ctx, &specs, "exp_avg.")?,
+            v: ParamSet::zeros(ctx, &specs, "exp_avg_sq.")?,
+        })
+    }
+
+    /// Moments restored from host values (a checkpoint's), in `params`' order.
+    pub fn from_host(
+        ctx: &GpuContext,
+        params: &ParamSet,
+        m: &[Vec<f32>],
+        v: &[Vec<f32>],
+    ) -> Result<SetMoments> {
+        let specs = params.specs();
+        Ok(SetMoments {
+            m: ParamSet::from_host(ctx, &specs, m, "exp_avg.")?,
+            v: ParamSet::from_host(ctx, &specs, v, "exp_avg_sq.")?,
+        })
+    }
+}
+
+/// One Adam step of every tensor of `params` from `grads`: one dispatch per flat buffer. The
+/// alignment gaps hold zero gradients and zero moments, so they stay zero.
+pub fn adam_set(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    opt: &Adam,
+    step: u64,
+    (params, grads): (&ParamSet, &ParamSet),
+    moments: &SetMoments,
+) -> Result<()> {
+    for other in [grads, &moments.m, &moments.v] {
+        params.expect_same_layout(other)?;
+    }
+    for (i, (p, g)) in params.flats.iter().zip(&grads.flats).enumerate() {
+        let m = Moments {
+            m: moments.m.flats[i].clone(),
+            v: moments.v.flats[i].clone(),
+        };
+        adam(ctx, batch, opt, step, p, g, &m)?;
+    }
+    Ok(())
+}
+
+/// `ema` over every tensor of a set: one dispatch per flat buffer.
+pub fn ema_set(
+    ctx: &GpuContext,
+    batch: &mut Batch,
+    decay: f32,
+    ema_set: &ParamSet,
+    params: &ParamSet,
+) -> Result<()> {
+    params.expect_same_layout(ema_set)?;
+    for (e, p) in ema_set.flats.iter().zip(&params.flats) {
+        ema(ctx, batch, decay, e, p)?;
+    }
+    Ok(())
 }
 
 /// One Adam step number `step` (1 for the first) on `param` with gradient `grad`.
