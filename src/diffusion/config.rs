@@ -33,8 +33,15 @@ pub struct DiffusionConfig {
     /// Longest episode in steps (window starts stop at max_path_length - H); 0 = the
     /// dataset's longest episode. Default 0.
     pub max_path_length: usize,
-    /// Adam learning rate. Default 2e-4.
+    /// Adam learning rate (the peak, with a schedule). Default 2e-4.
     pub learning_rate: f64,
+    /// How the learning rate moves over `steps`: "constant" (DD's), or "cosine" (half a cosine
+    /// from `learning_rate` down to 0 at the last step). Default "constant".
+    #[serde(skip_serializing_if = "LrSchedule::is_constant")]
+    pub lr_schedule: LrSchedule,
+    /// Steps of a linear rise from 0 to `learning_rate` before the schedule; 0: none. Default 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub warmup_steps: usize,
     /// Windows per micro-batch. Default 32.
     pub batch_size: usize,
     /// Micro-batches per Adam step. Default 2.
@@ -76,6 +83,26 @@ pub struct DiffusionConfig {
     pub select: Select,
 }
 
+/// The learning-rate schedule (`diffusion.lr_schedule`).
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum LrSchedule {
+    #[default]
+    Constant,
+    Cosine,
+}
+
+impl LrSchedule {
+    // The defaults stay out of the stage key, so runs from before the keys keep their models.
+    fn is_constant(&self) -> bool {
+        *self == LrSchedule::Constant
+    }
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
 /// What the kept model is chosen on (`diffusion.select`).
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "snake_case")]
@@ -109,6 +136,8 @@ impl Default for DiffusionConfig {
             return_gamma: 0.99,
             max_path_length: 0,
             learning_rate: 2e-4,
+            lr_schedule: LrSchedule::Constant,
+            warmup_steps: 0,
             batch_size: 32,
             grad_accum: 2,
             steps: 1_000_000,
@@ -141,6 +170,21 @@ impl DiffusionConfig {
             kernel_size: crate::nn::unet::KERNEL,
             n_groups: crate::nn::unet::GROUPS,
         }
+    }
+
+    /// The learning rate of Adam step `step` (1 for the first) of `steps`.
+    pub fn learning_rate_at(&self, step: u64) -> f64 {
+        let (s, warm, total) = (step as f64, self.warmup_steps as f64, self.steps as f64);
+        let rise = if s < warm { s / warm } else { 1.0 };
+        let fall = match self.lr_schedule {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::Cosine if total <= warm => 1.0,
+            LrSchedule::Cosine => {
+                let done = ((s - warm) / (total - warm)).clamp(0.0, 1.0);
+                0.5 * (1.0 + (std::f64::consts::PI * done).cos())
+            }
+        };
+        self.learning_rate * rise * fall
     }
 
     pub fn sampler(&self, seed: u64) -> SamplerSpec {
@@ -234,6 +278,13 @@ impl DiffusionConfig {
                 self.learning_rate
             );
         }
+        if self.warmup_steps > self.steps {
+            bail!(
+                "key `diffusion.warmup_steps`: {} is more than the {} training steps",
+                self.warmup_steps,
+                self.steps
+            );
+        }
         if !(self.next_state_weight.is_finite() && self.next_state_weight >= 0.0) {
             bail!(
                 "key `diffusion.next_state_weight`: must be a number >= 0, got {}",
@@ -292,5 +343,34 @@ mod tests {
             all.len() - SAMPLING_KEYS.len()
         );
         assert!(kept.get("guidance").is_none() && kept.get("steps").is_some());
+    }
+
+    #[test]
+    fn the_learning_rate_warms_up_then_follows_its_schedule() {
+        let mut c = DiffusionConfig {
+            learning_rate: 1e-3,
+            steps: 1000,
+            ..DiffusionConfig::default()
+        };
+        assert_eq!(c.learning_rate_at(1), 1e-3);
+        assert_eq!(c.learning_rate_at(1000), 1e-3);
+        c.lr_schedule = LrSchedule::Cosine;
+        assert_eq!(c.learning_rate_at(0), 1e-3);
+        assert!((c.learning_rate_at(500) - 0.5e-3).abs() < 1e-12);
+        assert!(c.learning_rate_at(1000).abs() < 1e-12);
+        c.warmup_steps = 100;
+        assert!((c.learning_rate_at(10) - 1e-4).abs() < 1e-12);
+        assert_eq!(c.learning_rate_at(100), 1e-3);
+        assert!((c.learning_rate_at(550) - 0.5e-3).abs() < 1e-12);
+        assert!(c.learning_rate_at(1000).abs() < 1e-12);
+        // the defaults leave the stage key as it was; a schedule enters it
+        let key = |c: &DiffusionConfig| c.training_key().as_object().unwrap().clone();
+        let plain = key(&DiffusionConfig::default());
+        assert!(!plain.contains_key("lr_schedule") && !plain.contains_key("warmup_steps"));
+        assert_eq!(key(&c)["lr_schedule"], "cosine");
+        assert_eq!(key(&c)["warmup_steps"], 100);
+        c.warmup_steps = 1001;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("diffusion.warmup_steps"), "{e}");
     }
 }

@@ -400,7 +400,7 @@ impl<'a> Trainer<'a> {
         }
         let mut batch = ctx.batch("diffusion update");
         let opt = Adam {
-            lr: self.cfg.learning_rate,
+            lr: self.cfg.learning_rate_at(self.net.step + 1),
             ..Adam::default()
         };
         self.net.record_adam(ctx, &mut batch, &opt)?;
