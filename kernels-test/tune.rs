@@ -49,7 +49,7 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
     let ran = conv_once(&tuned_ctx(dir.path()));
     assert_eq!(ran.len(), 1, "tuning runs stay out of the profile: {ran:?}");
     let v = read(&file);
-    assert_eq!(v["format"], 3);
+    assert_eq!(v["format"], 4);
     let adapters = v["adapters"].as_object().unwrap();
     assert_eq!(adapters.len(), 1);
     let (adapter, choices) = adapters.iter().next().unwrap();
@@ -106,15 +106,18 @@ fn autotune_cache_survives_corruption_and_is_trusted_only_when_valid() {
     // a choice made among another candidate set (a build with other variants): not used
     let stale = format!("conv1d[00000000]{}", &key[key.find(']').unwrap() + 1..]);
     let other_set =
-        serde_json::json!({"format": 3, "adapters": {adapter.clone(): {stale: "direct"}}});
+        serde_json::json!({"format": 4, "adapters": {adapter.clone(): {stale: "direct"}}});
     std::fs::write(&file, other_set.to_string()).unwrap();
     let ran = conv_once(&tuned_ctx(dir.path()));
     assert!(!ran[0].starts_with("conv1d::forward["), "{ran:?}");
 
-    // another format: ignored whole
-    std::fs::write(&file, r#"{"format": 99, "adapters": {}}"#).unwrap();
-    conv_once(&tuned_ctx(dir.path()));
-    assert_eq!(read(&file)["format"], 3);
+    // another format (here the one before confirmed choices): ignored whole, rewritten
+    let old =
+        serde_json::json!({"format": 3, "adapters": {adapter.clone(): {key.clone(): "direct"}}});
+    std::fs::write(&file, old.to_string()).unwrap();
+    let ran = conv_once(&tuned_ctx(dir.path()));
+    assert!(!ran[0].starts_with("conv1d::forward["), "{ran:?}");
+    assert_eq!(read(&file)["format"], 4);
 }
 
 #[test]

@@ -254,6 +254,7 @@ impl From<&Tensor> for Bind {
     }
 }
 
+#[derive(Clone)]
 struct Cmd {
     kernel: Arc<Kernel>,
     params: Option<(u64, u64)>,
@@ -399,6 +400,14 @@ impl Batch<'_> {
             family: None,
         });
         Ok(())
+    }
+
+    /// The recorded dispatches `n` times over, in order: a tuning run's work repeated in one
+    /// submission. The copies share their parameter blocks and bind groups.
+    pub fn repeated(mut self, n: usize) -> Self {
+        let once = std::mem::take(&mut self.cmds);
+        self.cmds = (0..n.max(1)).flat_map(|_| once.iter().cloned()).collect();
+        self
     }
 
     /// Names the family of the last recorded dispatch (e.g. `conv1d::forward`, whatever

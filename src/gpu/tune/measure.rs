@@ -8,6 +8,12 @@
 //! dropped after that one run, and once a shape has spent its budget
 //! the candidates left are not tried. Long waits print a line, so a first run that tunes does
 //! not sit silent.
+//!
+//! One run of a small kernel lasts about as long as a submission's fixed cost and the wake-up
+//! jitter of a software adapter's threads (a few hundred us), so the first pass ranks the
+//! close candidates by noise: two tunings of the quick U-Net on one lavapipe disagreed on 153
+//! of 326 shapes. So the fastest few are then timed again (`confirm`), alternated, each run
+//! repeating the candidate's work in one submission for about `CONFIRM_S`.
 
 use super::super::context::GpuContext;
 use super::super::pipeline_cache::Batch;
@@ -30,6 +36,15 @@ const WARM_FLOOR_S: f64 = 1.0;
 /// How often a long wait says that it is still waiting.
 const PROGRESS_EVERY: Duration = Duration::from_secs(10);
 
+/// Candidates the confirmation times again: the fastest of the first pass.
+const CONFIRM: usize = 3;
+/// Alternated rounds of the confirmation.
+const CONFIRM_ROUNDS: usize = 2;
+/// A confirmation run repeats a candidate's work until it lasts about this long.
+const CONFIRM_S: f64 = 0.01;
+/// Nor more than this many times.
+const MAX_REPEAT: usize = 64;
+
 /// What one run of a candidate did.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Run {
@@ -40,7 +55,7 @@ pub enum Run {
 }
 
 impl Run {
-    fn secs(self) -> f64 {
+    pub fn secs(self) -> f64 {
         match self {
             Run::Within(t) | Run::Over(t) => t,
         }
@@ -112,6 +127,36 @@ pub fn measure<V: Copy>(
         out.push((v, outcome));
     }
     Ok(out)
+}
+
+/// The fastest of `timed` (candidates with their first-pass seconds) by a second timing: the
+/// `CONFIRM` fastest, `CONFIRM_ROUNDS` alternated rounds, each run through `run(v, n)`, which
+/// repeats the candidate's work `n` times back to back and returns seconds per repetition; the
+/// best repetition time counts. None when fewer than two candidates were timed.
+pub fn confirm<V: Copy>(
+    timed: &[(V, f64)],
+    mut run: impl FnMut(V, usize) -> Result<f64>,
+) -> Result<Option<(V, f64)>> {
+    if timed.len() < 2 {
+        return Ok(None);
+    }
+    let mut top = timed.to_vec();
+    top.sort_by(|a, b| a.1.total_cmp(&b.1));
+    top.truncate(CONFIRM);
+    let repeats: Vec<usize> = top
+        .iter()
+        .map(|(_, t)| ((CONFIRM_S / t.max(1e-9)).ceil() as usize).clamp(1, MAX_REPEAT))
+        .collect();
+    let mut best = vec![f64::INFINITY; top.len()];
+    for _ in 0..CONFIRM_ROUNDS {
+        for (i, (v, _)) in top.iter().enumerate() {
+            best[i] = best[i].min(run(*v, repeats[i])?);
+        }
+    }
+    let i = (0..top.len())
+        .min_by(|&a, &b| best[a].total_cmp(&best[b]))
+        .expect("two or more");
+    Ok(Some((top[i].0, best[i])))
 }
 
 /// Submits `batch` and waits for it: `Within` if it finished inside `budget` (or there was
@@ -266,5 +311,43 @@ mod tests {
     fn an_error_is_not_a_slow_candidate() {
         let out = measure(&['d'], 10.0, |_, _| bail!("device lost"));
         assert!(out.unwrap_err().to_string().contains("device lost"));
+    }
+
+    #[test]
+    fn confirmation_retimes_the_fastest_three_and_keeps_the_second_timing() {
+        // the first pass ranks a, b, c, d; repeated runs show c is the fastest per repetition
+        let timed = [('a', 0.001), ('b', 0.002), ('c', 0.0025), ('d', 0.004)];
+        let per_rep = |v: char| match v {
+            'a' => 0.0009,
+            'b' => 0.0011,
+            'c' => 0.0007,
+            _ => 0.0001,
+        };
+        let mut runs = Vec::new();
+        let got = confirm(&timed, |v, n| {
+            runs.push((v, n));
+            Ok(per_rep(v))
+        })
+        .unwrap();
+        assert_eq!(got, Some(('c', 0.0007)));
+        // d (fourth) is never run; each of the three twice, alternated, repeated to ~10 ms
+        assert_eq!(
+            runs,
+            [('a', 10), ('b', 5), ('c', 4), ('a', 10), ('b', 5), ('c', 4)]
+        );
+    }
+
+    #[test]
+    fn confirmation_needs_two_candidates_and_bounds_its_repeats() {
+        assert_eq!(confirm(&[('a', 1.0)], |_, _| Ok(0.0)).unwrap(), None);
+        let mut ns = Vec::new();
+        confirm(&[('a', 1e-7), ('b', 5.0)], |_, n| {
+            ns.push(n);
+            Ok(1.0)
+        })
+        .unwrap();
+        assert_eq!(ns, [MAX_REPEAT, 1, MAX_REPEAT, 1]);
+        let e = confirm(&[('a', 1.0), ('b', 2.0)], |_, _| bail!("device lost"));
+        assert!(e.unwrap_err().to_string().contains("device lost"));
     }
 }

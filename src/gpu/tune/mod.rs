@@ -9,7 +9,8 @@
 //!
 //! Tuning is bounded (`measure`): a candidate far slower than the default is dropped after one
 //! run, a shape stops trying candidates once it has spent `gpu.tune_budget_s`, long waits say
-//! so on stderr, and what was left out is written beside the choice in the cache file.
+//! so on stderr, and what was left out is written beside the choice in the cache file. The
+//! fastest three of that pass are then timed again with their work repeated (`confirm`).
 
 pub mod measure;
 
@@ -25,7 +26,8 @@ use std::sync::Mutex;
 /// Bumped when the meaning of a key or a label changes; other formats are ignored. 2: keys
 /// name the candidate set, so a cache made before a family gained variants is not trusted to
 /// have timed them. 3: keys name a batch (or GEMM rows) bucket (`rows`), not the exact count.
-const FORMAT: u32 = 3;
+/// 4: choices are confirmed by repeated runs (`measure::confirm`); format 3's were often noise.
+const FORMAT: u32 = 4;
 
 /// Seconds this process has spent tuning, in nanoseconds (every context together): what the
 /// run record reports per stage.
@@ -260,16 +262,29 @@ pub fn choose<'c, V: Variant>(
         let what = format!("tuning {key}: candidate `{}`", v.label());
         measure::time_within(ctx, record(v)?, budget, hang, &what)
     });
+    let timed: Vec<(V, f64)> = match &outcomes {
+        Ok(o) => o
+            .iter()
+            .filter_map(|(v, o)| match o {
+                Outcome::Timed(t) => Some((*v, *t)),
+                _ => None,
+            })
+            .collect(),
+        Err(_) => Vec::new(),
+    };
+    let confirmed = measure::confirm(&timed, |v, n| {
+        let what = format!("tuning {key}: confirming `{}`", v.label());
+        let run = measure::time_within(ctx, record(v)?.repeated(n), None, hang, &what)?;
+        Ok(measure::Run::secs(run) / n as f64)
+    });
     ctx.set_profiling(profiling);
-    let outcomes = outcomes?;
-    let best = outcomes
-        .iter()
-        .filter_map(|(v, o)| match o {
-            Outcome::Timed(t) => Some((*v, *t)),
-            _ => None,
-        })
-        .min_by(|a, b| a.1.total_cmp(&b.1))
-        .map_or(default, |(v, _)| v);
+    let (outcomes, confirmed) = (outcomes?, confirmed?);
+    let best = confirmed.map(|(v, _)| v).unwrap_or_else(|| {
+        timed
+            .iter()
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(default, |(v, _)| *v)
+    });
     let left_out: Vec<String> = outcomes
         .iter()
         .filter_map(|(v, o)| match o {
