@@ -70,16 +70,22 @@ pub struct CompareArgs {
     /// ... against this planner of b (default: every label both ran, each against itself).
     #[arg(long, requires = "a_planner")]
     pub b_planner: Option<String>,
+    /// Another pair of results folders (A B) to pool with the first, e.g. the same change at
+    /// another seed (repeatable): each pair's differences, resampled together.
+    #[arg(long = "and", num_args = 2, value_names = ["A", "B"], action = clap::ArgAction::Append)]
+    pub and: Vec<PathBuf>,
     /// Seed of the paired bootstrap.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
 
-/// Paired differences between two evaluations of the same seeded episodes: a table, then the
-/// rows as one line of JSON.
+/// Paired differences between two evaluations of the same seeded episodes (or pooled over
+/// several such pairs): a table, then the rows as one line of JSON.
 pub fn compare(a: &CompareArgs) -> Result<()> {
     let labels = a.a_planner.as_deref().zip(a.b_planner.as_deref());
-    let d = crate::eval::compare::compare(&a.a, &a.b, labels, a.seed)?;
+    let mut dirs = vec![(a.a.as_path(), a.b.as_path())];
+    dirs.extend(a.and.chunks(2).map(|p| (p[0].as_path(), p[1].as_path())));
+    let d = crate::eval::compare::compare_pooled(&dirs, labels, a.seed)?;
     print!("{}", crate::eval::paired::markdown(&d));
     println!("{}", serde_json::to_string(&d)?);
     Ok(())

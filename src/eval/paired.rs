@@ -58,10 +58,21 @@ fn differences(a: &EvalRun, b: &EvalRun, f: PerEpisode) -> Vec<f64> {
 
 /// a - b in every metric over the episodes both played.
 pub fn pair(a: &EvalRun, b: &EvalRun, seed: u64) -> Vec<PairedDiff> {
+    pool(&[(a, b)], seed)
+}
+
+/// a - b in every metric, pooled over several pairs of runs (the same change at several
+/// seeds): each pair's differences over the episodes both of it played, all resampled
+/// together. Named after the first pair.
+pub fn pool(pairs: &[(&EvalRun, &EvalRun)], seed: u64) -> Vec<PairedDiff> {
+    let (a, b) = pairs[0];
     METRICS
         .iter()
         .map(|&(metric, f)| {
-            let d = differences(a, b, f);
+            let d: Vec<f64> = pairs
+                .iter()
+                .flat_map(|(x, y)| differences(x, y, f))
+                .collect();
             let (diff, ci95) = mean_ci(&d, RESAMPLES, seed);
             PairedDiff {
                 a: a.planner.clone(),
