@@ -147,3 +147,19 @@ fn repeated_dispatches_share_bind_groups_and_all_run() {
     assert_eq!(c.read_f32(&acc).unwrap(), vec![4.5, 9.0, 13.5, 18.0, 22.5]);
     assert_eq!(c.read_f32(&other).unwrap(), vec![1.0, 2.0, 3.0, 4.0, 5.0]);
 }
+
+/// `Batch::repeated` (the tuner's repeated work): the recorded dispatches n times over, in
+/// order, sharing their bind groups.
+#[test]
+fn a_repeated_batch_runs_its_dispatches_n_times_in_order() {
+    let c = ctx();
+    let x = c.upload_f32("x", &[3], &[1.0, 2.0, 3.0]).unwrap();
+    let acc = c.upload_f32("acc", &[3], &[0.0; 3]).unwrap();
+    let mut b = c.batch("repeated");
+    elementwise::axpy(c, &mut b, &acc, 1.0, &x).unwrap();
+    elementwise::axpy(c, &mut b, &acc, 0.5, &x).unwrap();
+    let b = b.repeated(3);
+    assert_eq!((b.len(), b.bind_group_count()), (6, 2));
+    b.run().unwrap();
+    assert_eq!(c.read_f32(&acc).unwrap(), vec![4.5, 9.0, 13.5]);
+}

@@ -26,7 +26,8 @@ use std::sync::Mutex;
 /// Bumped when the meaning of a key or a label changes; other formats are ignored. 2: keys
 /// name the candidate set, so a cache made before a family gained variants is not trusted to
 /// have timed them. 3: keys name a batch (or GEMM rows) bucket (`rows`), not the exact count.
-/// 4: choices are confirmed by repeated runs (`measure::confirm`); format 3's were often noise.
+/// 4: choices are confirmed by repeated runs (`measure::confirm`); format 3 chose on single
+/// short runs.
 const FORMAT: u32 = 4;
 
 /// Seconds this process has spent tuning, in nanoseconds (every context together): what the
