@@ -63,9 +63,11 @@ pub fn pair(a: &EvalRun, b: &EvalRun, seed: u64) -> Vec<PairedDiff> {
 
 /// a - b in every metric, pooled over several pairs of runs (the same change at several
 /// seeds): each pair's differences over the episodes both of it played, all resampled
-/// together. Named after the first pair.
+/// together. Named after the first pair; no pairs, no rows.
 pub fn pool(pairs: &[(&EvalRun, &EvalRun)], seed: u64) -> Vec<PairedDiff> {
-    let (a, b) = pairs[0];
+    let Some(&(a, b)) = pairs.first() else {
+        return Vec::new();
+    };
     METRICS
         .iter()
         .map(|&(metric, f)| {

@@ -10,10 +10,10 @@
 //! not sit silent.
 //!
 //! One run of a small kernel lasts about as long as a submission's fixed cost and the wake-up
-//! jitter of a software adapter's threads (a few hundred us), so the first pass ranks the
-//! close candidates by noise: two tunings of the quick U-Net on one lavapipe disagreed on 153
-//! of 326 shapes. So the fastest few are then timed again (`confirm`), alternated, each run
-//! repeating the candidate's work in one submission for about `CONFIRM_S`.
+//! jitter of a software adapter's threads (a few hundred us), so the first pass ranks close
+//! candidates by noise. So the fastest few are then timed again (`confirm`), alternated, each
+//! run repeating the candidate's work in one submission for about `CONFIRM_S`; where the
+//! fastest run already lasts that long, the first pass stands.
 
 use super::super::context::GpuContext;
 use super::super::pipeline_cache::Batch;
@@ -132,16 +132,17 @@ pub fn measure<V: Copy>(
 /// The fastest of `timed` (candidates with their first-pass seconds) by a second timing: the
 /// `CONFIRM` fastest, `CONFIRM_ROUNDS` alternated rounds, each run through `run(v, n)`, which
 /// repeats the candidate's work `n` times back to back and returns seconds per repetition; the
-/// best repetition time counts. None when fewer than two candidates were timed.
+/// best repetition time counts. None when fewer than two candidates were timed, or when the
+/// fastest run already lasted `CONFIRM_S` (repeating it would only add time to the shape).
 pub fn confirm<V: Copy>(
     timed: &[(V, f64)],
     mut run: impl FnMut(V, usize) -> Result<f64>,
 ) -> Result<Option<(V, f64)>> {
-    if timed.len() < 2 {
-        return Ok(None);
-    }
     let mut top = timed.to_vec();
     top.sort_by(|a, b| a.1.total_cmp(&b.1));
+    if top.len() < 2 || top[0].1 >= CONFIRM_S {
+        return Ok(None);
+    }
     top.truncate(CONFIRM);
     let repeats: Vec<usize> = top
         .iter()
@@ -338,8 +339,11 @@ mod tests {
     }
 
     #[test]
-    fn confirmation_needs_two_candidates_and_bounds_its_repeats() {
+    fn confirmation_needs_two_short_candidates_and_bounds_its_repeats() {
         assert_eq!(confirm(&[('a', 1.0)], |_, _| Ok(0.0)).unwrap(), None);
+        // the fastest already as long as a confirmation run: the first pass stands, nothing runs
+        let none = confirm(&[('a', 0.5), ('b', 0.02)], |_, _| bail!("must not run"));
+        assert_eq!(none.unwrap(), None);
         let mut ns = Vec::new();
         confirm(&[('a', 1e-7), ('b', 5.0)], |_, n| {
             ns.push(n);
@@ -347,7 +351,7 @@ mod tests {
         })
         .unwrap();
         assert_eq!(ns, [MAX_REPEAT, 1, MAX_REPEAT, 1]);
-        let e = confirm(&[('a', 1.0), ('b', 2.0)], |_, _| bail!("device lost"));
+        let e = confirm(&[('a', 0.001), ('b', 0.002)], |_, _| bail!("device lost"));
         assert!(e.unwrap_err().to_string().contains("device lost"));
     }
 }

@@ -1,7 +1,7 @@
 //! Host side of `shaders/optim.wgsl`: Adam (PyTorch semantics) and an EMA of weights, each one
 //! dispatch over a flat parameter tensor; the `_set` forms update a whole `ParamSet` with one
-//! dispatch per flat buffer (about 80 us a dispatch on lavapipe: 150 of them were 12 % of the
-//! quick U-Net's training step).
+//! dispatch per flat buffer (about 80 us a dispatch on lavapipe: 150 of them were 18 ms of the
+//! quick U-Net's training step, `results/bench-adam-flat/`).
 
 use super::activation::same_shapes;
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
