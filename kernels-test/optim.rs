@@ -148,6 +148,15 @@ fn awkward_specs() -> Vec<(String, Vec<usize>)> {
         .collect()
 }
 
+/// Seeded values for every tensor of `specs`, tensor i from seed `seed + i`.
+fn values_for(specs: &[(String, Vec<usize>)], seed: u64) -> Vec<Vec<f32>> {
+    specs
+        .iter()
+        .enumerate()
+        .map(|(i, (_, s))| data(s.iter().product(), seed + i as u64))
+        .collect()
+}
+
 #[test]
 fn param_set_views_are_aligned_apart_and_split_at_the_binding_limit() {
     let specs = awkward_specs();
@@ -167,11 +176,7 @@ fn param_set_views_are_aligned_apart_and_split_at_the_binding_limit() {
     assert_eq!(lens, vec![129, 130, 66]);
     // on the adapter: each view reads back what was written, the gaps stay zero
     let c = ctx();
-    let values: Vec<Vec<f32>> = specs
-        .iter()
-        .enumerate()
-        .map(|(i, (_, s))| data(s.iter().product(), 40 + i as u64))
-        .collect();
+    let values = values_for(&specs, 40);
     let set = ParamSet::from_host(c, &specs, &values, "p.").unwrap();
     assert_eq!(set.read_all(c).unwrap(), values);
     let flat = c.read_f32(&set.flats[0]).unwrap();
@@ -188,11 +193,7 @@ fn adam_and_ema_over_a_param_set_equal_the_per_tensor_kernels_bit_for_bit() {
         lr: 1e-2,
         ..Adam::default()
     };
-    let p0: Vec<Vec<f32>> = specs
-        .iter()
-        .enumerate()
-        .map(|(i, (_, s))| data(s.iter().product(), 60 + i as u64))
-        .collect();
+    let p0 = values_for(&specs, 60);
     let params = ParamSet::from_host(c, &specs, &p0, "p.").unwrap();
     let grads = ParamSet::zeros(c, &specs, "g.").unwrap();
     let moments = SetMoments::zeros(c, &params).unwrap();

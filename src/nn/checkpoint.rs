@@ -130,9 +130,27 @@ impl ParamSet {
             .ok_or_else(|| anyhow!("no parameter named `{name}`"))
     }
 
-    /// Every tensor copied back, in order.
+    /// Every tensor copied back, in order: one readback per flat buffer, not per tensor.
     pub fn read_all(&self, ctx: &GpuContext) -> Result<Vec<Vec<f32>>> {
-        self.tensors.iter().map(|t| ctx.read_f32(t)).collect()
+        let flats = self
+            .flats
+            .iter()
+            .map(|f| ctx.read_f32(f))
+            .collect::<Result<Vec<_>>>()?;
+        self.tensors
+            .iter()
+            .map(|t| {
+                let f = self
+                    .flats
+                    .iter()
+                    .position(|f| std::sync::Arc::ptr_eq(&f.buffer, &t.buffer))
+                    .ok_or_else(|| {
+                        anyhow!("tensor `{}` is in none of its set's buffers", t.name)
+                    })?;
+                let start = ((t.offset - self.flats[f].offset) / 4) as usize;
+                Ok(flats[f][start..start + t.numel()].to_vec())
+            })
+            .collect()
     }
 }
 

@@ -139,11 +139,9 @@ impl TemporalUnet {
 
     /// Records one Adam update of every parameter from `grads` (the last backward pass).
     pub fn record_adam(&mut self, ctx: &GpuContext, batch: &mut Batch, opt: &Adam) -> Result<()> {
-        if self.moments.is_none() {
-            self.moments = Some(SetMoments::zeros(ctx, &self.params)?);
-        }
-        let Some(m) = &self.moments else {
-            unreachable!("made above")
+        let m = match &mut self.moments {
+            Some(m) => m,
+            None => self.moments.insert(SetMoments::zeros(ctx, &self.params)?),
         };
         self.step += 1;
         optim::adam_set(ctx, batch, opt, self.step, (&self.params, &self.grads), m)
