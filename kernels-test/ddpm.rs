@@ -252,3 +252,40 @@ fn counter_noise_matches_the_f64_truth_near_u1_equal_one() {
     // Measured on lavapipe: worst 4.8e-7, one ulp at |z| ~ 4.
     assert_close("noise", &got, &want, 2e-6, 1e-5);
 }
+
+/// The step clamps x0 to the normaliser's [-1, 1] in state space, and not in change space,
+/// where a scaled change of 3 is an ordinary value (diffusion::change).
+#[test]
+fn the_step_clamps_x0_in_state_space_only() {
+    use adaplan::diffusion::sample::Prediction;
+    let c = ctx();
+    let sched = Schedule::cosine(10);
+    let (h, d) = (3, 2);
+    let out = [0.1, -0.2, 3.0, -2.5, 0.5, 1.5];
+    let x_t = [0.1, -0.2, 0.7, -0.4, 0.2, 0.9];
+    for (prediction, bound) in [(Prediction::X0, 1.0f32), (Prediction::Change, f32::MAX)] {
+        let x = c.upload_f32("x", &[1, h, d], &x_t).unwrap();
+        let eps = c.upload_f32("out", &[1, h, d], &out).unwrap();
+        let s0 = c.upload_f32("s0", &[1, d], &x_t[..d]).unwrap();
+        let req = c.upload_u32("req", &[1], &[0]).unwrap();
+        let coefs = sched.step(3);
+        let st = ddpm::Step {
+            coefs,
+            guidance: None,
+            noise: Noise::None,
+            noise_scale: 0.5,
+            prediction,
+        };
+        let mut b = c.batch("ddpm-step clip");
+        ddpm::step(c, &mut b, &x, &eps, &s0, &req, &st).unwrap();
+        b.run().unwrap();
+        let got = c.read_f32(&x).unwrap();
+        let want: Vec<f32> = (0..h * d)
+            .map(|e| match e < d {
+                true => x_t[e],
+                false => coefs.c1 * out[e].clamp(-bound, bound) + coefs.c2 * x_t[e],
+            })
+            .collect();
+        assert_close(&format!("{prediction:?}"), &got, &want, 1e-6, 1e-6);
+    }
+}

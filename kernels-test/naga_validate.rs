@@ -107,7 +107,7 @@ fn host_structs_match_wgsl_layout() {
         (
             "ddpm",
             size_of::<ddpm::Params>(),
-            host_members!(ddpm::Params; n, row, dim, seed, step, noise_mode, cfg, x0_plus_s0, sqrt_recip_ac, sqrt_recipm1_ac, c1, c2, noise_scale, guidance),
+            host_members!(ddpm::Params; n, row, dim, seed, step, noise_mode, cfg, x0_plus_s0, sqrt_recip_ac, sqrt_recipm1_ac, c1, c2, noise_scale, guidance, clip),
         ),
         (
             "elementwise",

@@ -102,14 +102,17 @@ fn cpu_chain_from(
     for (t, c, noisy) in steps(sched, spec).into_iter().filter(|s| s.0 < k_w) {
         for (i, v) in x.iter_mut().enumerate() {
             let (b, e) = (i / row, i % row);
-            // the guided model output: eps, for an x0 model x0 itself, for a residual model x0 - s0
+            // the guided model output: eps, for an x0 model x0 itself, for a residual model
+            // x0 - s0; clamped to [-1, 1] except in change space (unbounded there)
             let out = UNCOND * *v + w * (COND * *v - UNCOND * *v);
             let x0 = match spec.prediction {
-                Prediction::Eps => c.sqrt_recip_ac * *v - c.sqrt_recipm1_ac * out,
-                Prediction::X0 => out,
-                Prediction::Residual => out + s0[b * D + e % D],
-            }
-            .clamp(-1.0, 1.0);
+                Prediction::Eps => {
+                    (c.sqrt_recip_ac * *v - c.sqrt_recipm1_ac * out).clamp(-1.0, 1.0)
+                }
+                Prediction::X0 => out.clamp(-1.0, 1.0),
+                Prediction::Residual => (out + s0[b * D + e % D]).clamp(-1.0, 1.0),
+                Prediction::Change => out,
+            };
             let mut out = c.c1 * x0 + c.c2 * *v;
             if noisy {
                 out += spec.noise_scale * c.std * noise::normal(seed, req[b], t as u32, e as u32);
@@ -121,14 +124,22 @@ fn cpu_chain_from(
 }
 
 #[test]
-fn ddpm_and_ddim_chains_match_cpu_replay_for_eps_x0_and_residual_models() {
+fn ddpm_and_ddim_chains_match_cpu_replay_for_eps_x0_residual_and_change_models() {
     let c = ctx();
     let sched = Schedule::cosine(20);
     let req = [3u32, 11, 12];
     let s0 = data(req.len() * D, 8);
     let cases = [SamplerKind::Ddpm, SamplerKind::Ddim]
         .into_iter()
-        .flat_map(|k| [Prediction::Eps, Prediction::X0, Prediction::Residual].map(|p| (k, p)));
+        .flat_map(|k| {
+            [
+                Prediction::Eps,
+                Prediction::X0,
+                Prediction::Residual,
+                Prediction::Change,
+            ]
+            .map(|p| (k, p))
+        });
     for (kind, prediction) in cases {
         let spec = SamplerSpec {
             kind,

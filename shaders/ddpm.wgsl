@@ -19,7 +19,7 @@ struct Params {
     c2: f32,
     noise_scale: f32, // std * 0.5 for a step, 0.5 for init
     guidance: f32,    // w of classifier-free guidance
-    _pad1: f32,
+    clip: f32,        // x0 is clamped to [-clip, clip] (no clamp for change-space plans)
     _pad2: f32,
 }
 
@@ -145,7 +145,7 @@ fn step(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if p.x0_plus_s0 == 1u {
         x0v = x0v + s0[b * p.dim + e % p.dim];
     }
-    x0v = clamp(x0v, -1.0, 1.0);
+    x0v = clamp(x0v, -p.clip, p.clip);
     let mean = p.c1 * x0v + p.c2 * xt;
     var out = mean + p.noise_scale * noise_at(i, b, e);
     if e < p.dim {

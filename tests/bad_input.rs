@@ -248,16 +248,22 @@ fn resume_from_a_state_of_another_config_names_tensor_and_shapes() {
     let paths = DiffusionPaths::new(dir.path());
     std::fs::create_dir_all(&paths.dir).unwrap();
     let cfg = small_cfg(&["diffusion.batch_size=2"]);
-    Trainer::new(ctx(), &cfg.diffusion, 0, &ds, None)
+    Trainer::new(ctx(), &cfg.diffusion, 0, (&ds, &norm), None)
         .unwrap()
         .checkpoint(&paths, &norm)
         .unwrap();
     let other = small_cfg(&["diffusion.batch_size=2", "diffusion.dim_mults=[1, 4]"]);
     let msg = format!(
         "{:#}",
-        Trainer::new(ctx(), &other.diffusion, 0, &ds, Some(&paths.state()))
-            .err()
-            .unwrap()
+        Trainer::new(
+            ctx(),
+            &other.diffusion,
+            0,
+            (&ds, &norm),
+            Some(&paths.state())
+        )
+        .err()
+        .unwrap()
     );
     says(
         &msg,
@@ -277,7 +283,7 @@ fn sampling_a_model_as_the_other_prediction_is_named() {
     let paths = DiffusionPaths::new(dir.path());
     std::fs::create_dir_all(&paths.dir).unwrap();
     let x0 = small_cfg(&["diffusion.predict=\"x0\""]);
-    Trainer::new(ctx(), &x0.diffusion, 0, &ds, None)
+    Trainer::new(ctx(), &x0.diffusion, 0, (&ds, &norm), None)
         .unwrap()
         .checkpoint(&paths, &norm)
         .unwrap();
@@ -502,5 +508,42 @@ fn gpu_poll_timeout_names_what_was_running() {
     says(
         &msg,
         &["GPU did not finish running batch `slow adds`", "within 1ns"],
+    );
+}
+
+#[test]
+fn a_change_space_model_without_its_scale_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dataset_of(25, 12);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 25, 8).unwrap();
+    let paths = DiffusionPaths::new(dir.path());
+    std::fs::create_dir_all(&paths.dir).unwrap();
+    let change = small_cfg(&["diffusion.predict=\"change\""]);
+    Trainer::new(ctx(), &change.diffusion, 0, (&ds, &norm), None)
+        .unwrap()
+        .checkpoint(&paths, &norm)
+        .unwrap();
+    // the same file with every metadata key but the scale
+    let f = StFile::open(&paths.model()).unwrap();
+    assert!(f.meta("change_scale").is_ok());
+    let meta = ["config", "diffusion", "kind", "returns_scale", "step"]
+        .map(|k| (k.to_string(), f.meta(k).unwrap().to_string()));
+    let tensors: Vec<(String, safetensors::Loaded<f32>)> = f
+        .names()
+        .into_iter()
+        .map(|n| (n.clone(), f.f32(&n).unwrap()))
+        .collect();
+    let outs: Vec<safetensors::Out> = tensors
+        .iter()
+        .map(|(n, t)| safetensors::Out::F32(n, t.shape.clone(), &t.data))
+        .collect();
+    safetensors::write(&paths.model(), &outs, meta.into_iter().collect()).unwrap();
+    let msg = format!(
+        "{:#}",
+        Stack::load(ctx(), &change, dir.path()).err().unwrap()
+    );
+    says(
+        &msg,
+        &["model.safetensors", "no metadata key `change_scale`"],
     );
 }

@@ -70,7 +70,7 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
             ..cfg(60)
         },
         5,
-        &ds,
+        (&ds, &norm),
         None,
     )
     .unwrap();
@@ -90,14 +90,14 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
 
     // Straight: 12 steps.
     let straight = DiffusionPaths::new(&dir.path().join("a"));
-    let mut t = Trainer::new(ctx, &cfg(12), 5, &ds, None).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(12), 5, (&ds, &norm), None).unwrap();
     run(&mut t, &ds, &norm, &straight, |_, _, _| {}, |_, _| {}).unwrap();
 
     // 6 steps, then resume to 12.
     let split = DiffusionPaths::new(&dir.path().join("b"));
-    let mut t = Trainer::new(ctx, &cfg(6), 5, &ds, None).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(6), 5, (&ds, &norm), None).unwrap();
     run(&mut t, &ds, &norm, &split, |_, _, _| {}, |_, _| {}).unwrap();
-    let mut t = Trainer::new(ctx, &cfg(12), 5, &ds, Some(&split.state())).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(12), 5, (&ds, &norm), Some(&split.state())).unwrap();
     assert_eq!(t.step, 6);
     run(&mut t, &ds, &norm, &split, |_, _, _| {}, |_, _| {}).unwrap();
     let a = StFile::open(&straight.state()).unwrap();
@@ -128,7 +128,7 @@ fn training_learns_resumes_exactly_guards_nan_and_samples() {
     // A NaN in the data stops the resumed run at step 13; the step-12 checkpoint survives.
     let mut bad = ds.clone();
     bad.observations.iter_mut().for_each(|v| *v = f32::NAN);
-    let mut t = Trainer::new(ctx, &cfg(20), 5, &bad, Some(&split.state())).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(20), 5, (&bad, &norm), Some(&split.state())).unwrap();
     let e = run(&mut t, &bad, &norm, &split, |_, _, _| {}, |_, _| {})
         .unwrap_err()
         .to_string();
@@ -176,7 +176,7 @@ fn interrupt_checkpoints_and_resumes(
         log_every: 1,
         ..cfg(12)
     };
-    let mut t = Trainer::new(ctx, &c, 5, ds, None).unwrap();
+    let mut t = Trainer::new(ctx, &c, 5, (ds, norm), None).unwrap();
     let stop_at_4 = |s, _, _| {
         if s == 4 {
             INTERRUPTED.store(true, Ordering::SeqCst);
@@ -194,7 +194,7 @@ fn interrupt_checkpoints_and_resumes(
         "{e}"
     );
     assert_eq!(StFile::open(&state).unwrap().meta("step").unwrap(), "4");
-    let mut t = Trainer::new(ctx, &cfg(12), 5, ds, Some(&state)).unwrap();
+    let mut t = Trainer::new(ctx, &cfg(12), 5, (ds, norm), Some(&state)).unwrap();
     assert_eq!(t.step, 4);
     run(&mut t, ds, norm, &paths, |_, _, _| {}, |_, _| {}).unwrap();
     let (a, b) = (
@@ -236,7 +236,7 @@ fn validation_picks_the_kept_model_and_survives_a_resume() {
         ..cfg(steps)
     };
     let paths = DiffusionPaths::new(&dir.path().join("val"));
-    let mut t = Trainer::new(ctx, &c(12), 5, &ds, None).unwrap();
+    let mut t = Trainer::new(ctx, &c(12), 5, (&ds, &norm), None).unwrap();
     let val = t.val.as_ref().unwrap();
     // 4 of 20 episodes held out, whole: no training window comes from them
     assert_eq!(val.held.n_episodes(), 4);
@@ -290,7 +290,7 @@ fn validation_picks_the_kept_model_and_survives_a_resume() {
     assert!(csv.starts_with("step,val_loss,next_state_error,persistence_error,kept\n"));
 
     // resumed from step 12 to 16: the kept row comes back from the state
-    let mut r = Trainer::new(ctx, &c(16), 5, &ds, Some(&paths.state())).unwrap();
+    let mut r = Trainer::new(ctx, &c(16), 5, (&ds, &norm), Some(&paths.state())).unwrap();
     assert_eq!(r.kept.unwrap().step, best.step);
     run(&mut r, &ds, &norm, &paths, |_, _, _| {}, |_, _| {}).unwrap();
     let csv = std::fs::read_to_string(paths.val_csv()).unwrap();
@@ -308,4 +308,56 @@ fn validation_picks_the_kept_model_and_survives_a_resume() {
         e.contains("diffusion.select") && e.contains("val_fraction"),
         "{e}"
     );
+}
+
+/// A change-space model: the scale it was trained in is written with it, and its plans come
+/// back as normalised states that start at s0.
+#[test]
+fn a_change_space_model_keeps_its_scale_and_plans_in_state_space() {
+    use adaplan::diffusion::change::ChangeScale;
+    use adaplan::diffusion::sample::Prediction;
+    use adaplan::plan::planner::PlanSource;
+    let ctx = common::gpu();
+    let ds = lines(20, 16);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let c = DiffusionConfig {
+        predict: Prediction::Change,
+        guidance: 0.0,
+        ..cfg(12)
+    };
+    let paths = DiffusionPaths::new(&dir.path().join("change"));
+    let mut t = Trainer::new(ctx, &c, 5, (&ds, &norm), None).unwrap();
+    run(&mut t, &ds, &norm, &paths, |_, _, _| {}, |_, _| {}).unwrap();
+    let fitted = t.change.clone().unwrap();
+    assert_eq!(fitted, ChangeScale::fit(&ds, &norm, &t.windows));
+    // lines: row k's change grows with k, so do its divisors
+    assert!(fitted.scale[3] < fitted.scale[7 * 3], "{:?}", fitted.scale);
+    let model = StFile::open(&paths.model()).unwrap();
+    let saved = ChangeScale::from_meta(model.meta("change_scale").unwrap(), "model", 8, 3).unwrap();
+    assert_eq!(saved, fitted);
+    let net = TemporalUnet::from_st(ctx, &model).unwrap();
+    let mut plans = adaplan::plan::sources::DiffusionSource {
+        ctx,
+        model: UnetDenoiser::new(net),
+        schedule: Schedule::cosine(c.k),
+        spec: c.sampler(9),
+        target_return: 0.9,
+        change: Some(saved),
+        last: Default::default(),
+    };
+    let mut s0: Vec<f32> = (0..4)
+        .flat_map(|e| ds.obs(ds.episode(e).start + 3).to_vec())
+        .collect();
+    norm.normalize(&mut s0);
+    let got = plans.plan(&s0, &[0, 1, 2, 3]).unwrap();
+    assert_eq!(got.len(), 4 * 8 * 3);
+    for (b, p) in got.chunks(8 * 3).enumerate() {
+        assert_eq!(
+            p[..3],
+            s0[b * 3..(b + 1) * 3],
+            "plan {b} starts at its state"
+        );
+        assert!(p.iter().all(|v| (-1.0..=1.0).contains(v)), "{p:?}");
+    }
 }

@@ -17,8 +17,10 @@ pub struct DiffusionConfig {
     pub horizon: usize,
     /// Diffusion steps K. Default 100.
     pub k: usize,
-    /// What the U-Net outputs: "eps" (the noise, DD's choice) or "x0" (the clean plan, which
-    /// few-step chains such as K = 10 need; docs/stages.md, "Diffusion planner"). Default "eps".
+    /// What the U-Net outputs: "eps" (the noise, DD's choice), "x0" (the clean plan, which
+    /// few-step chains such as K = 10 need), "residual" (the plan's change from the current
+    /// state) or "change" (the plan diffused as per-row scaled changes from the current state;
+    /// docs/stages.md, "Diffusion planner"). Default "eps".
     pub predict: Prediction,
     /// Condition on the window's return with classifier-free guidance. Default true.
     pub returns_condition: bool,

@@ -1,6 +1,7 @@
 //! The Decision-Diffuser state model: DDPM schedule, counter-based noise, training windows,
 //! training, and batched sampling.
 
+pub mod change;
 pub mod config;
 pub mod denoiser;
 pub mod init;

@@ -69,6 +69,11 @@ pub enum Prediction {
     /// A model that outputs zeros plans "nothing moves", so training starts from that guess
     /// instead of having to carry s0 through the U-Net (docs/stages.md, "Diffusion planner").
     Residual,
+    /// The plan in change space (`super::change`): row k >= 1 is its change from s0 divided
+    /// per feature by that change's RMS over the training data; the model outputs that plan
+    /// (x0 in change space) and the sampler decodes it. Near rows' small changes are then as
+    /// large against the noise as far rows'.
+    Change,
 }
 
 impl StepCoefs {
@@ -78,7 +83,7 @@ impl StepCoefs {
     pub fn for_prediction(self, p: Prediction) -> StepCoefs {
         match p {
             Prediction::Eps => self,
-            Prediction::X0 | Prediction::Residual => StepCoefs {
+            Prediction::X0 | Prediction::Residual | Prediction::Change => StepCoefs {
                 sqrt_recip_ac: 0.0,
                 sqrt_recipm1_ac: -1.0,
                 ..self

@@ -5,6 +5,7 @@
 //! a run resumed from a checkpoint continues bit for bit. The loss is read back every step and
 //! a non-finite value stops training with the step number, leaving the last good checkpoint.
 
+use super::change::ChangeScale;
 use super::config::{DiffusionConfig, Select};
 use super::init::init_values;
 use super::noise::fold_seed;
@@ -68,6 +69,8 @@ pub struct Trainer<'a> {
     pub ema: ParamSet,
     schedule: Schedule,
     pub windows: Windows,
+    /// The plan space of a `Prediction::Change` model, fitted on `windows`.
+    pub change: Option<ChangeScale>,
     /// The held-out episodes' figures, where some are held out.
     pub val: Option<Validation>,
     /// The validation whose EMA weights `model.safetensors` holds (with `select`).
@@ -94,7 +97,7 @@ struct Io {
 }
 
 fn meta_common(t: &Trainer) -> HashMap<String, String> {
-    HashMap::from([
+    let mut meta = HashMap::from([
         ("config".to_string(), t.net.cfg.to_json()),
         (
             "diffusion".to_string(),
@@ -105,7 +108,11 @@ fn meta_common(t: &Trainer) -> HashMap<String, String> {
             t.windows.returns_scale.to_string(),
         ),
         ("step".to_string(), t.step.to_string()),
-    ])
+    ]);
+    if let Some(c) = &t.change {
+        meta.insert("change_scale".to_string(), c.to_meta());
+    }
+    meta
 }
 
 /// Seed tag of the validation rows' noise (apart from every training step's).
@@ -117,7 +124,7 @@ impl<'a> Trainer<'a> {
         ctx: &'a GpuContext,
         cfg: &DiffusionConfig,
         seed: u64,
-        ds: &Dataset,
+        (ds, norm): (&Dataset, &Normalizer),
         resume: Option<&Path>,
     ) -> Result<Trainer<'a>> {
         cfg.validate()?;
@@ -140,6 +147,9 @@ impl<'a> Trainer<'a> {
                 cfg.horizon
             );
         }
+        // Fitted again on resume: the same windows give the same scale.
+        let change =
+            (cfg.predict == Prediction::Change).then(|| ChangeScale::fit(ds, norm, &windows));
         let val = Validation::new(ds, &held, &windows, cfg, max_len, seed);
         if cfg.val_fraction > 0.0 && val.is_none() {
             bail!(
@@ -184,6 +194,7 @@ impl<'a> Trainer<'a> {
             ema,
             schedule: Schedule::cosine(cfg.k),
             windows,
+            change,
             val,
             kept,
             step,
@@ -259,6 +270,9 @@ impl<'a> Trainer<'a> {
         let (mut coef, mut t, mut ret, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (r, &(w, tt, keep)) in rows.iter().enumerate() {
             windows.fill(ds, norm, w, &mut x0[r * hd..(r + 1) * hd]);
+            if let Some(c) = &self.change {
+                c.encode(&mut x0[r * hd..(r + 1) * hd]);
+            }
             t.push(tt as u32);
             coef.push(self.schedule.sqrt_alphas_cumprod[tt] as f32);
             coef.push(self.schedule.sqrt_one_minus_alphas_cumprod[tt] as f32);
@@ -307,7 +321,7 @@ impl<'a> Trainer<'a> {
         let y = self.net.record_forward(ctx, batch, &inp)?;
         let target = match self.cfg.predict {
             Prediction::Eps => &io.noise,
-            Prediction::X0 => &io.x0,
+            Prediction::X0 | Prediction::Change => &io.x0,
             Prediction::Residual => &io.change,
         };
         Ok((y, target.clone()))
@@ -362,6 +376,7 @@ impl<'a> Trainer<'a> {
                 .cfg
                 .sampler(crate::util::rng::derive(self.seed, &[VAL_NOISE, 1])),
             target_return: self.cfg.target_return,
+            change: self.change.clone(),
             last: Default::default(),
         };
         super::validate::next_state_errors(&mut plans, norm, val, self.seed)

@@ -5,6 +5,7 @@ use super::episodes::{EvalRun, run_planner};
 use super::metrics::Metrics;
 use crate::config::Config;
 use crate::data::normalizer::Normalizer;
+use crate::diffusion::change::ChangeScale;
 use crate::diffusion::denoiser::UnetDenoiser;
 use crate::diffusion::sample::{Prediction, SampleStats, sample};
 use crate::diffusion::schedule::Schedule;
@@ -100,6 +101,19 @@ impl<'a> Stack<'a> {
         check_model_matches(&f, &cfg.diffusion.unet(obs_dim))?;
         check_prediction_matches(&f, cfg.diffusion.predict)?;
         let net = TemporalUnet::from_st(ctx, &f)?;
+        let change = match cfg.diffusion.predict {
+            Prediction::Change => {
+                let what = f.path.display().to_string();
+                let (h, d) = (cfg.diffusion.horizon, obs_dim);
+                Some(ChangeScale::from_meta(
+                    f.meta("change_scale")?,
+                    &what,
+                    h,
+                    d,
+                )?)
+            }
+            _ => None,
+        };
         let norm = Normalizer::load(&dp.normalizer())?;
         if norm.dim() != obs_dim {
             bail!(
@@ -141,6 +155,7 @@ impl<'a> Stack<'a> {
                 schedule: Schedule::cosine(d.k),
                 spec: d.sampler(crate::util::rng::derive(cfg.seed, &[0x5A3])),
                 target_return: d.target_return,
+                change,
                 last: SampleStats::default(),
             },
             actions: EnsembleSource { ctx, ens },

@@ -15,7 +15,7 @@ pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir, resume: bool) -> Resu
     let paths = run.diffusion();
     let state = paths.state();
     let from = (resume && state.exists()).then_some(state.as_path());
-    let mut trainer = Trainer::new(ctx, &cfg.diffusion, cfg.seed, &ds, from)?;
+    let mut trainer = Trainer::new(ctx, &cfg.diffusion, cfg.seed, (&ds, &norm), from)?;
     std::fs::create_dir_all(&paths.dir)?;
     cfg.write_resolved(&paths.dir)?;
     // First Ctrl-C: checkpoint and stop; a second one kills as usual.

@@ -1,6 +1,7 @@
 //! The trained models as the planner's sources: the diffusion model draws plans (one batched
 //! sampling call per step for every env that asked), the ensemble predicts actions.
 
+use crate::diffusion::change::ChangeScale;
 use crate::diffusion::denoiser::UnetDenoiser;
 use crate::diffusion::sample::{SampleStats, SamplerSpec, WarmStart, sample_from, steps};
 use crate::diffusion::schedule::Schedule;
@@ -17,6 +18,9 @@ pub struct DiffusionSource<'a> {
     pub spec: SamplerSpec,
     /// Normalised target return of every plan (conditioned models).
     pub target_return: f32,
+    /// The plan space of a `Prediction::Change` model: plans are encoded into it and decoded
+    /// out of it here, so that every caller sees normalised states.
+    pub change: Option<ChangeScale>,
     pub last: SampleStats,
 }
 
@@ -52,7 +56,19 @@ impl DiffusionSource<'_> {
     fn draw(&mut self, s0: &[f32], requests: &[u32], warm: Option<WarmStart>) -> Result<Vec<f32>> {
         let returns = vec![self.target_return; requests.len()];
         let cond = self.model.net.cfg.returns_condition.then_some(&returns[..]);
-        let (plans, stats) = sample_from(
+        let encoded: Option<Vec<f32>> = match (&self.change, &warm) {
+            (Some(c), Some(w)) => {
+                let mut p = w.plans.to_vec();
+                c.encode(&mut p);
+                Some(p)
+            }
+            _ => None,
+        };
+        let warm = match (warm, &encoded) {
+            (Some(w), Some(p)) => Some(WarmStart { plans: p, ..w }),
+            (w, _) => w,
+        };
+        let (mut plans, stats) = sample_from(
             self.ctx,
             &mut self.model,
             (&self.schedule, &self.spec),
@@ -62,6 +78,9 @@ impl DiffusionSource<'_> {
             warm,
         )?;
         self.last = stats;
+        if let Some(c) = &self.change {
+            c.decode(&mut plans);
+        }
         Ok(plans)
     }
 }

@@ -26,7 +26,8 @@ pub struct Params {
     pub c2: f32,
     pub noise_scale: f32,
     pub guidance: f32,
-    pub _pad1: f32,
+    /// x0 is clamped to [-clip, clip]: 1 in state space (the normaliser's range).
+    pub clip: f32,
     pub _pad2: f32,
 }
 
@@ -183,6 +184,11 @@ pub fn step(
     let mut p = base(x, noise, true)?;
     p.cfg = guidance.is_some() as u32;
     p.x0_plus_s0 = (prediction == Prediction::Residual) as u32;
+    // Change-space plans are clamped in state space once decoded (diffusion::change).
+    p.clip = match prediction {
+        Prediction::Change => f32::MAX,
+        _ => 1.0,
+    };
     p.guidance = guidance.unwrap_or(1.0);
     p.sqrt_recip_ac = coefs.sqrt_recip_ac;
     p.sqrt_recipm1_ac = coefs.sqrt_recipm1_ac;
