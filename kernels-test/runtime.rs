@@ -56,6 +56,21 @@ fn range_binding_touches_only_its_window() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("elementwise::axpy") && e.contains("`x`"), "{e}");
+    // So is a disjoint window of the same buffer read beside it: wgpu tracks usage per buffer.
+    let other = Bind::range(&t, 320, 100).unwrap();
+    let e = b
+        .dispatch(
+            &k,
+            Some(bytemuck::bytes_of(&p)),
+            &[(2, other), (4, win.clone())],
+            [1, 1, 1],
+        )
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("views of one buffer") && e.contains("disjoint"),
+        "{e}"
+    );
     b.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),

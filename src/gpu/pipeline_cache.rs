@@ -355,8 +355,9 @@ impl Batch<'_> {
     }
 
     /// Records `kernel` over `groups` workgroups. `params` (a `#[repr(C)]` Pod struct's bytes)
-    /// go to binding 0; `binds` are (binding index, buffer) pairs. A buffer range bound twice
-    /// where either binding is writable is refused (WebGPU forbids it within a dispatch).
+    /// go to binding 0; `binds` are (binding index, buffer) pairs. Refused, as WebGPU refuses
+    /// them within a dispatch: a buffer bound writable and also read-only (any ranges, since
+    /// usage is tracked per buffer), and overlapping ranges of a buffer bound writable twice.
     pub fn dispatch(
         &mut self,
         kernel: &Arc<Kernel>,
@@ -366,8 +367,21 @@ impl Batch<'_> {
     ) -> Result<()> {
         for (i, (bi, a)) in binds.iter().enumerate() {
             for (bj, b) in &binds[i + 1..] {
-                let writes = kernel.writable.contains(bi) || kernel.writable.contains(bj);
-                if writes && Arc::ptr_eq(&a.buffer, &b.buffer) && a.overlaps(b) {
+                if !Arc::ptr_eq(&a.buffer, &b.buffer) {
+                    continue;
+                }
+                let (wa, wb) = (kernel.writable.contains(bi), kernel.writable.contains(bj));
+                if wa != wb {
+                    bail!(
+                        "kernel {}: bindings {bi} and {bj} are views of one buffer (`{}` and \
+                         `{}`), one written and one read; wgpu refuses that even for disjoint \
+                         ranges: read from or write to another buffer",
+                        kernel.name,
+                        a.buffer_label,
+                        b.buffer_label
+                    );
+                }
+                if wa && a.overlaps(b) {
                     bail!(
                         "kernel {}: bindings {bi} and {bj} share buffer `{}` and one is written; \
                          use a separate output tensor",
