@@ -227,6 +227,33 @@ impl Config {
 mod tests {
     use super::*;
 
+    /// Every shipped config loads and validates; the record is the main job's recipe with
+    /// more episodes.
+    #[test]
+    fn every_config_in_configs_loads_and_the_record_is_the_main_jobs_recipe() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let p = entry.unwrap().path();
+            if p.extension().is_some_and(|e| e == "toml") {
+                Config::load(Some(&p), &[]).unwrap_or_else(|e| panic!("{e:#}"));
+                n += 1;
+            }
+        }
+        assert!(n >= 6, "{n} configs in {}", dir.display());
+        let quick = Config::load(Some(&dir.join("quick.toml")), &[]).unwrap();
+        let record = Config::load(Some(&dir.join("record.toml")), &[]).unwrap();
+        assert_eq!(record.eval.episodes, 500);
+        assert_eq!(
+            (&record.env, &record.expert, &record.data, &record.diffusion),
+            (&quick.env, &quick.expert, &quick.data, &quick.diffusion)
+        );
+        assert_eq!(
+            (&record.ensemble, &record.plan),
+            (&quick.ensemble, &quick.plan)
+        );
+    }
+
     #[test]
     fn defaults_round_trip() {
         let c = Config::default();
