@@ -1,5 +1,6 @@
 //! shaders/loss.wgsl: weighted MSE against the PyTorch fixture, a CPU loop on an awkward size
-//! (more entries than the workgroup, weights broadcast over the batch), and finite differences.
+//! (more entries than the workgroup, weights broadcast over the batch or one per value), and
+//! finite differences.
 
 use crate::common::{ctx, data, fixture};
 use crate::fixture_check::{assert_f64, check, load, poisoned, read, run};
@@ -66,6 +67,32 @@ fn weighted_mse_matches_cpu_and_finite_differences() {
     let got: Vec<f32> = idx.iter().map(|&i| g[i]).collect();
     assert_f64("gpred vs finite differences", &got, &fd, 1e-2, 1e-6);
     assert_eq!(got[0], 0.0, "zero weight, zero gradient");
+}
+
+/// A weight per value ([B, H, D], the min-SNR weighting's), on the awkward size.
+#[test]
+fn weighted_mse_with_a_weight_per_value_matches_cpu() {
+    let (b, h, d) = (5, 13, 7);
+    let n = b * h * d;
+    let c = ctx();
+    let (pd, td) = (data(n, 81), data(n, 82));
+    let wd: Vec<f32> = data(n, 83).iter().map(|v| v.abs()).collect();
+    let up = |name: &str, v: &[f32]| c.upload_f32(name, &[b, h, d], v).unwrap();
+    let [l, g] = gpu(
+        &up("pred", &pd),
+        &up("target", &td),
+        &up("weights", &wd),
+        0.5,
+    );
+    let want: f64 = (0..n)
+        .map(|i| wd[i] as f64 * ((pd[i] - td[i]) as f64).powi(2))
+        .sum::<f64>()
+        / n as f64;
+    assert_f64("loss", &read(&l), &[want], 1e-6, 0.0);
+    let want_g: Vec<f64> = (0..n)
+        .map(|i| 0.5 * 2.0 * wd[i] as f64 * (pd[i] - td[i]) as f64 / n as f64)
+        .collect();
+    assert_f64("gpred", &read(&g), &want_g, 1e-5, 1e-9);
 }
 
 #[test]

@@ -361,3 +361,26 @@ fn a_change_space_model_keeps_its_scale_and_plans_in_state_space() {
         assert!(p.iter().all(|v| (-1.0..=1.0).contains(v)), "{p:?}");
     }
 }
+
+/// Min-SNR weighting: with a gamma no SNR reaches, an eps model's weights are all 1 and the
+/// run ends with the same bytes as an unweighted one; at gamma 5 the weights change the run.
+#[test]
+fn min_snr_weighting_is_the_identity_above_every_snr_and_changes_training_below() {
+    let ctx = common::gpu();
+    let ds = lines(20, 16);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let weights = |gamma: f32, tag: &str| {
+        let c = DiffusionConfig {
+            min_snr_gamma: gamma,
+            ..cfg(6)
+        };
+        let paths = DiffusionPaths::new(&dir.path().join(tag));
+        let mut t = Trainer::new(ctx, &c, 5, (&ds, &norm), None).unwrap();
+        run(&mut t, &ds, &norm, &paths, |_, _, _| {}, |_, _| {}).unwrap();
+        t.net.params.read_all(ctx).unwrap()
+    };
+    let plain = weights(0.0, "plain");
+    assert_eq!(weights(1e9, "huge"), plain);
+    assert_ne!(weights(5.0, "five"), plain);
+}

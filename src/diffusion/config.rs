@@ -69,6 +69,12 @@ pub struct DiffusionConfig {
     /// Loss weight of the plan's first predicted state, row 1 (row 0, the current state, weighs
     /// 0 and rows 2.. weigh 1): what a replan executes first. Default 1.
     pub next_state_weight: f32,
+    /// Min-SNR-gamma loss weighting (Hang et al. 2023): each training window's loss weighs
+    /// min(SNR_t, gamma) / SNR_t for an eps model, min(SNR_t, gamma) for the x0-type ones (the
+    /// same weight in eps terms), scaled to mean 1 over the K steps. 0: every step alike (DD).
+    /// Default 0.
+    #[serde(skip_serializing_if = "is_zero_f32")]
+    pub min_snr_gamma: f32,
     /// Share of the dataset's episodes held out for validation, whole episodes (the same
     /// seeded split as the ensemble's `holdout` at the same fraction). 0: none. Default 0.
     pub val_fraction: f64,
@@ -103,6 +109,10 @@ impl LrSchedule {
 
 fn is_zero(n: &usize) -> bool {
     *n == 0
+}
+
+fn is_zero_f32(v: &f32) -> bool {
+    *v == 0.0
 }
 
 /// What the kept model is chosen on (`diffusion.select`).
@@ -152,6 +162,7 @@ impl Default for DiffusionConfig {
             ddim_steps: 10,
             noise_scale: 0.5,
             next_state_weight: 1.0,
+            min_snr_gamma: 0.0,
             val_fraction: 0.0,
             val_every: 250,
             val_windows: 256,
@@ -291,6 +302,12 @@ impl DiffusionConfig {
             bail!(
                 "key `diffusion.next_state_weight`: must be a number >= 0, got {}",
                 self.next_state_weight
+            );
+        }
+        if !(self.min_snr_gamma.is_finite() && self.min_snr_gamma >= 0.0) {
+            bail!(
+                "key `diffusion.min_snr_gamma`: must be a number >= 0 (0: off), got {}",
+                self.min_snr_gamma
             );
         }
         if !(0.0..1.0).contains(&self.val_fraction) {

@@ -117,6 +117,25 @@ impl Schedule {
 }
 
 impl Schedule {
+    /// Min-SNR-gamma loss weights per diffusion index t, scaled to mean 1 over the K steps:
+    /// min(SNR_t, gamma) / SNR_t for a model trained on eps, min(SNR_t, gamma) for one trained
+    /// on x0 (or a change of it), whose squared error is the eps error over SNR_t.
+    pub fn min_snr_weights(&self, gamma: f64, x0_target: bool) -> Vec<f64> {
+        let w: Vec<f64> = self
+            .alphas_cumprod
+            .iter()
+            .map(|&ac| {
+                let snr = ac / (1.0 - ac);
+                match x0_target {
+                    true => snr.min(gamma),
+                    false => snr.min(gamma) / snr,
+                }
+            })
+            .collect();
+        let mean = w.iter().sum::<f64>() / w.len() as f64;
+        w.iter().map(|v| v / mean).collect()
+    }
+
     /// DDIM (eta = 0) from t to `prev` (None: to the clean sample), written in the DDPM
     /// step's form x' = c1 x0 + c2 x_t so the same kernel runs it.
     pub fn ddim_step(&self, t: usize, prev: Option<usize>) -> StepCoefs {
@@ -130,5 +149,35 @@ impl Schedule {
             c2: c2 as f32,
             std: 0.0,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Schedule;
+
+    #[test]
+    fn min_snr_weights_cap_the_snr_and_have_mean_1() {
+        let s = Schedule::cosine(10);
+        let snr: Vec<f64> = s.alphas_cumprod.iter().map(|a| a / (1.0 - a)).collect();
+        // the cosine schedule at K 10: SNR falls from about 35 to 0 across the steps
+        assert!(snr[0] > 30.0 && snr[9] < 1e-2 && snr.windows(2).all(|w| w[0] > w[1]));
+        for (x0, gamma) in [(true, 5.0), (false, 5.0), (true, 1e9)] {
+            let w = s.min_snr_weights(gamma, x0);
+            let mean = w.iter().sum::<f64>() / 10.0;
+            assert!((mean - 1.0).abs() < 1e-12, "{w:?}");
+            // before scaling: min(SNR, gamma) (over SNR for eps); the ratios are the scaled ones'
+            let raw: Vec<f64> = snr
+                .iter()
+                .map(|&r| if x0 { r.min(gamma) } else { r.min(gamma) / r })
+                .collect();
+            for t in 1..10 {
+                assert!((w[t] / w[0] - raw[t] / raw[0]).abs() < 1e-9, "t {t}: {w:?}");
+            }
+        }
+        // eps: steps below gamma weigh alike, the two above it less
+        let w = s.min_snr_weights(5.0, false);
+        assert!(snr[1] > 5.0 && snr[2] < 5.0);
+        assert!(w[0] < w[1] && w[1] < w[2] && (w[2] - w[9]).abs() < 1e-12);
     }
 }

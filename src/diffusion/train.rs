@@ -91,7 +91,13 @@ struct Io {
     mask: Tensor,
     noise: Tensor,
     x_noisy: Tensor,
+    /// The loss weight of each plan value [H, D] (validation's, and training's without
+    /// min-SNR weighting).
     weights: Tensor,
+    /// With `min_snr_gamma`: the micro-batch's weights [B, H, D], each window's row weights
+    /// times its step's min-SNR weight, and the per-step weights they come from.
+    snr: Option<(Tensor, Vec<f64>)>,
+    row_weights: Vec<f32>,
     loss: Vec<Tensor>,
     gy: Tensor,
 }
@@ -181,6 +187,15 @@ impl<'a> Trainer<'a> {
             noise: z("train.noise", &[b, h, d])?,
             x_noisy: z("train.x_noisy", &[b, h, d])?,
             weights: ctx.upload_f32("train.loss_weights", &[h, d], &w)?,
+            snr: match cfg.min_snr_gamma > 0.0 {
+                true => Some((
+                    z("train.snr_weights", &[b, h, d])?,
+                    Schedule::cosine(cfg.k)
+                        .min_snr_weights(cfg.min_snr_gamma as f64, cfg.predict != Prediction::Eps),
+                )),
+                false => None,
+            },
+            row_weights: w,
             loss: (0..cfg.grad_accum)
                 .map(|i| z(&format!("train.loss{i}"), &[1]))
                 .collect::<Result<_>>()?,
@@ -251,7 +266,13 @@ impl<'a> Trainer<'a> {
             })
             .collect();
         let first = (micro * cfg.batch_size) as u32;
-        self.upload_rows(ds, norm, &self.windows, &rows, first)
+        self.upload_rows(ds, norm, &self.windows, &rows, first)?;
+        if let Some((weights, per_step)) = &self.io.snr {
+            let ts: Vec<usize> = rows.iter().map(|r| r.1).collect();
+            let w = window_weights(&ts, per_step, &self.io.row_weights);
+            self.ctx.write_f32(weights, &w)?;
+        }
+        Ok(())
     }
 
     /// Uploads `rows` (window of `windows`, timestep, whether the return is kept) as the
@@ -405,9 +426,10 @@ impl<'a> Trainer<'a> {
             let (y, target) =
                 self.record_denoise(&mut batch, fold_seed(self.seed), self.step as u32)?;
             let io = &self.io;
-            loss::mse_forward(ctx, &mut batch, &y, &target, &io.weights, &io.loss[micro])?;
+            let weights = io.snr.as_ref().map_or(&io.weights, |s| &s.0);
+            loss::mse_forward(ctx, &mut batch, &y, &target, weights, &io.loss[micro])?;
             let share = 1.0 / accum as f32;
-            loss::mse_grad(ctx, &mut batch, &y, &target, &io.weights, share, &io.gy)?;
+            loss::mse_grad(ctx, &mut batch, &y, &target, weights, share, &io.gy)?;
             // Micro-batches after the first add into the gradients; each carries 1/accum.
             self.net.accumulate_grads = micro > 0;
             self.net.record_backward(ctx, &mut batch, &io.gy)?;
@@ -628,6 +650,14 @@ fn loss_weights(h: usize, d: usize, next: f32) -> Vec<f32> {
         .collect()
 }
 
+/// The loss weights [B, H, D] of windows drawn at steps `ts`: each window's row weights
+/// [H, D] times its step's weight.
+fn window_weights(ts: &[usize], per_step: &[f64], rows: &[f32]) -> Vec<f32> {
+    ts.iter()
+        .flat_map(|&t| rows.iter().map(move |r| r * per_step[t] as f32))
+        .collect()
+}
+
 /// Windows [B, H, D] as their change from their first state: every state minus row 0 of its
 /// window (row 0 becomes zeros, which the loss weights 0 anyway).
 fn change_from_first_state(x0: &[f32], h: usize, d: usize) -> Vec<f32> {
@@ -645,6 +675,16 @@ mod tests {
             [0.0, 0.0, 4.0, 4.0, 1.0, 1.0]
         );
         assert_eq!(super::loss_weights(2, 1, 1.0), [0.0, 1.0]);
+    }
+
+    #[test]
+    fn window_weights_scale_each_windows_rows_by_its_step() {
+        let rows = [0.0, 0.0, 2.0, 2.0, 1.0, 1.0];
+        let got = super::window_weights(&[2, 0], &[0.5, 1.0, 3.0], &rows);
+        assert_eq!(
+            got,
+            [0.0, 0.0, 6.0, 6.0, 3.0, 3.0, 0.0, 0.0, 1.0, 1.0, 0.5, 0.5]
+        );
     }
 
     #[test]

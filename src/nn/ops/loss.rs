@@ -16,12 +16,14 @@ pub struct Params {
     pub _pad0: u32,
 }
 
-/// pred and target [B, ...rest]; weights has the shape `rest` (broadcast over the batch).
+/// pred and target [B, ...rest]; weights has the shape `rest` (broadcast over the batch) or
+/// pred's own (a weight per value).
 fn params(pred: &Tensor, target: &Tensor, weights: &Tensor, scale: f32) -> Result<Params> {
     target.expect_shape(&pred.shape)?;
-    if pred.shape.len() < 2 || weights.shape[..] != pred.shape[1..] {
+    let fits = weights.shape == pred.shape || weights.shape[..] == pred.shape[1..];
+    if pred.shape.len() < 2 || !fits {
         bail!(
-            "weighted mse: weights `{}` {:?} must match `{}` {:?} without its batch axis",
+            "weighted mse: weights `{}` {:?} must match `{}` {:?}, with or without its batch axis",
             weights.name,
             weights.shape,
             pred.name,
