@@ -1,7 +1,8 @@
 //! `[plan]` and `[eval]`: which planners run, on how many episodes, and the sweep grids.
 
 use crate::plan::gate::Uncertainty;
-use crate::plan::planner::{PlannerKind, PlannerSpec};
+use crate::plan::planner::{META_ACTIONS, PlannerKind, PlannerSpec};
+use crate::sim::control::Meta;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
@@ -9,8 +10,9 @@ use serde::{Deserialize, Serialize};
 #[serde(deny_unknown_fields, default)]
 pub struct PlanConfig {
     /// Planners `adaplan eval` compares: "continuous", "no-replan", "adaptive",
-    /// "fixed-interval", "epistemic", "bc" (the behaviour-cloning baseline), or labels such
-    /// as "continuous(warm=3)". Default: all six.
+    /// "fixed-interval", "epistemic", "bc" (the behaviour-cloning baseline), "always-slower"
+    /// and "always-idle" (one action every step, no model), or labels such as
+    /// "continuous(warm=3)". Default: the first six.
     pub planners: Vec<String>,
     /// Replanning threshold epsilon (nats) of the adaptive planners. Default 0.1 (the paper).
     pub epsilon: f32,
@@ -56,7 +58,7 @@ impl PlanConfig {
     /// `plan.candidates` say.
     pub fn kind(&self, name: &str) -> Result<PlannerSpec> {
         match self.rule(name)? {
-            PlannerKind::Bc => Ok(PlannerKind::Bc.into()),
+            kind if !kind.plans() => Ok(kind.into()),
             kind => {
                 Ok(PlannerSpec::warm(kind, self.warm_start_steps).with_candidates(self.candidates))
             }
@@ -77,8 +79,16 @@ impl PlanConfig {
             },
             "fixed-interval" => PlannerKind::FixedInterval { k: self.fixed_k },
             "bc" => PlannerKind::Bc,
+            "always-slower" | "always-idle" => {
+                let want = match name {
+                    "always-slower" => Meta::Slower,
+                    _ => Meta::Idle,
+                };
+                let action = META_ACTIONS.iter().position(|m| *m == want).unwrap_or(0);
+                PlannerKind::Always { action }
+            }
             other => bail!(
-                "key `plan.planners`: unknown planner {other:?}, expected continuous, no-replan, adaptive, fixed-interval, epistemic or bc"
+                "key `plan.planners`: unknown planner {other:?}, expected continuous, no-replan, adaptive, fixed-interval, epistemic, bc, always-slower or always-idle"
             ),
         };
         k.validate()
@@ -100,8 +110,8 @@ impl PlanConfig {
             bail!("planner {label:?}: n (candidates per replan) must be 1 to {max}");
         }
         let kind = self.named_kind(&name)?;
-        // bc makes no plans: warm starts and candidates do not apply to it.
-        if kind == PlannerKind::Bc {
+        // bc and the constant policies make no plans: warm starts and candidates do not apply.
+        if !kind.plans() {
             return Ok(kind.into());
         }
         let n = n.unwrap_or(self.candidates);
@@ -377,6 +387,15 @@ mod tests {
         };
         assert_eq!(both.named("bc").unwrap(), PlannerKind::Bc.into());
         assert_eq!(both.kind("bc").unwrap(), PlannerKind::Bc.into());
+        // nor the constant policies, named by their labels
+        let slower = PlannerKind::Always { action: 4 };
+        assert_eq!(both.named("always-slower").unwrap(), slower.into());
+        assert_eq!(both.kind("always-slower").unwrap(), slower.into());
+        let idle = both.named("always-idle").unwrap();
+        assert_eq!(
+            (idle.kind.label(), idle.candidates),
+            ("always-idle".to_string(), 1)
+        );
         assert_eq!(both.named("bc").unwrap().label(), "bc");
         for bad in [
             "adaptive(eps=x)",

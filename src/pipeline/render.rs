@@ -6,7 +6,7 @@ use crate::config::Config;
 use crate::eval::suite::Stack;
 use crate::gpu::GpuContext;
 use crate::report::episode_strip;
-use anyhow::Result;
+use anyhow::{Result, bail};
 use std::path::PathBuf;
 
 /// What `adaplan render planner` draws.
@@ -34,6 +34,12 @@ pub fn planner(
         .plan
         .named(&req.planner)
         .map_err(|e| anyhow::anyhow!("--planner: {e}"))?;
+    if matches!(kind.kind, crate::plan::planner::PlannerKind::Always { .. }) {
+        bail!(
+            "--planner {}: a constant policy reads no model and makes no plan, so there is nothing to draw",
+            req.planner
+        );
+    }
     let dir = req.out.clone().unwrap_or_else(|| run.render());
     let mut stack = Stack::load(ctx, cfg, &run.models)?;
     let t0 = std::time::Instant::now();

@@ -8,8 +8,18 @@
 
 use super::decision::{Decision, Replan};
 use super::gate::{Prediction, Uncertainty};
+use crate::sim::control::Meta;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
+
+/// highway-env's five meta-actions in their action-index order (`DiscreteMetaAction`).
+pub const META_ACTIONS: [Meta; 5] = [
+    Meta::LaneLeft,
+    Meta::Idle,
+    Meta::LaneRight,
+    Meta::Faster,
+    Meta::Slower,
+];
 
 /// When to replan.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
@@ -30,6 +40,10 @@ pub enum PlannerKind {
     /// No plans: the behaviour-cloning policy's action for the observed state (`crate::bc`),
     /// read through the action source as the pair (s_t, s_t).
     Bc,
+    /// No model: the same action every step (an index of highway-env's five meta-actions),
+    /// the reference rows "always SLOWER" and "always IDLE": the length and collisions of a
+    /// driver that never speeds up, or never reacts.
+    Always { action: usize },
 }
 
 impl PlannerKind {
@@ -41,6 +55,12 @@ impl PlannerKind {
             }
             PlannerKind::FixedInterval { k: 0 } => {
                 bail!("planner fixed-interval k must be at least 1")
+            }
+            PlannerKind::Always { action } if action >= META_ACTIONS.len() => {
+                bail!(
+                    "planner always: action {action} is not one of the {} meta-actions",
+                    META_ACTIONS.len()
+                )
             }
             _ => Ok(()),
         }
@@ -61,7 +81,19 @@ impl PlannerKind {
             } => format!("epistemic(eps={epsilon})"),
             PlannerKind::FixedInterval { k } => format!("fixed(k={k})"),
             PlannerKind::Bc => "bc".into(),
+            PlannerKind::Always { action } => format!(
+                "always-{}",
+                META_ACTIONS
+                    .get(*action)
+                    .map_or("?", |m| m.name())
+                    .to_lowercase()
+            ),
         }
+    }
+
+    /// Whether the planner draws plans (bc and the constant policies do not).
+    pub fn plans(&self) -> bool {
+        !matches!(self, PlannerKind::Bc | PlannerKind::Always { .. })
     }
 
     /// Whether the ensemble must be consulted at plan index `i` (>= 1).
@@ -395,6 +427,9 @@ impl Planner {
         if self.kind == PlannerKind::Bc {
             return self.act_policy(obs, active, actions, decisions);
         }
+        if let PlannerKind::Always { action } = self.kind {
+            return Ok(self.act_always(action, active, decisions));
+        }
         let n = self.envs.len();
         let h = plans.horizon();
         let mut out = vec![0usize; n];
@@ -497,6 +532,22 @@ impl Planner {
     }
 
     /// The bc row: every active env's action from (s_t, s_t), no plan.
+    /// `action` for every active env; no model is asked.
+    fn act_always(
+        &mut self,
+        action: usize,
+        active: &[bool],
+        decisions: Option<&mut Vec<Option<Decision>>>,
+    ) -> Vec<usize> {
+        let n = active.iter().filter(|&&a| a).count();
+        self.acct.env_steps += n as u64;
+        if let Some(rec) = decisions {
+            rec.clear();
+            rec.resize(active.len(), None);
+        }
+        vec![action; active.len()]
+    }
+
     fn act_policy(
         &mut self,
         obs: &[f32],
@@ -775,6 +826,39 @@ mod tests {
         assert!(
             (a.saved_nfe_pct(10, &PlannerKind::FixedInterval { k: 2 }.into()) - 50.0).abs() < 1e-9
         );
+    }
+
+    #[test]
+    fn a_constant_policy_acts_alike_asks_no_model_and_is_named_by_its_action() {
+        let slower = PlannerKind::Always { action: 4 };
+        let mut p = Planner::new(slower, 1, 3).unwrap();
+        let mut src = Line {
+            h: 6,
+            calls: vec![],
+            warm: vec![],
+        };
+        for _ in 0..4 {
+            let a = p
+                .act(
+                    &[0.0, 1.0, 2.0],
+                    &[true, false, true],
+                    &[0; 3],
+                    &mut src,
+                    &mut Checker,
+                )
+                .unwrap();
+            assert_eq!((a[0], a[2]), (4, 4));
+        }
+        assert!(src.calls.is_empty(), "no plan drawn");
+        let a = &p.acct;
+        assert_eq!(
+            (a.env_steps, a.plans, a.nfe, a.ensemble_evals),
+            (8, 0, 0, 0)
+        );
+        assert_eq!(slower.label(), "always-slower");
+        assert_eq!(PlannerKind::Always { action: 1 }.label(), "always-idle");
+        assert!(!slower.plans() && !PlannerKind::Bc.plans() && PlannerKind::Continuous.plans());
+        assert!(PlannerKind::Always { action: 5 }.validate().is_err());
     }
 
     #[test]
