@@ -69,7 +69,7 @@ fn ci_config_runs_end_to_end_deterministically() {
     );
     // Every pair of the 6 planners (bc among them), in 3 metrics, over the shared episodes.
     let paired = &json(&ra.join("metrics.json"))["paired"];
-    assert_eq!(paired.as_array().unwrap().len(), 15 * 3, "{paired}");
+    assert_eq!(paired.as_array().unwrap().len(), 15 * 4, "{paired}");
     assert!(
         table.contains("| continuous | no-replan | 6 |"),
         "paired row missing: {table}"

@@ -146,7 +146,7 @@ mod tests {
         );
         write(&b, &[("continuous", &[(1, 40), (2, 100), (7, 3)])]);
         let d = compare(&a, &b, None, 3).unwrap();
-        assert_eq!(d.len(), 3, "one label, three metrics");
+        assert_eq!(d.len(), 4, "one label, four metrics");
         assert_eq!((d[0].metric.as_str(), d[0].episodes), ("length", 2));
         assert!((d[0].diff - 5.0).abs() < 1e-12, "{:?}", d[0]);
         assert!(d[0].a.starts_with("continuous (") && d[0].a.ends_with("/a)"));
@@ -179,7 +179,7 @@ mod tests {
         write(&p("b2"), &[("continuous", &[(0, 100)])]);
         let (a1, b1, a2, b2) = (p("a1"), p("b1"), p("a2"), p("b2"));
         let d = compare_pooled(&[(&a1, &b1), (&a2, &b2)], None, 3).unwrap();
-        assert_eq!(d.len(), 3, "bc is not in the second pair: continuous only");
+        assert_eq!(d.len(), 4, "bc is not in the second pair: continuous only");
         assert_eq!((d[0].metric.as_str(), d[0].episodes), ("length", 3));
         assert!((d[0].diff - 16.0 / 3.0).abs() < 1e-12, "{:?}", d[0]);
         assert!(

@@ -16,7 +16,7 @@ pub const RESAMPLES: usize = 2000;
 pub struct PairedDiff {
     pub a: String,
     pub b: String,
-    /// "length", "collision_rate" or "reward".
+    /// "length", "collision_rate", "reward" or "high_speed".
     pub metric: String,
     /// Shared episodes.
     pub episodes: usize,
@@ -29,10 +29,12 @@ pub struct PairedDiff {
 type PerEpisode = fn(&EpisodeRecord) -> f64;
 
 /// The per-episode value of each reported metric.
-pub const METRICS: [(&str, PerEpisode); 3] = [
+pub const METRICS: [(&str, PerEpisode); 4] = [
     ("length", |e| e.len as f64),
     ("collision_rate", |e| e.crashed as u8 as f64),
     ("reward", |e| e.ret),
+    // How fast it drives: length and collisions alone are won by never speeding up.
+    ("high_speed", |e| e.high_speed),
 ];
 
 /// Mean of `d` and its seeded percentile-bootstrap 95 % interval.
@@ -103,11 +105,14 @@ pub fn all_pairs(runs: &[&EvalRun], seed: u64) -> Vec<PairedDiff> {
 pub fn markdown(pairs: &[PairedDiff]) -> String {
     let mut s = String::from(
         "### Paired differences (a - b over the shared seeded episodes, 95 % paired-bootstrap CI)\n\n\
-         | a | b | episodes | length | collision rate | reward |\n|---|---|---:|---:|---:|---:|\n",
+         | a | b | episodes | length | collision rate | reward | high-speed reward |\n|---|---|---:|---:|---:|---:|---:|\n",
     );
     for row in pairs.chunks(METRICS.len()) {
         let cell = |p: &PairedDiff| {
-            let digits = if p.metric == "collision_rate" { 3 } else { 1 };
+            let digits = match p.metric.as_str() {
+                "collision_rate" | "high_speed" => 3,
+                _ => 1,
+            };
             format!(
                 "{:+.d$} [{:+.d$}, {:+.d$}]",
                 p.diff,
@@ -145,7 +150,7 @@ mod tests {
                     len,
                     crashed: len < 100,
                     ret: len as f64 / 2.0,
-                    high_speed: 0.0,
+                    high_speed: len as f64 / 1000.0,
                     plans: 1,
                 })
                 .collect(),
@@ -163,7 +168,7 @@ mod tests {
         let la: Vec<(u64, usize)> = (0..40).map(|i| (i, 10 + (i as usize * 37) % 80)).collect();
         let lb: Vec<(u64, usize)> = la.iter().map(|&(i, l)| (i, l - 3)).collect();
         let p = all_pairs(&[&run("a", &la), &run("b", &lb)], 7);
-        assert_eq!(p.len(), 3);
+        assert_eq!(p.len(), 4);
         let len = &p[0];
         assert_eq!((len.metric.as_str(), len.episodes), ("length", 40));
         assert!(
@@ -179,6 +184,8 @@ mod tests {
             "the marginals should overlap here"
         );
         assert!((p[2].diff - 1.5).abs() < 1e-12, "reward = len / 2");
+        assert_eq!(p[3].metric, "high_speed");
+        assert!((p[3].diff - 0.003).abs() < 1e-12, "high speed = len / 1000");
     }
 
     #[test]
