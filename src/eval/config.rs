@@ -1,7 +1,7 @@
 //! `[plan]` and `[eval]`: which planners run, on how many episodes, and the sweep grids.
 
 use crate::plan::gate::Uncertainty;
-use crate::plan::planner::{META_ACTIONS, PlannerKind, PlannerSpec};
+use crate::plan::planner::{PlannerKind, PlannerSpec, all_meta_actions};
 use crate::sim::control::Meta;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
@@ -84,7 +84,10 @@ impl PlanConfig {
                     "always-slower" => Meta::Slower,
                     _ => Meta::Idle,
                 };
-                let action = META_ACTIONS.iter().position(|m| *m == want).unwrap_or(0);
+                let action = all_meta_actions()
+                    .iter()
+                    .position(|m| *m == want)
+                    .unwrap_or(0);
                 PlannerKind::Always { action }
             }
             other => bail!(

@@ -8,18 +8,15 @@
 
 use super::decision::{Decision, Replan};
 use super::gate::{Prediction, Uncertainty};
-use crate::sim::control::Meta;
+use crate::sim::control::{Meta, meta_actions};
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
-/// highway-env's five meta-actions in their action-index order (`DiscreteMetaAction`).
-pub const META_ACTIONS: [Meta; 5] = [
-    Meta::LaneLeft,
-    Meta::Idle,
-    Meta::LaneRight,
-    Meta::Faster,
-    Meta::Slower,
-];
+/// highway-env's five meta-actions in their action-index order (`DiscreteMetaAction` with
+/// both longitudinal and lateral actions, the default).
+pub fn all_meta_actions() -> Vec<Meta> {
+    meta_actions(true, true)
+}
 
 /// When to replan.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
@@ -56,10 +53,10 @@ impl PlannerKind {
             PlannerKind::FixedInterval { k: 0 } => {
                 bail!("planner fixed-interval k must be at least 1")
             }
-            PlannerKind::Always { action } if action >= META_ACTIONS.len() => {
+            PlannerKind::Always { action } if action >= all_meta_actions().len() => {
                 bail!(
                     "planner always: action {action} is not one of the {} meta-actions",
-                    META_ACTIONS.len()
+                    all_meta_actions().len()
                 )
             }
             _ => Ok(()),
@@ -83,7 +80,7 @@ impl PlannerKind {
             PlannerKind::Bc => "bc".into(),
             PlannerKind::Always { action } => format!(
                 "always-{}",
-                META_ACTIONS
+                all_meta_actions()
                     .get(*action)
                     .map_or("?", |m| m.name())
                     .to_lowercase()
