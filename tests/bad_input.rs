@@ -53,6 +53,19 @@ fn tiny_dataset(obs_dim: usize) -> Dataset {
 }
 
 /// One episode of `len` steps with `obs_dim` values per state.
+/// A fresh diffusion model of `cfg` for `ds` written as a checkpoint under `dir` (no
+/// training step): its paths and the normaliser it was written with.
+fn fresh_checkpoint(dir: &Path, cfg: &Config, ds: &Dataset) -> (DiffusionPaths, Normalizer) {
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, ds.obs_dim, 8).unwrap();
+    let paths = DiffusionPaths::new(dir);
+    std::fs::create_dir_all(&paths.dir).unwrap();
+    Trainer::new(ctx(), &cfg.diffusion, 0, (ds, &norm), None)
+        .unwrap()
+        .checkpoint(&paths, &norm)
+        .unwrap();
+    (paths, norm)
+}
+
 fn dataset_of(obs_dim: usize, len: usize) -> Dataset {
     let mut ds = Dataset::new(obs_dim, 5, "{}".into());
     ds.push(EpisodeData {
@@ -244,14 +257,8 @@ fn unet_checkpoint_of_another_config_names_tensor_and_shapes() {
 fn resume_from_a_state_of_another_config_names_tensor_and_shapes() {
     let dir = tempfile::tempdir().unwrap();
     let ds = dataset_of(3, 12);
-    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 8).unwrap();
-    let paths = DiffusionPaths::new(dir.path());
-    std::fs::create_dir_all(&paths.dir).unwrap();
     let cfg = small_cfg(&["diffusion.batch_size=2"]);
-    Trainer::new(ctx(), &cfg.diffusion, 0, (&ds, &norm), None)
-        .unwrap()
-        .checkpoint(&paths, &norm)
-        .unwrap();
+    let (paths, norm) = fresh_checkpoint(dir.path(), &cfg, &ds);
     let other = small_cfg(&["diffusion.batch_size=2", "diffusion.dim_mults=[1, 4]"]);
     let msg = format!(
         "{:#}",
@@ -278,15 +285,8 @@ fn resume_from_a_state_of_another_config_names_tensor_and_shapes() {
 #[test]
 fn sampling_a_model_as_the_other_prediction_is_named() {
     let dir = tempfile::tempdir().unwrap();
-    let ds = dataset_of(25, 12);
-    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 25, 8).unwrap();
-    let paths = DiffusionPaths::new(dir.path());
-    std::fs::create_dir_all(&paths.dir).unwrap();
     let x0 = small_cfg(&["diffusion.predict=\"x0\""]);
-    Trainer::new(ctx(), &x0.diffusion, 0, (&ds, &norm), None)
-        .unwrap()
-        .checkpoint(&paths, &norm)
-        .unwrap();
+    fresh_checkpoint(dir.path(), &x0, &dataset_of(25, 12));
     let msg = format!(
         "{:#}",
         Stack::load(ctx(), &small_cfg(&[]), dir.path())
@@ -514,15 +514,8 @@ fn gpu_poll_timeout_names_what_was_running() {
 #[test]
 fn a_change_space_model_without_its_scale_is_named() {
     let dir = tempfile::tempdir().unwrap();
-    let ds = dataset_of(25, 12);
-    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 25, 8).unwrap();
-    let paths = DiffusionPaths::new(dir.path());
-    std::fs::create_dir_all(&paths.dir).unwrap();
     let change = small_cfg(&["diffusion.predict=\"change\""]);
-    Trainer::new(ctx(), &change.diffusion, 0, (&ds, &norm), None)
-        .unwrap()
-        .checkpoint(&paths, &norm)
-        .unwrap();
+    let (paths, _) = fresh_checkpoint(dir.path(), &change, &dataset_of(25, 12));
     // the same file with every metadata key but the scale
     let f = StFile::open(&paths.model()).unwrap();
     assert!(f.meta("change_scale").is_ok());

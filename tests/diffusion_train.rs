@@ -36,6 +36,13 @@ fn lines(episodes: usize, len: usize) -> Dataset {
     ds
 }
 
+/// 20 episodes of 16 steps of `lines`, with their min-max normaliser.
+fn toy_data() -> (Dataset, Normalizer) {
+    let ds = lines(20, 16);
+    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    (ds, norm)
+}
+
 fn cfg(steps: usize) -> DiffusionConfig {
     DiffusionConfig {
         dim: 8,
@@ -57,8 +64,7 @@ fn cfg(steps: usize) -> DiffusionConfig {
 #[test]
 fn training_learns_resumes_exactly_guards_nan_and_samples() {
     let ctx = common::gpu();
-    let ds = lines(20, 16);
-    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    let (ds, norm) = toy_data();
     let dir = tempfile::tempdir().unwrap();
 
     // Learning: 60 steps lower the loss (means of the first and last 10 steps' rows).
@@ -224,8 +230,7 @@ fn bad_horizons_are_named() {
 fn validation_picks_the_kept_model_and_survives_a_resume() {
     use adaplan::diffusion::config::Select;
     let ctx = common::gpu();
-    let ds = lines(20, 16);
-    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    let (ds, norm) = toy_data();
     let dir = tempfile::tempdir().unwrap();
     let c = |steps| DiffusionConfig {
         val_fraction: 0.2,
@@ -318,8 +323,7 @@ fn a_change_space_model_keeps_its_scale_and_plans_in_state_space() {
     use adaplan::diffusion::sample::Prediction;
     use adaplan::plan::planner::PlanSource;
     let ctx = common::gpu();
-    let ds = lines(20, 16);
-    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    let (ds, norm) = toy_data();
     let dir = tempfile::tempdir().unwrap();
     let c = DiffusionConfig {
         predict: Prediction::Change,
@@ -367,8 +371,7 @@ fn a_change_space_model_keeps_its_scale_and_plans_in_state_space() {
 #[test]
 fn min_snr_weighting_is_the_identity_above_every_snr_and_changes_training_below() {
     let ctx = common::gpu();
-    let ds = lines(20, 16);
-    let norm = Normalizer::fit(NormKind::Minmax, &ds.observations, 3, 64).unwrap();
+    let (ds, norm) = toy_data();
     let dir = tempfile::tempdir().unwrap();
     let weights = |gamma: f32, tag: &str| {
         let c = DiffusionConfig {

@@ -94,12 +94,18 @@ struct Io {
     /// The loss weight of each plan value [H, D] (validation's, and training's without
     /// min-SNR weighting).
     weights: Tensor,
-    /// With `min_snr_gamma`: the micro-batch's weights [B, H, D], each window's row weights
-    /// times its step's min-SNR weight, and the per-step weights they come from.
-    snr: Option<(Tensor, Vec<f64>)>,
-    row_weights: Vec<f32>,
+    /// With `min_snr_gamma`: the micro-batch's weights [B, H, D].
+    snr: Option<SnrWeights>,
     loss: Vec<Tensor>,
     gy: Tensor,
+}
+
+/// Min-SNR weighting's buffers: each window's row weights times its step's weight.
+struct SnrWeights {
+    weights: Tensor,
+    per_step: Vec<f64>,
+    /// The row weights [H, D] (the host copy of `Io::weights`).
+    rows: Vec<f32>,
 }
 
 fn meta_common(t: &Trainer) -> HashMap<String, String> {
@@ -174,6 +180,7 @@ impl<'a> Trainer<'a> {
             Some(p) => Self::load_state(ctx, &ucfg, p)?,
         };
         let (b, h, d) = (cfg.batch_size, cfg.horizon, ds.obs_dim);
+        let schedule = Schedule::cosine(cfg.k);
         let z = |n: &str, s: &[usize]| ctx.zeros(n, s, DType::F32);
         let w = loss_weights(h, d, cfg.next_state_weight);
         let io = Io {
@@ -188,14 +195,14 @@ impl<'a> Trainer<'a> {
             x_noisy: z("train.x_noisy", &[b, h, d])?,
             weights: ctx.upload_f32("train.loss_weights", &[h, d], &w)?,
             snr: match cfg.min_snr_gamma > 0.0 {
-                true => Some((
-                    z("train.snr_weights", &[b, h, d])?,
-                    Schedule::cosine(cfg.k)
+                true => Some(SnrWeights {
+                    weights: z("train.snr_weights", &[b, h, d])?,
+                    per_step: schedule
                         .min_snr_weights(cfg.min_snr_gamma as f64, cfg.predict != Prediction::Eps),
-                )),
+                    rows: w,
+                }),
                 false => None,
             },
-            row_weights: w,
             loss: (0..cfg.grad_accum)
                 .map(|i| z(&format!("train.loss{i}"), &[1]))
                 .collect::<Result<_>>()?,
@@ -207,7 +214,7 @@ impl<'a> Trainer<'a> {
             seed,
             net,
             ema,
-            schedule: Schedule::cosine(cfg.k),
+            schedule,
             windows,
             change,
             val,
@@ -267,10 +274,10 @@ impl<'a> Trainer<'a> {
             .collect();
         let first = (micro * cfg.batch_size) as u32;
         self.upload_rows(ds, norm, &self.windows, &rows, first)?;
-        if let Some((weights, per_step)) = &self.io.snr {
+        if let Some(s) = &self.io.snr {
             let ts: Vec<usize> = rows.iter().map(|r| r.1).collect();
-            let w = window_weights(&ts, per_step, &self.io.row_weights);
-            self.ctx.write_f32(weights, &w)?;
+            self.ctx
+                .write_f32(&s.weights, &window_weights(&ts, &s.per_step, &s.rows))?;
         }
         Ok(())
     }
@@ -426,7 +433,7 @@ impl<'a> Trainer<'a> {
             let (y, target) =
                 self.record_denoise(&mut batch, fold_seed(self.seed), self.step as u32)?;
             let io = &self.io;
-            let weights = io.snr.as_ref().map_or(&io.weights, |s| &s.0);
+            let weights = io.snr.as_ref().map_or(&io.weights, |s| &s.weights);
             loss::mse_forward(ctx, &mut batch, &y, &target, weights, &io.loss[micro])?;
             let share = 1.0 / accum as f32;
             loss::mse_grad(ctx, &mut batch, &y, &target, weights, share, &io.gy)?;

@@ -1,7 +1,7 @@
 //! `[plan]` and `[eval]`: which planners run, on how many episodes, and the sweep grids.
 
 use crate::plan::gate::Uncertainty;
-use crate::plan::planner::{PlannerKind, PlannerSpec, all_meta_actions};
+use crate::plan::planner::{PlannerKind, PlannerSpec};
 use crate::sim::control::Meta;
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
@@ -79,17 +79,8 @@ impl PlanConfig {
             },
             "fixed-interval" => PlannerKind::FixedInterval { k: self.fixed_k },
             "bc" => PlannerKind::Bc,
-            "always-slower" | "always-idle" => {
-                let want = match name {
-                    "always-slower" => Meta::Slower,
-                    _ => Meta::Idle,
-                };
-                let action = all_meta_actions()
-                    .iter()
-                    .position(|m| *m == want)
-                    .unwrap_or(0);
-                PlannerKind::Always { action }
-            }
+            "always-slower" => PlannerKind::always(Meta::Slower),
+            "always-idle" => PlannerKind::always(Meta::Idle),
             other => bail!(
                 "key `plan.planners`: unknown planner {other:?}, expected continuous, no-replan, adaptive, fixed-interval, epistemic, bc, always-slower or always-idle"
             ),

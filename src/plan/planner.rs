@@ -12,12 +12,6 @@ use crate::sim::control::{Meta, meta_actions};
 use anyhow::{Result, bail};
 use serde::{Deserialize, Serialize};
 
-/// highway-env's five meta-actions in their action-index order (`DiscreteMetaAction` with
-/// both longitudinal and lateral actions, the default).
-pub fn all_meta_actions() -> Vec<Meta> {
-    meta_actions(true, true)
-}
-
 /// When to replan.
 #[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(tag = "kind", rename_all = "kebab-case")]
@@ -44,6 +38,15 @@ pub enum PlannerKind {
 }
 
 impl PlannerKind {
+    /// The constant policy of meta-action `m`, indexed as highway-env's default action space
+    /// (`DiscreteMetaAction` with longitudinal and lateral actions).
+    pub fn always(m: Meta) -> PlannerKind {
+        let action = meta_actions(true, true).iter().position(|a| *a == m);
+        PlannerKind::Always {
+            action: action.expect("the default action space holds every meta-action"),
+        }
+    }
+
     pub fn validate(&self) -> Result<()> {
         match *self {
             // A negative epsilon is allowed: it replans every step (the continuous extreme).
@@ -53,10 +56,10 @@ impl PlannerKind {
             PlannerKind::FixedInterval { k: 0 } => {
                 bail!("planner fixed-interval k must be at least 1")
             }
-            PlannerKind::Always { action } if action >= all_meta_actions().len() => {
+            PlannerKind::Always { action } if action >= meta_actions(true, true).len() => {
                 bail!(
                     "planner always: action {action} is not one of the {} meta-actions",
-                    all_meta_actions().len()
+                    meta_actions(true, true).len()
                 )
             }
             _ => Ok(()),
@@ -80,7 +83,7 @@ impl PlannerKind {
             PlannerKind::Bc => "bc".into(),
             PlannerKind::Always { action } => format!(
                 "always-{}",
-                all_meta_actions()
+                meta_actions(true, true)
                     .get(*action)
                     .map_or("?", |m| m.name())
                     .to_lowercase()
@@ -745,6 +748,15 @@ mod tests {
         calls: Vec<usize>,
         warm: Vec<(Vec<f32>, usize)>,
     }
+    impl Line {
+        fn new(h: usize) -> Line {
+            Line {
+                h,
+                calls: vec![],
+                warm: vec![],
+            }
+        }
+    }
     impl PlanSource for Line {
         fn horizon(&self) -> usize {
             self.h
@@ -797,11 +809,7 @@ mod tests {
     /// `jump` it jumps by 5 (the world diverges from the plan).
     fn run(kind: PlannerKind, steps: usize, jump: usize) -> (Accounting, Vec<usize>) {
         let mut p = Planner::new(kind, 1, 1).unwrap();
-        let mut src = Line {
-            h: 6,
-            calls: vec![],
-            warm: vec![],
-        };
+        let mut src = Line::new(6);
         let mut s = 0.0f32;
         for t in 0..steps {
             p.act(&[s], &[true], &[0], &mut src, &mut Checker).unwrap();
@@ -829,11 +837,7 @@ mod tests {
     fn a_constant_policy_acts_alike_asks_no_model_and_is_named_by_its_action() {
         let slower = PlannerKind::Always { action: 4 };
         let mut p = Planner::new(slower, 1, 3).unwrap();
-        let mut src = Line {
-            h: 6,
-            calls: vec![],
-            warm: vec![],
-        };
+        let mut src = Line::new(6);
         for _ in 0..4 {
             let a = p
                 .act(
@@ -876,11 +880,7 @@ mod tests {
     #[test]
     fn replans_of_many_envs_share_one_call() {
         let mut p = Planner::new(PlannerKind::Continuous, 4, 1).unwrap();
-        let mut src = Line {
-            h: 4,
-            calls: vec![],
-            warm: vec![],
-        };
+        let mut src = Line::new(4);
         let active = [true, false, true, true];
         let a = p
             .act(&[0.0; 4], &active, &[0, 1, 2, 3], &mut src, &mut Checker)
@@ -907,11 +907,7 @@ mod tests {
         let spec = PlannerSpec::warm(PlannerKind::Continuous, 2);
         assert_eq!(spec.label(), "continuous(warm=2)");
         let mut p = Planner::new(spec, 1, 1).unwrap();
-        let mut src = Line {
-            h: 6,
-            calls: vec![],
-            warm: vec![],
-        };
+        let mut src = Line::new(6);
         for t in 0..5 {
             let s = [t as f32];
             p.act(&s, &[true], &[0], &mut src, &mut Checker).unwrap();
@@ -965,11 +961,7 @@ mod tests {
             uncertainty,
         };
         let mut p = Planner::new(kind, 1, 1).unwrap();
-        let mut src = Line {
-            h: 6,
-            calls: vec![],
-            warm: vec![],
-        };
+        let mut src = Line::new(6);
         let mut answer = answer;
         for t in 0..4 {
             p.act(&[t as f32], &[true], &[0], &mut src, &mut answer)

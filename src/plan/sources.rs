@@ -56,18 +56,16 @@ impl DiffusionSource<'_> {
     fn draw(&mut self, s0: &[f32], requests: &[u32], warm: Option<WarmStart>) -> Result<Vec<f32>> {
         let returns = vec![self.target_return; requests.len()];
         let cond = self.model.net.cfg.returns_condition.then_some(&returns[..]);
-        let encoded: Option<Vec<f32>> = match (&self.change, &warm) {
-            (Some(c), Some(w)) => {
-                let mut p = w.plans.to_vec();
-                c.encode(&mut p);
-                Some(p)
-            }
-            _ => None,
-        };
-        let warm = match (warm, &encoded) {
-            (Some(w), Some(p)) => Some(WarmStart { plans: p, ..w }),
-            (w, _) => w,
-        };
+        // A change-space model starts from its own encoding of the plans.
+        let encoded = self.change.as_ref().zip(warm.as_ref()).map(|(c, w)| {
+            let mut p = w.plans.to_vec();
+            c.encode(&mut p);
+            p
+        });
+        let warm = warm.map(|w| WarmStart {
+            plans: encoded.as_deref().unwrap_or(w.plans),
+            ..w
+        });
         let (mut plans, stats) = sample_from(
             self.ctx,
             &mut self.model,
