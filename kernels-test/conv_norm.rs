@@ -244,6 +244,7 @@ fn uniform_chunks_cut_rows_and_groups_and_agree_bit_for_bit() {
     for v in [
         Variant::FusedUniform { br: 8, wg: 64 },
         Variant::FusedSerial { wg: 8 },
+        Variant::FusedRows { br: 4, wg: 8 },
         Variant::Fused { br: 4, wg: 16 },
     ] {
         let (got, n) = run_variant(v, s, &inp, post);

@@ -150,6 +150,33 @@ fn norm_act_at(b: u32, ch: u32, l: u32, ms: vec2<f32>) {
     }
 }
 
+// norm_act_at for every position of channel ch, its gamma, beta and embedding read once: on
+// lavapipe every storage access is a loop over the lanes, so these were 3 of an output's 8.
+fn norm_act_channel(b: u32, ch: u32, ms: vec2<f32>) {
+    let ga = gamma[ch];
+    let be = beta[ch];
+    var e = 0.0;
+    if (p.nflags & 4u) != 0u {
+        e = emb[(p.emb_row0 + b) * p.cy + ch];
+    }
+    for (var l = 0u; l < p.ly; l++) {
+        let at = (b * p.cy + ch) * p.ly + l;
+        let v = (dst[at] - ms.x) * ms.y * ga + be;
+        ny[at] = v;
+        var a = v * mish_parts(v).x;
+        if (p.nflags & 4u) != 0u {
+            a += e;
+        }
+        if (p.nflags & 8u) != 0u {
+            a += res[at];
+        }
+        act[at] = a;
+        if (p.nflags & 16u) != 0u {
+            copy[(b * p.copy_c + p.copy_off + ch) * p.ly + l] = a;
+        }
+    }
+}
+
 // `FusedSerial` (for CPU adapters): one invocation per (batch row, group) of the chunk does
 // the whole block for its group: the conv in blocks of BR channels x 4 positions (forward_
 // blocked's sums through the windows, stored by store_blocked), then the group's moments and
@@ -177,22 +204,65 @@ fn serial_block(n: u32, by_row: bool) {
     let row = n / ng;
     let grp = p.c0 / cpg + n % ng;
     let end = (grp + 1u) * cpg;
-    for (var c = grp * cpg; c < end; c += BR) {
-        let wrow = rows(c - p.c0, p.c1 - p.c0, p.cx * KT);
-        if by_row {
-            var acc = row_sums(row, wrow);
-            store_row(&acc, row, c, end, p.cy, p.ly);
-        } else {
+    let b = p.b0 + row;
+    var ms: vec2<f32>;
+    if by_row {
+        ms = row_group(row, grp, end);
+    } else {
+        for (var c = grp * cpg; c < end; c += BR) {
+            let wrow = rows(c - p.c0, p.c1 - p.c0, p.cx * KT);
             for (var l0 = 0u; l0 < p.ly; l0 += 4u) {
                 let cols = row_columns(row, l0);
                 var acc = forward_sums_uniform(forward_taps(cols), wrow);
                 store_blocked(&acc, cols, p.b0 * p.ly, c, end, p.cy, p.ly);
             }
         }
+        ms = group_moments(b, grp);
     }
+    for (var ch = grp * cpg; ch < end; ch++) {
+        norm_act_channel(b, ch, ms);
+    }
+}
+
+// The row path's conv of group grp (channels up to `end`) of chunk row `row`, stored as
+// store_row stores it (put's 0 + sum + bias, the bias read once per channel), and the group's
+// moments: the sum of z - shift taken from the registers in group_moments' order (channel by
+// channel, position by position), so only the squared deviations read dst back.
+fn row_group(row: u32, grp: u32, end: u32) -> vec2<f32> {
+    let cpg = p.cy / p.g;
+    let first = grp * cpg;
     let b = p.b0 + row;
-    let ms = group_moments(b, grp);
-    for (var i = 0u; i < cpg * p.ly; i++) {
-        norm_act_at(b, grp * cpg + i / p.ly, i % p.ly, ms);
+    var shift = 0.0;
+    var s = 0.0;
+    for (var c = first; c < end; c += BR) {
+        var acc = row_sums(row, rows(c - p.c0, p.c1 - p.c0, p.cx * KT));
+        for (var u = 0u; u < BR; u++) {
+            let ch = c + u;
+            if ch < end {
+                let add = bias[ch];
+                let at = (b * p.cy + ch) * p.ly;
+                for (var q = 0u; q < LQ; q++) {
+                    for (var v = 0u; v < 4u; v++) {
+                        let z = 0.0 + acc[q][u][v] + add;
+                        dst[at + 4u * q + v] = z;
+                        shift = select(shift, z, ch == first && q == 0u && v == 0u);
+                        s += z - shift;
+                    }
+                }
+            }
+        }
     }
+    let n = cpg * p.ly;
+    let mean = shift + s / f32(n);
+    let base = (b * p.cy + first) * p.ly;
+    var sq = 0.0;
+    for (var i = 0u; i < n; i++) {
+        let d = dst[base + i] - mean;
+        sq += d * d;
+    }
+    let rstd = 1.0 / sqrt(sq / f32(n) + p.eps);
+    let at = 2u * (b * p.g + grp);
+    nstats[at] = mean;
+    nstats[at + 1u] = rstd;
+    return vec2(mean, rstd);
 }
