@@ -78,13 +78,24 @@ fn column(wid: vec3<u32>, lid: u32, v: u32, ncol: u32) -> vec2<u32> {
 // dst[at] = (dst[at] when accumulating) + sum (+ bias[ch]): every entry's output store; a
 // uniform-window chunk that a later one resumes (flag PARTIAL) writes its running sum alone.
 fn put(at: u32, ch: u32, sum: f32) {
+    put_sum(at, sum, bias_of(ch));
+}
+
+// What put adds for channel ch: its bias, or 0 (no bias, or a PARTIAL chunk's running sum).
+// The block stores read it once per channel: on lavapipe every storage load is a lane loop.
+fn bias_of(ch: u32) -> f32 {
+    var add = 0.0;
+    if (p.flags & (1u | PARTIAL)) == 1u {
+        add = bias[ch];
+    }
+    return add;
+}
+
+// put with the channel's bias_of already read.
+fn put_sum(at: u32, sum: f32, add: f32) {
     if (p.flags & PARTIAL) != 0u {
         dst[at] = sum;
         return;
-    }
-    var add = 0.0;
-    if (p.flags & 1u) != 0u {
-        add = bias[ch];
     }
     var prev = 0.0;
     if (p.flags & 2u) != 0u {
@@ -302,13 +313,20 @@ fn gather4(at: vec4<u32>, inside: vec4<bool>) -> vec4<f32> {
 // `end`) of this workgroup.
 fn store_blocked(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, first: u32, c0: u32, end: u32, c: u32, l: u32) {
     let ncol = p.b * l;
+    // column v's element of channel 0 (its batch row's start plus its position)
+    var at0: vec4<u32>;
     for (var v = 0u; v < 4u; v++) {
-        let col = cols[v];
-        let at = first + col;
-        for (var u = 0u; u < BR; u++) {
-            let ch = c0 + u;
-            if col < ncol && ch < end {
-                put(((at / l) * c + ch) * l + at % l, ch, (*acc)[u][v]);
+        let at = first + cols[v];
+        at0[v] = (at / l) * c * l + at % l;
+    }
+    for (var u = 0u; u < BR; u++) {
+        let ch = c0 + u;
+        if ch < end {
+            let add = bias_of(ch);
+            for (var v = 0u; v < 4u; v++) {
+                if cols[v] < ncol {
+                    put_sum(at0[v] + ch * l, (*acc)[u][v], add);
+                }
             }
         }
     }
@@ -756,13 +774,14 @@ fn row_sums(row: u32, wrow: array<u32, MAX_BR>) -> array<array<vec4<f32>, MAX_BR
 
 // dst [B, C, L] (+)= acc (+ bias) for chunk row `row`, channels c0 + u below `end`.
 fn store_row(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, row: u32, c0: u32, end: u32, c: u32, l: u32) {
-    for (var q = 0u; q < LQ; q++) {
-        for (var u = 0u; u < BR; u++) {
-            let ch = c0 + u;
-            if ch < end {
+    for (var u = 0u; u < BR; u++) {
+        let ch = c0 + u;
+        if ch < end {
+            let add = bias_of(ch);
+            for (var q = 0u; q < LQ; q++) {
                 let at = ((p.b0 + row) * c + ch) * l + 4u * q;
                 for (var v = 0u; v < 4u; v++) {
-                    put(at + v, ch, (*acc)[q][u][v]);
+                    put_sum(at + v, (*acc)[q][u][v], add);
                 }
             }
         }

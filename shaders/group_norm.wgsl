@@ -108,33 +108,76 @@ fn sum_sq_dev(base: u32, n: u32, mean: f32, start: u32, step: u32) -> f32 {
     return q;
 }
 
+// The serial entries (start 0, step 1) walk a group channel by channel and read each channel's
+// gamma, beta and embedding once: on lavapipe every storage access is a loop over the lanes.
+// The tree entries stride over the group and read them per element. The values are the same.
+
 fn write_y(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: u32) {
     let c0 = first_channel(grp);
+    if step == 1u {
+        for (var c = 0u; c < p.c / p.g; c++) {
+            let ga = gamma[c0 + c];
+            let be = beta[c0 + c];
+            for (var i = base + c * p.l; i < base + (c + 1u) * p.l; i++) {
+                y[i] = (x[i] - mean) * rstd * ga + be;
+            }
+        }
+        return;
+    }
     for (var i = start; i < n; i += step) {
         let ch = c0 + i / p.l;
         y[base + i] = (x[base + i] - mean) * rstd * gamma[ch] + beta[ch];
     }
 }
 
+// emb[erow + ch] when the act entries add it (flags bit 2), else 0 (not read).
+fn emb_of(erow: u32, ch: u32) -> f32 {
+    var e = 0.0;
+    if (p.flags & 4u) != 0u {
+        e = emb[erow + ch];
+    }
+    return e;
+}
+
+// One element of write_y_act: x[at], position l of channel ch (of batch row `b`), with the
+// channel's gamma, beta and emb_of already read.
+fn y_act_at(b: u32, at: u32, ch: u32, l: u32, mr: vec2<f32>, ga: f32, be: f32, e: f32) {
+    let v = (x[at] - mr.x) * mr.y * ga + be;
+    y[at] = v;
+    var a = v * mish_parts(v).x;
+    if (p.flags & 4u) != 0u {
+        a += e;
+    }
+    if (p.flags & 8u) != 0u {
+        a += res[at];
+    }
+    act[at] = a;
+    if (p.flags & 16u) != 0u {
+        copy[(b * p.copy_c + p.copy_off + ch) * p.l + l] = a;
+    }
+}
+
 // write_y, and act = mish(y) (+ emb[emb_row0 + b, ch]) (+ res).
 fn write_y_act(grp: u32, base: u32, n: u32, mean: f32, rstd: f32, start: u32, step: u32) {
     let c0 = first_channel(grp);
-    let erow = (p.emb_row0 + grp / p.g) * p.c;
+    let b = grp / p.g;
+    let erow = (p.emb_row0 + b) * p.c;
+    let mr = vec2(mean, rstd);
+    if step == 1u {
+        for (var c = 0u; c < p.c / p.g; c++) {
+            let ch = c0 + c;
+            let ga = gamma[ch];
+            let be = beta[ch];
+            let e = emb_of(erow, ch);
+            for (var l = 0u; l < p.l; l++) {
+                y_act_at(b, base + c * p.l + l, ch, l, mr, ga, be, e);
+            }
+        }
+        return;
+    }
     for (var i = start; i < n; i += step) {
         let ch = c0 + i / p.l;
-        let v = (x[base + i] - mean) * rstd * gamma[ch] + beta[ch];
-        y[base + i] = v;
-        var a = v * mish_parts(v).x;
-        if (p.flags & 4u) != 0u {
-            a += emb[erow + ch];
-        }
-        if (p.flags & 8u) != 0u {
-            a += res[base + i];
-        }
-        act[base + i] = a;
-        if (p.flags & 16u) != 0u {
-            copy[((grp / p.g) * p.copy_c + p.copy_off + ch) * p.l + i % p.l] = a;
-        }
+        y_act_at(b, base + i, ch, i % p.l, mr, gamma[ch], beta[ch], emb_of(erow, ch));
     }
 }
 
@@ -144,6 +187,16 @@ fn sum_back(grp: u32, base: u32, n: u32, start: u32, step: u32) -> vec2<f32> {
     let rstd = stats_in[2u * grp + 1u];
     let c0 = first_channel(grp);
     var s = vec2(0.0, 0.0);
+    if step == 1u {
+        for (var c = 0u; c < p.c / p.g; c++) {
+            let ga = gamma[c0 + c];
+            for (var i = base + c * p.l; i < base + (c + 1u) * p.l; i++) {
+                let d = gy[i] * ga;
+                s += vec2(d, d * (x[i] - mean) * rstd);
+            }
+        }
+        return s;
+    }
     for (var i = start; i < n; i += step) {
         let d = gy[base + i] * gamma[c0 + i / p.l];
         s += vec2(d, d * (x[base + i] - mean) * rstd);
@@ -156,6 +209,15 @@ fn write_gx(grp: u32, base: u32, n: u32, m: vec2<f32>, start: u32, step: u32) {
     let mean = stats_in[2u * grp];
     let rstd = stats_in[2u * grp + 1u];
     let c0 = first_channel(grp);
+    if step == 1u {
+        for (var c = 0u; c < p.c / p.g; c++) {
+            let ga = gamma[c0 + c];
+            for (var i = base + c * p.l; i < base + (c + 1u) * p.l; i++) {
+                gx[i] = rstd * (gy[i] * ga - m.x - (x[i] - mean) * rstd * m.y);
+            }
+        }
+        return;
+    }
     for (var i = start; i < n; i += step) {
         let d = gy[base + i] * gamma[c0 + i / p.l];
         let xhat = (x[base + i] - mean) * rstd;
