@@ -313,23 +313,31 @@ fn gather4(at: vec4<u32>, inside: vec4<bool>) -> vec4<f32> {
 // `end`) of this workgroup.
 fn store_blocked(acc: ptr<function, array<vec4<f32>, MAX_BR>>, cols: vec4<u32>, first: u32, c0: u32, end: u32, c: u32, l: u32) {
     let ncol = p.b * l;
-    // column v's element of channel 0 (its batch row's start plus its position)
-    var at0: vec4<u32>;
+    let adds = block_bias(c0, end);
+    // channels innermost, as the sums were made: with the channel loop outside, the compiler
+    // leaves it rolled and acc's index dynamic (lavapipe then keeps acc in lane-by-lane memory)
     for (var v = 0u; v < 4u; v++) {
-        let at = first + cols[v];
-        at0[v] = (at / l) * c * l + at % l;
-    }
-    for (var u = 0u; u < BR; u++) {
-        let ch = c0 + u;
-        if ch < end {
-            let add = bias_of(ch);
-            for (var v = 0u; v < 4u; v++) {
-                if cols[v] < ncol {
-                    put_sum(at0[v] + ch * l, (*acc)[u][v], add);
-                }
+        let col = cols[v];
+        let at = first + col;
+        let at0 = (at / l) * c * l + at % l;
+        for (var u = 0u; u < BR; u++) {
+            let ch = c0 + u;
+            if col < ncol && ch < end {
+                put_sum(at0 + ch * l, (*acc)[u][v], adds[u]);
             }
         }
     }
+}
+
+// bias_of for the block's channels c0 + u below `end` (0 past it).
+fn block_bias(c0: u32, end: u32) -> array<f32, MAX_BR> {
+    var adds: array<f32, MAX_BR>;
+    for (var u = 0u; u < BR; u++) {
+        if c0 + u < end {
+            adds[u] = bias_of(c0 + u);
+        }
+    }
+    return adds;
 }
 
 // Row offsets (times `stride`) of channels c0 .. c0 + BR, the last valid one repeated.
@@ -774,14 +782,14 @@ fn row_sums(row: u32, wrow: array<u32, MAX_BR>) -> array<array<vec4<f32>, MAX_BR
 
 // dst [B, C, L] (+)= acc (+ bias) for chunk row `row`, channels c0 + u below `end`.
 fn store_row(acc: ptr<function, array<array<vec4<f32>, MAX_BR>, MAX_LQ>>, row: u32, c0: u32, end: u32, c: u32, l: u32) {
-    for (var u = 0u; u < BR; u++) {
-        let ch = c0 + u;
-        if ch < end {
-            let add = bias_of(ch);
-            for (var q = 0u; q < LQ; q++) {
+    let adds = block_bias(c0, end);
+    for (var q = 0u; q < LQ; q++) {
+        for (var u = 0u; u < BR; u++) {
+            let ch = c0 + u;
+            if ch < end {
                 let at = ((p.b0 + row) * c + ch) * l + 4u * q;
                 for (var v = 0u; v < 4u; v++) {
-                    put_sum(at + v, (*acc)[q][u][v], add);
+                    put_sum(at + v, (*acc)[q][u][v], adds[u]);
                 }
             }
         }
