@@ -134,12 +134,35 @@ fn group_moments(b: u32, grp: u32) -> vec2<f32> {
 
 // Phase 3 for output (b, ch, l) of a group with moments ms, in write_y_act's expressions.
 fn norm_act_at(b: u32, ch: u32, l: u32, ms: vec2<f32>) {
+    norm_act_one(b, ch, l, ms, vec3(gamma[ch], beta[ch], emb_of(b, ch)));
+}
+
+// norm_act_at for every position of channel ch, its gamma, beta and embedding read once: on
+// lavapipe every storage access is a loop over the lanes, so these were 3 of an output's 8.
+fn norm_act_channel(b: u32, ch: u32, ms: vec2<f32>) {
+    let gbe = vec3(gamma[ch], beta[ch], emb_of(b, ch));
+    for (var l = 0u; l < p.ly; l++) {
+        norm_act_one(b, ch, l, ms, gbe);
+    }
+}
+
+// The embedding added to channel ch of batch row b (flag 4), else 0 (not read).
+fn emb_of(b: u32, ch: u32) -> f32 {
+    var e = 0.0;
+    if (p.nflags & 4u) != 0u {
+        e = emb[(p.emb_row0 + b) * p.cy + ch];
+    }
+    return e;
+}
+
+// Output (b, ch, l) with the channel's (gamma, beta, emb_of) in gbe.
+fn norm_act_one(b: u32, ch: u32, l: u32, ms: vec2<f32>, gbe: vec3<f32>) {
     let at = (b * p.cy + ch) * p.ly + l;
-    let v = (dst[at] - ms.x) * ms.y * gamma[ch] + beta[ch];
+    let v = (dst[at] - ms.x) * ms.y * gbe.x + gbe.y;
     ny[at] = v;
     var a = v * mish_parts(v).x;
     if (p.nflags & 4u) != 0u {
-        a += emb[(p.emb_row0 + b) * p.cy + ch];
+        a += gbe.z;
     }
     if (p.nflags & 8u) != 0u {
         a += res[at];
@@ -147,33 +170,6 @@ fn norm_act_at(b: u32, ch: u32, l: u32, ms: vec2<f32>) {
     act[at] = a;
     if (p.nflags & 16u) != 0u {
         copy[(b * p.copy_c + p.copy_off + ch) * p.ly + l] = a;
-    }
-}
-
-// norm_act_at for every position of channel ch, its gamma, beta and embedding read once: on
-// lavapipe every storage access is a loop over the lanes, so these were 3 of an output's 8.
-fn norm_act_channel(b: u32, ch: u32, ms: vec2<f32>) {
-    let ga = gamma[ch];
-    let be = beta[ch];
-    var e = 0.0;
-    if (p.nflags & 4u) != 0u {
-        e = emb[(p.emb_row0 + b) * p.cy + ch];
-    }
-    for (var l = 0u; l < p.ly; l++) {
-        let at = (b * p.cy + ch) * p.ly + l;
-        let v = (dst[at] - ms.x) * ms.y * ga + be;
-        ny[at] = v;
-        var a = v * mish_parts(v).x;
-        if (p.nflags & 4u) != 0u {
-            a += e;
-        }
-        if (p.nflags & 8u) != 0u {
-            a += res[at];
-        }
-        act[at] = a;
-        if (p.nflags & 16u) != 0u {
-            copy[(b * p.copy_c + p.copy_off + ch) * p.ly + l] = a;
-        }
     }
 }
 
@@ -239,7 +235,7 @@ fn row_group(row: u32, grp: u32, end: u32) -> vec2<f32> {
         for (var u = 0u; u < BR; u++) {
             let ch = c + u;
             if ch < end {
-                let add = bias[ch];
+                let add = bias_of(ch);
                 let at = (b * p.cy + ch) * p.ly;
                 for (var q = 0u; q < LQ; q++) {
                     for (var v = 0u; v < 4u; v++) {
