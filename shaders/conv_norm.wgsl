@@ -119,6 +119,14 @@ fn group_moments(b: u32, grp: u32) -> vec2<f32> {
     for (var i = 0u; i < n; i++) {
         s += dst[base + i] - shift;
     }
+    return moments_from_sum(b, grp, shift, s);
+}
+
+// The rest of phase 2 from the group's first value `shift` and the sum of z - shift: the
+// squared deviations read back from dst, then (mean, rstd), saved to nstats.
+fn moments_from_sum(b: u32, grp: u32, shift: f32, s: f32) -> vec2<f32> {
+    let n = (p.cy / p.g) * p.ly;
+    let base = (b * p.cy + grp * (p.cy / p.g)) * p.ly;
     let mean = shift + s / f32(n);
     var q = 0.0;
     for (var i = 0u; i < n; i++) {
@@ -248,17 +256,5 @@ fn row_group(row: u32, grp: u32, end: u32) -> vec2<f32> {
             }
         }
     }
-    let n = cpg * p.ly;
-    let mean = shift + s / f32(n);
-    let base = (b * p.cy + first) * p.ly;
-    var sq = 0.0;
-    for (var i = 0u; i < n; i++) {
-        let d = dst[base + i] - mean;
-        sq += d * d;
-    }
-    let rstd = 1.0 / sqrt(sq / f32(n) + p.eps);
-    let at = 2u * (b * p.g + grp);
-    nstats[at] = mean;
-    nstats[at + 1u] = rstd;
-    return vec2(mean, rstd);
+    return moments_from_sum(b, grp, shift, s);
 }
