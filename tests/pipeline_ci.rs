@@ -46,6 +46,7 @@ fn ci_config_runs_end_to_end_deterministically() {
         "nfe_wallclock.svg",
         "nfe_wallclock.png",
         "fidelity.json",
+        "spread.json",
         "trace.json",
         "kernels.md",
         "config.resolved.toml",
@@ -67,6 +68,15 @@ fn ci_config_runs_end_to_end_deterministically() {
         table.contains("### Planner fidelity (256 dataset states, 8 plans each)"),
         "{table}"
     );
+    // the data policy drawn twice: 2 episodes of 2 copies, rows for every feature group
+    let spread = json(&ra.join("spread.json"));
+    assert_eq!(spread["branches"], 2, "{spread}");
+    assert!(spread["states"].as_u64().unwrap() >= 2, "{spread}");
+    assert!(
+        table.contains("### The data policy drawn twice ("),
+        "{table}"
+    );
+    assert!(table.contains("| ego row |"), "{table}");
     // Every pair of the 6 planners (bc among them), in 3 metrics, over the shared episodes.
     let paired = &json(&ra.join("metrics.json"))["paired"];
     assert_eq!(paired.as_array().unwrap().len(), 15 * 4, "{paired}");
@@ -225,6 +235,7 @@ fn sharded_matches_unsharded(run_dir: &Path, unsharded: &Path, out: &Path) {
         "fig2_mean_length.svg",
         "fig3_length.svg",
         "fidelity.json",
+        "spread.json",
     ] {
         assert!(merged.join(f).exists(), "merged {f} missing");
     }

@@ -12,6 +12,22 @@ pub enum DataCommand {
     Gen(GenArgs),
     /// Counts, episode lengths, action frequencies and returns of a dataset file.
     Info { file: PathBuf },
+    /// The data policy drawn twice: how far two of its draws from one simulator state land
+    /// apart, beside "nothing moves" (needs the run's expert and normaliser); writes
+    /// <results>/spread.json and prints the table.
+    Spread(SpreadArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct SpreadArgs {
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Results folder for spread.json (default: results/<name>).
+    #[arg(long)]
+    pub results: Option<PathBuf>,
+    /// New episodes to branch in (default: `eval.spread_episodes`, or 32 where that is 0).
+    #[arg(long)]
+    pub episodes: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -27,6 +43,23 @@ pub fn run(c: &DataCommand) -> Result<()> {
     match c {
         DataCommand::Info { file } => {
             print!("{}", Dataset::load(file)?.summary());
+            Ok(())
+        }
+        DataCommand::Spread(a) => {
+            let mut cfg = a.run.cfg.load()?;
+            let e = &mut cfg.eval;
+            e.spread_episodes = a.episodes.unwrap_or(match e.spread_episodes {
+                0 => 32,
+                n => n,
+            });
+            cfg.validate()?;
+            let run = a.run.dirs(&cfg, a.results.as_deref());
+            let s = crate::pipeline::dataset::data_spread(&cfg, &run)?;
+            std::fs::create_dir_all(&run.results)?;
+            let path = run.results.join("spread.json");
+            crate::util::fsx::write_atomic(&path, serde_json::to_string_pretty(&s)?.as_bytes())?;
+            print!("{}", s.markdown());
+            println!("wrote {}", path.display());
             Ok(())
         }
         DataCommand::Gen(a) => {

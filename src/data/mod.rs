@@ -3,6 +3,7 @@
 pub mod dataset;
 pub mod generate;
 pub mod normalizer;
+pub mod spread;
 
 pub use config::DataConfig;
 

@@ -249,6 +249,13 @@ pub struct EvalConfig {
     pub fidelity_states: usize,
     /// Plans drawn from each of those states (best-of-n and mean-of-n errors). Default 8.
     pub fidelity_plans: usize,
+    /// New episodes the data policy is branched in for the "drawn twice" table (how far two
+    /// of its draws from one state land apart; `data::spread`; 0: none). Default 0.
+    pub spread_episodes: usize,
+    /// Copies rolled from each branch state. Default 8.
+    pub spread_copies: usize,
+    /// Steps between branch states of an episode. Default 10.
+    pub spread_every: usize,
 }
 
 impl Default for EvalConfig {
@@ -263,6 +270,9 @@ impl Default for EvalConfig {
             kernel_profile: true,
             fidelity_states: 256,
             fidelity_plans: 8,
+            spread_episodes: 0,
+            spread_copies: 8,
+            spread_every: 10,
         }
     }
 }
@@ -290,6 +300,9 @@ impl EvalConfig {
         }
         if self.fidelity_plans == 0 {
             bail!("key `eval.fidelity_plans` must be at least 1");
+        }
+        if self.spread_episodes > 0 && (self.spread_copies < 2 || self.spread_every == 0) {
+            bail!("keys `eval.spread_copies` and `eval.spread_every` must be at least 2 and 1");
         }
         if self.sweep_intervals.contains(&0) {
             bail!("key `eval.sweep_intervals`: intervals must be at least 1");

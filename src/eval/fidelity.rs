@@ -10,6 +10,7 @@
 use super::suite::Stack;
 use crate::data::dataset::Dataset;
 use crate::data::normalizer::Normalizer;
+use crate::data::spread::{group_dims, group_errors, group_names};
 use crate::plan::planner::{ActionSource, PlanSource};
 use anyhow::{Result, bail};
 use serde::Serialize;
@@ -40,6 +41,13 @@ pub struct Errors {
     pub plan_mean: f64,
     /// Of the plan closest to the recorded future (chosen over all features).
     pub plan_best: f64,
+    /// Of the plans' mean, a point guess (near the model's conditional mean for many plans).
+    pub plan_centroid: f64,
+    /// The plans' continuous ranked probability score per value (mean error less half the
+    /// mean distance between two plans, over pairs i != j): a proper score, lowest in
+    /// expectation for plans drawn from the recorded future's own distribution given s_0, where
+    /// a point guess (persistence) scores its error. `None` with one plan per state.
+    pub plan_crps: Option<f64>,
     /// "Nothing moves": the current state repeated.
     pub persistence: f64,
     /// Constant velocity from the current state (`None`: the observation has no x / vx).
@@ -108,18 +116,6 @@ impl Acc {
     }
 }
 
-/// Per-group absolute error sums of `a` against `b` (group 0: all dims; group f + 1: the dims
-/// of feature column f).
-fn group_errors(a: &[f32], b: &[f32], n_features: usize) -> Vec<f64> {
-    let mut out = vec![0.0; n_features + 1];
-    for (j, (x, y)) in a.iter().zip(b).enumerate() {
-        let e = (x - y).abs() as f64;
-        out[0] += e;
-        out[1 + j % n_features] += e;
-    }
-    out
-}
-
 /// Draws `states` seeded dataset states, plans `eval.fidelity_plans` times from each with the
 /// stack's diffusion model and scores the plans against the recorded futures, reading the
 /// observation as the config's `[env]` encodes it.
@@ -186,19 +182,17 @@ pub fn score(
         h,
         nf,
         per,
-        dims: std::iter::once(d)
-            .chain(std::iter::repeat_n(d / nf, nf))
-            .collect(),
+        dims: group_dims(d, nf),
         // the ego is row 0: its vx is column `vx` of the first row
         vx: spec.features.iter().position(|f| f == "vx"),
     };
-    let mut tally = Tally::new(nf + 1, spec.constant_velocity.is_some());
+    let mut tally = Tally::new(group_dims(d, nf).len(), spec.constant_velocity.is_some());
     let states_per_call = (CHUNK / per).max(1);
     for (c, chunk) in picks.chunks(states_per_call).enumerate() {
         let base = (c * states_per_call * per) as u32;
         scorer.score_chunk((plans, &mut actions), base, chunk, labels, &mut tally)?;
     }
-    let mut f = tally.finish(spec, label_name, n, per, scorer.vx);
+    let mut f = tally.finish(spec, label_name, (n, per, d > nf), scorer.vx);
     if actions.is_none() {
         f.plan_action_match = f64::NAN;
         f.data_action_match = f64::NAN;
@@ -234,8 +228,9 @@ struct Scorer<'a> {
 
 /// Running sums over all scored states.
 struct Tally {
-    /// [next, horizon] x [plan mean, plan best, persistence, constant velocity].
-    acc: [[Acc; 4]; 2],
+    /// [next, horizon] x [plan mean, plan best, persistence, constant velocity, plans' mean,
+    /// distance between two plans].
+    acc: [[Acc; 6]; 2],
     /// Whether the constant-velocity guess was possible at every step.
     cv_ok: bool,
     plan_matches: usize,
@@ -325,6 +320,7 @@ impl Scorer<'_> {
                 .expect("at least one plan");
             tally.acc[w][1].add(&best[w], count);
         }
+        self.score_spread(i, drawn, &truth, tally);
         for (k, tr) in truth.iter().enumerate() {
             let p = group_errors(s_0, tr, nf);
             let cvk = cv_rows.get(k).map(|g| group_errors(g, tr, nf));
@@ -354,6 +350,34 @@ impl Scorer<'_> {
         pairs.extend(self.normed(self.ds.obs(t + 1)));
     }
 
+    /// The centroid's errors and the distances between two plans of chunk state i.
+    fn score_spread(&self, i: usize, drawn: &[f32], truth: &[Vec<f32>], tally: &mut Tally) {
+        let (d, nf, per) = (self.d, self.nf, self.per);
+        let row = |j: usize, k: usize| &self.plan(drawn, i, j)[(k + 1) * d..(k + 2) * d];
+        for (k, tr) in truth.iter().enumerate() {
+            let mut centroid = vec![0.0f32; d];
+            for j in 0..per {
+                centroid
+                    .iter_mut()
+                    .zip(row(j, k))
+                    .for_each(|(c, v)| *c += v);
+            }
+            centroid.iter_mut().for_each(|c| *c /= per as f32);
+            let mut e = vec![group_errors(&centroid, tr, nf)];
+            for a in 0..per {
+                for b in a + 1..per {
+                    e.push(group_errors(row(a, k), row(b, k), nf));
+                }
+            }
+            for w in (0..2).filter(|&w| w == 1 || k == 0) {
+                tally.acc[w][4].add(&e[0], &self.dims);
+                for pair in &e[1..] {
+                    tally.acc[w][5].add(pair, &self.dims);
+                }
+            }
+        }
+    }
+
     /// The constant-velocity guesses of s_1..s_{steps-1} from dataset step t, extrapolated in
     /// raw units, then normalised; clears `cv_ok` at every step with no guess.
     fn constant_velocity_rows(&self, t: usize, steps: usize, cv_ok: &mut bool) -> Vec<Vec<f32>> {
@@ -374,7 +398,7 @@ impl Scorer<'_> {
     /// One plan's per-group error sums against the recorded future `truth` (s_1..):
     /// [0] of the next state, [1] over the horizon.
     fn plan_errors(&self, plan: &[f32], truth: &[Vec<f32>]) -> [Vec<f64>; 2] {
-        let (d, groups) = (self.d, self.nf + 1);
+        let (d, groups) = (self.d, self.dims.len());
         let mut hor = vec![0.0; groups];
         let mut next = vec![0.0; groups];
         for (k, tr) in truth.iter().enumerate() {
@@ -401,23 +425,25 @@ impl Tally {
         }
     }
 
-    /// The means over `n` states of `per` plans each, one row per feature group.
+    /// The means over `n` states of `per` plans each, one row per feature group (and one for
+    /// the ego's row and one for the others' where the observation has `rows`).
     fn finish(
         self,
         spec: &FidelitySpec,
         label_name: &str,
-        n: usize,
-        per: usize,
+        (n, per, rows): (usize, usize, bool),
         vx: Option<usize>,
     ) -> Fidelity {
         let errors = |w: usize, g: usize| Errors {
             plan_mean: self.acc[w][0].mean(g),
             plan_best: self.acc[w][1].mean(g),
+            plan_centroid: self.acc[w][4].mean(g),
+            plan_crps: (per > 1).then(|| self.acc[w][0].mean(g) - 0.5 * self.acc[w][5].mean(g)),
             persistence: self.acc[w][2].mean(g),
             constant_velocity: self.cv_ok.then(|| self.acc[w][3].mean(g)),
         };
-        let features = std::iter::once("all".to_string())
-            .chain(spec.features.iter().cloned())
+        let features = group_names(&spec.features, rows)
+            .into_iter()
             .enumerate()
             .map(|(g, feature)| FeatureErrors {
                 feature,
@@ -444,16 +470,18 @@ impl Fidelity {
         let cv = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.4}"));
         let table = |pick: &dyn Fn(&FeatureErrors) -> &Errors| {
             let mut s = format!(
-                "| feature | plan (mean of {0}) | best of {0} | \"nothing moves\" | constant velocity |\n|---|---:|---:|---:|---:|\n",
+                "| feature | plan (mean of {0}) | best of {0} | mean of {0} plans | CRPS of {0} | \"nothing moves\" | constant velocity |\n|---|---:|---:|---:|---:|---:|---:|\n",
                 self.plans_per_state
             );
             for f in &self.features {
                 let e = pick(f);
                 s += &format!(
-                    "| {} | {:.4} | {:.4} | {:.4} | {} |\n",
+                    "| {} | {:.4} | {:.4} | {:.4} | {} | {:.4} | {} |\n",
                     f.feature,
                     e.plan_mean,
                     e.plan_best,
+                    e.plan_centroid,
+                    cv(e.plan_crps),
                     e.persistence,
                     cv(e.constant_velocity)
                 );
@@ -462,7 +490,9 @@ impl Fidelity {
         };
         format!(
             "### Planner fidelity ({} dataset states, {} plans each)\n\n\
-             Mean absolute error of the next state, per feature (normalised units):\n\n{}\n\
+             Mean absolute error of the next state, per feature (normalised units). CRPS is the \
+             plans' mean error less half the mean distance between two of them: a point guess \
+             scores its error, and plans drawn from the data's own distribution score lowest.\n\n{}\n\
              Over the plan (h = 1..H-1 while the episode lasts):\n\n{}\n\
              | ensemble picks the {} action | on (s_0, plan's s_1) | on the recorded (s_0, s_1) |\n|---|---:|---:|\n\
              | share | {:.3} | {:.3} |\n{}",
@@ -637,6 +667,16 @@ mod tests {
         assert!((all.next.plan_mean - 0.0105).abs() < 1e-5, "{f:?}");
         assert!((all.horizon.plan_mean - 0.0105).abs() < 1e-5, "{f:?}");
         assert_eq!(f.plans_per_state, 8);
+        // the centroid is shifted by the mean shift; two plans lie 3 shifts apart on average
+        // (2 sum_d d (8 - d) / 56 = 3), so the CRPS is 0.0105 - 0.0045
+        assert!((all.next.plan_centroid - 0.0105).abs() < 1e-5, "{f:?}");
+        assert!((all.next.plan_crps.unwrap() - 0.006).abs() < 1e-5, "{f:?}");
+        assert!(
+            (all.horizon.plan_crps.unwrap() - 0.006).abs() < 1e-5,
+            "{f:?}"
+        );
+        // one row only: no ego / other rows split
+        assert_eq!(f.features.len(), 2);
     }
 
     #[test]
@@ -651,6 +691,9 @@ mod tests {
             (all.horizon.plan_mean - all.horizon.persistence).abs() < 1e-9,
             "{f:?}"
         );
+        // identical plans: the centroid is each plan, the CRPS its error
+        assert!((all.next.plan_centroid - all.next.persistence).abs() < 1e-9);
+        assert!((all.next.plan_crps.unwrap() - all.next.persistence).abs() < 1e-9);
         // a zero step reads as action 0, which is about a fifth of the data
         assert!(
             f.plan_action_match > 0.05 && f.plan_action_match < 0.5,

@@ -5,6 +5,7 @@ use super::RunDir;
 use crate::config::Config;
 use crate::data::generate::{Acting, generate};
 use crate::data::normalizer::Normalizer;
+use crate::data::spread::{Spread, SpreadSpec, spread};
 use crate::expert::policy::Policy;
 use crate::rollout::env::highway_envs;
 use crate::util::progress::Progress;
@@ -58,4 +59,27 @@ pub fn generate_dataset(cfg: &Config, run: &RunDir, policy: Option<&Path>) -> Re
         ds.summary()
     );
     Ok(())
+}
+
+/// The data policy drawn twice (`data::spread`): the run's expert acting as `data` says,
+/// branched in `cfg.eval.spread_episodes` new episodes (at least one), measured in the units
+/// of the run's normaliser over the planner's horizon.
+pub fn data_spread(cfg: &Config, run: &RunDir) -> Result<Spread> {
+    let policy = Policy::load(&run.expert().policy())?;
+    let norm = Normalizer::load(&run.data().normalizer())?;
+    let env = crate::sim::HighwayEnv::new(&cfg.env)?;
+    let e = &cfg.eval;
+    let spec = SpreadSpec {
+        episodes: e.spread_episodes.max(1),
+        branch_every: e.spread_every,
+        branches: e.spread_copies,
+        horizon: cfg.diffusion.horizon,
+        seed: crate::util::rng::derive(cfg.seed, &[0x5B4E]),
+    };
+    let acting = Acting {
+        mode: cfg.data.mode(),
+        shield: cfg.data.shield(),
+    };
+    let features = env.observer().features().to_vec();
+    spread((&policy, acting), &env, &norm, &features, &spec)
 }

@@ -150,6 +150,11 @@ pub fn evaluate(
         ));
         head = format!("{head}\n\n{}", f.markdown());
     }
+    if cfg.eval.spread_episodes > 0 && once {
+        let s = super::dataset::data_spread(cfg, run)?;
+        files.push(("spread.json".to_string(), serde_json::to_string_pretty(&s)?));
+        head = format!("{head}\n{}", s.markdown());
+    }
     if let Some(shard) = shard {
         let mut p = partial("eval", (cfg, run), shard, episodes, head, Vec::new())?;
         if let Some(t) = out
