@@ -241,3 +241,49 @@ fn a_run_past_its_budget_is_reported_not_fatal() {
         Run::Within(_)
     ));
 }
+
+/// Choices shipped for an adapter are used where the cache has none, without measuring or
+/// writing the cache; the cache's own choice wins over a shipped one.
+#[test]
+fn shipped_choices_fill_what_the_cache_lacks() {
+    // the key and the adapter, from one measured run
+    let first = tempfile::tempdir().unwrap();
+    let ctx = tuned_ctx(first.path());
+    conv_once(&ctx);
+    let v = read(&first.path().join("autotune.json"));
+    let adapter = ctx.tuner.adapter_key().to_string();
+    let key = v["adapters"][&adapter]
+        .as_object()
+        .unwrap()
+        .keys()
+        .next()
+        .unwrap()
+        .clone();
+    let shipped =
+        serde_json::json!({"format": 4, "adapters": {adapter.clone(): {key.clone(): "direct"}}});
+    let shipped: &'static str = Box::leak(shipped.to_string().into_boxed_str());
+    let with_shipped = |dir: &Path| {
+        GpuContext::new(&GpuOptions {
+            autotune: true,
+            tune_cache: Some(dir.to_path_buf()),
+            shipped_choices: Some(shipped),
+            ..Default::default()
+        })
+        .unwrap()
+    };
+    let empty = tempfile::tempdir().unwrap();
+    let ran = conv_once(&with_shipped(empty.path()));
+    assert!(ran[0].starts_with("conv1d::forward["), "{ran:?}");
+    assert!(
+        !empty.path().join("autotune.json").exists(),
+        "nothing measured, nothing written"
+    );
+    // the cache's choice (one that does not apply here, so the default runs) comes first
+    let cached = serde_json::json!({"format": 4, "adapters": {adapter: {key: "window-br8-wg8"}}});
+    std::fs::write(empty.path().join("autotune.json"), cached.to_string()).unwrap();
+    let ran = conv_once(&with_shipped(empty.path()));
+    assert!(
+        ran[0].starts_with("conv1d::forward_blocked[WG=32,BR=8,KT=5]"),
+        "{ran:?}"
+    );
+}

@@ -68,6 +68,10 @@ pub struct GpuConfig {
     /// listed in the cache file). A candidate far slower than the default is dropped after one
     /// run whatever this says. Default: 5.
     pub tune_budget_s: f64,
+    /// Use the kernel choices shipped for known adapters (src/gpu/tune/shipped.json: the main
+    /// job's shapes, measured on Mesa lavapipe) where the cache has none, instead of measuring
+    /// them. Results do not depend on it. Default: true.
+    pub shipped_choices: bool,
 }
 
 impl Default for GpuConfig {
@@ -76,6 +80,7 @@ impl Default for GpuConfig {
             poll_timeout_s: 120.0,
             autotune: true,
             tune_budget_s: 5.0,
+            shipped_choices: true,
         }
     }
 }
@@ -86,6 +91,7 @@ impl GpuConfig {
             poll_timeout: std::time::Duration::from_secs_f64(self.poll_timeout_s),
             autotune: self.autotune,
             tune_budget: std::time::Duration::from_secs_f64(self.tune_budget_s),
+            shipped_choices: self.shipped_choices.then_some(crate::gpu::tune::SHIPPED),
             ..Default::default()
         }
     }

@@ -36,6 +36,15 @@ pub fn run(a: &InfoArgs) -> Result<()> {
     print!("{}", adapter_list());
     let ctx = ctx?;
     print!("{}", ctx.report());
+    if ctx.tuner.enabled() {
+        println!(
+            "kernel choices: cache {}; {} shapes shipped for this adapter (gpu.shipped_choices)",
+            ctx.tuner
+                .cache_path()
+                .map_or("in memory".into(), |p| p.display().to_string()),
+            ctx.tuner.shipped_count()
+        );
+    }
     if a.require_gpu && !ctx.is_hardware() {
         anyhow::bail!(
             "--require-gpu: the chosen adapter {} is not a GPU on Vulkan/Metal/DX12 (see the list above)",

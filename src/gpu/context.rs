@@ -29,6 +29,10 @@ pub struct GpuOptions {
     /// default: our loops all end, and with the counters the first conv kernels ran slower on
     /// lavapipe (docs/kernels.md; `bench kernels` runs its baseline with them on).
     pub loop_bounding: bool,
+    /// Choices made ahead for known adapters (an autotune cache file's JSON, as
+    /// `tune::SHIPPED`), used where the user's cache has none for a shape. None: measure
+    /// every shape the cache lacks.
+    pub shipped_choices: Option<&'static str>,
 }
 
 impl Default for GpuOptions {
@@ -40,6 +44,7 @@ impl Default for GpuOptions {
             tune_cache: super::tune::default_cache_dir(),
             tune_budget: Duration::from_secs(5),
             loop_bounding: false,
+            shipped_choices: None,
         }
     }
 }
@@ -173,7 +178,8 @@ impl GpuContext {
             opts.tune_cache.clone(),
             opts.tune_budget,
             &info,
-        );
+        )
+        .with_shipped(opts.shipped_choices);
         Ok(Self {
             tuner,
             loop_bounding: opts.loop_bounding,

@@ -30,6 +30,12 @@ use std::sync::Mutex;
 /// short runs.
 const FORMAT: u32 = 4;
 
+/// Choices measured ahead for known adapters, in the cache file's format: where the user's
+/// cache has no choice for a shape, a choice here for the same adapter key (name, backend,
+/// driver and driver version) and the same key is used without measuring. Made by running
+/// the main job with an empty cache (docs/kernels.md, "Shipped choices").
+pub const SHIPPED: &str = include_str!("shipped.json");
+
 /// Seconds this process has spent tuning, in nanoseconds (every context together): what the
 /// run record reports per stage.
 static SPENT_NS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
@@ -79,6 +85,8 @@ pub struct Tuner {
     adapter: String,
     /// Time one shape's tuning may spend before its untried candidates are left out.
     shape_budget: std::time::Duration,
+    /// Choices made ahead (a cache file's JSON), consulted after the cache.
+    shipped: Option<&'static str>,
     state: Mutex<State>,
 }
 
@@ -89,6 +97,8 @@ struct State {
     /// family:shape key -> index into the family's `all`, once resolved in this process (so a
     /// dispatch on the hot path neither re-reads labels nor formats them).
     resolved: std::collections::HashMap<String, usize>,
+    /// This adapter's shipped choices (family:shape key -> variant label).
+    shipped: BTreeMap<String, String>,
 }
 
 thread_local! {
@@ -150,8 +160,27 @@ impl Tuner {
                 "{} | {:?} | {} | {}",
                 info.name, info.backend, info.driver, info.driver_info
             ),
+            shipped: None,
             state: Mutex::new(State::default()),
         }
+    }
+
+    /// Consults `shipped` (a cache file's JSON) where the cache has no choice.
+    pub fn with_shipped(mut self, shipped: Option<&'static str>) -> Tuner {
+        self.shipped = shipped;
+        self
+    }
+
+    /// The adapter as cache files key it.
+    pub fn adapter_key(&self) -> &str {
+        &self.adapter
+    }
+
+    /// Shapes with a shipped choice for this adapter (0 without shipped choices).
+    pub fn shipped_count(&self) -> usize {
+        let mut s = self.state.lock().unwrap();
+        self.load(&mut s);
+        s.shipped.len()
     }
 
     pub fn enabled(&self) -> bool {
@@ -168,6 +197,16 @@ impl Tuner {
         }
         s.loaded = true;
         s.file.format = FORMAT;
+        if let Some(text) = self.shipped {
+            match serde_json::from_str::<CacheFile>(text) {
+                Ok(mut f) if f.format == FORMAT => {
+                    s.shipped = f.adapters.remove(&self.adapter).unwrap_or_default()
+                }
+                _ => eprintln!(
+                    "warning: the shipped kernel choices do not parse as format {FORMAT}; ignored"
+                ),
+            }
+        }
         let Some(path) = &self.path else { return };
         let Ok(text) = std::fs::read_to_string(path) else {
             return;
@@ -235,6 +274,7 @@ pub fn choose<'c, V: Variant>(
         }
         t.load(&mut s);
         let cached = s.file.adapters.get(&t.adapter).and_then(|m| m.get(&key));
+        let cached = cached.or_else(|| s.shipped.get(&key));
         if let Some(v) = cached.and_then(|l| by_label(l)) {
             let i = all.iter().position(|a| *a == v).expect("found in all");
             s.resolved.insert(key, i);
@@ -341,6 +381,12 @@ fn labels<V: Variant>(c: &[V]) -> String {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_shipped_choices_are_a_cache_file_of_this_format() {
+        let f: super::CacheFile = serde_json::from_str(super::SHIPPED).unwrap();
+        assert_eq!(f.format, super::FORMAT);
+    }
+
     #[test]
     fn batches_share_a_bucket_up_to_the_next_power_of_two() {
         let r = super::rows;
