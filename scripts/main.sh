@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The README's main job: set up, build, run the whole pipeline on a config
-# (default configs/quick.toml; 11 to 18 minutes from a fresh clone on 2 cores with the software adapter,
+# (default configs/quick.toml; 10.6 to 18 minutes from a fresh clone on 2 cores with the software adapter,
 # depending on how loaded the host is: README, "The two commands").
 set -euo pipefail
 cd "$(dirname "$0")/.."
