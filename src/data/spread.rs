@@ -56,10 +56,12 @@ pub struct Spread {
     /// States branched from.
     pub states: usize,
     pub branches: usize,
-    /// "all" first, then one row per feature column.
+    /// "all" first, then one row per feature column, then (observations of several rows) the
+    /// ego's row and the other rows.
     pub features: Vec<FeatureSpread>,
-    /// Share of pairs of copies whose first effective actions are the same: what a plan that
-    /// samples the data policy exactly matches a recorded action at, at best.
+    /// Share of pairs of copies whose first effective actions are the same: how often a plan
+    /// drawn exactly from the data policy at the same simulator state matches the recorded
+    /// action (read exactly); a planner that sees only the observation matches at most this.
     pub action_agreement: f64,
 }
 
@@ -76,7 +78,7 @@ struct Branched {
     copies: Vec<(Vec<Vec<f32>>, usize)>,
 }
 
-/// The data policy's action on `obs` in `env`, drawn from `noise`, and its effective action.
+/// The data policy's action on `obs` in `env`, its proposal drawn from `noise` (then shielded).
 fn act<E: Env>(policy: &Policy, acting: Acting, env: &E, obs: &[f32], noise: &mut Stream) -> usize {
     let probs = policy.probs(obs, 1);
     let proposed = choose(&probs, acting.mode, noise);

@@ -68,7 +68,8 @@ pub struct FeatureErrors {
 pub struct Fidelity {
     pub states: usize,
     pub plans_per_state: usize,
-    /// "all" first, then one row per feature column.
+    /// "all" first, then one row per feature column, then (observations of several rows) the
+    /// ego's row and the other rows.
     pub features: Vec<FeatureErrors>,
     /// "effective" or "executed": what the action match is scored against.
     pub labels: String,
