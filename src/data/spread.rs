@@ -372,9 +372,17 @@ mod tests {
         p
     }
 
-    fn run(mode: ActMode, seed: u64) -> Spread {
+    /// The walk's spread under the fixed policy acting as `mode`, with `spec`'s branches.
+    fn walk_spread(mode: ActMode, spec: &SpreadSpec) -> Result<Spread> {
         // min-max over [-1, 1] is the identity
         let norm = Normalizer::fit(NormKind::Minmax, &[-1.0, -1.0, 1.0, 1.0], 2, 8).unwrap();
+        let acting = Acting { mode, shield: None };
+        let features = ["x".to_string(), "pad".to_string()];
+        let walk = Walk { x: 0.0, t: 0 };
+        spread((&fixed_policy(), acting), &walk, &norm, &features, spec)
+    }
+
+    fn run(mode: ActMode, seed: u64) -> Spread {
         let spec = SpreadSpec {
             episodes: 200,
             branch_every: 3,
@@ -382,16 +390,7 @@ mod tests {
             horizon: 5,
             seed,
         };
-        let acting = Acting { mode, shield: None };
-        let features = ["x".to_string(), "pad".to_string()];
-        spread(
-            (&fixed_policy(), acting),
-            &Walk { x: 0.0, t: 0 },
-            &norm,
-            &features,
-            &spec,
-        )
-        .unwrap()
+        walk_spread(mode, &spec).unwrap()
     }
 
     #[test]
@@ -451,7 +450,6 @@ mod tests {
 
     #[test]
     fn one_copy_is_an_error() {
-        let norm = Normalizer::fit(NormKind::Minmax, &[-1.0, -1.0, 1.0, 1.0], 2, 8).unwrap();
         let spec = SpreadSpec {
             episodes: 1,
             branch_every: 3,
@@ -459,19 +457,7 @@ mod tests {
             horizon: 5,
             seed: 0,
         };
-        let acting = Acting {
-            mode: ActMode::Sample,
-            shield: None,
-        };
-        let features = ["x".to_string(), "pad".to_string()];
-        let e = spread(
-            (&fixed_policy(), acting),
-            &Walk { x: 0.0, t: 0 },
-            &norm,
-            &features,
-            &spec,
-        )
-        .unwrap_err();
+        let e = walk_spread(ActMode::Sample, &spec).unwrap_err();
         assert!(e.to_string().contains("at least 2 copies"), "{e}");
     }
 }

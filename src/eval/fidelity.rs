@@ -187,7 +187,7 @@ pub fn score(
         // the ego is row 0: its vx is column `vx` of the first row
         vx: spec.features.iter().position(|f| f == "vx"),
     };
-    let mut tally = Tally::new(group_dims(d, nf).len(), spec.constant_velocity.is_some());
+    let mut tally = Tally::new(scorer.dims.len(), spec.constant_velocity.is_some());
     let states_per_call = (CHUNK / per).max(1);
     for (c, chunk) in picks.chunks(states_per_call).enumerate() {
         let base = (c * states_per_call * per) as u32;
