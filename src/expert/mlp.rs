@@ -191,6 +191,14 @@ impl Mlp {
             .flat_map(|l| l.w.iter_mut().chain(l.b.iter_mut()))
     }
 
+    /// Every layer's weights, then its biases, as `params_mut` orders them.
+    pub fn param_slices_mut(&mut self) -> Vec<&mut [f32]> {
+        self.layers
+            .iter_mut()
+            .flat_map(|l| [&mut l.w[..], &mut l.b[..]])
+            .collect()
+    }
+
     pub fn params(&self) -> impl Iterator<Item = &f32> {
         self.layers
             .iter()

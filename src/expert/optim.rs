@@ -23,22 +23,36 @@ impl Adam {
         }
     }
 
-    /// One update of `params` by `grads` (both in the same order as at construction).
-    pub fn update<'a>(
-        &mut self,
-        params: impl Iterator<Item = &'a mut f32>,
-        grads: impl Iterator<Item = f32>,
-    ) {
+    /// One update of `params` by `grads` (flat, in the order of the slices, as at construction).
+    /// Slices rather than one iterator over every float, so the loop vectorises; each element's
+    /// arithmetic is the same.
+    pub fn update(&mut self, params: Vec<&mut [f32]>, grads: &[f32]) {
         self.step += 1;
         let bc1 = 1.0 - self.beta1.powi(self.step as i32);
         let bc2 = 1.0 - self.beta2.powi(self.step as i32);
         let step_size = self.lr / bc1;
-        for (((p, g), m), v) in params.zip(grads).zip(&mut self.m).zip(&mut self.v) {
-            *m = self.beta1 * *m + (1.0 - self.beta1) * g;
-            *v = self.beta2 * *v + (1.0 - self.beta2) * g * g;
-            let denom = (*v).sqrt() / bc2.sqrt() + self.eps;
-            *p -= step_size * *m / denom;
+        let (b1, b2, eps, sq_bc2) = (self.beta1, self.beta2, self.eps, bc2.sqrt());
+        let mut off = 0;
+        for p in params {
+            let n = p.len();
+            let (g, m, v) = (
+                &grads[off..off + n],
+                &mut self.m[off..off + n],
+                &mut self.v[off..off + n],
+            );
+            for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                let denom = (*v).sqrt() / sq_bc2 + eps;
+                *p -= step_size * *m / denom;
+            }
+            off += n;
         }
+        assert_eq!(
+            off,
+            grads.len(),
+            "Adam: parameters and gradients differ in length"
+        );
     }
 }
 
@@ -51,13 +65,13 @@ mod tests {
         let mut p = vec![1.0f32, -2.0];
         let mut adam = Adam::new(2, 0.1, 1e-8);
         let g = [0.5f32, -0.25];
-        adam.update(p.iter_mut(), g.iter().copied());
+        adam.update(vec![&mut p[..]], &g);
         // First step: m_hat = g, v_hat = g^2, so p -= lr * sign(g) (up to eps).
         assert!(
             (p[0] - 0.9).abs() < 1e-6 && (p[1] + 1.9).abs() < 1e-6,
             "{p:?}"
         );
-        adam.update(p.iter_mut(), g.iter().copied());
+        adam.update(vec![&mut p[..]], &g);
         assert!((p[0] - 0.8).abs() < 1e-5, "{p:?}");
     }
 }

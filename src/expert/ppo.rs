@@ -377,12 +377,9 @@ impl<E: Env> Ppo<E> {
                     let scale = self.cfg.max_grad_norm / (norm + 1e-6);
                     g.iter_mut().for_each(|x| *x *= scale);
                 }
-                let params = self
-                    .policy
-                    .pi
-                    .params_mut()
-                    .chain(self.policy.vf.params_mut());
-                self.adam.update(params, g.into_iter());
+                let mut params = self.policy.pi.param_slices_mut();
+                params.extend(self.policy.vf.param_slices_mut());
+                self.adam.update(params, &g);
                 for (acc, v) in sums.iter_mut().zip(s) {
                     *acc += v / b as f64;
                 }

@@ -3,6 +3,7 @@
 
 use super::num::{dot2, norm2};
 use super::vehicle::{LENGTH, Vehicle, WIDTH};
+use super::x_order::XOrder;
 
 /// Result of the separating-axis test.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -129,7 +130,7 @@ fn handle_pair(vs: &mut [Vehicle], i: usize, j: usize, dt: f64) {
 /// Scratch space for the sweep, kept between substeps.
 #[derive(Clone, Debug, Default)]
 pub struct Sweep {
-    order: Vec<usize>,
+    order: XOrder,
     pairs: Vec<(usize, usize)>,
 }
 
@@ -141,18 +142,10 @@ impl Sweep {
         let diagonal = (LENGTH * LENGTH + WIDTH * WIDTH).sqrt();
         let max_speed = vs.iter().map(|v| v.speed * dt).fold(0.0f64, f64::max);
         let reach = diagonal + max_speed + 1.0;
-        self.order.clear();
-        self.order.extend(0..vs.len());
-        self.order.sort_by(|&a, &b| {
-            vs[a]
-                .x
-                .partial_cmp(&vs[b].x)
-                .expect("finite x")
-                .then(a.cmp(&b))
-        });
+        let order = self.order.sort(vs);
         self.pairs.clear();
-        for (k, &a) in self.order.iter().enumerate() {
-            for &b in &self.order[k + 1..] {
+        for (k, &a) in order.iter().enumerate() {
+            for &b in &order[k + 1..] {
                 if vs[b].x - vs[a].x > reach {
                     break;
                 }

@@ -1,6 +1,6 @@
 //! `ControlledVehicle` / `MDPVehicle` (the ego) and `DiscreteMetaAction`.
 
-use super::num::{clip, not_zero, wrap_to_pi};
+use super::num::{asin, atan, clip, not_zero, tan, wrap_to_pi};
 use super::road::{is_reachable_from, lateral};
 use super::vehicle::{Driver, LENGTH, Vehicle};
 use std::f64::consts::PI;
@@ -50,16 +50,15 @@ pub fn steering_control(v: &Vehicle, target_lane: usize) -> f64 {
     let kp_heading = 1.0 / TAU_HEADING;
     let r = lateral(v.y, target_lane);
     let lateral_speed_command = (-kp_lateral) * r;
-    let heading_command = clip(lateral_speed_command / not_zero(v.speed), -1.0, 1.0).asin();
+    let heading_command = asin(clip(lateral_speed_command / not_zero(v.speed), -1.0, 1.0));
     let heading_ref = 0.0 + clip(heading_command, -PI / 4.0, PI / 4.0);
     let heading_rate_command = kp_heading * wrap_to_pi(heading_ref - v.heading);
-    let slip = clip(
+    let slip = asin(clip(
         ((LENGTH / 2.0) / not_zero(v.speed)) * heading_rate_command,
         -1.0,
         1.0,
-    )
-    .asin();
-    let steering = (2.0 * slip.tan()).atan();
+    ));
+    let steering = atan(2.0 * tan(slip));
     clip(steering, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
 }
 

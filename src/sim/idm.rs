@@ -30,9 +30,20 @@ pub fn desired_gap(ego: &Vehicle, front: &Vehicle) -> f64 {
 /// `acceleration(ego, front)` with the *caller's* exponent `delta`.
 pub fn acceleration(delta: f64, ego: Option<&Vehicle>, front: Option<&Vehicle>) -> f64 {
     let Some(ego) = ego else { return 0.0 };
+    behind(free_road(delta, ego), ego, front)
+}
+
+/// The free-road term of `acceleration`, `COMFORT_ACC_MAX (1 - (v / v0)^delta)`: the same for
+/// every front vehicle, so a decision computes its `powf` once.
+fn free_road(delta: f64, ego: &Vehicle) -> f64 {
     let v0 = clip(ego.target_speed, 0.0, SPEED_LIMIT);
     let ratio = if 0.0 > ego.speed { 0.0 } else { ego.speed } / not_zero(v0).abs();
-    let mut a = COMFORT_ACC_MAX * (1.0 - ratio.powf(delta));
+    COMFORT_ACC_MAX * (1.0 - ratio.powf(delta))
+}
+
+/// `acceleration` from its free-road term `free` and the interaction with `front`.
+fn behind(free: f64, ego: &Vehicle, front: Option<&Vehicle>) -> f64 {
+    let mut a = free;
     if let Some(front) = front {
         let d = front.x - ego.x;
         let q = desired_gap(ego, front) / not_zero(d);
@@ -83,8 +94,9 @@ fn decide(vs: &[Vehicle], i: usize, index: &LaneIndex, lanes: usize) -> Option<D
         steering: 0.0,
         acceleration: 0.0,
     };
+    let free = free_road(delta, me);
     if enable_lane_change {
-        change_lane_policy(vs, i, delta, index, lanes, &mut d);
+        change_lane_policy(vs, i, delta, free, index, lanes, &mut d);
     }
     d.steering = clip(
         steering_control(me, d.target_lane),
@@ -92,10 +104,10 @@ fn decide(vs: &[Vehicle], i: usize, index: &LaneIndex, lanes: usize) -> Option<D
         MAX_STEERING_ANGLE,
     );
     let (front, _) = index.neighbours(vs, i, me.lane);
-    let mut acc = acceleration(delta, Some(me), front.map(|f| &vs[f]));
+    let mut acc = behind(free, me, front.map(|f| &vs[f]));
     if me.lane != d.target_lane {
         let (front, _) = index.neighbours(vs, i, d.target_lane);
-        acc = py_min(acc, acceleration(delta, Some(me), front.map(|f| &vs[f])));
+        acc = py_min(acc, behind(free, me, front.map(|f| &vs[f])));
     }
     d.acceleration = clip(acc, -ACC_MAX, ACC_MAX);
     Some(d)
@@ -107,6 +119,7 @@ fn change_lane_policy(
     vs: &[Vehicle],
     i: usize,
     delta: f64,
+    free: f64,
     index: &LaneIndex,
     lanes: usize,
     d: &mut Decision,
@@ -116,8 +129,7 @@ fn change_lane_policy(
         for (j, v) in vs.iter().enumerate() {
             if j != i && v.lane != d.target_lane && v.target_lane == d.target_lane {
                 let dist = v.x - me.x;
-                let gap = desired_gap(me, v);
-                if 0.0 < dist && dist < gap {
+                if 0.0 < dist && dist < desired_gap(me, v) {
                     d.target_lane = me.lane;
                     break;
                 }
@@ -134,7 +146,7 @@ fn change_lane_policy(
         if !is_reachable_from(me.x, me.y, lane) || me.speed.abs() < 1.0 {
             continue;
         }
-        if mobil(vs, i, delta, index, lane) {
+        if mobil(vs, i, delta, free, index, lane) {
             d.target_lane = lane;
         }
     }
@@ -143,7 +155,8 @@ fn change_lane_policy(
 /// `mobil(lane)` with politeness 0: safe for the new follower and a gain of at least 0.2 m/s²
 /// for oneself. (The followers' own gains are multiplied by the politeness 0 and cannot change
 /// the outcome, so they are not evaluated.)
-fn mobil(vs: &[Vehicle], i: usize, delta: f64, index: &LaneIndex, lane: usize) -> bool {
+/// `free` is `free_road(delta, vs[i])`.
+fn mobil(vs: &[Vehicle], i: usize, delta: f64, free: f64, index: &LaneIndex, lane: usize) -> bool {
     let me = &vs[i];
     let at = |k: Option<usize>| k.map(|k| &vs[k]);
     let (new_pre, new_fol) = index.neighbours(vs, i, lane);
@@ -152,8 +165,8 @@ fn mobil(vs: &[Vehicle], i: usize, delta: f64, index: &LaneIndex, lane: usize) -
         return false;
     }
     let (old_pre, _) = index.neighbours(vs, i, me.lane);
-    let self_pred_a = acceleration(delta, Some(me), at(new_pre));
-    let self_a = acceleration(delta, Some(me), at(old_pre));
+    let self_pred_a = behind(free, me, at(new_pre));
+    let self_a = behind(free, me, at(old_pre));
     let jerk = self_pred_a - self_a;
     jerk >= LANE_CHANGE_MIN_ACC_GAIN
 }
@@ -224,7 +237,7 @@ mod tests {
         index.rebuild(4, &vs);
         for lane in [0, 2] {
             assert!(
-                mobil(&vs, 0, 4.0, &index, lane),
+                mobil(&vs, 0, 4.0, free_road(4.0, &vs[0]), &index, lane),
                 "lane {lane} passes on its own"
             );
         }

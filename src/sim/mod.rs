@@ -32,7 +32,8 @@
 //! `control` (ego controller, meta-actions), `idm` (IDM + MOBIL), `collision` (prefilter +
 //! SAT), `observe` (Kinematics), `reward`, `rng` (numpy's SeedSequence + PCG64), `env` (reset,
 //! step), `vec_env` (many environments), `trace` (golden-trace replay), `config` (`EnvConfig`).
-//! `num` holds the scalar helpers with Python's rounding and tie rules.
+//! `num` holds the scalar helpers with Python's rounding and tie rules; `x_order` the vehicles'
+//! order along the road, kept between substeps for the neighbour index and the collision sweep.
 
 pub mod collision;
 pub mod config;
@@ -48,6 +49,7 @@ pub mod road;
 pub mod trace;
 pub mod vec_env;
 pub mod vehicle;
+pub mod x_order;
 
 pub use config::EnvConfig;
 pub use env::{HighwayEnv, Info, Step};

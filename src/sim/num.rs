@@ -31,9 +31,41 @@ pub fn py_mod(a: f64, b: f64) -> f64 {
     }
 }
 
-/// highway-env `wrap_to_pi`: `((a + pi) mod 2pi) - pi`.
+/// highway-env `wrap_to_pi`: `((a + pi) mod 2pi) - pi` (+0 for either zero, without the fmod).
 pub fn wrap_to_pi(a: f64) -> f64 {
+    if a == 0.0 {
+        return 0.0;
+    }
     py_mod(a + PI, 2.0 * PI) - PI
+}
+
+// A vehicle that has not changed lanes drives on the centre line at heading exactly 0, so most
+// of a substep's trigonometry is of a signed zero. These return what libm returns there (IEEE
+// 754: sin, tan, asin and atan keep the zero and its sign, cos gives 1) without the call; the
+// golden traces and the byte-identical datasets check it.
+
+/// `(x.sin(), x.cos())`.
+pub fn sin_cos(x: f64) -> (f64, f64) {
+    if x == 0.0 {
+        (x, 1.0)
+    } else {
+        (x.sin(), x.cos())
+    }
+}
+
+/// `x.tan()`.
+pub fn tan(x: f64) -> f64 {
+    if x == 0.0 { x } else { x.tan() }
+}
+
+/// `x.atan()`.
+pub fn atan(x: f64) -> f64 {
+    if x == 0.0 { x } else { x.atan() }
+}
+
+/// `x.asin()`.
+pub fn asin(x: f64) -> f64 {
+    if x == 0.0 { x } else { x.asin() }
 }
 
 /// highway-env `not_zero`: keeps divisors away from zero by at least 0.01.
@@ -82,6 +114,24 @@ mod tests {
         // The upper end maps to the lower one: [-pi, pi).
         assert_eq!(wrap_to_pi(PI), -PI);
         assert_eq!(wrap_to_pi(-PI), -PI);
+    }
+
+    #[test]
+    fn zero_shortcuts_return_what_libm_returns() {
+        for x in [0.0f64, -0.0, 1e-300, -0.7, 2.5] {
+            let (s, c) = sin_cos(x);
+            assert_eq!(s.to_bits(), x.sin().to_bits(), "sin {x}");
+            assert_eq!(c.to_bits(), x.cos().to_bits(), "cos {x}");
+            assert_eq!(tan(x).to_bits(), x.tan().to_bits(), "tan {x}");
+            assert_eq!(atan(x).to_bits(), x.atan().to_bits(), "atan {x}");
+            let y = x.clamp(-1.0, 1.0);
+            assert_eq!(asin(y).to_bits(), y.asin().to_bits(), "asin {y}");
+            assert_eq!(
+                wrap_to_pi(x).to_bits(),
+                (py_mod(x + PI, 2.0 * PI) - PI).to_bits(),
+                "wrap {x}"
+            );
+        }
     }
 
     #[test]

@@ -5,6 +5,7 @@
 
 use super::num::{py_max, wrap_to_pi};
 use super::vehicle::Vehicle;
+use super::x_order::XOrder;
 
 /// Lane width, m.
 pub const LANE_WIDTH: f64 = 4.0;
@@ -61,21 +62,21 @@ pub fn side_lanes(lanes: usize, k: usize) -> impl Iterator<Item = usize> {
 #[derive(Clone, Debug, Default)]
 pub struct LaneIndex {
     lanes: Vec<Vec<(f64, usize)>>,
+    order: XOrder,
 }
 
 impl LaneIndex {
     pub fn rebuild(&mut self, lanes: usize, vehicles: &[Vehicle]) {
         self.lanes.resize_with(lanes, Vec::new);
-        for (k, list) in self.lanes.iter_mut().enumerate() {
-            list.clear();
-            list.extend(
-                vehicles
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, v)| on_lane(v.x, v.y, k, 1.0))
-                    .map(|(i, v)| (v.x, i)),
-            );
-            list.sort_by(|a, b| a.0.partial_cmp(&b.0).expect("finite x").then(a.1.cmp(&b.1)));
+        self.lanes.iter_mut().for_each(Vec::clear);
+        // In (x, index) order, so every lane's list comes out sorted.
+        for &i in self.order.sort(vehicles) {
+            let v = &vehicles[i];
+            for (k, list) in self.lanes.iter_mut().enumerate() {
+                if on_lane(v.x, v.y, k, 1.0) {
+                    list.push((v.x, i));
+                }
+            }
         }
     }
 
@@ -150,15 +151,28 @@ mod tests {
         }
         let mut idx = LaneIndex::default();
         idx.rebuild(4, &vs);
-        for me in 0..vs.len() {
-            for lane in 0..4 {
-                assert_eq!(
-                    idx.neighbours(&vs, me, lane),
-                    scan(&vs, me, lane),
-                    "me {me} lane {lane}"
-                );
+        let agree = |idx: &LaneIndex, vs: &[Vehicle]| {
+            for me in 0..vs.len() {
+                for lane in 0..4 {
+                    assert_eq!(
+                        idx.neighbours(vs, me, lane),
+                        scan(vs, me, lane),
+                        "me {me} lane {lane}"
+                    );
+                }
             }
+        };
+        agree(&idx, &vs);
+        // Rebuilt from the last order after the vehicles moved: far, so most of it is wrong.
+        for (k, v) in vs.iter_mut().enumerate() {
+            v.x = 60.0 - v.x + (k % 3) as f64 * 5.0;
         }
+        idx.rebuild(4, &vs);
+        agree(&idx, &vs);
+        // And after a vehicle is dropped (a shorter list: the order starts again).
+        vs.pop();
+        idx.rebuild(4, &vs);
+        agree(&idx, &vs);
     }
 
     #[test]

@@ -1,5 +1,6 @@
 //! A vehicle's state and the kinematic bicycle model (highway-env's `Vehicle.step`).
 
+use super::num::{atan, sin_cos, tan};
 use super::road::closest_lane;
 
 /// Vehicle length, m.
@@ -72,7 +73,8 @@ impl Vehicle {
 
     /// `direction`: (cos h, sin h).
     pub fn direction(&self) -> [f64; 2] {
-        [self.heading.cos(), self.heading.sin()]
+        let (s, c) = sin_cos(self.heading);
+        [c, s]
     }
 
     /// `velocity` = speed · direction (without the slip angle).
@@ -87,9 +89,10 @@ impl Vehicle {
             *timer += dt;
         }
         self.clip_actions();
-        let beta = (0.5 * self.steering.tan()).atan();
-        let vx = self.speed * (self.heading + beta).cos();
-        let vy = self.speed * (self.heading + beta).sin();
+        let beta = atan(0.5 * tan(self.steering));
+        let (sin_hb, cos_hb) = sin_cos(self.heading + beta);
+        let vx = self.speed * cos_hb;
+        let vy = self.speed * sin_hb;
         self.x += vx * dt;
         self.y += vy * dt;
         if let Some([ix, iy]) = self.impact.take() {
@@ -97,7 +100,7 @@ impl Vehicle {
             self.y += iy;
             self.crashed = true;
         }
-        self.heading += ((self.speed * beta.sin()) / (LENGTH / 2.0)) * dt;
+        self.heading += ((self.speed * sin_cos(beta).0) / (LENGTH / 2.0)) * dt;
         self.speed += self.acceleration * dt;
         self.lane = closest_lane(lanes, self.x, self.y, self.heading);
     }
@@ -121,7 +124,7 @@ impl Vehicle {
     /// highway-env) with the first repeated: `rotation @ corners + position`, each component
     /// a BLAS-style fused product.
     pub fn polygon(&self) -> [[f64; 2]; 5] {
-        let (c, s) = (self.heading.cos(), self.heading.sin());
+        let (s, c) = sin_cos(self.heading);
         let (l, w) = (LENGTH / 2.0, WIDTH / 2.0);
         let corners = [[-l, -w], [-l, w], [l, w], [l, -w]];
         let mut out = [[0.0; 2]; 5];
