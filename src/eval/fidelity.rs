@@ -83,6 +83,22 @@ pub struct Fidelity {
     pub ego_vx_bias: Option<f64>,
     /// The recorded mean change of the ego's vx from s_0 to s_1, for scale.
     pub ego_vx_change: Option<f64>,
+    /// The next state's error split by whether the recorded value moved at all.
+    pub next_split: Unchanged,
+}
+
+/// s_1's values split into those the data left exactly as in s_0 (where "nothing moves" is
+/// exact: a straight vehicle's y and vy, presence, a row that keeps its vehicle) and the rest,
+/// so an excess over persistence can be placed (normalised units per value).
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct Unchanged {
+    /// Share of the values equal in s_0 and the recorded s_1.
+    pub share: f64,
+    /// The plans' mean error on those values ("nothing moves" scores 0 there).
+    pub plan_unchanged: f64,
+    /// The plans' mean error on the values that moved, and "nothing moves"' there.
+    pub plan_moved: f64,
+    pub persistence_moved: f64,
 }
 
 impl Fidelity {
@@ -238,6 +254,9 @@ struct Tally {
     data_matches: usize,
     vx_bias: f64,
     vx_change: f64,
+    /// [unchanged, moved] x (plans' error sum, their value count); persistence's sum on moved.
+    split: [(f64, usize); 2],
+    persistence_moved: f64,
 }
 
 impl Scorer<'_> {
@@ -336,6 +355,7 @@ impl Scorer<'_> {
                 tally.acc[1][3].add(e, &self.dims);
             }
         }
+        self.score_split(i, s_0, drawn, &truth[0], tally);
         for j in 0..self.per {
             let plan = self.plan(drawn, i, j);
             pairs.extend_from_slice(s_0);
@@ -349,6 +369,23 @@ impl Scorer<'_> {
         }
         pairs.extend_from_slice(s_0);
         pairs.extend(self.normed(self.ds.obs(t + 1)));
+    }
+
+    /// The plans' s_1 errors of chunk state i on the values `next` left as in `s_0`, and on
+    /// the others beside persistence's.
+    fn score_split(&self, i: usize, s_0: &[f32], drawn: &[f32], next: &[f32], tally: &mut Tally) {
+        let d = self.d;
+        for (v, (&a, &b)) in s_0.iter().zip(next).enumerate() {
+            let moved = usize::from(a != b);
+            for j in 0..self.per {
+                let e = (self.plan(drawn, i, j)[d + v] - b).abs() as f64;
+                tally.split[moved].0 += e;
+                tally.split[moved].1 += 1;
+            }
+            if moved == 1 {
+                tally.persistence_moved += (a - b).abs() as f64;
+            }
+        }
     }
 
     /// The centroid's errors and the distances between two plans of chunk state i.
@@ -423,6 +460,8 @@ impl Tally {
             data_matches: 0,
             vx_bias: 0.0,
             vx_change: 0.0,
+            split: [(0.0, 0); 2],
+            persistence_moved: 0.0,
         }
     }
 
@@ -461,6 +500,18 @@ impl Tally {
             data_action_match: self.data_matches as f64 / n as f64,
             ego_vx_bias: vx.map(|_| self.vx_bias / (n * per) as f64),
             ego_vx_change: vx.map(|_| self.vx_change / n as f64),
+            next_split: self.unchanged(per),
+        }
+    }
+
+    fn unchanged(&self, per: usize) -> Unchanged {
+        let [(su, nu), (sm, nm)] = self.split;
+        let mean = |sum: f64, n: usize| sum / n.max(1) as f64;
+        Unchanged {
+            share: nu as f64 / (nu + nm).max(1) as f64,
+            plan_unchanged: mean(su, nu),
+            plan_moved: mean(sm, nm),
+            persistence_moved: mean(self.persistence_moved, nm / per.max(1)),
         }
     }
 }
@@ -494,12 +545,14 @@ impl Fidelity {
              Mean absolute error of the next state, per feature (normalised units). CRPS is the \
              plans' mean error less half the mean distance between two of them: a point guess \
              scores its error, and plans drawn from the data's own distribution score lowest.\n\n{}\n\
+             {}\n\
              Over the plan (h = 1..H-1 while the episode lasts):\n\n{}\n\
              | ensemble picks the {} action | on (s_0, plan's s_1) | on the recorded (s_0, s_1) |\n|---|---:|---:|\n\
              | share | {:.3} | {:.3} |\n{}",
             self.states,
             self.plans_per_state,
             table(&|f| &f.next),
+            self.next_split.markdown(),
             table(&|f| &f.horizon),
             self.labels,
             self.plan_action_match,
@@ -510,6 +563,22 @@ impl Fidelity {
                 ),
                 _ => String::new(),
             }
+        )
+    }
+}
+
+impl Unchanged {
+    fn markdown(&self) -> String {
+        let u = self.share;
+        format!(
+            "Where the next state's error lies: {:.1} % of s_1's values equal s_0's (\"nothing moves\" is exact there); the plans miss them by {:.4} per value. On the values that moved the plans miss by {:.4}, \"nothing moves\" by {:.4}. Of the plans' mean error, {:.4} comes from the unchanged values and {:.4} from the moved ones (\"nothing moves\": 0 and {:.4}).\n",
+            100.0 * u,
+            self.plan_unchanged,
+            self.plan_moved,
+            self.persistence_moved,
+            u * self.plan_unchanged,
+            (1.0 - u) * self.plan_moved,
+            (1.0 - u) * self.persistence_moved,
         )
     }
 }
@@ -746,6 +815,72 @@ mod tests {
             "{}",
             f.markdown()
         );
+    }
+
+    /// Every planned state is s_0 shifted by `by` in every value.
+    struct Shifted {
+        d: usize,
+        by: f32,
+    }
+    impl PlanSource for Shifted {
+        fn horizon(&self) -> usize {
+            H
+        }
+        fn plan(&mut self, s0: &[f32], _req: &[u32]) -> Result<Vec<f32>> {
+            let by = self.by;
+            let mut out = Vec::new();
+            for s in s0.chunks(self.d) {
+                out.extend_from_slice(s);
+                (1..H).for_each(|_| out.extend(s.iter().map(|&v| v + by)));
+            }
+            Ok(out)
+        }
+        fn nfe_per_call(&self) -> usize {
+            1
+        }
+    }
+
+    #[test]
+    fn the_next_state_error_splits_into_values_that_stayed_and_that_moved() {
+        // Two values a state: a constant (0.5), and data()'s rising one.
+        let one = data();
+        let mut ds = Dataset::new(2, 5, "{}".into());
+        for e in 0..one.n_episodes() {
+            let r = one.episode(e);
+            ds.push(EpisodeData {
+                seed: e as u64,
+                observations: one.observations[r.clone()]
+                    .iter()
+                    .flat_map(|&x| [0.5, x])
+                    .collect(),
+                actions: one.actions[r.clone()].to_vec(),
+                effective: Vec::new(),
+                rewards: vec![0.0; r.len()],
+                terminated: false,
+                truncated: true,
+            });
+        }
+        let norm = Normalizer::fit(NormKind::Minmax, &[-1.0, -1.0, 1.0, 1.0], 2, 8).unwrap();
+        let mut plans = Shifted { d: 2, by: 0.001 };
+        let mut sp = spec(2);
+        sp.features = vec!["y".into(), "x".into()];
+        sp.constant_velocity = None;
+        let f = score(&mut plans, None, &norm, &ds, &sp).unwrap();
+        let u = &f.next_split;
+        assert!((u.share - 0.5).abs() < 1e-12, "{u:?}");
+        assert!((u.plan_unchanged - 0.001).abs() < 1e-6, "{u:?}");
+        // every recorded step is at least 0.01, so the shifted plan is 0.001 nearer than s_0
+        assert!(
+            (u.persistence_moved - u.plan_moved - 0.001).abs() < 1e-6,
+            "{u:?}"
+        );
+        assert!(u.persistence_moved >= STEP as f64 * 0.99, "{u:?}");
+        // the split adds up to the all-feature error
+        let all = f.all().next.plan_mean;
+        assert!((0.5 * u.plan_unchanged + 0.5 * u.plan_moved - all).abs() < 1e-6);
+        assert!(f.markdown().contains("50.0 % of s_1's values equal s_0's"));
+        // one rising value: nothing stays
+        assert_eq!(run(&data(), true, 0.0, 1).next_split.share, 0.0);
     }
 
     #[test]
