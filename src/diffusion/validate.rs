@@ -145,6 +145,7 @@ pub fn next_state_errors(
         // one group: only the all-feature row is read
         features: vec!["value".into()],
         constant_velocity: None,
+        row_kept: None,
     };
     let f = crate::eval::fidelity::score(plans, None, norm, &v.held, &spec)?;
     let next = &f.all().next;

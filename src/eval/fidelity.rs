@@ -32,7 +32,13 @@ pub struct FidelitySpec<'a> {
     pub features: Vec<String>,
     /// The constant-velocity guess of the next raw observation, where the observation has one.
     pub constant_velocity: Option<Extrapolate<'a>>,
+    /// For dataset step t: per observation row, whether it shows the same vehicle at t + 1
+    /// (`None`: not known).
+    pub row_kept: Option<RowKept<'a>>,
 }
+
+/// See `FidelitySpec::row_kept`.
+pub type RowKept<'a> = &'a dyn Fn(usize) -> Option<Vec<bool>>;
 
 /// Mean absolute errors (normalised units) of one feature group.
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
@@ -99,6 +105,18 @@ pub struct Unchanged {
     /// The plans' mean error on the values that moved, and "nothing moves"' there.
     pub plan_moved: f64,
     pub persistence_moved: f64,
+    /// Where the rows' vehicles are known: the moved values of rows that show the same vehicle
+    /// at s_0 and s_1, then of rows that show another one (or start or stop showing one).
+    pub by_row: Option<[MovedPart; 2]>,
+}
+
+/// A part of s_1's moved values.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct MovedPart {
+    /// Share of all s_1 values.
+    pub share: f64,
+    pub plan: f64,
+    pub persistence: f64,
 }
 
 impl Fidelity {
@@ -136,22 +154,30 @@ impl Acc {
 /// Draws `states` seeded dataset states, plans `eval.fidelity_plans` times from each with the
 /// stack's diffusion model and scores the plans against the recorded futures, reading the
 /// observation as the config's `[env]` encodes it.
+///
+/// `rows`: also split the moved values by whether their row keeps its vehicle, replaying each
+/// state's episode in the simulator (about a data step's time per replayed step, so `adaplan
+/// sample --fidelity` does it and the evaluation report does not).
 pub fn fidelity(
     stack: &mut Stack,
     ds: &Dataset,
     cfg: &crate::config::Config,
     states: usize,
+    rows: bool,
 ) -> Result<Fidelity> {
     let env = crate::sim::HighwayEnv::new(&cfg.env)?;
     let obs = env.observer();
     let dt = 1.0 / cfg.env.policy_frequency as f64;
     let cv = |s: &[f32]| obs.constant_velocity(s, dt);
+    let replay = super::row_replay::RowReplay::new(&cfg.env, ds)?;
+    let kept = |t: usize| replay.kept(t);
     let spec = FidelitySpec {
         states,
         plans_per_state: cfg.eval.fidelity_plans,
         seed: cfg.seed,
         features: obs.features().to_vec(),
         constant_velocity: Some(&cv),
+        row_kept: rows.then_some(&kept as RowKept),
     };
     score(
         &mut stack.plans,
@@ -202,6 +228,7 @@ pub fn score(
         dims: group_dims(d, nf),
         // the ego is row 0: its vx is column `vx` of the first row
         vx: spec.features.iter().position(|f| f == "vx"),
+        row_kept: spec.row_kept,
     };
     let mut tally = Tally::new(scorer.dims.len(), spec.constant_velocity.is_some());
     let states_per_call = (CHUNK / per).max(1);
@@ -241,6 +268,7 @@ struct Scorer<'a> {
     dims: Vec<usize>,
     /// The ego's vx column, where the observation has one.
     vx: Option<usize>,
+    row_kept: Option<RowKept<'a>>,
 }
 
 /// Running sums over all scored states.
@@ -254,9 +282,11 @@ struct Tally {
     data_matches: usize,
     vx_bias: f64,
     vx_change: f64,
-    /// [unchanged, moved] x (plans' error sum, their value count); persistence's sum on moved.
-    split: [(f64, usize); 2],
-    persistence_moved: f64,
+    /// [unchanged, moved, moved in a row that kept its vehicle, moved in one that did not] x
+    /// (plans' error sum, their value count, persistence's error sum).
+    split: [(f64, usize, f64); 4],
+    /// Whether every scored state's rows were known.
+    rows_known: bool,
 }
 
 impl Scorer<'_> {
@@ -355,7 +385,7 @@ impl Scorer<'_> {
                 tally.acc[1][3].add(e, &self.dims);
             }
         }
-        self.score_split(i, s_0, drawn, &truth[0], tally);
+        self.score_split((i, t), s_0, drawn, &truth[0], tally);
         for j in 0..self.per {
             let plan = self.plan(drawn, i, j);
             pairs.extend_from_slice(s_0);
@@ -373,17 +403,28 @@ impl Scorer<'_> {
 
     /// The plans' s_1 errors of chunk state i on the values `next` left as in `s_0`, and on
     /// the others beside persistence's.
-    fn score_split(&self, i: usize, s_0: &[f32], drawn: &[f32], next: &[f32], tally: &mut Tally) {
+    fn score_split(
+        &self,
+        (i, t): (usize, usize),
+        s_0: &[f32],
+        drawn: &[f32],
+        next: &[f32],
+        tally: &mut Tally,
+    ) {
         let d = self.d;
+        let kept = self.row_kept.and_then(|f| f(t));
+        tally.rows_known &= kept.is_some();
         for (v, (&a, &b)) in s_0.iter().zip(next).enumerate() {
-            let moved = usize::from(a != b);
-            for j in 0..self.per {
-                let e = (self.plan(drawn, i, j)[d + v] - b).abs() as f64;
-                tally.split[moved].0 += e;
-                tally.split[moved].1 += 1;
+            let mut parts = vec![usize::from(a != b)];
+            if let (true, Some(k)) = (a != b, &kept) {
+                parts.push(if k[v / self.nf] { 2 } else { 3 });
             }
-            if moved == 1 {
-                tally.persistence_moved += (a - b).abs() as f64;
+            for &p in &parts {
+                for j in 0..self.per {
+                    tally.split[p].0 += (self.plan(drawn, i, j)[d + v] - b).abs() as f64;
+                    tally.split[p].1 += 1;
+                }
+                tally.split[p].2 += (a - b).abs() as f64;
             }
         }
     }
@@ -460,8 +501,8 @@ impl Tally {
             data_matches: 0,
             vx_bias: 0.0,
             vx_change: 0.0,
-            split: [(0.0, 0); 2],
-            persistence_moved: 0.0,
+            split: [(0.0, 0, 0.0); 4],
+            rows_known: true,
         }
     }
 
@@ -505,13 +546,22 @@ impl Tally {
     }
 
     fn unchanged(&self, per: usize) -> Unchanged {
-        let [(su, nu), (sm, nm)] = self.split;
-        let mean = |sum: f64, n: usize| sum / n.max(1) as f64;
+        let values = (self.split[0].1 + self.split[1].1).max(1) as f64;
+        let part = |p: usize| {
+            let (sum, n, persistence) = self.split[p];
+            MovedPart {
+                share: n as f64 / values,
+                plan: sum / n.max(1) as f64,
+                persistence: persistence / (n / per.max(1)).max(1) as f64,
+            }
+        };
+        let (unchanged, moved) = (part(0), part(1));
         Unchanged {
-            share: nu as f64 / (nu + nm).max(1) as f64,
-            plan_unchanged: mean(su, nu),
-            plan_moved: mean(sm, nm),
-            persistence_moved: mean(self.persistence_moved, nm / per.max(1)),
+            share: unchanged.share,
+            plan_unchanged: unchanged.plan,
+            plan_moved: moved.plan,
+            persistence_moved: moved.persistence,
+            by_row: self.rows_known.then(|| [part(2), part(3)]),
         }
     }
 }
@@ -579,7 +629,18 @@ impl Unchanged {
             u * self.plan_unchanged,
             (1.0 - u) * self.plan_moved,
             (1.0 - u) * self.persistence_moved,
-        )
+        ) + &match &self.by_row {
+            Some([k, c]) => format!(
+                "Of the moved values, {:.1} % of all are in rows that show the same vehicle at s_0 and s_1 (plans {:.4}, \"nothing moves\" {:.4}) and {:.1} % in rows whose vehicle changed (plans {:.4}, \"nothing moves\" {:.4}).\n",
+                100.0 * k.share,
+                k.plan,
+                k.persistence,
+                100.0 * c.share,
+                c.plan,
+                c.persistence
+            ),
+            None => String::new(),
+        }
     }
 }
 
@@ -693,6 +754,7 @@ mod tests {
             seed: 7,
             features: vec!["x".into()],
             constant_velocity: Some(&one_step),
+            row_kept: None,
         }
     }
 
@@ -879,6 +941,26 @@ mod tests {
         let all = f.all().next.plan_mean;
         assert!((0.5 * u.plan_unchanged + 0.5 * u.plan_moved - all).abs() < 1e-6);
         assert!(f.markdown().contains("50.0 % of s_1's values equal s_0's"));
+        assert_eq!(u.by_row, None, "rows not known");
+        // Rows known: the one row keeps its vehicle at even steps only.
+        let even = |t: usize| Some(vec![t.is_multiple_of(2)]);
+        sp.row_kept = Some(&even);
+        let g = score(&mut plans, None, &norm, &ds, &sp).unwrap();
+        let [k, c] = g.next_split.by_row.clone().unwrap();
+        assert!(k.share > 0.1 && c.share > 0.1, "{k:?} {c:?}");
+        assert!((k.share + c.share - 0.5).abs() < 1e-12, "the moved half");
+        let w = |p: &MovedPart, x: f64| p.share * x;
+        let moved = w(&k, k.plan) + w(&c, c.plan);
+        assert!(
+            (moved - 0.5 * g.next_split.plan_moved).abs() < 1e-9,
+            "{g:?}"
+        );
+        let still = w(&k, k.persistence) + w(&c, c.persistence);
+        assert!(
+            (still - 0.5 * g.next_split.persistence_moved).abs() < 1e-9,
+            "{g:?}"
+        );
+        assert!(g.markdown().contains("in rows whose vehicle changed"));
         // one rising value: nothing stays
         assert_eq!(run(&data(), true, 0.0, 1).next_split.share, 0.0);
     }

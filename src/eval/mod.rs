@@ -6,6 +6,7 @@ pub mod episodes;
 pub mod fidelity;
 pub mod metrics;
 pub mod paired;
+pub mod row_replay;
 pub mod shard;
 pub mod suite;
 pub mod watch;

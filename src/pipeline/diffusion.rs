@@ -110,7 +110,7 @@ pub fn sample(ctx: &GpuContext, cfg: &Config, run: &RunDir, req: &SampleRequest)
         1e3 * dt / st.nfe.max(1) as f64
     );
     if req.fidelity > 0 {
-        let f = crate::eval::fidelity::fidelity(&mut stack, &ds, cfg, req.fidelity)?;
+        let f = crate::eval::fidelity::fidelity(&mut stack, &ds, cfg, req.fidelity, true)?;
         print!("\n{}", f.markdown());
     }
     if req.show {

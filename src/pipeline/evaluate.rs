@@ -143,7 +143,7 @@ pub fn evaluate(
     let mut files = Vec::new();
     if cfg.eval.fidelity_states > 0 && once {
         let ds = Dataset::load(&run.data().dataset())?;
-        let f = fidelity(&mut stack, &ds, cfg, cfg.eval.fidelity_states)?;
+        let f = fidelity(&mut stack, &ds, cfg, cfg.eval.fidelity_states, false)?;
         files.push((
             "fidelity.json".to_string(),
             serde_json::to_string_pretty(&f)?,

@@ -258,6 +258,11 @@ impl HighwayEnv {
         out
     }
 
+    /// Which vehicle (list index; the ego is 0) each row of `observe()` shows.
+    pub fn observed_vehicles(&self) -> Vec<usize> {
+        self.observer.observed(&self.vehicles, 0)
+    }
+
     /// The reward parts and total for the current state (what `step` reports).
     pub fn rewards(&self) -> (RewardParts, f64) {
         let p = parts(&self.cfg, &self.vehicles[0]);

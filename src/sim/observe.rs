@@ -96,6 +96,25 @@ impl Observer {
     /// `observe()` for the ego `vehicles[ego]`, written into `out` (rows x features).
     pub fn observe(&self, vehicles: &[Vehicle], ego: usize, out: &mut Vec<f32>) {
         let e = &vehicles[ego];
+        out.clear();
+        self.push_row(e, None, out);
+        for i in self.others(vehicles, ego) {
+            self.push_row(&vehicles[i], (!self.cfg.absolute).then_some(e), out);
+        }
+        out.resize(self.cfg.vehicles_count * self.cfg.features.len(), 0.0);
+    }
+
+    /// The list indices of the vehicles the observation's rows show, the ego's first (fewer
+    /// than the rows where fewer are seen).
+    pub fn observed(&self, vehicles: &[Vehicle], ego: usize) -> Vec<usize> {
+        std::iter::once(ego)
+            .chain(self.others(vehicles, ego))
+            .collect()
+    }
+
+    /// The other rows' vehicles: the nearest by |dx| within the perception distance.
+    fn others(&self, vehicles: &[Vehicle], ego: usize) -> Vec<usize> {
+        let e = &vehicles[ego];
         let mut others: Vec<(f64, usize)> = vehicles
             .iter()
             .enumerate()
@@ -109,12 +128,7 @@ impl Observer {
         // A stable sort by |Δx| (list order on ties).
         others.sort_by(|a, b| a.0.partial_cmp(&b.0).expect("finite x"));
         others.truncate(self.cfg.vehicles_count - 1);
-        out.clear();
-        self.push_row(e, None, out);
-        for &(_, i) in &others {
-            self.push_row(&vehicles[i], (!self.cfg.absolute).then_some(e), out);
-        }
-        out.resize(self.cfg.vehicles_count * self.cfg.features.len(), 0.0);
+        others.into_iter().map(|(_, i)| i).collect()
     }
 
     /// Feature `name` of an observation row back in world units (m, m/s, rad): the inverse of
@@ -180,6 +194,11 @@ mod tests {
         assert_eq!(out[5..10], [1.0, -0.025, -0.25, 0.0, 0.0]);
         assert_eq!(out[10..15], [1.0, 0.25, 0.25, 0.0, 0.0]);
         assert!(out[15..].iter().all(|&v| v == 0.0), "padding rows are zero");
+        assert_eq!(
+            obs.observed(&vs, 0),
+            [0, 2, 1],
+            "the rows' vehicles, ego first"
+        );
         // Back to world units: the ego at (100, 4) doing 20 m/s; the first other 5 m behind.
         assert_eq!(obs.unmap(&out[..5], "x"), Some(100.0));
         assert_eq!(obs.unmap(&out[..5], "y"), Some(4.0));
