@@ -66,6 +66,10 @@ pub struct DiffusionConfig {
     pub ddim_steps: usize,
     /// Multiplier of the sampling noise (0.5 in the reference code). Default 0.5.
     pub noise_scale: f32,
+    /// Planned values within this distance of s_0's (normalised units) are set to s_0's, at
+    /// every planned step: the data leaves about half of the next state's values exactly as
+    /// they were, and the plans blur them (results/spread-record/). 0: off. Default 0.
+    pub still_band: f32,
     /// Loss weight of the plan's first predicted state, row 1 (row 0, the current state, weighs
     /// 0 and rows 2.. weigh 1): what a replan executes first. Default 1.
     pub next_state_weight: f32,
@@ -131,6 +135,7 @@ pub const SAMPLING_KEYS: &[&str] = &[
     "sampler",
     "ddim_steps",
     "noise_scale",
+    "still_band",
 ];
 
 impl Default for DiffusionConfig {
@@ -161,6 +166,7 @@ impl Default for DiffusionConfig {
             sampler: SamplerKind::Ddpm,
             ddim_steps: 10,
             noise_scale: 0.5,
+            still_band: 0.0,
             next_state_weight: 1.0,
             min_snr_gamma: 0.0,
             val_fraction: 0.0,
@@ -339,6 +345,12 @@ impl DiffusionConfig {
             if !v.is_finite() {
                 bail!("key `diffusion.{k}`: must be a finite number, got {v}");
             }
+        }
+        if !(self.still_band.is_finite() && self.still_band >= 0.0) {
+            bail!(
+                "key `diffusion.still_band`: must be a finite number >= 0, got {}",
+                self.still_band
+            );
         }
         Ok(())
     }

@@ -405,6 +405,7 @@ impl<'a> Trainer<'a> {
                 .sampler(crate::util::rng::derive(self.seed, &[VAL_NOISE, 1])),
             target_return: self.cfg.target_return,
             change: self.change.clone(),
+            still_band: self.cfg.still_band,
             last: Default::default(),
         };
         super::validate::next_state_errors(&mut plans, norm, val, self.seed)

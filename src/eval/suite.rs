@@ -156,6 +156,7 @@ impl<'a> Stack<'a> {
                 spec: d.sampler(crate::util::rng::derive(cfg.seed, &[0x5A3])),
                 target_return: d.target_return,
                 change,
+                still_band: d.still_band,
                 last: SampleStats::default(),
             },
             actions: EnsembleSource { ctx, ens },

@@ -21,6 +21,8 @@ pub struct DiffusionSource<'a> {
     /// The plan space of a `Prediction::Change` model: plans are encoded into it and decoded
     /// out of it here, so that every caller sees normalised states.
     pub change: Option<ChangeScale>,
+    /// `diffusion.still_band`: planned values this near s_0's are set to s_0's.
+    pub still_band: f32,
     pub last: SampleStats,
 }
 
@@ -79,7 +81,31 @@ impl DiffusionSource<'_> {
         if let Some(c) = &self.change {
             c.decode(&mut plans);
         }
+        hold_still(
+            &mut plans,
+            s0,
+            s0.len() / requests.len().max(1),
+            self.still_band,
+        );
         Ok(plans)
+    }
+}
+
+/// Sets every planned value (steps 1.. of each plan [H, D] in `plans`) within `band` of its
+/// plan's s_0 (`s0` [B, D]) to s_0's value; `band` 0 changes nothing.
+pub fn hold_still(plans: &mut [f32], s0: &[f32], d: usize, band: f32) {
+    if band <= 0.0 || d == 0 || s0.is_empty() {
+        return;
+    }
+    let hd = plans.len() / (s0.len() / d);
+    for (plan, s) in plans.chunks_mut(hd).zip(s0.chunks(d)) {
+        for row in plan.chunks_mut(d).skip(1) {
+            for (p, &x) in row.iter_mut().zip(s) {
+                if (*p - x).abs() < band {
+                    *p = x;
+                }
+            }
+        }
     }
 }
 
@@ -103,5 +129,22 @@ impl ActionSource for EnsembleSource<'_> {
                 aleatoric: g.aleatoric,
             })
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::hold_still;
+
+    #[test]
+    fn values_near_the_current_state_are_held_and_the_rest_kept() {
+        // Two plans of H 2 over D 2; s_0 rows (0, 1) and (5, 5).
+        let s0 = [0.0, 1.0, 5.0, 5.0];
+        let mut plans = [0.0, 1.0, 0.04, 1.2, 5.0, 5.0, 4.96, 5.05];
+        hold_still(&mut plans, &s0, 2, 0.05);
+        assert_eq!(plans, [0.0, 1.0, 0.0, 1.2, 5.0, 5.0, 5.0, 5.05]);
+        let mut same = [0.0, 1.0, 0.04, 1.2];
+        hold_still(&mut same, &s0[..2], 2, 0.0);
+        assert_eq!(same, [0.0, 1.0, 0.04, 1.2], "band 0 is off");
     }
 }
