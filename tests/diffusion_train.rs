@@ -348,6 +348,7 @@ fn a_change_space_model_keeps_its_scale_and_plans_in_state_space() {
         spec: c.sampler(9),
         target_return: 0.9,
         change: Some(saved),
+        still_band: 0.0,
         last: Default::default(),
     };
     let mut s0: Vec<f32> = (0..4)
