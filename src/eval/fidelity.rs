@@ -90,14 +90,14 @@ pub struct Fidelity {
     /// The recorded mean change of the ego's vx from s_0 to s_1, for scale.
     pub ego_vx_change: Option<f64>,
     /// The next state's error split by whether the recorded value moved at all.
-    pub next_split: Unchanged,
+    pub next_split: NextSplit,
 }
 
 /// s_1's values split into those the data left exactly as in s_0 (where "nothing moves" is
 /// exact: a straight vehicle's y and vy, presence, a row that keeps its vehicle) and the rest,
 /// so an excess over persistence can be placed (normalised units per value).
 #[derive(Clone, Debug, Default, Serialize, PartialEq)]
-pub struct Unchanged {
+pub struct NextSplit {
     /// Share of the values equal in s_0 and the recorded s_1.
     pub share: f64,
     /// The plans' mean error on those values ("nothing moves" scores 0 there).
@@ -415,11 +415,10 @@ impl Scorer<'_> {
         let kept = self.row_kept.and_then(|f| f(t));
         tally.rows_known &= kept.is_some();
         for (v, (&a, &b)) in s_0.iter().zip(next).enumerate() {
-            let mut parts = vec![usize::from(a != b)];
-            if let (true, Some(k)) = (a != b, &kept) {
-                parts.push(if k[v / self.nf] { 2 } else { 3 });
-            }
-            for &p in &parts {
+            let moved = a != b;
+            let row = kept.as_ref().and_then(|k| k.get(v / self.nf));
+            let by_row = row.filter(|_| moved).map(|&same| if same { 2 } else { 3 });
+            for p in std::iter::once(usize::from(moved)).chain(by_row) {
                 for j in 0..self.per {
                     tally.split[p].0 += (self.plan(drawn, i, j)[d + v] - b).abs() as f64;
                     tally.split[p].1 += 1;
@@ -541,11 +540,11 @@ impl Tally {
             data_action_match: self.data_matches as f64 / n as f64,
             ego_vx_bias: vx.map(|_| self.vx_bias / (n * per) as f64),
             ego_vx_change: vx.map(|_| self.vx_change / n as f64),
-            next_split: self.unchanged(per),
+            next_split: self.next_split(per),
         }
     }
 
-    fn unchanged(&self, per: usize) -> Unchanged {
+    fn next_split(&self, per: usize) -> NextSplit {
         let values = (self.split[0].1 + self.split[1].1).max(1) as f64;
         let part = |p: usize| {
             let (sum, n, persistence) = self.split[p];
@@ -556,7 +555,7 @@ impl Tally {
             }
         };
         let (unchanged, moved) = (part(0), part(1));
-        Unchanged {
+        NextSplit {
             share: unchanged.share,
             plan_unchanged: unchanged.plan,
             plan_moved: moved.plan,
@@ -617,7 +616,7 @@ impl Fidelity {
     }
 }
 
-impl Unchanged {
+impl NextSplit {
     fn markdown(&self) -> String {
         let u = self.share;
         format!(
