@@ -169,8 +169,11 @@ pub fn fidelity(
     let obs = env.observer();
     let dt = 1.0 / cfg.env.policy_frequency as f64;
     let cv = |s: &[f32]| obs.constant_velocity(s, dt);
-    let replay = super::row_replay::RowReplay::new(&cfg.env, ds)?;
-    let kept = |t: usize| replay.kept(t);
+    let replay = match rows {
+        true => Some(super::row_replay::RowReplay::new(&cfg.env, ds)?),
+        false => None,
+    };
+    let kept = |t: usize| replay.as_ref().and_then(|r| r.kept(t));
     let spec = FidelitySpec {
         states,
         plans_per_state: cfg.eval.fidelity_plans,

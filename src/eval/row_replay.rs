@@ -38,8 +38,12 @@ impl<'a> RowReplay<'a> {
         let start = ds.episode_starts[e];
         let need = t + 2 - start;
         let mut cache = self.episodes.borrow_mut();
-        let known = cache.get(&e).map(|v| v.as_ref().map(Vec::len));
-        if known.is_none() || known.flatten().is_some_and(|n| n < need) {
+        // Replayed again only where it stopped short of t + 1 (a refused episode stays refused).
+        let stale = match cache.get(&e) {
+            None => true,
+            Some(ids) => ids.as_ref().is_some_and(|ids| ids.len() < need),
+        };
+        if stale {
             cache.insert(e, self.replay(e, need));
         }
         let ids = cache[&e].as_ref()?;

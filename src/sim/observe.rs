@@ -98,7 +98,7 @@ impl Observer {
         let e = &vehicles[ego];
         out.clear();
         self.push_row(e, None, out);
-        for i in self.others(vehicles, ego) {
+        for (_, i) in self.others(vehicles, ego) {
             self.push_row(&vehicles[i], (!self.cfg.absolute).then_some(e), out);
         }
         out.resize(self.cfg.vehicles_count * self.cfg.features.len(), 0.0);
@@ -108,12 +108,13 @@ impl Observer {
     /// than the rows where fewer are seen).
     pub fn observed(&self, vehicles: &[Vehicle], ego: usize) -> Vec<usize> {
         std::iter::once(ego)
-            .chain(self.others(vehicles, ego))
+            .chain(self.others(vehicles, ego).into_iter().map(|(_, i)| i))
             .collect()
     }
 
-    /// The other rows' vehicles: the nearest by |dx| within the perception distance.
-    fn others(&self, vehicles: &[Vehicle], ego: usize) -> Vec<usize> {
+    /// The other rows' vehicles (|dx|, list index): the nearest by |dx| within the perception
+    /// distance.
+    fn others(&self, vehicles: &[Vehicle], ego: usize) -> Vec<(f64, usize)> {
         let e = &vehicles[ego];
         let mut others: Vec<(f64, usize)> = vehicles
             .iter()
@@ -128,7 +129,7 @@ impl Observer {
         // A stable sort by |Δx| (list order on ties).
         others.sort_by(|a, b| a.0.partial_cmp(&b.0).expect("finite x"));
         others.truncate(self.cfg.vehicles_count - 1);
-        others.into_iter().map(|(_, i)| i).collect()
+        others
     }
 
     /// Feature `name` of an observation row back in world units (m, m/s, rad): the inverse of
