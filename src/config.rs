@@ -72,6 +72,11 @@ pub struct GpuConfig {
     /// job's shapes, measured on Mesa lavapipe) where the cache has none, instead of measuring
     /// them. Results do not depend on it. Default: true.
     pub shipped_choices: bool,
+    /// GPU contexts that run a stage's independent jobs at once (the planners of an
+    /// evaluation, the ensemble and bc trainings beside the diffusion one): 0 picks 2 on a
+    /// software adapter with 2 or more cores, 1 on a GPU (src/gpu/lanes.rs). Results do not
+    /// depend on it. Default: 0.
+    pub lanes: usize,
 }
 
 impl Default for GpuConfig {
@@ -81,11 +86,18 @@ impl Default for GpuConfig {
             autotune: true,
             tune_budget_s: 5.0,
             shipped_choices: true,
+            lanes: 0,
         }
     }
 }
 
 impl GpuConfig {
+    /// The run's GPU contexts, opened on first use: one, and `lanes` in all where a stage
+    /// asks for every lane.
+    pub fn lanes(&self) -> crate::gpu::lanes::LazyLanes {
+        crate::gpu::lanes::LazyLanes::new(self.options(), self.lanes)
+    }
+
     pub fn options(&self) -> crate::gpu::GpuOptions {
         crate::gpu::GpuOptions {
             poll_timeout: std::time::Duration::from_secs_f64(self.poll_timeout_s),

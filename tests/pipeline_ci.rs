@@ -10,8 +10,10 @@ use adaplan::eval::shard::Shard;
 use adaplan::pipeline::{self, RunDir};
 use std::path::Path;
 
+/// The whole pipeline on two GPU lanes (the ensemble and bc beside the diffusion training,
+/// the evaluation's jobs dealt to both); the sharded evaluations below run on one.
 fn pipeline(out: &Path, results: &Path) {
-    let cfg = common::ci_config(&[]);
+    let cfg = common::ci_config(&["gpu.lanes=2"]);
     pipeline::run(&cfg, &RunDir::new(out, results), None).unwrap();
 }
 
@@ -196,7 +198,8 @@ fn json(path: &Path) -> serde_json::Value {
 }
 
 /// Two shards of the evaluation and of the sweep, merged, give the unsharded run's episodes
-/// byte for byte and its metrics; a missing shard is named, rerunning it completes the merge.
+/// byte for byte and its metrics (one lane here, two there); a missing shard is named,
+/// rerunning it completes the merge.
 fn sharded_matches_unsharded(run_dir: &Path, unsharded: &Path, out: &Path) {
     let cfg = common::ci_config(&[]);
     let (parts, merged) = (out.join("parts"), out.join("merged"));
@@ -204,14 +207,14 @@ fn sharded_matches_unsharded(run_dir: &Path, unsharded: &Path, out: &Path) {
     let shard = |i: &str| Some(i.parse::<Shard>().unwrap());
     let (n, sweep_n) = (cfg.eval.episodes, cfg.eval.sweep_n(cfg.eval.episodes));
     let ctx = common::gpu();
-    pipeline::evaluate::evaluate(ctx, &cfg, &run, n, shard("1/2")).unwrap();
+    pipeline::evaluate::evaluate(&[ctx], &cfg, &run, n, shard("1/2")).unwrap();
     for i in ["0/2", "1/2"] {
         pipeline::evaluate::sweep(ctx, &cfg, &run, sweep_n, shard(i)).unwrap();
     }
     let merge = || pipeline::evaluate::merge(std::slice::from_ref(&parts), &merged);
     let e = merge().unwrap_err().to_string();
     assert!(e.contains("eval shards 0/2 missing"), "{e}");
-    pipeline::evaluate::evaluate(ctx, &cfg, &run, n, shard("0/2")).unwrap();
+    pipeline::evaluate::evaluate(&[ctx], &cfg, &run, n, shard("0/2")).unwrap();
     merge().unwrap();
     let bytes = |d: &Path, f: &str| std::fs::read(d.join(f)).unwrap();
     assert!(bytes(&merged, "episodes.json") == bytes(unsharded, "episodes.json"));

@@ -47,10 +47,7 @@ fn evaluated(
 ) -> adaplan::eval::episodes::EvalRun {
     let mut c = cfg.clone();
     c.eval.n_envs = n_envs;
-    let out = stack
-        .evaluate(&c, &[kind.into()], 0..5, false, |_, _| {})
-        .unwrap();
-    out.into_iter().next().unwrap().0
+    stack.play(&c, kind.into(), 0..5, 0, |_, _| {}).unwrap().0
 }
 
 #[test]
@@ -144,11 +141,20 @@ fn the_bc_row_plans_nothing_and_acts_on_the_state_alone() {
     // Without a trained policy the row is a named error.
     stack.bc = None;
     let e = stack
-        .evaluate(&cfg, &[bc], 0..1, false, |_, _| {})
+        .play(&cfg, bc, 0..1, 0, |_, _| {})
         .err()
         .unwrap()
         .to_string();
     assert!(e.contains("adaplan train bc"), "{e}");
+    // and before any planner plays, for a run folder without one
+    let empty = tempfile::tempdir().unwrap();
+    let e = adaplan::eval::suite::check_policies(
+        &[cfg.plan.named("continuous").unwrap(), bc],
+        empty.path(),
+    );
+    assert!(e.unwrap_err().to_string().contains("adaplan train bc"));
+    let fine = adaplan::eval::suite::check_policies(&[bc], trained());
+    assert!(fine.is_ok());
 }
 
 #[test]

@@ -2,7 +2,6 @@
 
 use super::RunArgs;
 use crate::eval::shard::Shard;
-use crate::gpu::GpuContext;
 use crate::pipeline::RunDir;
 use anyhow::Result;
 use clap::Args;
@@ -35,14 +34,14 @@ impl EvalArgs {
 pub fn eval(a: &EvalArgs) -> Result<()> {
     let (cfg, run) = a.load()?;
     let n = a.episodes.unwrap_or(cfg.eval.episodes);
-    let ctx = GpuContext::new(&cfg.gpu.options())?;
-    crate::pipeline::evaluate::evaluate(&ctx, &cfg, &run, n, a.shard)
+    let lanes = cfg.gpu.lanes();
+    crate::pipeline::evaluate::evaluate(&lanes.all()?, &cfg, &run, n, a.shard)
 }
 
 pub fn sweep(a: &EvalArgs) -> Result<()> {
     let (cfg, run) = a.load()?;
     let n = a.episodes.unwrap_or(cfg.eval.sweep_n(cfg.eval.episodes));
-    let ctx = GpuContext::new(&cfg.gpu.options())?;
+    let ctx = crate::gpu::GpuContext::new(&cfg.gpu.options())?;
     crate::pipeline::evaluate::sweep(&ctx, &cfg, &run, n, a.shard)
 }
 

@@ -75,13 +75,53 @@ fn actions_for<'b, 'a>(
     kind: PlannerKind,
 ) -> Result<&'b mut EnsembleSource<'a>> {
     match kind {
-        PlannerKind::Bc => bc.as_mut().ok_or_else(|| {
-            anyhow::anyhow!(
-                "planner bc: no trained policy in the run folder (adaplan train bc, or adaplan run)"
-            )
-        }),
+        PlannerKind::Bc => bc.as_mut().ok_or_else(no_bc),
         _ => Ok(ensemble),
     }
+}
+
+fn no_bc() -> anyhow::Error {
+    anyhow::anyhow!(
+        "planner bc: no trained policy in the run folder (adaplan train bc, or adaplan run)"
+    )
+}
+
+/// A missing policy is an error before any episode is played, not after the other planners.
+pub fn check_policies(kinds: &[PlannerSpec], run_dir: &Path) -> Result<()> {
+    let needs_bc = kinds.iter().any(|k| k.kind == PlannerKind::Bc);
+    match needs_bc && !crate::bc::BcPaths::new(run_dir).model().exists() {
+        true => Err(no_bc()),
+        false => Ok(()),
+    }
+}
+
+/// Plays the seeded episodes `episodes` (0..n, or a shard's block) with each planner, the
+/// planners spread over `lanes` (each lane loads the run's models from `run_dir` once; the
+/// first planner records the trace where `trace_first`). Results in `kinds` order, the same
+/// with any number of lanes.
+pub fn evaluate(
+    lanes: &[&GpuContext],
+    cfg: &Config,
+    run_dir: &Path,
+    kinds: &[PlannerSpec],
+    episodes: std::ops::Range<u64>,
+    trace_first: bool,
+    progress: impl Fn(&str, usize) + Sync,
+) -> Result<Vec<(EvalRun, Metrics)>> {
+    check_policies(kinds, run_dir)?;
+    crate::gpu::lanes::run(
+        lanes,
+        kinds.len(),
+        |ctx| Stack::load(ctx, cfg, run_dir),
+        |stack, i| {
+            let spans = if trace_first && i == 0 {
+                cfg.eval.trace_spans
+            } else {
+                0
+            };
+            stack.play(cfg, kinds[i], episodes.clone(), spans, &progress)
+        },
+    )
 }
 
 /// The trained diffusion model, ensemble and normaliser of a run, ready to plan.
@@ -165,47 +205,35 @@ impl<'a> Stack<'a> {
         })
     }
 
-    /// Plays the seeded episodes `episodes` (0..n, or a shard's block) with each planner.
-    pub fn evaluate(
+    /// Plays the seeded episodes `episodes` with one planner; `spans` > 0 records a trace of
+    /// that many spans.
+    pub fn play(
         &mut self,
         cfg: &Config,
-        kinds: &[PlannerSpec],
+        kind: PlannerSpec,
         episodes: std::ops::Range<u64>,
-        trace_first: bool,
-        mut progress: impl FnMut(&str, usize),
-    ) -> Result<Vec<(EvalRun, Metrics)>> {
-        // A missing policy is an error before any episode is played, not after the others.
-        for k in kinds {
-            actions_for(&mut self.actions, &mut self.bc, k.kind)?;
-        }
-        let mut out = Vec::new();
-        for (i, &kind) in kinds.iter().enumerate() {
-            let envs = highway_envs(&cfg.env, cfg.eval.n_envs)?;
-            let label = kind.label();
-            let spans = if trace_first && i == 0 {
-                cfg.eval.trace_spans
-            } else {
-                0
-            };
-            let actions = actions_for(&mut self.actions, &mut self.bc, kind.kind)?;
-            let models = crate::eval::episodes::Models {
-                norm: &self.norm,
-                plans: &mut self.plans,
-                actions,
-            };
-            let run = run_planner(
-                envs,
-                (eval_seed(cfg), episodes.clone()),
-                kind,
-                models,
-                spans,
-                |k| progress(&label, k),
-                None,
-            )?;
-            let m = Metrics::from_run(&run, cfg.seed);
-            out.push((run, m));
-        }
-        Ok(out)
+        spans: usize,
+        progress: impl Fn(&str, usize),
+    ) -> Result<(EvalRun, Metrics)> {
+        let envs = highway_envs(&cfg.env, cfg.eval.n_envs)?;
+        let label = kind.label();
+        let actions = actions_for(&mut self.actions, &mut self.bc, kind.kind)?;
+        let models = crate::eval::episodes::Models {
+            norm: &self.norm,
+            plans: &mut self.plans,
+            actions,
+        };
+        let run = run_planner(
+            envs,
+            (eval_seed(cfg), episodes),
+            kind,
+            models,
+            spans,
+            |k| progress(&label, k),
+            None,
+        )?;
+        let m = Metrics::from_run(&run, cfg.seed);
+        Ok((run, m))
     }
 
     /// Plays evaluation episode `index` alone with `kind`, recording every step: the same

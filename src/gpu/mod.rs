@@ -1,6 +1,7 @@
 //! The compute runtime: device choice, tensors, pipelines, dispatch and timing.
 
 pub mod context;
+pub mod lanes;
 pub mod pipeline_cache;
 pub mod shaders;
 pub mod tensor;

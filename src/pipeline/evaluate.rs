@@ -5,9 +5,11 @@
 use super::RunDir;
 use crate::config::Config;
 use crate::data::dataset::Dataset;
+use crate::eval::episodes::EvalRun;
 use crate::eval::fidelity::fidelity;
+use crate::eval::metrics::Metrics;
 use crate::eval::shard::{PARTIAL_FORMAT, Partial, Shard};
-use crate::eval::suite::Stack;
+use crate::eval::suite::{self, Stack};
 use crate::gpu::GpuContext;
 use crate::plan::gate::Uncertainty;
 use crate::plan::planner::{PlannerKind, PlannerSpec};
@@ -15,8 +17,24 @@ use crate::report::write::{git_revision, write_eval, write_kernels, write_sweep}
 use anyhow::Result;
 use std::path::{Path, PathBuf};
 
-fn header(cfg: &Config, ctx: &GpuContext, episodes: u64, what: &str) -> String {
-    format!(
+fn first<'a>(lanes: &[&'a GpuContext]) -> Result<&'a GpuContext> {
+    lanes
+        .first()
+        .copied()
+        .ok_or_else(|| anyhow::anyhow!("evaluation: no GPU context"))
+}
+
+/// The report's opening lines; `lanes` > 1 says the planners shared the cores.
+fn header(cfg: &Config, lanes: &[&GpuContext], episodes: u64, what: &str) -> Result<String> {
+    let ctx = first(lanes)?;
+    let shared = match lanes.len() {
+        1 => String::new(),
+        n => format!(
+            " Planners ran {n} at a time (`gpu.lanes`), so their wall-clock columns include time \
+             shared with the planner beside; `--set gpu.lanes=1` times each alone."
+        ),
+    };
+    Ok(format!(
         "# {what}: `{}`\n\n{episodes} episodes per planner on `{}` ({} lanes, {} vehicles, {} s), {} environments planned together; \
          U-Net dim {} mults {:?}, H {}, K {} ({:?}), ensemble M {} hidden {}; adapter {} ({:?}); git {}.",
         cfg.name,
@@ -35,35 +53,47 @@ fn header(cfg: &Config, ctx: &GpuContext, episodes: u64, what: &str) -> String {
         ctx.info.name,
         ctx.info.backend,
         git_revision()
-    )
+    ) + &shared)
 }
 
-/// One progress bar over the episodes of several planners run one after the other.
+/// One progress bar over the episodes of several planners, some of them at once.
 struct PlannerTicks {
     bar: crate::util::progress::Progress,
-    /// Episodes done by the planners before the current one.
-    base: u64,
-    last: String,
+    /// Episodes done by each planner so far.
+    done: std::sync::Mutex<std::collections::HashMap<String, u64>>,
 }
 
 impl PlannerTicks {
     fn new(total: usize, what: &str) -> PlannerTicks {
         PlannerTicks {
             bar: crate::util::progress::Progress::new(total as u64, what),
-            base: 0,
-            last: String::new(),
+            done: Default::default(),
         }
     }
 
     /// Planner `label` has finished `k` episodes.
-    fn tick(&mut self, label: &str, k: usize) {
-        if label != self.last {
-            self.base = self.bar.position();
-            self.last = label.to_string();
-        }
-        self.bar.set_position(self.base + k as u64);
+    fn tick(&self, label: &str, k: usize) {
+        let mut done = self.done.lock().unwrap();
+        done.insert(label.to_string(), k as u64);
+        self.bar.set_position(done.values().sum());
         self.bar.set_message(label.to_string());
     }
+}
+
+/// One job of the evaluation stage.
+#[derive(Clone, Copy)]
+enum Job {
+    /// The planner of this index in `plan.planners`, over the stage's episodes.
+    Planner(usize),
+    Fidelity,
+    Spread,
+}
+
+/// What a job made.
+enum Done {
+    Planner(Box<(EvalRun, Metrics)>),
+    Fidelity(Box<crate::eval::fidelity::Fidelity>),
+    Spread(Box<crate::data::spread::Spread>),
 }
 
 /// What the evaluation and the sweep must agree on across shards: the config and the models,
@@ -122,39 +152,79 @@ fn save_partial(p: &Partial, results: &Path) -> Result<()> {
 /// Runs every configured planner over `episodes` seeded episodes and writes the Table 1
 /// report. With a shard, plays its block of the episodes and writes a partial result instead.
 pub fn evaluate(
-    ctx: &GpuContext,
+    lanes: &[&GpuContext],
     cfg: &Config,
     run: &RunDir,
     episodes: u64,
     shard: Option<Shard>,
 ) -> Result<()> {
     let results = &run.results;
-    let mut stack = Stack::load(ctx, cfg, &run.models)?;
+    let ctx = first(lanes)?;
     let kinds = cfg.plan.kinds()?;
+    suite::check_policies(&kinds, &run.models)?;
     let part = shard.unwrap_or(Shard::ALL);
     let range = part.episodes(episodes);
-    let mut ticks = PlannerTicks::new(range.clone().count() * kinds.len(), "eval");
-    let out = stack.evaluate(cfg, &kinds, range, true, |l, k| ticks.tick(l, k))?;
-    ticks.bar.finish_and_clear();
-    std::fs::create_dir_all(results)?;
     // What is made once per run (fidelity, the kernel profile) is made by shard 0 only.
     let once = part.index == 0;
-    let mut head = header(cfg, ctx, episodes, "Table 1");
-    let mut files = Vec::new();
-    if cfg.eval.fidelity_states > 0 && once {
-        let ds = Dataset::load(&run.data().dataset())?;
-        let f = fidelity(&mut stack, &ds, cfg, cfg.eval.fidelity_states, false)?;
-        files.push((
-            "fidelity.json".to_string(),
-            serde_json::to_string_pretty(&f)?,
-        ));
-        head = format!("{head}\n\n{}", f.markdown());
+    let ds = match cfg.eval.fidelity_states > 0 && once {
+        true => Some(Dataset::load(&run.data().dataset())?),
+        false => None,
+    };
+    // The first planner (it records the trace) leads, then what is made once per run, then
+    // the other planners: every job on whichever lane is free (src/gpu/lanes.rs).
+    let mut jobs = vec![Job::Planner(0)];
+    jobs.extend(ds.as_ref().map(|_| Job::Fidelity));
+    jobs.extend((cfg.eval.spread_episodes > 0 && once).then_some(Job::Spread));
+    jobs.extend((1..kinds.len()).map(Job::Planner));
+    let ticks = PlannerTicks::new(range.clone().count() * kinds.len(), "eval");
+    let done = crate::gpu::lanes::run(
+        lanes,
+        jobs.len(),
+        |ctx| Stack::load(ctx, cfg, &run.models),
+        |stack, i| {
+            Ok(match jobs[i] {
+                Job::Planner(p) => {
+                    let spans = if p == 0 { cfg.eval.trace_spans } else { 0 };
+                    let tick = |l: &str, k| ticks.tick(l, k);
+                    Done::Planner(Box::new(stack.play(
+                        cfg,
+                        kinds[p],
+                        range.clone(),
+                        spans,
+                        tick,
+                    )?))
+                }
+                Job::Fidelity => {
+                    let ds = ds.as_ref().expect("loaded for this job");
+                    let n = cfg.eval.fidelity_states;
+                    Done::Fidelity(Box::new(fidelity(stack, ds, cfg, n, false)?))
+                }
+                Job::Spread => Done::Spread(Box::new(super::dataset::data_spread(cfg, run)?)),
+            })
+        },
+    )?;
+    ticks.bar.finish_and_clear();
+    std::fs::create_dir_all(results)?;
+    let mut head = header(cfg, lanes, episodes, "Table 1")?;
+    let (mut files, mut out) = (Vec::new(), Vec::new());
+    // Results come in job order: the planners in theirs, fidelity before spread.
+    for d in done {
+        match d {
+            Done::Planner(r) => out.push(*r),
+            Done::Fidelity(f) => {
+                files.push((
+                    "fidelity.json".to_string(),
+                    serde_json::to_string_pretty(&f)?,
+                ));
+                head = format!("{head}\n\n{}", f.markdown());
+            }
+            Done::Spread(s) => {
+                files.push(("spread.json".to_string(), serde_json::to_string_pretty(&s)?));
+                head = format!("{head}\n{}", s.markdown());
+            }
+        }
     }
-    if cfg.eval.spread_episodes > 0 && once {
-        let s = super::dataset::data_spread(cfg, run)?;
-        files.push(("spread.json".to_string(), serde_json::to_string_pretty(&s)?));
-        head = format!("{head}\n{}", s.markdown());
-    }
+    let profiled = || Stack::load(ctx, cfg, &run.models)?.kernel_profile(cfg.eval.n_envs.min(16));
     if let Some(shard) = shard {
         let mut p = partial("eval", (cfg, run), shard, episodes, head, Vec::new())?;
         if let Some(t) = out
@@ -167,7 +237,7 @@ pub fn evaluate(
         p.files.extend(files);
         p.runs = out.into_iter().map(|(r, _)| r).collect();
         if cfg.eval.kernel_profile && once {
-            let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
+            let profile = profiled();
             p.kernels = Some(profile.map_err(|e| format!("{e:#}")));
         }
         return save_partial(&p, results);
@@ -179,7 +249,7 @@ pub fn evaluate(
     write_eval(results, &head, &out, cfg.seed)?;
     // Profiling runs after everything else is written: its failure costs only its own table.
     if cfg.eval.kernel_profile {
-        let profile = stack.kernel_profile(cfg.eval.n_envs.min(16));
+        let profile = profiled();
         if let Err(e) = &profile {
             eprintln!("warning: kernel profile failed (the evaluation is written): {e:#}");
         }
@@ -277,7 +347,7 @@ fn warm_pairs_markdown(warm: &[&crate::eval::episodes::EvalRun], seed: u64) -> S
 }
 
 /// The epsilon grid (adaptive, total entropy) and the interval grid (fixed) over `episodes`
-/// seeded episodes. With a shard, plays its block of the episodes and writes a partial result.
+/// seeded episodes, one planner at a time. With a shard, plays its block of the episodes and writes a partial result.
 pub fn sweep(
     ctx: &GpuContext,
     cfg: &Config,
@@ -286,14 +356,18 @@ pub fn sweep(
     shard: Option<Shard>,
 ) -> Result<()> {
     let results = &run.results;
-    let mut stack = Stack::load(ctx, cfg, &run.models)?;
+    // One lane: the sweep's product is its NFE against wall-clock figure, each point timed
+    // alone.
+    let lanes = &[ctx];
     let kinds = sweep_kinds(cfg);
     let range = shard.unwrap_or(Shard::ALL).episodes(episodes);
     let total = range.clone().count() * kinds.len();
-    let mut ticks = PlannerTicks::new(total, "sweep");
-    let runs = stack.evaluate(cfg, &kinds, range, false, |l, k| ticks.tick(l, k))?;
+    let ticks = PlannerTicks::new(total, "sweep");
+    let runs = suite::evaluate(lanes, cfg, &run.models, &kinds, range, false, |l, k| {
+        ticks.tick(l, k)
+    })?;
     ticks.bar.finish_and_clear();
-    let head = header(cfg, ctx, episodes, "Sweep");
+    let head = header(cfg, lanes, episodes, "Sweep")?;
     if let Some(shard) = shard {
         let runs = runs.into_iter().map(|(r, _)| r).collect();
         let p = partial("sweep", (cfg, run), shard, episodes, head, runs)?;

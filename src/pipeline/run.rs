@@ -1,42 +1,22 @@
-//! `adaplan run`: every stage in order (expert -> dataset -> diffusion -> ensemble -> bc ->
-//! evaluation -> sweep -> report) on one GPU context, skipping the up-to-date ones.
+//! `adaplan run`: every stage in order (expert -> dataset -> diffusion, with ensemble -> bc
+//! beside it -> evaluation -> sweep -> report), skipping the up-to-date ones, on the run's GPU
+//! lanes (src/gpu/lanes.rs).
 
 use super::stage::{Markers, Stage, contents};
 use super::{RunDir, bc, dataset, diffusion, ensemble, evaluate, expert};
 use crate::config::Config;
-use crate::gpu::GpuContext;
 use anyhow::Result;
 use serde_json::json;
-use std::cell::OnceCell;
 
 /// Bumped when the evaluation's or the sweep's reports change shape (3: paired statistics and
 /// the n-plan fidelity table), so only those two stages rerun.
 const REPORT_FORMAT: u32 = 3;
 
-/// The one context of a run, made when the first stage that needs it runs (a run that skips
-/// every stage opens no device).
-struct LazyGpu<'a> {
-    cfg: &'a Config,
-    cell: OnceCell<GpuContext>,
-}
-
-impl LazyGpu<'_> {
-    fn get(&self) -> Result<&GpuContext> {
-        if self.cell.get().is_none() {
-            let _ = self.cell.set(GpuContext::new(&self.cfg.gpu.options())?);
-        }
-        Ok(self.cell.get().expect("set above"))
-    }
-}
-
 /// Runs the pipeline; `episodes` overrides `eval.episodes` for the evaluation (the sweep keeps
 /// `eval.sweep_episodes` when set). Returns the report's Table 1 rows.
 pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> {
     let t0 = std::time::Instant::now();
-    let gpu = LazyGpu {
-        cfg,
-        cell: OnceCell::new(),
-    };
+    let gpu = cfg.gpu.lanes();
     let mut st = Markers::new(run.markers());
     let k_expert = json!({"seed": cfg.seed, "env": cfg.env, "expert": cfg.expert});
     st.run(
@@ -59,34 +39,41 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
         || dataset::generate_dataset(cfg, run, None),
     )?;
     let data = contents(&run.data().dir)?;
-    st.run(
-        Stage {
-            id: "diffusion",
-            name: "diffusion training",
-            output: run.diffusion().dir,
-            key: json!({"config": {"data": k_data, "diffusion": cfg.diffusion.training_key()},
-                        "data": data}),
-        },
-        || diffusion::train(gpu.get()?, cfg, run, true),
-    )?;
-    st.run(
-        Stage {
-            id: "ensemble",
-            name: "ensemble training",
-            output: run.ensemble().dir,
-            key: json!({"config": {"data": k_data, "ensemble": cfg.ensemble}, "data": data}),
-        },
-        || ensemble::train(gpu.get()?, cfg, run),
-    )?;
-    st.run(
-        Stage {
-            id: "bc",
-            name: "bc training",
-            output: run.bc().dir,
-            key: json!({"config": {"data": k_data, "ensemble": cfg.ensemble}, "data": data}),
-        },
-        || bc::train(gpu.get()?, cfg, run),
-    )?;
+    let diffusion = Stage {
+        id: "diffusion",
+        name: "diffusion training",
+        output: run.diffusion().dir,
+        key: json!({"config": {"data": k_data, "diffusion": cfg.diffusion.training_key()},
+                    "data": data}),
+    };
+    let k_models = json!({"config": {"data": k_data, "ensemble": cfg.ensemble}, "data": data});
+    let ensemble = Stage {
+        id: "ensemble",
+        name: "ensemble training",
+        output: run.ensemble().dir,
+        key: k_models.clone(),
+    };
+    let bc = Stage {
+        id: "bc",
+        name: "bc training",
+        output: run.bc().dir,
+        key: k_models,
+    };
+    // The ensemble and bc trainings run beside the diffusion one, on the second lane where
+    // there is one (src/gpu/lanes.rs); each stage's marker and time are its own.
+    let mut side = Markers::new(run.markers());
+    std::thread::scope(|s| -> Result<()> {
+        let small = s.spawn(|| -> Result<()> {
+            side.run(ensemble, || ensemble::train(gpu.lane(1)?, cfg, run))?;
+            side.run(bc, || bc::train(gpu.lane(1)?, cfg, run))
+        });
+        let big = st.run(diffusion, || diffusion::train(gpu.get()?, cfg, run, true));
+        let small = small
+            .join()
+            .unwrap_or_else(|p| std::panic::resume_unwind(p));
+        big.and(small)
+    })?;
+    st.absorb(side);
     let episodes = episodes.unwrap_or(cfg.eval.episodes);
     let sweep_n = cfg.eval.sweep_n(episodes);
     // The evaluation reads the models by content: retrained models are always evaluated.
@@ -106,7 +93,7 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
             output: run.eval_record(),
             key: json!({"eval": k_eval, "episodes": episodes}),
         },
-        || evaluate::evaluate(gpu.get()?, cfg, run, episodes, None),
+        || evaluate::evaluate(&gpu.all()?, cfg, run, episodes, None),
     )?;
     st.run(
         Stage {

@@ -57,6 +57,12 @@ impl Markers {
         }
     }
 
+    /// Takes the stage times of markers that ran beside these (in the same folder).
+    pub fn absorb(&mut self, other: Markers) {
+        self.times.extend(other.times);
+        self.tuning.extend(other.tuning);
+    }
+
     /// Whether any stage ran (rather than being skipped).
     pub fn any_ran(&self) -> bool {
         self.times.values().any(|v| !v.is_null())

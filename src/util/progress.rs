@@ -64,7 +64,11 @@ impl Progress {
     /// A bar when stderr is a terminal, log lines every `ADAPLAN_PROGRESS_SECS` (30) otherwise.
     pub fn new(len: u64, what: &str) -> Progress {
         if std::io::stderr().is_terminal() {
-            let bar = indicatif::ProgressBar::new(len);
+            // one screen area for every bar, so stages running at once each keep a line
+            static BARS: std::sync::OnceLock<indicatif::MultiProgress> = std::sync::OnceLock::new();
+            let bar = BARS
+                .get_or_init(indicatif::MultiProgress::new)
+                .add(indicatif::ProgressBar::new(len));
             bar.set_style(
                 indicatif::ProgressStyle::with_template(
                     "{prefix:>10} [{bar:30}] {pos}/{len} {elapsed_precise} {msg}",

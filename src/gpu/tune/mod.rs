@@ -36,8 +36,8 @@ const FORMAT: u32 = 4;
 /// the main job with an empty cache (docs/kernels.md, "Shipped choices").
 pub const SHIPPED: &str = include_str!("shipped.json");
 
-/// Seconds this process has spent tuning, in nanoseconds (every context together): what the
-/// run record reports per stage.
+/// Seconds this process has spent tuning, in nanoseconds (every context and lane together):
+/// what the run record reports per stage; stages that run side by side each count all of it.
 static SPENT_NS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// Seconds spent tuning so far in this process.
