@@ -388,3 +388,65 @@ fn min_snr_weighting_is_the_identity_above_every_snr_and_changes_training_below(
     assert_eq!(weights(1e9, "huge"), plain);
     assert_ne!(weights(5.0, "five"), plain);
 }
+
+/// The state files of two runs hold the same bytes, tensor by tensor.
+fn same_state(a: &DiffusionPaths, b: &DiffusionPaths, what: &str) {
+    let (a, b) = (
+        StFile::open(&a.state()).unwrap(),
+        StFile::open(&b.state()).unwrap(),
+    );
+    assert_eq!(a.names(), b.names());
+    for name in a.names() {
+        assert_eq!(
+            a.f32(&name).unwrap(),
+            b.f32(&name).unwrap(),
+            "tensor {name} differs ({what})"
+        );
+    }
+}
+
+#[test]
+fn a_second_lane_trains_the_same_bytes_as_one() {
+    let ctx = common::gpu();
+    let other = GpuContext::new(&Default::default()).unwrap();
+    let (ds, norm) = toy_data();
+    let dir = tempfile::tempdir().unwrap();
+    let quiet = |t: &mut Trainer, p: &DiffusionPaths| {
+        run(t, &ds, &norm, p, |_, _, _| {}, |_, _| {}).unwrap()
+    };
+    // 3 micro-batches a step: the first lane runs two of them, the second one.
+    for accum in [2, 3] {
+        let c = DiffusionConfig {
+            grad_accum: accum,
+            ..cfg(6)
+        };
+        let one = DiffusionPaths::new(&dir.path().join(format!("one{accum}")));
+        let mut t = Trainer::new(ctx, &c, 5, (&ds, &norm), None).unwrap();
+        assert_eq!(t.lanes(), 1);
+        quiet(&mut t, &one);
+        let two = DiffusionPaths::new(&dir.path().join(format!("two{accum}")));
+        let t = Trainer::new(ctx, &c, 5, (&ds, &norm), None).unwrap();
+        let mut t = t.beside(&other).unwrap();
+        assert_eq!(t.lanes(), 2);
+        quiet(&mut t, &two);
+        same_state(
+            &one,
+            &two,
+            &format!("{accum} micro-batches, one lane or two"),
+        );
+        // A run resumed on two lanes from one lane's checkpoint continues the same.
+        let more = DiffusionConfig { steps: 9, ..c };
+        let mut t = Trainer::new(ctx, &more, 5, (&ds, &norm), Some(&one.state())).unwrap();
+        quiet(&mut t, &one);
+        let t = Trainer::new(ctx, &more, 5, (&ds, &norm), Some(&two.state())).unwrap();
+        quiet(&mut t.beside(&other).unwrap(), &two);
+        same_state(&one, &two, &format!("{accum} micro-batches, resumed"));
+    }
+    // One micro-batch a step leaves nothing for a second lane.
+    let c = DiffusionConfig {
+        grad_accum: 1,
+        ..cfg(2)
+    };
+    let t = Trainer::new(ctx, &c, 5, (&ds, &norm), None).unwrap();
+    assert_eq!(t.beside(&other).unwrap().lanes(), 1);
+}

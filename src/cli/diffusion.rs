@@ -17,8 +17,13 @@ pub struct TrainDiffusionArgs {
 
 pub fn train(a: &TrainDiffusionArgs) -> Result<()> {
     let cfg = a.run.cfg.load()?;
-    let ctx = GpuContext::new(&cfg.gpu.options())?;
-    crate::pipeline::diffusion::train(&ctx, &cfg, &a.run.dirs(&cfg, None), a.resume)
+    let gpu = cfg.gpu.lanes();
+    // a second lane only has work with two or more micro-batches a step
+    let lanes = match cfg.diffusion.grad_accum > 1 {
+        true => gpu.all()?,
+        false => vec![gpu.get()?],
+    };
+    crate::pipeline::diffusion::train(&lanes, &cfg, &a.run.dirs(&cfg, None), a.resume)
 }
 
 #[derive(Args, Debug)]

@@ -5,6 +5,7 @@ pub mod change;
 pub mod config;
 pub mod denoiser;
 pub mod init;
+mod micro;
 pub mod noise;
 pub mod sample;
 pub mod schedule;

@@ -8,6 +8,7 @@
 use super::change::ChangeScale;
 use super::config::{DiffusionConfig, Select};
 use super::init::init_values;
+use super::micro::{Io, Pass, Rows, Side, copy_set, record_add, record_denoise, record_micro};
 use super::noise::fold_seed;
 use super::sample::Prediction;
 use super::schedule::Schedule;
@@ -15,17 +16,18 @@ use super::validate::{ValRow, Validation};
 use super::windows::Windows;
 use crate::data::dataset::Dataset;
 use crate::data::normalizer::Normalizer;
-use crate::gpu::{DType, GpuContext, Tensor};
+use crate::gpu::GpuContext;
 use crate::nn::checkpoint::ParamSet;
+use crate::nn::ops::loss;
 use crate::nn::ops::optim::{self, Adam, SetMoments};
-use crate::nn::ops::{ddpm, loss};
-use crate::nn::unet::{Inputs, PARAM_PREFIX, TemporalUnet};
+use crate::nn::unet::{PARAM_PREFIX, TemporalUnet};
 use crate::util::rng::Stream;
 use crate::util::safetensors::{Out, StFile};
 use anyhow::{Context, Result, bail};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
 
 /// Set by Ctrl-C: the loop writes a checkpoint and stops.
 pub static INTERRUPTED: AtomicBool = AtomicBool::new(false);
@@ -77,34 +79,16 @@ pub struct Trainer<'a> {
     pub kept: Option<ValRow>,
     pub step: u64,
     io: Io,
+    snr: Option<SnrHost>,
+    /// The gradients of a step's later micro-batches, each added into `net.grads` in turn.
+    part: Option<ParamSet>,
+    /// The odd micro-batches' second context (`beside`).
+    side: Option<Side<'a>>,
 }
 
-/// Per-micro-batch device buffers.
-struct Io {
-    x0: Tensor,
-    /// x0 - s0 per plan step: the target of a `Prediction::Residual` model.
-    change: Tensor,
-    coef: Tensor,
-    request: Tensor,
-    t: Tensor,
-    returns: Tensor,
-    mask: Tensor,
-    noise: Tensor,
-    x_noisy: Tensor,
-    /// The loss weight of each plan value [H, D] (validation's, and training's without
-    /// min-SNR weighting).
-    weights: Tensor,
-    /// With `min_snr_gamma`: the micro-batch's weights [B, H, D].
-    snr: Option<SnrWeights>,
-    loss: Vec<Tensor>,
-    gy: Tensor,
-}
-
-/// Min-SNR weighting's buffers: each window's row weights times its step's weight.
-struct SnrWeights {
-    weights: Tensor,
+/// Min-SNR weighting's host side: each step's weight and the row weights [H, D] it scales.
+struct SnrHost {
     per_step: Vec<f64>,
-    /// The row weights [H, D] (the host copy of `Io::weights`).
     rows: Vec<f32>,
 }
 
@@ -181,32 +165,17 @@ impl<'a> Trainer<'a> {
         };
         let (b, h, d) = (cfg.batch_size, cfg.horizon, ds.obs_dim);
         let schedule = Schedule::cosine(cfg.k);
-        let z = |n: &str, s: &[usize]| ctx.zeros(n, s, DType::F32);
         let w = loss_weights(h, d, cfg.next_state_weight);
-        let io = Io {
-            x0: z("train.x0", &[b, h, d])?,
-            change: z("train.change", &[b, h, d])?,
-            coef: z("train.coef", &[b, 2])?,
-            request: ctx.zeros("train.request", &[b], DType::U32)?,
-            t: ctx.zeros("train.t", &[b], DType::U32)?,
-            returns: z("train.returns", &[b, 1])?,
-            mask: z("train.mask", &[b])?,
-            noise: z("train.noise", &[b, h, d])?,
-            x_noisy: z("train.x_noisy", &[b, h, d])?,
-            weights: ctx.upload_f32("train.loss_weights", &[h, d], &w)?,
-            snr: match cfg.min_snr_gamma > 0.0 {
-                true => Some(SnrWeights {
-                    weights: z("train.snr_weights", &[b, h, d])?,
-                    per_step: schedule
-                        .min_snr_weights(cfg.min_snr_gamma as f64, cfg.predict != Prediction::Eps),
-                    rows: w,
-                }),
-                false => None,
-            },
-            loss: (0..cfg.grad_accum)
-                .map(|i| z(&format!("train.loss{i}"), &[1]))
-                .collect::<Result<_>>()?,
-            gy: z("train.gy", &[b, h, d])?,
+        let min_snr = cfg.min_snr_gamma > 0.0;
+        let io = Io::new(ctx, (b, h, d), &w, min_snr, cfg.grad_accum)?;
+        let snr = min_snr.then(|| SnrHost {
+            per_step: schedule
+                .min_snr_weights(cfg.min_snr_gamma as f64, cfg.predict != Prediction::Eps),
+            rows: w,
+        });
+        let part = match cfg.grad_accum > 1 {
+            true => Some(ParamSet::zeros(ctx, &specs, "grad_part.")?),
+            false => None,
         };
         Ok(Trainer {
             ctx,
@@ -221,7 +190,29 @@ impl<'a> Trainer<'a> {
             kept,
             step,
             io,
+            snr,
+            part,
+            side: None,
         })
+    }
+
+    /// Runs every odd micro-batch of each step on `other` (a second lane), beside the even
+    /// ones here; the model comes out the same bits. Does nothing with one micro-batch a step.
+    pub fn beside(mut self, other: &'a GpuContext) -> Result<Trainer<'a>> {
+        if self.cfg.grad_accum < 2 {
+            return Ok(self);
+        }
+        let net = TemporalUnet::new(
+            other,
+            self.net.cfg.clone(),
+            &self.net.params.read_all(self.ctx)?,
+        )?;
+        let (h, d) = (self.cfg.horizon, self.net.cfg.obs_dim);
+        let w = loss_weights(h, d, self.cfg.next_state_weight);
+        let dims = (self.cfg.batch_size, h, d);
+        let io = Io::new(other, dims, &w, self.snr.is_some(), self.cfg.grad_accum)?;
+        self.side = Some(Side::new(other, net, io));
+        Ok(self)
     }
 
     fn load_state(
@@ -261,8 +252,13 @@ impl<'a> Trainer<'a> {
         Ok((net, ema, step, kept))
     }
 
-    /// Fills micro-batch `micro` of the current step on the host and uploads it.
-    fn upload_micro(&mut self, ds: &Dataset, norm: &Normalizer, micro: usize) -> Result<()> {
+    /// How many contexts each step runs on.
+    pub fn lanes(&self) -> usize {
+        1 + self.side.is_some() as usize
+    }
+
+    /// Micro-batch `micro` of the current step, filled on the host.
+    fn micro_rows(&self, ds: &Dataset, norm: &Normalizer, micro: usize) -> Rows {
         let cfg = &self.cfg;
         let mut rng = Stream::new(self.seed, &[0xD1FF, self.step, micro as u64]);
         let rows: Vec<(usize, usize, bool)> = (0..cfg.batch_size)
@@ -273,25 +269,24 @@ impl<'a> Trainer<'a> {
             })
             .collect();
         let first = (micro * cfg.batch_size) as u32;
-        self.upload_rows(ds, norm, &self.windows, &rows, first)?;
-        if let Some(s) = &self.io.snr {
+        let mut out = self.fill_rows(ds, norm, &self.windows, &rows, first);
+        out.snr = self.snr.as_ref().map(|s| {
             let ts: Vec<usize> = rows.iter().map(|r| r.1).collect();
-            self.ctx
-                .write_f32(&s.weights, &window_weights(&ts, &s.per_step, &s.rows))?;
-        }
-        Ok(())
+            window_weights(&ts, &s.per_step, &s.rows)
+        });
+        out
     }
 
-    /// Uploads `rows` (window of `windows`, timestep, whether the return is kept) as the
-    /// micro-batch, request ids from `first`.
-    fn upload_rows(
+    /// `rows` (window of `windows`, timestep, whether the return is kept) as a micro-batch,
+    /// request ids from `first`.
+    fn fill_rows(
         &self,
         ds: &Dataset,
         norm: &Normalizer,
         windows: &Windows,
         rows: &[(usize, usize, bool)],
         first: u32,
-    ) -> Result<()> {
+    ) -> Rows {
         let cfg = &self.cfg;
         let hd = cfg.horizon * ds.obs_dim;
         let mut x0 = vec![0f32; rows.len() * hd];
@@ -307,52 +302,18 @@ impl<'a> Trainer<'a> {
             ret.push(windows.returns[w]);
             mask.push(keep as u8 as f32);
         }
-        let ctx = self.ctx;
-        let io = &self.io;
-        ctx.write_f32(&io.x0, &x0)?;
-        if cfg.predict == Prediction::Residual {
-            ctx.write_f32(
-                &io.change,
-                &change_from_first_state(&x0, cfg.horizon, ds.obs_dim),
-            )?;
-        }
-        ctx.write_f32(&io.coef, &coef)?;
-        ctx.write_f32(&io.returns, &ret)?;
-        ctx.write_f32(&io.mask, &mask)?;
-        ctx.write_u32(&io.t, &t)?;
-        let req: Vec<u32> = (0..rows.len() as u32).map(|r| r + first).collect();
-        ctx.write_u32(&io.request, &req)?;
-        Ok(())
-    }
-
-    /// Records the noising and the U-Net forward of the uploaded micro-batch, noise keyed by
-    /// (`seed`, request, `step`); returns the prediction and its target.
-    fn record_denoise(
-        &mut self,
-        batch: &mut crate::gpu::Batch,
-        seed: u32,
-        step: u32,
-    ) -> Result<(Tensor, Tensor)> {
-        let ctx = self.ctx;
-        let io = &self.io;
-        let noise = ddpm::Noise::Counter { seed, step };
-        let out = (&io.noise, &io.x_noisy);
-        ddpm::q_sample(ctx, batch, &io.x0, &io.coef, &io.request, noise, out)?;
-        let returns = self.net.cfg.returns_condition.then_some(&io.returns);
-        let mask = returns.map(|_| &io.mask);
-        let inp = Inputs {
-            x: &io.x_noisy,
-            t: &io.t,
-            returns,
+        let change = (cfg.predict == Prediction::Residual)
+            .then(|| change_from_first_state(&x0, cfg.horizon, ds.obs_dim));
+        Rows {
+            x0,
+            change,
+            coef,
+            t,
+            returns: ret,
             mask,
-        };
-        let y = self.net.record_forward(ctx, batch, &inp)?;
-        let target = match self.cfg.predict {
-            Prediction::Eps => &io.noise,
-            Prediction::X0 | Prediction::Change => &io.x0,
-            Prediction::Residual => &io.change,
-        };
-        Ok((y, target.clone()))
+            request: (0..rows.len() as u32).map(|r| r + first).collect(),
+            snr: None,
+        }
     }
 
     /// The EMA weights' mean denoising loss on the validation rows (the unconditional pass:
@@ -377,9 +338,11 @@ impl<'a> Trainer<'a> {
         let n = chunks.len();
         for (j, chunk) in chunks.enumerate() {
             let rows: Vec<_> = chunk.iter().map(|&(w, t)| (w, t, false)).collect();
-            self.upload_rows(ds, norm, &val.windows, &rows, 0)?;
+            self.fill_rows(ds, norm, &val.windows, &rows, 0)
+                .upload(ctx, &self.io)?;
             let mut batch = ctx.batch("diffusion validation");
-            let (y, target) = self.record_denoise(&mut batch, seed, j as u32)?;
+            let lane = (ctx, &mut self.net, &self.io);
+            let (y, target) = record_denoise(lane, &mut batch, (seed, j as u32), self.cfg.predict)?;
             let io = &self.io;
             loss::mse_forward(ctx, &mut batch, &y, &target, &io.weights, &io.loss[0])?;
             batch.run()?;
@@ -428,21 +391,82 @@ impl<'a> Trainer<'a> {
         self.step += 1;
         let ctx = self.ctx;
         let accum = self.cfg.grad_accum;
-        for micro in 0..accum {
-            self.upload_micro(ds, norm, micro)?;
-            let mut batch = ctx.batch("diffusion train");
-            let (y, target) =
-                self.record_denoise(&mut batch, fold_seed(self.seed), self.step as u32)?;
-            let io = &self.io;
-            let weights = io.snr.as_ref().map_or(&io.weights, |s| &s.weights);
-            loss::mse_forward(ctx, &mut batch, &y, &target, weights, &io.loss[micro])?;
-            let share = 1.0 / accum as f32;
-            loss::mse_grad(ctx, &mut batch, &y, &target, weights, share, &io.gy)?;
-            // Micro-batches after the first add into the gradients; each carries 1/accum.
-            self.net.accumulate_grads = micro > 0;
-            self.net.record_backward(ctx, &mut batch, &io.gy)?;
-            batch.submit()?;
-        }
+        let rows: Vec<Rows> = (0..accum).map(|m| self.micro_rows(ds, norm, m)).collect();
+        let pass = Pass {
+            seed: fold_seed(self.seed),
+            step: self.step as u32,
+            predict: self.cfg.predict,
+            share: 1.0 / accum as f32,
+        };
+        let mut losses = vec![f32::NAN; accum];
+        let Trainer {
+            net,
+            io,
+            part,
+            side,
+            ..
+        } = self;
+        let two = side.is_some();
+        let on_side = |m: usize| two && m % 2 == 1;
+        let theirs: Vec<(usize, &Rows)> = (0..accum)
+            .filter(|&m| on_side(m))
+            .map(|m| (m, &rows[m]))
+            .collect();
+        std::thread::scope(|s| -> Result<()> {
+            let (tx, rx) = mpsc::channel();
+            let helper = side
+                .as_mut()
+                .map(|side| s.spawn(move || side.run(&theirs, pass, tx)));
+            let mut lane0 = || -> Result<()> {
+                for (m, r) in rows.iter().enumerate() {
+                    let mut batch = ctx.batch("diffusion train");
+                    if on_side(m) {
+                        let done = rx
+                            .recv()
+                            .map_err(|_| anyhow::anyhow!("the second lane stopped"))?;
+                        let part = part.as_ref().expect("made for grad_accum > 1");
+                        for (f, g) in part.flats.iter().zip(&done.grads) {
+                            ctx.write_f32(f, g)?;
+                        }
+                        losses[done.micro] = done.loss;
+                    } else {
+                        r.upload(ctx, io)?;
+                        // Later micro-batches write the spare set, added in below.
+                        if m > 0 {
+                            std::mem::swap(
+                                &mut net.grads,
+                                part.as_mut().expect("made for grad_accum > 1"),
+                            );
+                        }
+                        let r = record_micro((ctx, net, io), &mut batch, pass, m);
+                        if m > 0 {
+                            std::mem::swap(
+                                &mut net.grads,
+                                part.as_mut().expect("made for grad_accum > 1"),
+                            );
+                        }
+                        r?;
+                    }
+                    if m > 0 {
+                        record_add(
+                            ctx,
+                            &mut batch,
+                            &net.grads,
+                            part.as_ref().expect("made for grad_accum > 1"),
+                        )?;
+                    }
+                    batch.submit()?;
+                }
+                Ok(())
+            };
+            let mine = lane0();
+            let theirs = match helper {
+                Some(h) => h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)),
+                None => Ok(()),
+            };
+            // the second lane's own error says more than the first lane's "stopped"
+            theirs.and(mine)
+        })?;
         let mut batch = ctx.batch("diffusion update");
         let opt = Adam {
             lr: self.cfg.learning_rate_at(self.net.step + 1),
@@ -459,9 +483,16 @@ impl<'a> Trainer<'a> {
             optim::ema_set(ctx, &mut batch, decay, &self.ema, &self.net.params)?;
         }
         batch.run()?;
+        if let Some(side) = &self.side {
+            copy_set((ctx, &self.net.params), (side.ctx, &side.net.params))?;
+        }
         let mut total = 0.0;
-        for l in &self.io.loss {
-            total += ctx.read_f32(l)?[0] as f64;
+        for (m, l) in losses.iter().enumerate() {
+            let loss = match self.side.is_some() && m % 2 == 1 {
+                true => *l,
+                false => ctx.read_f32(&self.io.loss[m])?[0],
+            };
+            total += loss as f64;
         }
         let mean = total / accum as f64;
         if !mean.is_finite() {

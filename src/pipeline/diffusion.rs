@@ -9,13 +9,20 @@ use crate::util::progress::Progress;
 use anyhow::Result;
 use std::sync::atomic::Ordering;
 
-/// Trains the run's diffusion model (continuing from its checkpoint when `resume`).
-pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir, resume: bool) -> Result<()> {
+/// Trains the run's diffusion model (continuing from its checkpoint when `resume`) on the
+/// first of `lanes`, each step's odd micro-batches on the second where there is one.
+pub fn train(lanes: &[&GpuContext], cfg: &Config, run: &RunDir, resume: bool) -> Result<()> {
+    let ctx = *lanes
+        .first()
+        .ok_or_else(|| anyhow::anyhow!("diffusion: no GPU lane to train on"))?;
     let (ds, norm) = crate::data::load_for(cfg, &run.models)?;
     let paths = run.diffusion();
     let state = paths.state();
     let from = (resume && state.exists()).then_some(state.as_path());
     let mut trainer = Trainer::new(ctx, &cfg.diffusion, cfg.seed, (&ds, &norm), from)?;
+    if let Some(other) = lanes.get(1) {
+        trainer = trainer.beside(other)?;
+    }
     std::fs::create_dir_all(&paths.dir)?;
     cfg.write_resolved(&paths.dir)?;
     // First Ctrl-C: checkpoint and stop; a second one kills as usual.
@@ -34,10 +41,17 @@ pub fn train(ctx: &GpuContext, cfg: &Config, run: &RunDir, resume: bool) -> Resu
         .map(|(_, s)| s.iter().product::<usize>())
         .sum();
     eprintln!(
-        "U-Net {} parameters, {} windows, on {}",
+        "U-Net {} parameters, {} windows, on {}{}",
         params,
         trainer.windows.len(),
-        ctx.info.name
+        ctx.info.name,
+        match trainer.lanes() {
+            1 => String::new(),
+            n => format!(
+                ", {} micro-batches a step over {n} lanes",
+                cfg.diffusion.grad_accum
+            ),
+        }
     );
     let on_log = |s, loss, rate| {
         bar.set_position(s);

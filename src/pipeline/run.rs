@@ -67,7 +67,7 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
             side.run(ensemble, || ensemble::train(gpu.lane(1)?, cfg, run))?;
             side.run(bc, || bc::train(gpu.lane(1)?, cfg, run))
         });
-        let big = st.run(diffusion, || diffusion::train(gpu.get()?, cfg, run, true));
+        let big = st.run(diffusion, || diffusion::train(&gpu.all()?, cfg, run, true));
         let small = small
             .join()
             .unwrap_or_else(|p| std::panic::resume_unwind(p));

@@ -26,7 +26,7 @@ pub fn ci_config(sets: &[&str]) -> Config {
 pub fn train_stages(cfg: &Config, run: &RunDir) {
     pipeline::expert::train(cfg, run).unwrap();
     pipeline::dataset::generate_dataset(cfg, run, None).unwrap();
-    pipeline::diffusion::train(gpu(), cfg, run, false).unwrap();
+    pipeline::diffusion::train(&[gpu()], cfg, run, false).unwrap();
     pipeline::ensemble::train(gpu(), cfg, run).unwrap();
     pipeline::bc::train(gpu(), cfg, run).unwrap();
 }
