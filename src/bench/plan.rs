@@ -119,7 +119,8 @@ impl Plan {
 impl Plan {
     /// The U-Net cases at `cfg`'s sizes (named `source` in the report): its network (dim,
     /// mults, horizon, return conditioning, observation width), K, guidance weight, training
-    /// batch (`diffusion.batch_size`) and sampling batch (`eval.n_envs`, also the largest
+    /// batch (the windows of a step: `diffusion.batch_size` x `grad_accum`, timed as one batch
+    /// on one context) and sampling batch (`eval.n_envs`, also the largest
     /// forward batch). The sampler's arithmetic stays the eps form on both sides: a residual
     /// or x0 model costs the same network evaluations.
     pub fn with_config(mut self, cfg: &crate::config::Config, source: &str) -> Plan {
@@ -128,7 +129,7 @@ impl Plan {
         self.unet = d.unet(obs.vehicles_count * obs.features.len());
         self.k = d.k;
         self.guidance = if d.returns_condition { d.guidance } else { 0.0 };
-        self.train_batch = d.batch_size;
+        self.train_batch = d.batch_size * d.grad_accum;
         let n = cfg.eval.n_envs;
         self.forward_batches = vec![1, 8.min(n), n];
         self.forward_batches.dedup();

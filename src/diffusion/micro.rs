@@ -157,6 +157,35 @@ pub(super) fn record_micro(
     net.record_backward(ctx, batch, &io.gy).map(|_| ())
 }
 
+/// `record_micro` with the gradients written into `into` instead of `net.grads`.
+pub(super) fn record_micro_into(
+    (ctx, net, io): (&GpuContext, &mut TemporalUnet, &Io),
+    into: &mut ParamSet,
+    batch: &mut Batch,
+    pass: Pass,
+    micro: usize,
+) -> Result<()> {
+    std::mem::swap(&mut net.grads, into);
+    let r = record_micro((ctx, net, io), batch, pass, micro);
+    std::mem::swap(&mut net.grads, into);
+    r
+}
+
+/// Writes host copies of a set's flat buffers (as `Side` reads them back) into `set`.
+pub(super) fn write_flats(ctx: &GpuContext, set: &ParamSet, flats: &[Vec<f32>]) -> Result<()> {
+    if flats.len() != set.flats.len() {
+        bail!(
+            "diffusion: {} flat gradient buffers for a set of {}",
+            flats.len(),
+            set.flats.len()
+        );
+    }
+    for (f, g) in set.flats.iter().zip(flats) {
+        ctx.write_f32(f, g)?;
+    }
+    Ok(())
+}
+
 /// Records `sum += part` over two sets of one layout (flat buffer by flat buffer).
 pub(super) fn record_add(
     ctx: &GpuContext,

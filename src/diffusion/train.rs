@@ -8,7 +8,10 @@
 use super::change::ChangeScale;
 use super::config::{DiffusionConfig, Select};
 use super::init::init_values;
-use super::micro::{Io, Pass, Rows, Side, copy_set, record_add, record_denoise, record_micro};
+use super::micro::{
+    Io, Pass, Rows, Side, copy_set, record_add, record_denoise, record_micro, record_micro_into,
+    write_flats,
+};
 use super::noise::fold_seed;
 use super::sample::Prediction;
 use super::schedule::Schedule;
@@ -420,40 +423,32 @@ impl<'a> Trainer<'a> {
             let mut lane0 = || -> Result<()> {
                 for (m, r) in rows.iter().enumerate() {
                     let mut batch = ctx.batch("diffusion train");
-                    if on_side(m) {
-                        let done = rx
-                            .recv()
-                            .map_err(|_| anyhow::anyhow!("the second lane stopped"))?;
-                        let part = part.as_ref().expect("made for grad_accum > 1");
-                        for (f, g) in part.flats.iter().zip(&done.grads) {
-                            ctx.write_f32(f, g)?;
+                    match (m, part.as_mut()) {
+                        (0, _) => {
+                            r.upload(ctx, io)?;
+                            record_micro((ctx, net, io), &mut batch, pass, m)?;
                         }
-                        losses[done.micro] = done.loss;
-                    } else {
-                        r.upload(ctx, io)?;
-                        // Later micro-batches write the spare set, added in below.
-                        if m > 0 {
-                            std::mem::swap(
-                                &mut net.grads,
-                                part.as_mut().expect("made for grad_accum > 1"),
-                            );
+                        (_, None) => bail!("diffusion: micro-batch {m} has no spare gradients"),
+                        // later micro-batches fill the spare set, then it is added in
+                        (_, Some(part)) => {
+                            if on_side(m) {
+                                let done = rx.recv().map_err(|_| {
+                                    anyhow::anyhow!("diffusion: the second lane stopped")
+                                })?;
+                                if done.micro != m {
+                                    bail!(
+                                        "diffusion: micro-batch {} came back for {m}",
+                                        done.micro
+                                    );
+                                }
+                                write_flats(ctx, part, &done.grads)?;
+                                losses[m] = done.loss;
+                            } else {
+                                r.upload(ctx, io)?;
+                                record_micro_into((ctx, net, io), part, &mut batch, pass, m)?;
+                            }
+                            record_add(ctx, &mut batch, &net.grads, part)?;
                         }
-                        let r = record_micro((ctx, net, io), &mut batch, pass, m);
-                        if m > 0 {
-                            std::mem::swap(
-                                &mut net.grads,
-                                part.as_mut().expect("made for grad_accum > 1"),
-                            );
-                        }
-                        r?;
-                    }
-                    if m > 0 {
-                        record_add(
-                            ctx,
-                            &mut batch,
-                            &net.grads,
-                            part.as_ref().expect("made for grad_accum > 1"),
-                        )?;
                     }
                     batch.submit()?;
                 }
