@@ -246,7 +246,7 @@ mod tests {
     use super::*;
 
     /// Every shipped config loads and validates; the record is the main job's recipe with
-    /// more episodes.
+    /// more episodes (its step's windows in one batch).
     #[test]
     fn every_config_in_configs_loads_and_the_record_is_the_main_jobs_recipe() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
@@ -262,9 +262,18 @@ mod tests {
         let quick = Config::load(Some(&dir.join("quick.toml")), &[]).unwrap();
         let record = Config::load(Some(&dir.join("record.toml")), &[]).unwrap();
         assert_eq!(record.eval.episodes, 500);
+        // The record keeps one batch of 32 a step (its models were made so); the main job
+        // splits the same 32 windows into micro-batches for its two lanes.
+        let (r, q) = (&record.diffusion, &quick.diffusion);
+        assert_eq!(r.batch_size * r.grad_accum, q.batch_size * q.grad_accum);
+        let split_as_quick = crate::diffusion::DiffusionConfig {
+            batch_size: q.batch_size,
+            grad_accum: q.grad_accum,
+            ..r.clone()
+        };
         assert_eq!(
-            (&record.env, &record.expert, &record.data, &record.diffusion),
-            (&quick.env, &quick.expert, &quick.data, &quick.diffusion)
+            (&record.env, &record.expert, &record.data, &split_as_quick),
+            (&quick.env, &quick.expert, &quick.data, q)
         );
         assert_eq!(
             (&record.ensemble, &record.plan),

@@ -434,13 +434,16 @@ fn a_second_lane_trains_the_same_bytes_as_one() {
             &two,
             &format!("{accum} micro-batches, one lane or two"),
         );
-        // A run resumed on two lanes from one lane's checkpoint continues the same.
+        // One lane's checkpoint resumed on two lanes continues as it does on one.
+        let resumed = DiffusionPaths::new(&dir.path().join(format!("resumed{accum}")));
+        std::fs::create_dir_all(&resumed.dir).unwrap();
+        std::fs::copy(one.state(), resumed.state()).unwrap();
         let more = DiffusionConfig { steps: 9, ..c };
         let mut t = Trainer::new(ctx, &more, 5, (&ds, &norm), Some(&one.state())).unwrap();
         quiet(&mut t, &one);
-        let t = Trainer::new(ctx, &more, 5, (&ds, &norm), Some(&two.state())).unwrap();
-        quiet(&mut t.beside(&other).unwrap(), &two);
-        same_state(&one, &two, &format!("{accum} micro-batches, resumed"));
+        let t = Trainer::new(ctx, &more, 5, (&ds, &norm), Some(&resumed.state())).unwrap();
+        quiet(&mut t.beside(&other).unwrap(), &resumed);
+        same_state(&one, &resumed, &format!("{accum} micro-batches, resumed"));
     }
     // One micro-batch a step leaves nothing for a second lane.
     let c = DiffusionConfig {

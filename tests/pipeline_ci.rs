@@ -1,8 +1,8 @@
 //! The whole pipeline on configs/ci.toml (toy sizes, software adapter): every stage's outputs
 //! exist, a second run skips every stage, a changed model is evaluated again, a changed
 //! sampling key re-evaluates without retraining, results holding
-//! another run's markers never make a run skip, and two runs with the same seed write
-//! byte-identical models, datasets and per-episode results.
+//! another run's markers never make a run skip, and two runs with the same seed, on two GPU
+//! lanes and on one, write byte-identical models, datasets and per-episode results.
 
 mod common;
 
@@ -10,11 +10,22 @@ use adaplan::eval::shard::Shard;
 use adaplan::pipeline::{self, RunDir};
 use std::path::Path;
 
-/// The whole pipeline on two GPU lanes (the ensemble and bc beside the diffusion training,
-/// the evaluation's jobs dealt to both); the sharded evaluations below run on one.
-fn pipeline(out: &Path, results: &Path) {
-    let cfg = common::ci_config(&["gpu.lanes=2"]);
+/// configs/ci.toml with two micro-batches a step (so that a second lane trains half of each
+/// step) and `sets`.
+fn config(sets: &[&str]) -> adaplan::config::Config {
+    common::ci_config(&[&["diffusion.grad_accum=2"], sets].concat())
+}
+
+/// The whole pipeline on `lanes` GPU lanes (with two: the ensemble and bc beside the diffusion
+/// training, its odd micro-batches on the second lane, the evaluation's jobs dealt to both);
+/// the sharded evaluations below run on one.
+fn pipeline_on(lanes: usize, out: &Path, results: &Path) {
+    let cfg = config(&[&format!("gpu.lanes={lanes}")]);
     pipeline::run(&cfg, &RunDir::new(out, results), None).unwrap();
+}
+
+fn pipeline(out: &Path, results: &Path) {
+    pipeline_on(2, out, results)
 }
 
 const ARTIFACTS: [&str; 7] = [
@@ -148,7 +159,7 @@ fn ci_config_runs_end_to_end_deterministically() {
     // A sampling-only key changed (w 0): the models stay, the evaluation is new.
     let trained = mtime(&a.join("diffusion/train_state.safetensors"));
     let rg = dir.path().join("results-w0");
-    let cfg = common::ci_config(&["diffusion.guidance=0"]);
+    let cfg = config(&["diffusion.guidance=0"]);
     pipeline::run(&cfg, &RunDir::new(&a, &rg), None).unwrap();
     assert_eq!(
         trained,
@@ -157,9 +168,10 @@ fn ci_config_runs_end_to_end_deterministically() {
     );
     assert!(rg.join("episodes.json").exists(), "w 0 was not evaluated");
     // Same seed, fresh run folder, results folder holding the earlier run's markers (as a
-    // fresh clone holds committed results): everything runs, and writes the same bytes.
+    // fresh clone holds committed results), one lane: everything runs, one stage after the
+    // other, and writes the same bytes.
     copy_dir(&ra, &rb);
-    pipeline(&b, &rb);
+    pipeline_on(1, &b, &rb);
     assert!(
         b.join("stages/evaluation.json").exists(),
         "evaluation skipped"
@@ -201,7 +213,7 @@ fn json(path: &Path) -> serde_json::Value {
 /// byte for byte and its metrics (one lane here, two there); a missing shard is named,
 /// rerunning it completes the merge.
 fn sharded_matches_unsharded(run_dir: &Path, unsharded: &Path, out: &Path) {
-    let cfg = common::ci_config(&[]);
+    let cfg = config(&[]);
     let (parts, merged) = (out.join("parts"), out.join("merged"));
     let run = RunDir::new(run_dir, &parts);
     let shard = |i: &str| Some(i.parse::<Shard>().unwrap());

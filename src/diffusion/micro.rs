@@ -153,6 +153,7 @@ pub(super) fn record_micro(
     let weights = io.snr.as_ref().unwrap_or(&io.weights);
     loss::mse_forward(ctx, batch, &y, &target, weights, &io.loss[micro])?;
     loss::mse_grad(ctx, batch, &y, &target, weights, pass.share, &io.gy)?;
+    // always overwrite: a step's micro-batches are summed in order by `record_add`
     net.accumulate_grads = false;
     net.record_backward(ctx, batch, &io.gy).map(|_| ())
 }

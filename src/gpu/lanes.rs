@@ -4,8 +4,8 @@
 //! for every dispatch's workgroups to finish before it starts the next, and a U-Net step is
 //! hundreds of small dispatches. The dispatches of a second context (its own lavapipe device
 //! and threads) fill those gaps. Measured on the 2-core machine (docs/kernels.md, "Lanes"):
-//! the diffusion and ensemble trainings together in 0.47-0.59 of their time one after the
-//! other, two halves of the planners in 0.66-0.71.
+//! the diffusion and ensemble trainings together in 0.43 and 0.59 of their time one after the
+//! other (two rounds), two halves of the planners in 0.62 and 0.71.
 //!
 //! A job's result must not depend on which lane ran it or on what ran beside it; the kernels
 //! are deterministic and every variant agrees bit for bit, so that holds for the network work.
@@ -33,8 +33,9 @@ fn choose(want: usize, software: bool, cores: usize) -> usize {
 
 /// Runs jobs `0..jobs` over the lanes, each lane taking the next job when it is free. A lane
 /// makes its state with `init` before its first job (a lane that gets no job makes none).
-/// Returns the results in job order; if jobs fail, the error of the lowest-numbered failure,
-/// and no lane starts a job after a failure.
+/// Returns the results in job order; if jobs fail, the error of the lowest-numbered failure.
+/// A lane takes no new job once it sees a failure (a job another lane had just taken still
+/// runs); a panicking job is raised again when every lane has stopped.
 pub fn run<'c, S, T: Send>(
     lanes: &[&'c GpuContext],
     jobs: usize,
@@ -95,10 +96,19 @@ pub struct LazyLanes {
     want: usize,
     first: OnceLock<GpuContext>,
     extra: OnceLock<Vec<OnceLock<GpuContext>>>,
+    opening: Mutex<()>,
 }
 
-/// Opens `cell`'s context unless it is open (two threads racing keep one of theirs).
-fn open<'a>(cell: &'a OnceLock<GpuContext>, opts: &super::GpuOptions) -> Result<&'a GpuContext> {
+/// Opens `cell`'s context unless it is open; `opening` keeps two threads from both making one.
+fn open<'a>(
+    cell: &'a OnceLock<GpuContext>,
+    opts: &super::GpuOptions,
+    opening: &Mutex<()>,
+) -> Result<&'a GpuContext> {
+    if let Some(c) = cell.get() {
+        return Ok(c);
+    }
+    let _one = opening.lock().unwrap_or_else(|p| p.into_inner());
     if cell.get().is_none() {
         let _ = cell.set(GpuContext::new(opts)?);
     }
@@ -113,12 +123,13 @@ impl LazyLanes {
             want,
             first: OnceLock::new(),
             extra: OnceLock::new(),
+            opening: Mutex::new(()),
         }
     }
 
     /// The first context.
     pub fn get(&self) -> Result<&GpuContext> {
-        open(&self.first, &self.opts)
+        open(&self.first, &self.opts, &self.opening)
     }
 
     /// How many lanes there are (opens the first context to see its adapter).
@@ -139,6 +150,7 @@ impl LazyLanes {
             j => open(
                 &self.extra.get().expect("sized by count")[j - 1],
                 &self.opts,
+                &self.opening,
             ),
         }
     }

@@ -58,7 +58,8 @@ pub struct TemporalUnet {
     pub params: ParamSet,
     /// dL/dθ of the last `record_backward`, same names and shapes as `params`.
     pub grads: ParamSet,
-    /// false (the default): each backward overwrites `grads`; true: it adds into them.
+    /// false (the default): each backward overwrites `grads`; true: it adds into them (tested
+    /// in kernels-test; training sums its micro-batches in `diffusion/micro.rs` instead).
     pub accumulate_grads: bool,
     /// The sinusoidal embedding of steps 0..TIME_STEPS_MAX, [steps, dim].
     time_table: Tensor,

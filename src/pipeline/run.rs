@@ -59,20 +59,28 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
         output: run.bc().dir,
         key: k_models,
     };
-    // The ensemble and bc trainings run beside the diffusion one, on the second lane where
-    // there is one (src/gpu/lanes.rs); each stage's marker and time are its own.
+    // The ensemble and bc trainings run beside the diffusion one where there is a second lane
+    // (src/gpu/lanes.rs), sharing it with the diffusion's odd micro-batches; with one lane they
+    // run after it. Each stage's marker and time are its own.
     let mut side = Markers::new(run.markers());
-    std::thread::scope(|s| -> Result<()> {
-        let small = s.spawn(|| -> Result<()> {
-            side.run(ensemble, || ensemble::train(gpu.lane(1)?, cfg, run))?;
-            side.run(bc, || bc::train(gpu.lane(1)?, cfg, run))
-        });
-        let big = st.run(diffusion, || diffusion::train(&gpu.all()?, cfg, run, true));
-        let small = small
-            .join()
-            .unwrap_or_else(|p| std::panic::resume_unwind(p));
-        big.and(small)
-    })?;
+    let todo = !st.up_to_date(&diffusion) || !side.up_to_date(&ensemble) || !side.up_to_date(&bc);
+    if todo && gpu.count()? > 1 {
+        std::thread::scope(|s| -> Result<()> {
+            let small = s.spawn(|| -> Result<()> {
+                side.run(ensemble, || ensemble::train(gpu.lane(1)?, cfg, run))?;
+                side.run(bc, || bc::train(gpu.lane(1)?, cfg, run))
+            });
+            let big = st.run(diffusion, || diffusion::train(&gpu.all()?, cfg, run, true));
+            let small = small
+                .join()
+                .unwrap_or_else(|p| std::panic::resume_unwind(p));
+            big.and(small)
+        })?;
+    } else {
+        st.run(diffusion, || diffusion::train(&gpu.all()?, cfg, run, true))?;
+        side.run(ensemble, || ensemble::train(gpu.get()?, cfg, run))?;
+        side.run(bc, || bc::train(gpu.get()?, cfg, run))?;
+    }
     st.absorb(side);
     let episodes = episodes.unwrap_or(cfg.eval.episodes);
     let sweep_n = cfg.eval.sweep_n(episodes);

@@ -68,12 +68,18 @@ impl Markers {
         self.times.values().any(|v| !v.is_null())
     }
 
+    /// Whether the stage's marker says its output matches its key (`run` would skip it).
+    pub fn up_to_date(&self, s: &Stage) -> bool {
+        let key = json!({"format": STAGE_FORMAT, "stage": s.id, "key": s.key});
+        read_json(&self.dir.join(format!("{}.json", s.id))).is_some_and(|v| v == key)
+    }
+
     /// Runs `f` unless the stage is up to date.
     pub fn run(&mut self, s: Stage, f: impl FnOnce() -> Result<()>) -> Result<()> {
         let key = json!({"format": STAGE_FORMAT, "stage": s.id, "key": s.key});
         let marker = self.dir.join(format!("{}.json", s.id));
         let (name, dir) = (s.name, &s.output);
-        if read_json(&marker).is_some_and(|v| v == key) {
+        if self.up_to_date(&s) {
             eprintln!("== {name}: up to date ({}), skipped", dir.display());
             self.times.insert(s.id.to_string(), Value::Null);
             return Ok(());

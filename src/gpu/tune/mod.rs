@@ -36,13 +36,40 @@ const FORMAT: u32 = 4;
 /// the main job with an empty cache (docs/kernels.md, "Shipped choices").
 pub const SHIPPED: &str = include_str!("shipped.json");
 
-/// Seconds this process has spent tuning, in nanoseconds (every context and lane together):
-/// what the run record reports per stage; stages that run side by side each count all of it.
-static SPENT_NS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+/// The wall-clock time this process has spent with at least one tuning under way (on any
+/// context or lane): how many are under way, since when, and the seconds before that.
+static BUSY: Mutex<(usize, Option<std::time::Instant>, f64)> = Mutex::new((0, None, 0.0));
 
-/// Seconds spent tuning so far in this process.
+/// Seconds of wall-clock time spent tuning so far in this process. The run record reports
+/// its advance over each stage, so a stage's share is never more than its time, even when
+/// two lanes tune at once; stages that run side by side each count the other's tuning too.
 pub fn spent_s() -> f64 {
-    SPENT_NS.load(std::sync::atomic::Ordering::Relaxed) as f64 * 1e-9
+    let b = BUSY.lock().unwrap_or_else(|p| p.into_inner());
+    b.2 + b.1.map_or(0.0, |t| t.elapsed().as_secs_f64())
+}
+
+/// Counts the wall-clock time from its making to its drop as tuning (see `spent_s`).
+struct Tuning;
+
+impl Tuning {
+    fn start() -> Tuning {
+        let mut b = BUSY.lock().unwrap_or_else(|p| p.into_inner());
+        b.0 += 1;
+        if b.0 == 1 {
+            b.1 = Some(std::time::Instant::now());
+        }
+        Tuning
+    }
+}
+
+impl Drop for Tuning {
+    fn drop(&mut self) {
+        let mut b = BUSY.lock().unwrap_or_else(|p| p.into_inner());
+        b.0 -= 1;
+        if b.0 == 0 {
+            b.2 += b.1.take().map_or(0.0, |t| t.elapsed().as_secs_f64());
+        }
+    }
 }
 
 /// The batch as a tuning key names it: the next power of two, so that the batch sizes an
@@ -67,7 +94,7 @@ pub trait Variant: Copy + PartialEq {
     }
 }
 
-#[derive(Default, Serialize, Deserialize)]
+#[derive(Clone, Default, Serialize, Deserialize)]
 struct CacheFile {
     format: u32,
     /// adapter key -> (family:shape key -> variant label)
@@ -77,6 +104,31 @@ struct CacheFile {
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     left_out: BTreeMap<String, BTreeMap<String, Vec<String>>>,
 }
+
+impl CacheFile {
+    /// Adds `other`'s choices for the keys this file lacks, each with its left-out record.
+    fn take_missing(&mut self, mut other: CacheFile) {
+        for (adapter, choices) in other.adapters {
+            let mine = self.adapters.entry(adapter.clone()).or_default();
+            let mut records = other.left_out.remove(&adapter).unwrap_or_default();
+            for (k, v) in choices {
+                if mine.contains_key(&k) {
+                    continue;
+                }
+                if let Some(r) = records.remove(&k) {
+                    self.left_out
+                        .entry(adapter.clone())
+                        .or_default()
+                        .insert(k.clone(), r);
+                }
+                mine.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Held while a tuner writes its cache file (see `Tuner::save`).
+static SAVING: Mutex<()> = Mutex::new(());
 
 /// Where the choices live, and whether to measure at all.
 pub struct Tuner {
@@ -227,11 +279,22 @@ impl Tuner {
 
     fn save(&self, s: &State) {
         let Some(path) = &self.path else { return };
+        // Lanes of one process each have a tuner over the same file: each save takes in what
+        // the file holds by now (another lane's or process's choices), its own choices winning.
+        let _one_at_a_time = SAVING.lock().unwrap_or_else(|p| p.into_inner());
+        let mut file = s.file.clone();
+        if let Some(disk) = std::fs::read_to_string(path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<CacheFile>(&t).ok())
+            .filter(|f| f.format == FORMAT)
+        {
+            file.take_missing(disk);
+        }
         let write = || -> Result<()> {
             if let Some(dir) = path.parent() {
                 std::fs::create_dir_all(dir)?;
             }
-            crate::util::fsx::write_atomic(path, serde_json::to_string_pretty(&s.file)?.as_bytes())
+            crate::util::fsx::write_atomic(path, serde_json::to_string_pretty(&file)?.as_bytes())
         };
         if let Err(e) = write() {
             eprintln!(
@@ -298,6 +361,7 @@ pub fn choose<'c, V: Variant>(
     let profiling = ctx.profiler.lock().unwrap().enabled;
     ctx.set_profiling(false);
     let t0 = std::time::Instant::now();
+    let tuning = Tuning::start();
     let hang = ctx.poll_timeout.saturating_mul(HANG_TIMEOUTS);
     let outcomes = measure::measure(&cands, t.shape_budget.as_secs_f64(), |v, budget| {
         let what = format!("tuning {key}: candidate `{}`", v.label());
@@ -334,8 +398,8 @@ pub fn choose<'c, V: Variant>(
             Outcome::Timed(_) => None,
         })
         .collect();
+    drop(tuning);
     let took = t0.elapsed().as_secs_f64();
-    SPENT_NS.fetch_add((took * 1e9) as u64, std::sync::atomic::Ordering::Relaxed);
     if took >= REPORT_AFTER_S {
         eprintln!(
             "tuning {key}: {} candidates in {took:.1} s, kept `{}`{}",
@@ -385,6 +449,38 @@ mod tests {
     fn the_shipped_choices_are_a_cache_file_of_this_format() {
         let f: super::CacheFile = serde_json::from_str(super::SHIPPED).unwrap();
         assert_eq!(f.format, super::FORMAT);
+    }
+
+    #[test]
+    fn a_save_keeps_the_choices_another_tuner_wrote_meanwhile() {
+        use std::collections::BTreeMap;
+        let file = |choices: &[(&str, &str)], left: &[&str]| super::CacheFile {
+            format: super::FORMAT,
+            adapters: BTreeMap::from([(
+                "gpu".to_string(),
+                choices
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), v.to_string()))
+                    .collect(),
+            )]),
+            left_out: BTreeMap::from([(
+                "gpu".to_string(),
+                left.iter()
+                    .map(|k| (k.to_string(), vec![format!("{k}: slow")]))
+                    .collect(),
+            )]),
+        };
+        // ours: a and b (b's record is ours); on disk: b (another choice), c with a record
+        let mut ours = file(&[("a", "x"), ("b", "x")], &["b"]);
+        ours.take_missing(file(&[("b", "y"), ("c", "y")], &["b", "c"]));
+        let got = &ours.adapters["gpu"];
+        assert_eq!(
+            (&got["a"][..], &got["b"][..], &got["c"][..]),
+            ("x", "x", "y")
+        );
+        let left = &ours.left_out["gpu"];
+        assert_eq!(left.keys().collect::<Vec<_>>(), ["b", "c"]);
+        assert_eq!(left["b"], ["b: slow"]);
     }
 
     #[test]

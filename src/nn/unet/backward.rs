@@ -180,7 +180,7 @@ impl TemporalUnet {
 
     /// Records the backward pass of the last recorded forward for dL/dy = `gy` [B, H, obs].
     /// Parameter gradients are overwritten in `grads`, or added to them when
-    /// `accumulate_grads` is set (micro-batches: the first with it off, later ones on).
+    /// `accumulate_grads` is set.
     pub fn record_backward(
         &mut self,
         ctx: &GpuContext,
