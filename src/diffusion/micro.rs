@@ -172,21 +172,6 @@ pub(super) fn record_micro_into(
     r
 }
 
-/// Writes host copies of a set's flat buffers (as `Side` reads them back) into `set`.
-pub(super) fn write_flats(ctx: &GpuContext, set: &ParamSet, flats: &[Vec<f32>]) -> Result<()> {
-    if flats.len() != set.flats.len() {
-        bail!(
-            "diffusion: {} flat gradient buffers for a set of {}",
-            flats.len(),
-            set.flats.len()
-        );
-    }
-    for (f, g) in set.flats.iter().zip(flats) {
-        ctx.write_f32(f, g)?;
-    }
-    Ok(())
-}
-
 /// Records `sum += part` over two sets of one layout (flat buffer by flat buffer).
 pub(super) fn record_add(
     ctx: &GpuContext,
@@ -208,10 +193,7 @@ pub(super) fn copy_set(
     (dst, to): (&GpuContext, &ParamSet),
 ) -> Result<()> {
     from.expect_same_layout(to)?;
-    for (f, t) in from.flats.iter().zip(&to.flats) {
-        dst.write_f32(t, &src.read_f32(f)?)?;
-    }
-    Ok(())
+    to.write_flats(dst, &from.read_flats(src)?)
 }
 
 /// A copy of the model on a second context that runs the odd micro-batches of each step.
@@ -221,9 +203,9 @@ pub(super) struct Side<'a> {
     io: Io,
 }
 
-/// A micro-batch's gradients and loss as the side sends them back.
+/// A micro-batch's gradients (flat buffers) and loss as the side sends them back, in the
+/// order of its micro-batches.
 pub(super) struct Done {
-    pub micro: usize,
     pub grads: Vec<Vec<f32>>,
     pub loss: f32,
 }
@@ -246,15 +228,9 @@ impl<'a> Side<'a> {
             let mut batch = ctx.batch("diffusion train (second lane)");
             record_micro((ctx, &mut self.net, &self.io), &mut batch, pass, micro)?;
             batch.run()?;
-            let grads = self
-                .net
-                .grads
-                .flats
-                .iter()
-                .map(|f| ctx.read_f32(f))
-                .collect::<Result<_>>()?;
+            let grads = self.net.grads.read_flats(ctx)?;
             let loss = ctx.read_f32(&self.io.loss[micro])?[0];
-            tx.send(Done { micro, grads, loss }).map_err(|_| {
+            tx.send(Done { grads, loss }).map_err(|_| {
                 anyhow!("diffusion: the first lane stopped waiting for micro-batch {micro}")
             })?;
         }

@@ -10,7 +10,6 @@ use super::config::{DiffusionConfig, Select};
 use super::init::init_values;
 use super::micro::{
     Io, Pass, Rows, Side, copy_set, record_add, record_denoise, record_micro, record_micro_into,
-    write_flats,
 };
 use super::noise::fold_seed;
 use super::sample::Prediction;
@@ -435,13 +434,7 @@ impl<'a> Trainer<'a> {
                                 let done = rx.recv().map_err(|_| {
                                     anyhow::anyhow!("diffusion: the second lane stopped")
                                 })?;
-                                if done.micro != m {
-                                    bail!(
-                                        "diffusion: micro-batch {} came back for {m}",
-                                        done.micro
-                                    );
-                                }
-                                write_flats(ctx, part, &done.grads)?;
+                                part.write_flats(ctx, &done.grads)?;
                                 losses[m] = done.loss;
                             } else {
                                 r.upload(ctx, io)?;

@@ -130,13 +130,30 @@ impl ParamSet {
             .ok_or_else(|| anyhow!("no parameter named `{name}`"))
     }
 
+    /// The flat buffers copied back whole (alignment gaps included), one readback each.
+    pub fn read_flats(&self, ctx: &GpuContext) -> Result<Vec<Vec<f32>>> {
+        self.flats.iter().map(|f| ctx.read_f32(f)).collect()
+    }
+
+    /// Writes whole flat buffers as `read_flats` gives them (from a set of the same layout).
+    pub fn write_flats(&self, ctx: &GpuContext, flats: &[Vec<f32>]) -> Result<()> {
+        if flats.len() != self.flats.len() {
+            bail!(
+                "{} flat buffers for the set `{}` of {}",
+                flats.len(),
+                self.flats.first().map_or("", |t| t.name.as_str()),
+                self.flats.len()
+            );
+        }
+        for (f, v) in self.flats.iter().zip(flats) {
+            ctx.write_f32(f, v)?;
+        }
+        Ok(())
+    }
+
     /// Every tensor copied back, in order: one readback per flat buffer, not per tensor.
     pub fn read_all(&self, ctx: &GpuContext) -> Result<Vec<Vec<f32>>> {
-        let flats = self
-            .flats
-            .iter()
-            .map(|f| ctx.read_f32(f))
-            .collect::<Result<Vec<_>>>()?;
+        let flats = self.read_flats(ctx)?;
         self.tensors
             .iter()
             .map(|t| {
