@@ -221,7 +221,7 @@ fn sharded_matches_unsharded(run_dir: &Path, unsharded: &Path, out: &Path) {
     let ctx = common::gpu();
     pipeline::evaluate::evaluate(&[ctx], &cfg, &run, n, shard("1/2")).unwrap();
     for i in ["0/2", "1/2"] {
-        pipeline::evaluate::sweep(ctx, &cfg, &run, sweep_n, shard(i)).unwrap();
+        pipeline::evaluate::sweep(&[ctx], &cfg, &run, sweep_n, shard(i)).unwrap();
     }
     let merge = || pipeline::evaluate::merge(std::slice::from_ref(&parts), &merged);
     let e = merge().unwrap_err().to_string();

@@ -90,6 +90,49 @@ fn planners_account_match_their_extremes_and_batch_invariantly() {
 }
 
 #[test]
+fn plans_shared_with_a_second_lane_are_the_same_bits() {
+    use adaplan::plan::planner::PlanSource;
+    let cfg = common::ci_config(&[]);
+    let other = adaplan::gpu::GpuContext::new(&Default::default()).unwrap();
+    let mut one = Stack::load(common::gpu(), &cfg, trained()).unwrap();
+    let mut two = Stack::load(common::gpu(), &cfg, trained()).unwrap();
+    two.share_plans(&[&other], trained()).unwrap();
+    assert_eq!(two.plans.beside.len(), 1);
+    let d = cfg.diffusion.unet(one.norm.dim()).obs_dim;
+    let h = cfg.diffusion.horizon;
+    // 1, 2 and 5 rows: shares of 1 and 0, 1 and 1, 3 and 2 rows.
+    for b in [1usize, 2, 5] {
+        let s0: Vec<f32> = (0..b * d)
+            .map(|i| ((i * 37 % 23) as f32 / 11.0) - 1.0)
+            .collect();
+        let req: Vec<u32> = (0..b as u32).map(|i| 1000 + 7 * i).collect();
+        let a = one.plans.plan(&s0, &req).unwrap();
+        assert_eq!(
+            a,
+            two.plans.plan(&s0, &req).unwrap(),
+            "cold plans, {b} rows"
+        );
+        assert_eq!(a.len(), b * h * d);
+        // every row its own draw: the second share does not repeat the first's noise
+        if b > 1 {
+            let row = h * d;
+            assert_ne!(a[row..2 * row], a[..row], "rows 0 and 1 from one state");
+        }
+        let warm_a = one.plans.plan_warm(&s0, &req, &a, 2).unwrap();
+        let warm_b = two.plans.plan_warm(&s0, &req, &a, 2).unwrap();
+        assert_eq!(warm_a, warm_b, "warm plans, {b} rows");
+    }
+    // and the episodes the planner drives with them
+    let kind = PlannerSpec::from(PlannerKind::Continuous);
+    let (a, b) = (
+        evaluated(&mut one, &cfg, kind, 3),
+        evaluated(&mut two, &cfg, kind, 3),
+    );
+    assert_eq!(a.episodes, b.episodes);
+    assert_eq!(a.acct.nfe, b.acct.nfe);
+}
+
+#[test]
 fn rendered_episode_is_the_evaluated_one() {
     let cfg = common::ci_config(&[]);
     let mut stack = Stack::load(common::gpu(), &cfg, trained()).unwrap();

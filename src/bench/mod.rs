@@ -15,6 +15,7 @@ pub mod report;
 pub mod run;
 pub mod sim;
 pub mod unet;
+mod unet_lanes;
 
 pub use ab::{Timing, alternate};
 pub use plan::Plan;

@@ -62,7 +62,12 @@ fn omitted(wanted: &dyn Fn(&str) -> bool) -> Vec<String> {
     v
 }
 
-pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
+/// Every family on the first of `lanes`; the U-Net cases on two lanes too where there is a
+/// second.
+pub fn run_all(lanes: &[&GpuContext], o: &Options) -> Result<Report> {
+    let Some(&ctx) = lanes.first() else {
+        bail!("bench: no GPU context");
+    };
     for f in &o.only {
         if !FAMILIES.contains(&f.as_str()) {
             bail!("--only {f}: unknown case family, expected one of {FAMILIES:?}");
@@ -138,7 +143,14 @@ pub fn run_all(ctx: &GpuContext, o: &Options) -> Result<Report> {
         let new = match fam {
             "sim" => sim::rows(&plan, py.as_mut(), o.seed),
             "ensemble" => ensemble::rows(ctx, &plan, py.as_mut(), &o.work, o.seed),
-            "unet" => unet::rows(ctx, &plan, py.as_mut(), &o.work, o.seed),
+            "unet" => unet::rows(
+                ctx,
+                lanes.get(1).copied(),
+                &plan,
+                py.as_mut(),
+                &o.work,
+                o.seed,
+            ),
             _ => eval::rows(&o.work, Path::new(E2E_CONFIG)),
         };
         // A family that fails is reported and the next one runs.

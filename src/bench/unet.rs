@@ -7,8 +7,9 @@ use super::flops;
 use super::plan::Plan;
 use super::py::{self, PyWorker};
 use super::report::Row;
+use super::unet_lanes::{self, Pair, PairTrainer};
 use crate::diffusion::denoiser::UnetDenoiser;
-use crate::diffusion::sample::{SamplerKind, SamplerSpec, sample};
+use crate::diffusion::sample::{Part, SamplerKind, SamplerSpec, sample, sample_split};
 use crate::diffusion::schedule::Schedule;
 use crate::gpu::{DType, GpuContext, Tensor};
 use crate::nn::ops::loss;
@@ -79,7 +80,7 @@ pub fn compare(name: &str, ours: &[f32], path: &Path) -> Result<String> {
 }
 
 /// Host inputs of one batch, also written for the Python side.
-struct HostInputs {
+pub(super) struct HostInputs {
     x: Vec<f32>,
     t: Vec<u32>,
     returns: Vec<f32>,
@@ -107,6 +108,22 @@ impl HostInputs {
         }
     }
 
+    pub(super) fn batch(&self) -> usize {
+        self.t.len()
+    }
+
+    /// Rows `r` of the batch.
+    pub(super) fn rows(&self, r: std::ops::Range<usize>) -> HostInputs {
+        let v = self.x.len() / self.t.len().max(1);
+        HostInputs {
+            x: self.x[r.start * v..r.end * v].to_vec(),
+            t: self.t[r.clone()].to_vec(),
+            returns: self.returns[r.clone()].to_vec(),
+            mask: self.mask[r.clone()].to_vec(),
+            target: self.target[r.start * v..r.end * v].to_vec(),
+        }
+    }
+
     fn write(&self, cfg: &UnetConfig, path: &Path) -> Result<()> {
         let b = self.t.len();
         let t: Vec<f32> = self.t.iter().map(|&v| v as f32).collect();
@@ -125,7 +142,7 @@ impl HostInputs {
 }
 
 /// The inputs on the device.
-struct DevInputs {
+pub(super) struct DevInputs {
     x: Tensor,
     t: Tensor,
     returns: Option<Tensor>,
@@ -134,7 +151,7 @@ struct DevInputs {
 }
 
 impl DevInputs {
-    fn new(ctx: &GpuContext, cfg: &UnetConfig, h: &HostInputs) -> Result<DevInputs> {
+    pub(super) fn new(ctx: &GpuContext, cfg: &UnetConfig, h: &HostInputs) -> Result<DevInputs> {
         let b = h.t.len();
         let xs = [b, cfg.horizon, cfg.obs_dim];
         let cond = cfg.returns_condition;
@@ -151,7 +168,7 @@ impl DevInputs {
         })
     }
 
-    fn inputs(&self) -> Inputs<'_> {
+    pub(super) fn inputs(&self) -> Inputs<'_> {
         Inputs {
             x: &self.x,
             t: &self.t,
@@ -163,15 +180,15 @@ impl DevInputs {
 
 /// One training step's extra state: loss buffers and the loss weights (Adam's moments are the
 /// net's).
-struct Trainer {
+pub(super) struct Trainer {
     weights: Tensor,
-    loss: Tensor,
+    pub loss: Tensor,
     gy: Tensor,
-    adam: Adam,
+    pub adam: Adam,
 }
 
 impl Trainer {
-    fn new(ctx: &GpuContext, net: &TemporalUnet, b: usize) -> Result<Trainer> {
+    pub(super) fn new(ctx: &GpuContext, net: &TemporalUnet, b: usize) -> Result<Trainer> {
         let c = &net.cfg;
         // weight 0 on plan row 0 (the conditioned state), 1 elsewhere
         let w: Vec<f32> = (0..c.horizon * c.obs_dim)
@@ -187,12 +204,23 @@ impl Trainer {
 
     fn step(&mut self, ctx: &GpuContext, net: &mut TemporalUnet, d: &DevInputs) -> Result<()> {
         let mut b = ctx.batch("bench unet train step");
-        let y = net.record_forward(ctx, &mut b, &d.inputs())?;
-        loss::mse_forward(ctx, &mut b, &y, &d.target, &self.weights, &self.loss)?;
-        loss::mse_grad(ctx, &mut b, &y, &d.target, &self.weights, 1.0, &self.gy)?;
-        net.record_backward(ctx, &mut b, &self.gy)?;
+        self.record_pass((ctx, net, d), &mut b, 1.0)?;
         net.record_adam(ctx, &mut b, &self.adam)?;
         b.run()
+    }
+
+    /// Records the forward, the loss and the backward, the gradient scaled by `share` (a
+    /// half batch's share of the whole batch's mean).
+    pub(super) fn record_pass(
+        &self,
+        (ctx, net, d): (&GpuContext, &mut TemporalUnet, &DevInputs),
+        b: &mut crate::gpu::Batch,
+        share: f32,
+    ) -> Result<()> {
+        let y = net.record_forward(ctx, b, &d.inputs())?;
+        loss::mse_forward(ctx, b, &y, &d.target, &self.weights, &self.loss)?;
+        loss::mse_grad(ctx, b, &y, &d.target, &self.weights, share, &self.gy)?;
+        net.record_backward(ctx, b, &self.gy).map(|_| ())
     }
 }
 
@@ -214,8 +242,11 @@ impl Case<'_> {
     }
 }
 
+/// The U-Net rows; with `beside` (a second lane) each case also on two lanes, its batch
+/// halved between them (`unet_lanes`), timed beside the same PyTorch case.
 pub fn rows(
     ctx: &GpuContext,
+    beside: Option<&GpuContext>,
     plan: &Plan,
     mut py: Option<&mut PyWorker>,
     work: &Path,
@@ -223,6 +254,8 @@ pub fn rows(
 ) -> Result<Vec<Row>> {
     let cfg = plan.unet.clone();
     let mut net = TemporalUnet::new(ctx, cfg.clone(), &init_values(&cfg, seed))?;
+    let pair = |ctx2| Pair::new([ctx, ctx2], &cfg, &init_values(&cfg, seed));
+    let mut fwd2 = beside.map(pair).transpose()?;
     let weights = work.join("unet.safetensors");
     net.save(ctx, &weights)?;
     let mut rows = Vec::new();
@@ -254,7 +287,19 @@ pub fn rows(
             check,
         };
         let mut a = || Ok(ab::seconds(|| fwd(&mut net))?.0);
-        rows.push(case.row(&mut a, theirs.worker)?);
+        let lanes_name = format!("{}, two lanes", case.name);
+        rows.push(case.row(&mut a, theirs.worker.as_deref_mut())?);
+        if let Some(p) = fwd2.as_mut().filter(|_| b >= 2) {
+            let halves = p.halves(&host)?;
+            let case = Case {
+                plan,
+                name: lanes_name,
+                flops: flops::unet_forward(&cfg, b),
+                check: Some(unet_lanes::agreement(&y, &p.forward(&halves, true)?)),
+            };
+            let mut a = || Ok(ab::seconds(|| p.forward(&halves, false))?.0);
+            rows.push(case.row(&mut a, theirs.worker)?);
+        }
     }
     // training: the first step's loss on both sides, then timed steps
     let b = plan.train_batch;
@@ -289,10 +334,29 @@ pub fn rows(
         check,
     };
     let mut a = || Ok(ab::seconds(|| trainer.step(ctx, &mut train_net, &dev))?.0);
-    rows.push(case.row(&mut a, py_t.worker)?);
+    let lanes_name = format!("{}, two lanes", case.name);
+    rows.push(case.row(&mut a, py_t.worker.as_deref_mut())?);
     drop(train_net);
+    if let Some(other) = beside.filter(|_| b >= 2) {
+        let mut p = pair(other)?;
+        let halves = p.halves(&host)?;
+        let mut t2 = PairTrainer::new(&p, b)?;
+        let loss = t2.step(&mut p, &halves)?;
+        let case = Case {
+            plan,
+            name: lanes_name,
+            flops: flops::unet_train(&cfg, b),
+            check: Some(format!("first loss {loss:.6} (one lane {first:.6})")),
+        };
+        let mut a = || Ok(ab::seconds(|| t2.step(&mut p, &halves))?.0);
+        rows.push(case.row(&mut a, py_t.worker)?);
+    }
     // sampling: the whole call, uploads and the plan's readback included
     let mut den = UnetDenoiser::new(net);
+    let mut den2 = fwd2.map(|p| {
+        let [_, n1] = p.net;
+        (p.ctx[1], UnetDenoiser::new(n1))
+    });
     let schedule = Schedule::cosine(plan.k);
     for &b in &plan.sample_batches {
         let spec = SamplerSpec {
@@ -327,7 +391,24 @@ pub fn rows(
                 ab::seconds(|| sample(ctx, &mut den, &schedule, &spec, &s0, &requests, ret))?;
             Ok(s)
         };
-        rows.push(case.row(&mut a, py_s.worker)?);
+        let lanes_name = format!("{}, two lanes", case.name);
+        rows.push(case.row(&mut a, py_s.worker.as_deref_mut())?);
+        if let Some((other, d2)) = den2.as_mut().filter(|_| b >= 2) {
+            let one = sample(ctx, &mut den, &schedule, &spec, &s0, &requests, ret)?.0;
+            let how = (&schedule, &spec);
+            let mut draw = || {
+                let mut parts: [Part; 2] = [(ctx, &mut den), (*other, d2)];
+                sample_split(&mut parts, how, &s0, &requests, ret, None).map(|r| r.0)
+            };
+            let case = Case {
+                plan,
+                name: lanes_name,
+                flops: flops::unet_sample(&cfg, b, plan.k),
+                check: Some(unet_lanes::agreement(&one, &draw()?)),
+            };
+            let mut a = || Ok(ab::seconds(&mut draw)?.0);
+            rows.push(case.row(&mut a, py_s.worker)?);
+        }
     }
     Ok(rows)
 }

@@ -110,7 +110,9 @@ pub fn run(c: &BenchCommand) -> Result<()> {
         BenchCommand::Kernels(k) => return kernels(k),
     };
     let cfg = a.cfg.load()?;
-    let ctx = GpuContext::new(&cfg.gpu.options())?;
+    // a second lane times the U-Net cases on two contexts too (`gpu.lanes`)
+    let lanes = cfg.gpu.lanes();
+    let lanes = lanes.all()?;
     // bench/worker.py next to the working directory's checkout, where the command is run from
     let worker = PathBuf::from("bench").join("worker.py");
     let python = (!a.no_python).then(|| vec![a.python.clone(), worker.display().to_string()]);
@@ -131,7 +133,7 @@ pub fn run(c: &BenchCommand) -> Result<()> {
         work: std::env::temp_dir().join(format!("adaplan-bench-{}", std::process::id())),
         out: Some(a.out.clone()),
     };
-    let report = run::run_all(&ctx, &opts)?;
+    let report = run::run_all(&lanes, &opts)?;
     report.write(&a.out)?;
     print!("{}", report.markdown());
     eprintln!(

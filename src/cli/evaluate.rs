@@ -41,8 +41,8 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
 pub fn sweep(a: &EvalArgs) -> Result<()> {
     let (cfg, run) = a.load()?;
     let n = a.episodes.unwrap_or(cfg.eval.sweep_n(cfg.eval.episodes));
-    let ctx = crate::gpu::GpuContext::new(&cfg.gpu.options())?;
-    crate::pipeline::evaluate::sweep(&ctx, &cfg, &run, n, a.shard)
+    let lanes = cfg.gpu.lanes();
+    crate::pipeline::evaluate::sweep(&lanes.all()?, &cfg, &run, n, a.shard)
 }
 
 /// The whole pipeline; the newcomer sees the result without opening a file.

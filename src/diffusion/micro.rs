@@ -10,7 +10,7 @@
 use super::sample::Prediction;
 use crate::gpu::{Batch, DType, GpuContext, Tensor};
 use crate::nn::checkpoint::ParamSet;
-use crate::nn::ops::{ddpm, elementwise, loss};
+use crate::nn::ops::{ddpm, loss};
 use crate::nn::unet::{Inputs, TemporalUnet};
 use anyhow::{Result, anyhow, bail};
 use std::sync::mpsc;
@@ -170,30 +170,6 @@ pub(super) fn record_micro_into(
     let r = record_micro((ctx, net, io), batch, pass, micro);
     std::mem::swap(&mut net.grads, into);
     r
-}
-
-/// Records `sum += part` over two sets of one layout (flat buffer by flat buffer).
-pub(super) fn record_add(
-    ctx: &GpuContext,
-    batch: &mut Batch,
-    sum: &ParamSet,
-    part: &ParamSet,
-) -> Result<()> {
-    sum.expect_same_layout(part)?;
-    for (s, p) in sum.flats.iter().zip(&part.flats) {
-        elementwise::axpy(ctx, batch, s, 1.0, p)?;
-    }
-    Ok(())
-}
-
-/// Copies `from`'s flat buffers (on `src`) into `to`'s (on `dst`): one readback and one write
-/// a flat buffer.
-pub(super) fn copy_set(
-    (src, from): (&GpuContext, &ParamSet),
-    (dst, to): (&GpuContext, &ParamSet),
-) -> Result<()> {
-    from.expect_same_layout(to)?;
-    to.write_flats(dst, &from.read_flats(src)?)
 }
 
 /// A copy of the model on a second context that runs the odd micro-batches of each step.

@@ -357,6 +357,85 @@ pub fn sample_from(
     ))
 }
 
+/// One share of a split sampling call: a context and the model's copy on it.
+pub type Part<'c, 'm> = (&'c GpuContext, &'m mut (dyn Denoiser + Send));
+
+/// `sample_from` with the rows cut into contiguous shares, one per part, drawn at once (the
+/// first share on this thread, each other on its own). Every row's noise is keyed by its
+/// request, so a row's plan is the one a single call draws wherever the model's forward gives
+/// a row the same values in any batch (tested in tests/planners.rs). A software adapter runs
+/// one call on about one core (docs/kernels.md, "Lanes"); shares on two contexts fill two.
+pub fn sample_split(
+    parts: &mut [Part],
+    how: (&Schedule, &SamplerSpec),
+    s0: &[f32],
+    requests: &[u32],
+    returns: Option<&[f32]>,
+    warm: Option<WarmStart>,
+) -> Result<(Vec<f32>, SampleStats)> {
+    let b = requests.len();
+    let share = b.div_ceil(parts.len().max(1)).max(1);
+    if parts.len() < 2 || b < 2 {
+        let Some((ctx, model)) = parts.first_mut() else {
+            bail!("sample: no context to draw on");
+        };
+        return sample_from(ctx, &mut **model, how, s0, requests, returns, warm);
+    }
+    if s0.len() % b != 0 {
+        bail!("sample: {} state values for {b} requests", s0.len());
+    }
+    let (d, hd) = (s0.len() / b, warm.map_or(0, |w| w.plans.len() / b));
+    let cut = |i: usize| i * share..((i + 1) * share).min(b);
+    let drawn = std::thread::scope(|scope| {
+        let (head, tail) = parts.split_at_mut(1);
+        let others: Vec<_> = tail
+            .iter_mut()
+            .enumerate()
+            .map(|(i, p)| (i + 1, p))
+            .filter(|(i, _)| i * share < b)
+            .map(|(i, (ctx, model))| {
+                let r = cut(i);
+                let w = warm.map(|w| WarmStart {
+                    plans: &w.plans[r.start * hd..r.end * hd],
+                    steps: w.steps,
+                });
+                let (s, q) = (&s0[r.start * d..r.end * d], &requests[r.clone()]);
+                let ret = returns.map(|x| &x[r.clone()]);
+                scope.spawn(move || sample_from(ctx, &mut **model, how, s, q, ret, w))
+            })
+            .collect();
+        let r = cut(0);
+        let (ctx, model) = &mut head[0];
+        let w = warm.map(|w| WarmStart {
+            plans: &w.plans[..r.end * hd],
+            steps: w.steps,
+        });
+        let ret = returns.map(|x| &x[r.clone()]);
+        let first = sample_from(
+            ctx,
+            &mut **model,
+            how,
+            &s0[..r.end * d],
+            &requests[r],
+            ret,
+            w,
+        );
+        let mut all = vec![first];
+        for h in others {
+            all.push(h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)));
+        }
+        all
+    });
+    let mut plans = Vec::with_capacity(b * hd.max(d));
+    let mut stats = SampleStats::default();
+    for part in drawn {
+        let (p, st) = part?;
+        plans.extend(p);
+        stats = st;
+    }
+    Ok((plans, stats))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,9 +8,7 @@
 use super::change::ChangeScale;
 use super::config::{DiffusionConfig, Select};
 use super::init::init_values;
-use super::micro::{
-    Io, Pass, Rows, Side, copy_set, record_add, record_denoise, record_micro, record_micro_into,
-};
+use super::micro::{Io, Pass, Rows, Side, record_denoise, record_micro, record_micro_into};
 use super::noise::fold_seed;
 use super::sample::Prediction;
 use super::schedule::Schedule;
@@ -372,6 +370,7 @@ impl<'a> Trainer<'a> {
             change: self.change.clone(),
             still_band: self.cfg.still_band,
             last: Default::default(),
+            beside: Vec::new(),
         };
         super::validate::next_state_errors(&mut plans, norm, val, self.seed)
     }
@@ -440,7 +439,7 @@ impl<'a> Trainer<'a> {
                                 r.upload(ctx, io)?;
                                 record_micro_into((ctx, net, io), part, &mut batch, pass, m)?;
                             }
-                            record_add(ctx, &mut batch, &net.grads, part)?;
+                            net.grads.record_add(ctx, &mut batch, part)?;
                         }
                     }
                     batch.submit()?;
@@ -472,7 +471,7 @@ impl<'a> Trainer<'a> {
         }
         batch.run()?;
         if let Some(side) = &self.side {
-            copy_set((ctx, &self.net.params), (side.ctx, &side.net.params))?;
+            self.net.params.copy_to(ctx, (side.ctx, &side.net.params))?;
         }
         let mut total = 0.0;
         for (m, l) in losses.iter().enumerate() {

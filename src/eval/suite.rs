@@ -124,6 +124,32 @@ pub fn evaluate(
     )
 }
 
+/// Plays the seeded episodes `episodes` with each planner in turn, every sampling call's rows
+/// shared over all of `lanes` (`Stack::share_plans`): each planner alone on the machine, on
+/// every lane. Results in `kinds` order, the same episodes as `evaluate` plays.
+pub fn evaluate_shared(
+    lanes: &[&GpuContext],
+    cfg: &Config,
+    run_dir: &Path,
+    kinds: &[PlannerSpec],
+    episodes: std::ops::Range<u64>,
+    progress: impl Fn(&str, usize),
+) -> Result<Vec<(EvalRun, Metrics)>> {
+    check_policies(kinds, run_dir)?;
+    let Some((&ctx, others)) = lanes.split_first() else {
+        bail!(
+            "evaluation: no GPU context to play {} planners on",
+            kinds.len()
+        );
+    };
+    let mut stack = Stack::load(ctx, cfg, run_dir)?;
+    stack.share_plans(others, run_dir)?;
+    kinds
+        .iter()
+        .map(|&k| stack.play(cfg, k, episodes.clone(), 0, &progress))
+        .collect()
+}
+
 /// The trained diffusion model, ensemble and normaliser of a run, ready to plan.
 pub struct Stack<'a> {
     pub plans: DiffusionSource<'a>,
@@ -198,11 +224,24 @@ impl<'a> Stack<'a> {
                 change,
                 still_band: d.still_band,
                 last: SampleStats::default(),
+                beside: Vec::new(),
             },
             actions: EnsembleSource { ctx, ens },
             bc,
             norm,
         })
+    }
+
+    /// Loads a copy of the diffusion model onto each of `others` (lanes beside this stack's):
+    /// from then on every sampling call shares its rows with them, the same plans on more
+    /// cores (`sample_split`).
+    pub fn share_plans(&mut self, others: &[&'a GpuContext], run_dir: &Path) -> Result<()> {
+        let f = crate::util::safetensors::StFile::open(&DiffusionPaths::new(run_dir).model())?;
+        for &ctx in others {
+            let net = TemporalUnet::from_st(ctx, &f)?;
+            self.plans.beside.push((ctx, UnetDenoiser::new(net)));
+        }
+        Ok(())
     }
 
     /// Plays the seeded episodes `episodes` with one planner; `spans` > 0 records a trace of

@@ -1,7 +1,7 @@
 //! Named parameter tensors on the GPU (views into flat buffers) and their safetensors form:
 //! `<prefix><name>` F32 tensors plus string metadata, written atomically.
 
-use crate::gpu::{DType, GpuContext, Tensor};
+use crate::gpu::{Batch, DType, GpuContext, Tensor};
 use crate::util::safetensors::{self, StFile};
 use anyhow::{Result, anyhow, bail};
 use std::collections::HashMap;
@@ -149,6 +149,23 @@ impl ParamSet {
             ctx.write_f32(f, v)?;
         }
         Ok(())
+    }
+
+    /// Records `self += part` over two sets of one layout, flat buffer by flat buffer (a
+    /// step's micro-batch gradients summed in order).
+    pub fn record_add(&self, ctx: &GpuContext, batch: &mut Batch, part: &ParamSet) -> Result<()> {
+        self.expect_same_layout(part)?;
+        for (s, p) in self.flats.iter().zip(&part.flats) {
+            crate::nn::ops::elementwise::axpy(ctx, batch, s, 1.0, p)?;
+        }
+        Ok(())
+    }
+
+    /// Copies these flat buffers (on `src`) into `to`'s (on `dst`): one readback and one write
+    /// a flat buffer.
+    pub fn copy_to(&self, src: &GpuContext, (dst, to): (&GpuContext, &ParamSet)) -> Result<()> {
+        self.expect_same_layout(to)?;
+        to.write_flats(dst, &self.read_flats(src)?)
     }
 
     /// Every tensor copied back, in order: one readback per flat buffer, not per tensor.

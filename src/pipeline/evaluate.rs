@@ -56,6 +56,18 @@ fn header(cfg: &Config, lanes: &[&GpuContext], episodes: u64, what: &str) -> Res
     ) + &shared)
 }
 
+/// The sweep's opening lines: `header`'s, with how its sampling calls used the lanes.
+fn sweep_header(cfg: &Config, lanes: &[&GpuContext], episodes: u64) -> Result<String> {
+    let head = header(cfg, &lanes[..lanes.len().min(1)], episodes, "Sweep")?;
+    Ok(match lanes.len() {
+        1 => head,
+        n => format!(
+            "{head} One planner at a time, each sampling call's rows shared over {n} lanes \
+             (`gpu.lanes`)."
+        ),
+    })
+}
+
 /// One progress bar over the episodes of several planners, some of them at once.
 struct PlannerTicks {
     bar: crate::util::progress::Progress,
@@ -349,25 +361,24 @@ fn warm_pairs_markdown(warm: &[&crate::eval::episodes::EvalRun], seed: u64) -> S
 /// The epsilon grid (adaptive, total entropy) and the interval grid (fixed) over `episodes`
 /// seeded episodes, one planner at a time. With a shard, plays its block of the episodes and writes a partial result.
 pub fn sweep(
-    ctx: &GpuContext,
+    lanes: &[&GpuContext],
     cfg: &Config,
     run: &RunDir,
     episodes: u64,
     shard: Option<Shard>,
 ) -> Result<()> {
     let results = &run.results;
-    // One lane: the sweep's product is its NFE against wall-clock figure, each point timed
-    // alone.
-    let lanes = &[ctx];
+    // The sweep's product is its NFE against wall-clock figure, so each point is played alone,
+    // its sampling calls shared over the lanes.
     let kinds = sweep_kinds(cfg);
     let range = shard.unwrap_or(Shard::ALL).episodes(episodes);
     let total = range.clone().count() * kinds.len();
     let ticks = PlannerTicks::new(total, "sweep");
-    let runs = suite::evaluate(lanes, cfg, &run.models, &kinds, range, false, |l, k| {
+    let runs = suite::evaluate_shared(lanes, cfg, &run.models, &kinds, range, |l, k| {
         ticks.tick(l, k)
     })?;
     ticks.bar.finish_and_clear();
-    let head = header(cfg, lanes, episodes, "Sweep")?;
+    let head = sweep_header(cfg, lanes, episodes)?;
     if let Some(shard) = shard {
         let runs = runs.into_iter().map(|(r, _)| r).collect();
         let p = partial("sweep", (cfg, run), shard, episodes, head, runs)?;

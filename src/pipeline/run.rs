@@ -110,7 +110,7 @@ pub fn run(cfg: &Config, run: &RunDir, episodes: Option<u64>) -> Result<String> 
             output: run.sweep_record(),
             key: json!({"eval": k_eval, "episodes": sweep_n}),
         },
-        || evaluate::sweep(gpu.get()?, cfg, run, sweep_n, None),
+        || evaluate::sweep(&gpu.all()?, cfg, run, sweep_n, None),
     )?;
     // A rerun that skipped every stage keeps the record of the run that did the work.
     if st.any_ran() || !run.run_record().exists() {

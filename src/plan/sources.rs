@@ -3,7 +3,7 @@
 
 use crate::diffusion::change::ChangeScale;
 use crate::diffusion::denoiser::UnetDenoiser;
-use crate::diffusion::sample::{SampleStats, SamplerSpec, WarmStart, sample_from, steps};
+use crate::diffusion::sample::{Part, SampleStats, SamplerSpec, WarmStart, sample_split, steps};
 use crate::diffusion::schedule::Schedule;
 use crate::gpu::GpuContext;
 use crate::nn::mlp_ensemble::MlpEnsemble;
@@ -24,6 +24,9 @@ pub struct DiffusionSource<'a> {
     /// `diffusion.still_band`: planned values this near s_0's are set to s_0's.
     pub still_band: f32,
     pub last: SampleStats,
+    /// Copies of the model on other lanes: each call's rows are shared between `model` and
+    /// them (`sample_split`), the same plans drawn on more cores.
+    pub beside: Vec<(&'a GpuContext, UnetDenoiser)>,
 }
 
 impl PlanSource for DiffusionSource<'_> {
@@ -68,9 +71,12 @@ impl DiffusionSource<'_> {
             plans: encoded.as_deref().unwrap_or(w.plans),
             ..w
         });
-        let (mut plans, stats) = sample_from(
-            self.ctx,
-            &mut self.model,
+        let mut parts: Vec<Part> = vec![(self.ctx, &mut self.model)];
+        for (ctx, model) in &mut self.beside {
+            parts.push((*ctx, model));
+        }
+        let (mut plans, stats) = sample_split(
+            &mut parts,
             (&self.schedule, &self.spec),
             s0,
             requests,
