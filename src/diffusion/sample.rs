@@ -381,7 +381,7 @@ pub fn sample_split(
         };
         return sample_from(ctx, &mut **model, how, s0, requests, returns, warm);
     }
-    if s0.len() % b != 0 {
+    if !s0.len().is_multiple_of(b) {
         bail!("sample: {} state values for {b} requests", s0.len());
     }
     let (d, hd) = (s0.len() / b, warm.map_or(0, |w| w.plans.len() / b));
