@@ -350,6 +350,7 @@ fn a_change_space_model_keeps_its_scale_and_plans_in_state_space() {
         change: Some(saved),
         still_band: 0.0,
         last: Default::default(),
+        beside: Vec::new(),
     };
     let mut s0: Vec<f32> = (0..4)
         .flat_map(|e| ds.obs(ds.episode(e).start + 3).to_vec())
