@@ -381,46 +381,45 @@ pub fn sample_split(
         };
         return sample_from(ctx, &mut **model, how, s0, requests, returns, warm);
     }
-    if !s0.len().is_multiple_of(b) {
-        bail!("sample: {} state values for {b} requests", s0.len());
+    let whole = |n: usize| n.is_multiple_of(b);
+    if !whole(s0.len()) || returns.is_some_and(|r| r.len() != b) {
+        bail!(
+            "sample: {} state values and {} returns for {b} requests",
+            s0.len(),
+            returns.map_or(0, <[f32]>::len)
+        );
+    }
+    if let Some(w) = warm.filter(|w| !whole(w.plans.len())) {
+        bail!(
+            "sample: {} warm-start values for {b} requests",
+            w.plans.len()
+        );
     }
     let (d, hd) = (s0.len() / b, warm.map_or(0, |w| w.plans.len() / b));
-    let cut = |i: usize| i * share..((i + 1) * share).min(b);
+    // Share i's states, requests, returns and warm-start plans.
+    let share_of = |i: usize| {
+        let r = i * share..((i + 1) * share).min(b);
+        let w = warm.map(|w| WarmStart {
+            plans: &w.plans[r.start * hd..r.end * hd],
+            steps: w.steps,
+        });
+        let ret = returns.map(|x| &x[r.clone()]);
+        (&s0[r.start * d..r.end * d], &requests[r], ret, w)
+    };
     let drawn = std::thread::scope(|scope| {
         let (head, tail) = parts.split_at_mut(1);
         let others: Vec<_> = tail
             .iter_mut()
-            .enumerate()
-            .map(|(i, p)| (i + 1, p))
-            .filter(|(i, _)| i * share < b)
-            .map(|(i, (ctx, model))| {
-                let r = cut(i);
-                let w = warm.map(|w| WarmStart {
-                    plans: &w.plans[r.start * hd..r.end * hd],
-                    steps: w.steps,
-                });
-                let (s, q) = (&s0[r.start * d..r.end * d], &requests[r.clone()]);
-                let ret = returns.map(|x| &x[r.clone()]);
+            .zip(1..)
+            .take_while(|(_, i)| i * share < b)
+            .map(|((ctx, model), i)| {
+                let (s, q, ret, w) = share_of(i);
                 scope.spawn(move || sample_from(ctx, &mut **model, how, s, q, ret, w))
             })
             .collect();
-        let r = cut(0);
         let (ctx, model) = &mut head[0];
-        let w = warm.map(|w| WarmStart {
-            plans: &w.plans[..r.end * hd],
-            steps: w.steps,
-        });
-        let ret = returns.map(|x| &x[r.clone()]);
-        let first = sample_from(
-            ctx,
-            &mut **model,
-            how,
-            &s0[..r.end * d],
-            &requests[r],
-            ret,
-            w,
-        );
-        let mut all = vec![first];
+        let (s, q, ret, w) = share_of(0);
+        let mut all = vec![sample_from(ctx, &mut **model, how, s, q, ret, w)];
         for h in others {
             all.push(h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)));
         }

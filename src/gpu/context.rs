@@ -210,6 +210,15 @@ impl GpuContext {
         self.info.device_type == wgpu::DeviceType::Cpu
     }
 
+    /// Workgroup size of the kernels whose invocations each run one long serial sum (a bias or
+    /// GroupNorm-affine gradient, one invocation a channel): 8 on a software adapter, 64
+    /// elsewhere. lavapipe runs a workgroup on one thread, so 48-96 channels in workgroups of
+    /// 64 keep one core busy and the other idle; in workgroups of 8 both cores share them.
+    /// Each invocation's sum is the same, so the values are too.
+    pub fn serial_wg(&self) -> u32 {
+        if self.is_software() { 8 } else { 64 }
+    }
+
     /// A GPU driven through Vulkan, Metal or DX12: neither a software adapter nor GL.
     pub fn is_hardware(&self) -> bool {
         !self.is_software() && rank(&self.info).0 == 0

@@ -829,12 +829,13 @@ pub fn bias_grad(
         flags: flags(false, accumulate),
         ..bytemuck::Zeroable::zeroed()
     };
-    let k = ctx.kernel(SHADER, "bias_grad", &[("WG", WG as f64)])?;
+    let wg = ctx.serial_wg();
+    let k = ctx.kernel(SHADER, "bias_grad", &[("WG", wg as f64)])?;
     batch.dispatch(
         &k,
         Some(bytemuck::bytes_of(&p)),
         &[(1, g.into()), (4, gb.into())],
-        ctx.grid_1d(c, WG),
+        ctx.grid_1d(c, wg),
     )
 }
 

@@ -336,7 +336,8 @@ pub fn backward(ctx: &GpuContext, batch: &mut Batch, g: &NormGrad) -> Result<()>
         ],
         v.grid(ctx, &p),
     )?;
-    let k = ctx.kernel(SHADER, "backward_affine", &[("WG", WG as f64)])?;
+    let wg = ctx.serial_wg();
+    let k = ctx.kernel(SHADER, "backward_affine", &[("WG", wg as f64)])?;
     p.flags = if accumulate_affine { 2 } else { 0 };
     batch.dispatch(
         &k,
@@ -348,6 +349,6 @@ pub fn backward(ctx: &GpuContext, batch: &mut Batch, g: &NormGrad) -> Result<()>
             (9, ggamma.into()),
             (10, gbeta.into()),
         ],
-        ctx.grid_1d(p.c as usize, WG),
+        ctx.grid_1d(p.c as usize, wg),
     )
 }
