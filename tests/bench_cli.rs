@@ -24,7 +24,17 @@ fn bench_all(args: &[&str], dir: &Path) -> std::process::Output {
 fn bench_all_small_writes_every_case() {
     let dir = tempfile::tempdir().unwrap();
     // every family but the end-to-end one (it trains the whole pipeline: tests/pipeline_ci.rs)
-    let args = ["--small", "--no-python", "--reps", "1", "--only", "sim"];
+    // two lanes: each U-Net case of 2+ rows also on two contexts
+    let args = [
+        "--small",
+        "--no-python",
+        "--reps",
+        "1",
+        "--set",
+        "gpu.lanes=2",
+        "--only",
+        "sim",
+    ];
     let out = bench_all(
         &[&args[..], &["--only", "ensemble", "--only", "unet"]].concat(),
         dir.path(),
@@ -38,8 +48,20 @@ fn bench_all_small_writes_every_case() {
     let rows = json["rows"].as_array().unwrap();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let sim_rows = if cores > 1 { 4 } else { 2 };
-    // sim rows, 1 ensemble, 3 forward + 1 train + 3 sampling
-    assert_eq!(rows.len(), sim_rows + 1 + 7, "{md}");
+    // sim rows, 1 ensemble, 3 forward + 1 train + 3 sampling, each of 2+ rows on two lanes too
+    assert_eq!(rows.len(), sim_rows + 1 + 7 + 5, "{md}");
+    let two: Vec<_> = rows
+        .iter()
+        .filter(|r| r["case"].as_str().unwrap().ends_with(", two lanes"))
+        .collect();
+    assert_eq!(two.len(), 5, "{md}");
+    for r in two {
+        let check = r["check"].as_str().unwrap();
+        match r["case"].as_str().unwrap().starts_with("train") {
+            true => assert!(check.starts_with("first loss"), "{r}"),
+            false => assert_eq!(check, "same bits as one lane", "{r}"),
+        }
+    }
     for r in rows {
         let t = &r["adaplan"]["timing"];
         assert!(t["median_s"].as_f64().unwrap() > 0.0, "{r}");
