@@ -11,6 +11,7 @@ use super::suite::Stack;
 use crate::data::dataset::Dataset;
 use crate::data::normalizer::Normalizer;
 use crate::data::spread::{group_dims, group_errors, group_names};
+use crate::plan::gate::Prediction;
 use crate::plan::planner::{ActionSource, PlanSource};
 use anyhow::{Result, bail};
 use serde::Serialize;
@@ -83,6 +84,10 @@ pub struct Fidelity {
     pub plan_action_match: f64,
     /// The same on the recorded pair (s_0, s_1): what a perfect plan's first step scores.
     pub data_action_match: f64,
+    /// Share of each action (by index) among those the ensemble reads off the plans' first
+    /// steps, and among the labels: a planner that under-draws an action shows it here.
+    pub plan_action_shares: Vec<f64>,
+    pub label_action_shares: Vec<f64>,
     /// Mean signed error of the ego's vx at s_1 over all plans, plan minus recorded
     /// (normalised units; `None` without a vx feature): above 0, plans speed the ego up more
     /// than the data policy did.
@@ -233,7 +238,7 @@ pub fn score(
         vx: spec.features.iter().position(|f| f == "vx"),
         row_kept: spec.row_kept,
     };
-    let mut tally = Tally::new(scorer.dims.len(), spec.constant_velocity.is_some());
+    let mut tally = Tally::new(scorer.dims.len(), spec.constant_velocity.is_some(), ds.n_actions);
     let states_per_call = (CHUNK / per).max(1);
     for (c, chunk) in picks.chunks(states_per_call).enumerate() {
         let base = (c * states_per_call * per) as u32;
@@ -283,6 +288,9 @@ struct Tally {
     cv_ok: bool,
     plan_matches: usize,
     data_matches: usize,
+    /// Counts by action: read off the plans' first steps, and of the labels.
+    plan_actions: Vec<usize>,
+    label_actions: Vec<usize>,
     vx_bias: f64,
     vx_change: f64,
     /// [unchanged, moved, moved in a row that kept its vehicle, moved in one that did not] x
@@ -338,6 +346,7 @@ impl Scorer<'_> {
             let row = &pred[i * (per + 1)..(i + 1) * (per + 1)];
             tally.plan_matches += row[..per].iter().filter(|p| p.action == a).count();
             tally.data_matches += usize::from(row[per].action == a);
+            tally.count_actions(&row[..per], a);
         }
         Ok(())
     }
@@ -493,14 +502,35 @@ impl Scorer<'_> {
     }
 }
 
+/// Each count over their sum (0 where there are none).
+fn shares(counts: &[usize]) -> Vec<f64> {
+    let total = counts.iter().sum::<usize>().max(1) as f64;
+    counts.iter().map(|&c| c as f64 / total).collect()
+}
+
 impl Tally {
+    /// Counts the actions read off one state's plans and its label `a`; an action past the
+    /// counts' range (a source with more actions than the data) is left out.
+    fn count_actions(&mut self, plans: &[Prediction], a: usize) {
+        for p in plans {
+            if let Some(c) = self.plan_actions.get_mut(p.action) {
+                *c += 1;
+            }
+        }
+        if let Some(c) = self.label_actions.get_mut(a) {
+            *c += 1;
+        }
+    }
+
     /// Zero sums over `groups` feature groups; `cv_ok`: whether there is a constant-velocity guess.
-    fn new(groups: usize, cv_ok: bool) -> Tally {
+    fn new(groups: usize, cv_ok: bool, n_actions: usize) -> Tally {
         Tally {
             acc: std::array::from_fn(|_| std::array::from_fn(|_| Acc::new(groups))),
             cv_ok,
             plan_matches: 0,
             data_matches: 0,
+            plan_actions: vec![0; n_actions],
+            label_actions: vec![0; n_actions],
             vx_bias: 0.0,
             vx_change: 0.0,
             split: [(0.0, 0, 0.0); 4],
@@ -541,6 +571,8 @@ impl Tally {
             labels: label_name.into(),
             plan_action_match: self.plan_matches as f64 / (n * per) as f64,
             data_action_match: self.data_matches as f64 / n as f64,
+            plan_action_shares: shares(&self.plan_actions),
+            label_action_shares: shares(&self.label_actions),
             ego_vx_bias: vx.map(|_| self.vx_bias / (n * per) as f64),
             ego_vx_change: vx.map(|_| self.vx_change / n as f64),
             next_split: self.next_split(per),
@@ -600,7 +632,7 @@ impl Fidelity {
              {}\n\
              Over the plan (h = 1..H-1 while the episode lasts):\n\n{}\n\
              | ensemble picks the {} action | on (s_0, plan's s_1) | on the recorded (s_0, s_1) |\n|---|---:|---:|\n\
-             | share | {:.3} | {:.3} |\n{}",
+             | share | {:.3} | {:.3} |\n{}{}",
             self.states,
             self.plans_per_state,
             table(&|f| &f.next),
@@ -614,8 +646,30 @@ impl Fidelity {
                     "\nThe ego's vx at s_1, signed: plan minus recorded {b:+.4} (the recorded change s_1 - s_0: {c:+.4}; normalised units).\n"
                 ),
                 _ => String::new(),
-            }
+            },
+            self.action_shares_markdown(),
         )
+    }
+
+    /// The actions read off the plans' first steps beside the labels' (empty without them).
+    fn action_shares_markdown(&self) -> String {
+        let (p, l) = (&self.plan_action_shares, &self.label_action_shares);
+        if p.iter().all(|&x| x == 0.0) {
+            return String::new();
+        }
+        let names = ["LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER"];
+        let mut s = format!(
+            "\n| action | share of the plans' first steps | share of the {} labels |\n|---|---:|---:|\n",
+            self.labels
+        );
+        for (i, (a, b)) in p.iter().zip(l).enumerate() {
+            let name = match p.len() {
+                5 => names[i].to_string(),
+                _ => format!("action {i}"),
+            };
+            s += &format!("| {name} | {a:.3} | {b:.3} |\n");
+        }
+        s
     }
 }
 
@@ -784,6 +838,11 @@ mod tests {
         assert_eq!(f.features[1].feature, "x");
         assert_eq!(f.data_action_match, 1.0);
         assert_eq!(f.plan_action_match, 1.0);
+        // every plan reads as its label, so the two action mixes are one
+        assert_eq!(f.plan_action_shares.len(), 5);
+        assert_eq!(f.plan_action_shares, f.label_action_shares);
+        assert!((f.label_action_shares.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert!(f.markdown().contains("| FASTER | "), "{}", f.markdown());
         // persistence misses by one to five steps; constant velocity (one step) by zero to four
         assert!(all.next.persistence >= STEP as f64 * 0.99, "{f:?}");
         assert!(all.horizon.persistence > all.next.persistence, "{f:?}");
@@ -834,6 +893,9 @@ mod tests {
             "{f:?}"
         );
         assert_eq!(f.data_action_match, 1.0);
+        // ... every plan, so its action mix is all action 0, and it matches where the label is
+        assert_eq!(f.plan_action_shares, [1.0, 0.0, 0.0, 0.0, 0.0]);
+        assert!((f.plan_action_match - f.label_action_shares[0]).abs() < 1e-12);
     }
 
     #[test]

@@ -9,8 +9,8 @@ use anyhow::Result;
 use serde_json::json;
 
 /// Bumped when the evaluation's or the sweep's reports change shape (3: paired statistics and
-/// the n-plan fidelity table), so only those two stages rerun.
-const REPORT_FORMAT: u32 = 3;
+/// the n-plan fidelity table; 4: the fidelity's action mix), so only those two stages rerun.
+const REPORT_FORMAT: u32 = 4;
 
 /// Runs the pipeline; `episodes` overrides `eval.episodes` for the evaluation (the sweep keeps
 /// `eval.sweep_episodes` when set). Returns the report's Table 1 rows.
