@@ -238,7 +238,11 @@ pub fn score(
         vx: spec.features.iter().position(|f| f == "vx"),
         row_kept: spec.row_kept,
     };
-    let mut tally = Tally::new(scorer.dims.len(), spec.constant_velocity.is_some(), ds.n_actions);
+    let mut tally = Tally::new(
+        scorer.dims.len(),
+        spec.constant_velocity.is_some(),
+        ds.n_actions,
+    );
     let states_per_call = (CHUNK / per).max(1);
     for (c, chunk) in picks.chunks(states_per_call).enumerate() {
         let base = (c * states_per_call * per) as u32;
