@@ -341,7 +341,8 @@ pub fn rows(
         let mut p = pair(other)?;
         let halves = p.halves(&host)?;
         let mut t2 = PairTrainer::new(&p, b)?;
-        let loss = t2.step(&mut p, &halves)?;
+        t2.step(&mut p, &halves)?;
+        let loss = t2.loss(&p)?;
         let case = Case {
             plan,
             name: lanes_name,

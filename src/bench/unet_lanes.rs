@@ -93,20 +93,19 @@ impl PairTrainer {
         Ok(PairTrainer { trainer, part })
     }
 
-    /// One step; returns the batch's loss (the halves' mean).
-    pub(super) fn step(&mut self, p: &mut Pair, ins: &[DevInputs; 2]) -> Result<f32> {
+    /// One step: the halves' passes at once, then the sum and Adam on the first lane. Like the
+    /// one-lane step it reads no loss back; the second lane's gradient is its one readback.
+    pub(super) fn step(&mut self, p: &mut Pair, ins: &[DevInputs; 2]) -> Result<()> {
         let tr = &self.trainer;
         let each = [(&tr[0], &ins[0], false), (&tr[1], &ins[1], true)];
-        let [l0, (l1, grads)] = p.both(&each, |ctx, net, &(t, d, read)| {
+        let [_, grads] = p.both(&each, |ctx, net, &(t, d, read)| {
             let mut batch = ctx.batch("bench unet train step (two lanes)");
             t.record_pass((ctx, net, d), &mut batch, 0.5)?;
             batch.run()?;
-            let loss = ctx.read_f32(&t.loss)?[0];
-            let grads = match read {
-                true => net.grads.read_flats(ctx)?,
-                false => Vec::new(),
-            };
-            Ok((loss, grads))
+            match read {
+                true => net.grads.read_flats(ctx),
+                false => Ok(Vec::new()),
+            }
         })?;
         let (ctx, [n0, n1]) = (p.ctx[0], &mut p.net);
         self.part.write_flats(ctx, &grads)?;
@@ -114,8 +113,14 @@ impl PairTrainer {
         n0.grads.record_add(ctx, &mut batch, &self.part)?;
         n0.record_adam(ctx, &mut batch, &self.trainer[0].adam)?;
         batch.run()?;
-        n0.params.copy_to(ctx, (p.ctx[1], &n1.params))?;
-        Ok(0.5 * (l0.0 + l1))
+        n0.params.copy_to(ctx, (p.ctx[1], &n1.params))
+    }
+
+    /// The last step's loss over the batch: the halves' mean.
+    pub(super) fn loss(&self, p: &Pair) -> Result<f32> {
+        let l0 = p.ctx[0].read_f32(&self.trainer[0].loss)?[0];
+        let l1 = p.ctx[1].read_f32(&self.trainer[1].loss)?[0];
+        Ok(0.5 * (l0 + l1))
     }
 }
 
